@@ -1,0 +1,2 @@
+"""FaceRelay client SDK."""
+__version__ = "0.1.0"

@@ -1,0 +1,1 @@
+"""FaceRelay wire protocol v1: names, messages, codec.  See PROTOCOL.md."""

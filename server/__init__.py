@@ -1,0 +1,3 @@
+"""FaceRelay server: sources -> tracking -> hub -> transports."""
+
+__version__ = "0.1.0"

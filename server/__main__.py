@@ -1,0 +1,58 @@
+"""``python -m server``: the FaceRelay command line.
+
+``python -m server [serve options]`` runs the live server (the default command);
+``python -m server track ...`` tracks video files offline;
+``python -m server takes ...`` lists, inspects and exports recorded takes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+#: sub-command -> module in server.cli providing ``add_arguments(parser)`` and ``run(args) -> int``
+COMMANDS = {
+    "serve": ("run the live server (the default when no command is given)", "server.cli.serve"),
+    "track": ("track video files or image folders offline into JSON Lines", "server.cli.track"),
+    "takes": ("list, inspect and export recorded takes", "server.cli.takes"),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m server",
+        description="FaceRelay: real-time facial motion capture from one webcam, "
+        "served over WebSocket and UDP to any 3D application.",
+        epilog="Run 'python -m server COMMAND --help' for a command's options. "
+        "With no command, 'serve' runs.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (help_text, module_name) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text,
+                           formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as exc:
+            if exc.name != module_name:
+                raise
+            p.set_defaults(_unavailable=name)
+            continue
+        module.add_arguments(p)
+        p.set_defaults(_run=module.run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or (argv[0] not in COMMANDS and argv[0] not in ("-h", "--help")):
+        argv.insert(0, "serve")
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "_unavailable", None):
+        parser.error(f"command {args._unavailable!r} is not available in this build")
+    return int(args._run(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

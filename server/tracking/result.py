@@ -1,0 +1,59 @@
+"""The tracking core's output: plain data, no I/O.  Every tracker returns a TrackResult."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass(slots=True)
+class PointObs:
+    """One named point in source pixels.
+
+    ``valid`` is True when the detector measured it in this frame; a point held by the
+    fixation module (detector dropped out for a few frames) keeps its last position with
+    ``valid=False`` and a decaying ``conf``.
+    """
+
+    x: float
+    y: float
+    conf: float = 1.0
+    valid: bool = True
+
+
+@dataclass(slots=True)
+class Marker:
+    """A raw colour-marker blob (marker mode), numbered; ``name`` is the point it was assigned to."""
+
+    id: int
+    x: float
+    y: float
+    name: str | None = None
+
+
+@dataclass(slots=True)
+class TrackResult:
+    """Everything one frame of tracking produced.
+
+    - ``face``: (x, y, w, h) of the tracked face box in source pixels, or None (no face);
+    - ``points``: protocol point name -> PointObs (absent = never seen / unknown);
+    - ``channels``: protocol channel name -> value (None = not computable this frame);
+    - ``state``: one of protocol.names.STATES ("tracking" or "face_lost" from a tracker);
+    - ``timings``: stage name -> milliseconds, for benchmarks and the status line.
+    """
+
+    t: float
+    width: int
+    height: int
+    face: tuple[float, float, float, float] | None = None
+    points: dict[str, PointObs] = field(default_factory=dict)
+    channels: dict[str, float | None] = field(default_factory=dict)
+    markers: list[Marker] = field(default_factory=list)
+    state: str = "face_lost"
+    mode: str = "markerless"
+    timings: dict[str, float] = field(default_factory=dict)
+    rois: dict[str, tuple[int, int, int, int]] = field(default_factory=dict)
+    message: str = ""
+
+    @property
+    def has_face(self) -> bool:
+        return self.face is not None
