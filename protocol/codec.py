@@ -12,7 +12,7 @@ from typing import Any
 import msgpack
 from pydantic import ValidationError
 
-from .messages import MESSAGE_TYPES, Message
+from .messages import CONTROL_OPS, MESSAGE_TYPES, Control, Message
 from .names import PROTOCOL_MAJOR
 
 #: Largest datagram either side sends or accepts over UDP (no IP fragmentation on any path).
@@ -27,10 +27,12 @@ MAX_DEPTH = 8
 class ProtocolError(ValueError):
     """A message could not be accepted.  ``code`` is a protocol error code."""
 
-    def __init__(self, code: str, message: str) -> None:
+    def __init__(self, code: str, message: str, request_id: int | None = None) -> None:
         super().__init__(f"{code}: {message}")
         self.code = code
         self.message = message
+        #: the ``id`` of the control request that failed, when it could be read
+        self.request_id = request_id
 
 
 class VersionError(ProtocolError):
@@ -112,13 +114,16 @@ def decode(data: bytes | bytearray | memoryview, *, max_size: int = MAX_CLIENT_M
     if model is None:
         raise ProtocolError("unknown_type", f"unknown message type {kind[:32]!r}")
     try:
-        return model.model_validate(obj)
+        msg = model.model_validate(obj)
     except ValidationError as exc:
         first = exc.errors()[0]
         where = ".".join(str(p) for p in first.get("loc", ())) or "message"
         raise ProtocolError("bad_message", f"{kind}: {where}: {first.get('msg', 'invalid')}") from None
     except Exception as exc:  # defensive: validation must never crash a receiver
         raise ProtocolError("bad_message", f"{kind}: {type(exc).__name__}") from None
+    if isinstance(msg, Control) and msg.op not in CONTROL_OPS:
+        raise ProtocolError("unknown_op", f"unknown control operation {msg.op[:32]!r}", request_id=msg.id)
+    return msg
 
 
 def to_wire(msg: Message) -> dict[str, Any]:

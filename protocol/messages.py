@@ -122,7 +122,9 @@ class Unsubscribe(Message):
     type: Literal["unsubscribe"] = "unsubscribe"
 
 
-ControlOp = Literal[
+#: Control operations defined by v1.0.  ``Control.op`` is any short string so that an older
+#: server can answer a newer client's operation with error ``unknown_op`` (not ``bad_message``).
+CONTROL_OPS: tuple[str, ...] = (
     "set_option",
     "calibrate_neutral",
     "record_start",
@@ -131,7 +133,7 @@ ControlOp = Literal[
     "set_mode",
     "get_status",
     "preview",
-]
+)
 
 
 class Control(Message):
@@ -139,7 +141,7 @@ class Control(Message):
 
     type: Literal["control"] = "control"
     id: U32
-    op: ControlOp
+    op: ShortStr
     args: Annotated[dict[ShortStr, Any], Field(max_length=32)] = {}
     token: ShortStr | None = None
 
