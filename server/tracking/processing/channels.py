@@ -1,0 +1,100 @@
+"""Expression channels from face-frame features and a neutral, exactly as protocol/names.py defines them.
+
+Two steps, each pure: :func:`measure_features` turns points (pixels) into scale- and
+roll-free features (IPD units, see ``neutral.py``), :func:`channels_from_features` compares them
+with the neutral and applies the protocol's scalings:
+
+- mouth_open  = (gap - gap0) / 0.5, clamped 0..1 (1 = outer-lip gap grown by 0.5 IPD)
+- mouth_wide  = (width / width0 - 1) / 0.3, clamped -1..1 (+1 = 30 % wider)
+- brow_X_raise= (height - height0) / 0.15, clamped -1..1 (+1 = raised by 0.15 IPD)
+- gaze_x_X    = raw gaze - neutral gaze, clamped -1..1; gaze_x = mean of the eyes that have one
+- head_roll   = roll - neutral roll, degrees (positive = actor's left pupil lower in the image)
+- head_x/y    = face centre offset from neutral in image half-widths / half-heights, clamped -1..1
+- head_scale  = face width / neutral face width, clamped 0.25..4
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Mapping
+
+from protocol.names import CHANNEL_BY_NAME, CHANNEL_NAMES
+from server.tracking.processing.face_frame import FaceFrame
+from server.tracking.processing.gaze import raw_gaze
+from server.tracking.processing.neutral import Neutral
+
+MOUTH_OPEN_FULL = 0.5  # IPD of extra outer-lip gap that reads 1
+MOUTH_WIDE_FULL = 0.3  # relative width change that reads +-1
+BROW_FULL = 0.15  # IPD of brow travel that reads +-1
+
+
+def _clamp(name: str, value: float) -> float:
+    spec = CHANNEL_BY_NAME[name]
+    return min(spec.hi, max(spec.lo, value))
+
+
+def measure_features(points: Mapping[str, tuple[float, float]], frame: FaceFrame | None,
+                     rois: Mapping[str, tuple[int, int, int, int]],
+                     face: tuple[float, float, float, float] | None,
+                     width: int, height: int) -> dict[str, float | None]:
+    """Features of one frame (None where an input is missing); ``points`` are image pixels."""
+    f: dict[str, float | None] = {k: None for k in ("mouth_gap", "mouth_width", "brow_l", "brow_r",
+                                                    "gaze_l", "gaze_r", "roll_deg",
+                                                    "head_cx", "head_cy", "head_size")}
+    if face is not None and width > 0 and height > 0:
+        x, y, w, h = face
+        f["head_cx"] = (x + w / 2.0) / width
+        f["head_cy"] = (y + h / 2.0) / height
+        f["head_size"] = w / width
+    if frame is None:
+        return f
+
+    def v(name: str) -> float | None:
+        p = points.get(name)
+        return None if p is None else frame.to_face(p[0], p[1])[1]
+
+    f["roll_deg"] = frame.roll_deg
+    top, bottom = v("mouth_top"), v("mouth_bottom")
+    if top is not None and bottom is not None:
+        f["mouth_gap"] = bottom - top
+    ml, mr = points.get("mouth_l"), points.get("mouth_r")
+    if ml is not None and mr is not None:
+        f["mouth_width"] = math.dist(ml, mr) / frame.ipd
+    for side in ("l", "r"):
+        brow, pupil = v(f"brow_{side}_mid"), v(f"pupil_{side}")
+        if brow is not None and pupil is not None:
+            f[f"brow_{side}"] = pupil - brow  # height above the pupil, up the face
+        f[f"gaze_{side}"] = raw_gaze(side, points, rois, frame)
+    return f
+
+
+def channels_from_features(f: Mapping[str, float | None], neutral: Neutral) -> dict[str, float | None]:
+    """Channel values for every name in protocol CHANNELS (None when not computable)."""
+    out: dict[str, float | None] = {name: None for name in CHANNEL_NAMES}
+    gap, width = f.get("mouth_gap"), f.get("mouth_width")
+    if gap is not None:
+        out["mouth_open"] = _clamp("mouth_open", (gap - neutral.mouth_gap) / MOUTH_OPEN_FULL)
+    if width is not None and neutral.mouth_width > 1e-6:
+        out["mouth_wide"] = _clamp("mouth_wide", (width / neutral.mouth_width - 1.0) / MOUTH_WIDE_FULL)
+    for side in ("l", "r"):
+        b = f.get(f"brow_{side}")
+        if b is not None:
+            out[f"brow_{side}_raise"] = _clamp(f"brow_{side}_raise",
+                                               (b - getattr(neutral, f"brow_{side}")) / BROW_FULL)
+        g = f.get(f"gaze_{side}")
+        if g is not None:
+            out[f"gaze_x_{side}"] = _clamp(f"gaze_x_{side}", g - getattr(neutral, f"gaze_{side}"))
+    eyes = [v for v in (out["gaze_x_l"], out["gaze_x_r"]) if v is not None]
+    if eyes:
+        out["gaze_x"] = sum(eyes) / len(eyes)
+    roll = f.get("roll_deg")
+    if roll is not None:
+        d = (roll - neutral.roll_deg + 180.0) % 360.0 - 180.0
+        out["head_roll"] = _clamp("head_roll", d)
+    cx, cy, size = f.get("head_cx"), f.get("head_cy"), f.get("head_size")
+    if cx is not None and cy is not None:
+        out["head_x"] = _clamp("head_x", 2.0 * (cx - neutral.head_cx))
+        out["head_y"] = _clamp("head_y", 2.0 * (cy - neutral.head_cy))
+    if size is not None and neutral.head_size:
+        out["head_scale"] = _clamp("head_scale", size / neutral.head_size)
+    return out

@@ -1,0 +1,45 @@
+"""Configuration of the processing stage (smoothing, fixation, confidence): a pydantic boundary model."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+Smoothing = Literal["one_euro", "buffer", "none"]
+
+
+class ProcessingConfig(BaseModel):
+    """Every tunable of :class:`~server.tracking.processing.PostProcessor`.
+
+    Smoothing is applied per point in source pixels (see ``filters.py``); the One-Euro
+    speed term is measured in *face widths per second*, so one setting works at any
+    distance from the camera.  Fixation thresholds are in face widths as well.
+    """
+
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False)
+
+    smoothing: Smoothing = Field("one_euro", description="one_euro (default) | buffer (paper's memory buffer) | none")
+    # One-Euro filter (Casiez et al. 2012), driven by the real frame timestamps.
+    min_cutoff: float = Field(1.0, gt=0.0, le=100.0, description="One-Euro cutoff at rest, Hz")
+    beta: float = Field(3.0, ge=0.0, le=1000.0,
+                        description="One-Euro speed coefficient, Hz per (face width / s)")
+    d_cutoff: float = Field(1.0, gt=0.0, le=100.0, description="cutoff of the One-Euro speed estimate, Hz")
+    # Memory buffer (paper 3.3.6): moving average of the last N samples.
+    buffer_size: int = Field(5, ge=1, le=120, description="memory-buffer length in frames")
+    # Fixation.
+    hold_frames: int = Field(8, ge=0, le=1000, description="frames a dropped-out point is held before it is dropped")
+    hold_seconds: float = Field(0.5, ge=0.0, le=60.0, description="seconds a dropped-out point is held at most")
+    conf_floor: float = Field(0.2, ge=0.0, le=1.0, description="detector conf below this counts as a dropout")
+    jump_max: float = Field(0.2, gt=0.0, le=10.0,
+                            description="largest plausible single-frame move of a point relative to the face "
+                                        "box, in face widths; a larger one is treated as a dropout")
+    jump_confirm: int = Field(2, ge=1, le=100,
+                              description="consecutive consistent 'jumped' observations that are accepted as a "
+                                          "real relocation")
+    held_conf: float = Field(0.5, ge=0.0, le=1.0,
+                             description="confidence factor of a held point at the start of its hold; it then "
+                                         "decays linearly to 0 at the hold limit")
+    # Timestamps.
+    max_gap_s: float = Field(1.0, gt=0.0, le=3600.0,
+                             description="a timestamp gap larger than this restarts the filters")

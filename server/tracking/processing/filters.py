@@ -1,0 +1,216 @@
+"""Smoothing filters over a bank of 2D points (one row per point), vectorised with numpy.
+
+Design choice (documented in the package docstring too): points are smoothed **per point in
+source pixels**.  Each row of the bank is one named point; its x and y share one adaptive
+cutoff driven by the 2D speed of that point, so the filter does not lag differently along x
+and y.  Speeds are divided by the current face width before they enter the One-Euro cutoff,
+which makes ``beta`` independent of the distance to the camera (the MediaPipe approach).
+Smoothing in image space rather than in the face-aligned frame keeps the output points in
+the protocol's pixel coordinates and lets head motion (all points moving together, i.e. high
+speed) open the cutoff, so head moves are not dragged.
+
+Timestamps: every row keeps its own last time, so a point that was held (not updated)
+resumes with the right ``dt``.  ``dt == 0`` (duplicate timestamp) uses the running estimate of
+the frame period; a negative ``dt`` (clock went backwards) or one above ``max_gap_s``
+restarts the row.  Both are counted in ``events``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+_TWO_PI = 2.0 * math.pi
+
+
+def _alpha(cutoff: np.ndarray | float, dt: np.ndarray | float) -> np.ndarray:
+    """Smoothing factor of a first-order low-pass with ``cutoff`` Hz at sample interval ``dt`` s."""
+    tau = 1.0 / (_TWO_PI * np.asarray(cutoff, dtype=np.float64))
+    return 1.0 / (1.0 + tau / np.asarray(dt, dtype=np.float64))
+
+
+@dataclass
+class FilterEvents:
+    """Counts of timestamp anomalies a filter bank handled."""
+
+    duplicate_t: int = 0
+    backwards_t: int = 0
+    gaps: int = 0
+
+    def as_dict(self) -> dict[str, int]:
+        return {"duplicate_t": self.duplicate_t, "backwards_t": self.backwards_t, "gaps": self.gaps}
+
+
+@dataclass
+class _Clock:
+    """Per-row timing shared by the filter kinds: dt per row, period estimate, anomaly counts."""
+
+    n: int
+    max_gap_s: float
+    t_prev: np.ndarray = field(init=False)
+    period: float = 1.0 / 30.0
+    events: FilterEvents = field(default_factory=FilterEvents)
+
+    def __post_init__(self) -> None:
+        self.t_prev = np.full(self.n, np.nan)
+
+    def dt(self, t: float, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(dt per selected row, mask of rows that must restart).  Updates the period estimate."""
+        prev = self.t_prev[rows]
+        dt = t - prev
+        fresh = np.isnan(prev)
+        back = ~fresh & (dt < -1e-9)
+        gap = ~fresh & (dt > self.max_gap_s)
+        dup = ~fresh & ~back & (np.abs(dt) <= 1e-9)
+        if back.any():
+            self.events.backwards_t += 1
+        if gap.any():
+            self.events.gaps += 1
+        if dup.any():
+            self.events.duplicate_t += 1
+        good = ~fresh & ~back & ~gap & ~dup
+        if good.any():
+            # running estimate of the frame period, used for duplicate timestamps
+            self.period = 0.9 * self.period + 0.1 * float(np.median(dt[good]))
+        dt = np.where(dup, self.period, dt)
+        self.t_prev[rows] = t
+        return dt, fresh | back | gap
+
+    def reset_rows(self, rows: np.ndarray) -> None:
+        self.t_prev[rows] = np.nan
+
+
+class PointFilter:
+    """Interface of a bank of 2D point filters: ``update`` the rows in ``mask``, return all rows."""
+
+    def __init__(self, n: int, max_gap_s: float = 1.0) -> None:
+        self.n = n
+        self.clock = _Clock(n, max_gap_s)
+
+    @property
+    def events(self) -> FilterEvents:
+        return self.clock.events
+
+    def update(self, t: float, values: np.ndarray, mask: np.ndarray, scale: float = 1.0) -> np.ndarray:
+        """Feed ``values[mask]`` (shape (n, 2), pixels) at time ``t``; return the filtered (n, 2).
+
+        Rows outside ``mask`` are returned unchanged from ``values``.  ``scale`` is the face
+        width in pixels (speeds are divided by it).
+        """
+        raise NotImplementedError
+
+    def reset(self, rows: np.ndarray | None = None) -> None:
+        """Forget the state of ``rows`` (all rows when None)."""
+        raise NotImplementedError
+
+
+class NoFilter(PointFilter):
+    """Pass-through (smoothing "none")."""
+
+    def update(self, t: float, values: np.ndarray, mask: np.ndarray, scale: float = 1.0) -> np.ndarray:
+        return np.array(values, dtype=np.float64, copy=True)
+
+    def reset(self, rows: np.ndarray | None = None) -> None:
+        return None
+
+
+class OneEuroFilter(PointFilter):
+    """One-Euro filter (Casiez, Roussel & Vogel, CHI 2012) for a bank of 2D points.
+
+    Per sample: ``dx = (x - x_prev) / dt`` low-passed at ``d_cutoff``;
+    ``cutoff = min_cutoff + beta * |dx| / scale``; ``x_hat = x_prev + alpha(cutoff, dt) (x - x_prev)``.
+    """
+
+    def __init__(self, n: int, min_cutoff: float = 1.0, beta: float = 3.0, d_cutoff: float = 1.0,
+                 max_gap_s: float = 1.0) -> None:
+        super().__init__(n, max_gap_s)
+        self.min_cutoff = float(min_cutoff)
+        self.beta = float(beta)
+        self.d_cutoff = float(d_cutoff)
+        self.x = np.zeros((n, 2))
+        self.dx = np.zeros((n, 2))
+
+    def update(self, t: float, values: np.ndarray, mask: np.ndarray, scale: float = 1.0) -> np.ndarray:
+        out = np.array(values, dtype=np.float64, copy=True)
+        rows = np.flatnonzero(mask)
+        if rows.size == 0:
+            return out
+        v = out[rows]
+        dt, restart = self.clock.dt(t, rows)
+        s = max(float(scale), 1e-9)
+        x_prev = self.x[rows]
+        dt_safe = np.where(restart, 1.0, dt)[:, None]
+        raw_dx = (v - x_prev) / dt_safe
+        a_d = _alpha(self.d_cutoff, dt_safe)
+        dx = self.dx[rows] + a_d * (raw_dx - self.dx[rows])
+        speed = np.hypot(dx[:, 0], dx[:, 1]) / s
+        a = _alpha(self.min_cutoff + self.beta * speed, dt_safe[:, 0])[:, None]
+        x_hat = x_prev + a * (v - x_prev)
+        r = restart[:, None]
+        x_hat = np.where(r, v, x_hat)
+        dx = np.where(r, 0.0, dx)
+        self.x[rows] = x_hat
+        self.dx[rows] = dx
+        out[rows] = x_hat
+        return out
+
+    def reset(self, rows: np.ndarray | None = None) -> None:
+        sel = slice(None) if rows is None else rows
+        self.clock.reset_rows(np.arange(self.n)[sel])
+        self.x[sel] = 0.0
+        self.dx[sel] = 0.0
+
+
+class BufferFilter(PointFilter):
+    """The paper's memory buffer: moving average of the last ``size`` samples of each row.
+
+    Each frame the buffer shifts by one, the newest sample enters and the oldest leaves.
+    It ignores ``dt`` (lag is (size - 1) / 2 frames at any speed) except that a gap or a
+    backwards timestamp restarts the row.
+    """
+
+    def __init__(self, n: int, size: int = 5, max_gap_s: float = 1.0) -> None:
+        super().__init__(n, max_gap_s)
+        self.size = int(size)
+        self.buf = np.zeros((n, self.size, 2))
+        self.count = np.zeros(n, dtype=np.int64)
+        self.head = np.zeros(n, dtype=np.int64)
+
+    def update(self, t: float, values: np.ndarray, mask: np.ndarray, scale: float = 1.0) -> np.ndarray:
+        out = np.array(values, dtype=np.float64, copy=True)
+        rows = np.flatnonzero(mask)
+        if rows.size == 0:
+            return out
+        _, restart = self.clock.dt(t, rows)
+        self.count[rows[restart]] = 0
+        self.head[rows[restart]] = 0
+        self.buf[rows, self.head[rows]] = out[rows]
+        self.head[rows] = (self.head[rows] + 1) % self.size
+        self.count[rows] = np.minimum(self.count[rows] + 1, self.size)
+        c = self.count[rows]
+        # unfilled slots are ignored: average over the first c slots in ring order
+        slot = np.arange(self.size)[None, :]
+        age = (self.head[rows][:, None] - 1 - slot) % self.size  # 0 = newest
+        w = (age < c[:, None]).astype(np.float64)
+        out[rows] = (self.buf[rows] * w[:, :, None]).sum(axis=1) / c[:, None]
+        return out
+
+    def reset(self, rows: np.ndarray | None = None) -> None:
+        sel = slice(None) if rows is None else rows
+        self.clock.reset_rows(np.arange(self.n)[sel])
+        self.count[sel] = 0
+        self.head[sel] = 0
+
+
+def make_filter(kind: str, n: int, *, min_cutoff: float = 1.0, beta: float = 3.0, d_cutoff: float = 1.0,
+                buffer_size: int = 5, max_gap_s: float = 1.0) -> PointFilter:
+    """Build the bank for smoothing ``kind`` ("one_euro" | "buffer" | "none")."""
+    if kind == "one_euro":
+        return OneEuroFilter(n, min_cutoff, beta, d_cutoff, max_gap_s)
+    if kind == "buffer":
+        return BufferFilter(n, buffer_size, max_gap_s)
+    if kind == "none":
+        return NoFilter(n, max_gap_s)
+    raise ValueError(f"unknown smoothing {kind!r}; expected 'one_euro', 'buffer' or 'none'")

@@ -1,0 +1,159 @@
+"""Fixation: a point whose detector drops out holds its last value instead of jumping or vanishing.
+
+Works on a bank of rows (one per protocol point), vectorised with numpy.  Per frame, an
+observation is a *dropout* when it is absent, not finite, not valid, below the confidence
+floor, or an implausible jump: its displacement since its last accepted observation, minus
+the face box's displacement over the same time, exceeds ``jump_max`` face widths per elapsed
+frame.  ``jump_confirm`` consecutive jumped observations that agree with each other are
+accepted as a real relocation (the caller then restarts that row's filter).
+
+A dropped-out point is *held*: its last output position is kept relative to the face box
+(centre and width), so a held point follows the head rather than freezing in the image; without
+a face box it is held in image pixels.  Its confidence decays linearly from
+``held_conf * last_conf`` to 0 at the hold limit (``hold_frames`` frames or ``hold_seconds``,
+whichever comes first); past the limit it is dropped (*expired*).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class FixationCounts:
+    """What fixation did, cumulatively (reported in the tracker's summary)."""
+
+    dropouts: int = 0  # point-frames with no usable observation while the point was known
+    low_conf: int = 0  # observations rejected for conf below the floor
+    jumps: int = 0  # observations rejected as implausible jumps
+    relocations: int = 0  # jumps accepted after confirmation
+    held: int = 0  # point-frames output as held
+    expired: int = 0  # points dropped after the hold limit
+
+    def as_dict(self) -> dict[str, int]:
+        return dict(self.__dict__)
+
+
+@dataclass
+class FixationStep:
+    """The outcome of one frame: which rows to feed to the filter, which are held, which expired."""
+
+    accept: np.ndarray  # bool (n,): observation accepted (feed the filter)
+    relocate: np.ndarray  # bool (n,): accepted after a confirmed jump (restart the filter)
+    held: np.ndarray  # bool (n,): output the held position
+    expired: np.ndarray  # bool (n,): dropped this frame (forget the filter)
+    held_xy: np.ndarray  # (n, 2) held positions (NaN where not held)
+    held_conf: np.ndarray  # (n,) confidence of held points (0 where not held)
+
+
+class Fixation:
+    """Dropout hold, expiry and jump rejection for ``n`` points."""
+
+    def __init__(self, n: int, *, hold_frames: int = 8, hold_seconds: float = 0.5, conf_floor: float = 0.2,
+                 jump_max: float = 0.2, jump_confirm: int = 2, held_conf: float = 0.5) -> None:
+        self.n = n
+        self.hold_frames = hold_frames
+        self.hold_seconds = hold_seconds
+        self.conf_floor = conf_floor
+        self.jump_max = jump_max
+        self.jump_confirm = jump_confirm
+        self.held_conf = held_conf
+        self.counts = FixationCounts()
+        self.reset()
+
+    def reset(self) -> None:
+        n = self.n
+        self.known = np.zeros(n, dtype=bool)
+        self.last_raw = np.full((n, 2), np.nan)
+        self.last_fc = np.zeros((n, 2))
+        self.age = np.zeros(n, dtype=np.int64)
+        self.t_last = np.zeros(n)
+        self.last_conf = np.zeros(n)
+        self.hold_abs = np.full((n, 2), np.nan)
+        self.hold_rel = np.full((n, 2), np.nan)
+        self.pending = np.full((n, 2), np.nan)
+        self.pending_fc = np.zeros((n, 2))
+        self.pending_count = np.zeros(n, dtype=np.int64)
+
+    def step(self, t: float, xy: np.ndarray, valid: np.ndarray, conf: np.ndarray,
+             face_c: tuple[float, float] | None, scale: float) -> FixationStep:
+        """Classify this frame's observations.
+
+        ``xy`` (n, 2) pixels (NaN = absent), ``valid`` (n,) the detector's flag, ``conf`` (n,)
+        the detector's confidence, ``face_c`` the face box centre (None = no box), ``scale`` the
+        face width in pixels.
+        """
+        fc = np.zeros(2) if face_c is None else np.asarray(face_c, dtype=np.float64)
+        finite = np.isfinite(xy).all(axis=1)
+        present = finite & valid
+        low = present & (conf < self.conf_floor)
+        self.counts.low_conf += int(low.sum())
+        ok = present & ~low
+
+        accept = ok & ~self.known
+        relocate = np.zeros(self.n, dtype=bool)
+        check = ok & self.known
+        if check.any():
+            allowed = self.jump_max * scale * (self.age + 1)
+            residual = (xy - self.last_raw) - (fc - self.last_fc)
+            dist = np.hypot(residual[:, 0], residual[:, 1])
+            jump = check & (dist > allowed)
+            accept |= check & ~jump
+            if jump.any():
+                self.counts.jumps += int(jump.sum())
+                pres = (xy - self.pending) - (fc - self.pending_fc)
+                agree = jump & (self.pending_count > 0) & (np.hypot(pres[:, 0], pres[:, 1]) <= self.jump_max * scale)
+                new = jump & ~agree
+                self.pending_count[agree] += 1
+                self.pending_count[new] = 1
+                self.pending[jump] = xy[jump]
+                self.pending_fc[jump] = fc
+                relocate = jump & (self.pending_count >= self.jump_confirm)
+                accept |= relocate
+                self.counts.relocations += int(relocate.sum())
+
+        # accepted rows
+        self.known[accept] = True
+        self.last_raw[accept] = xy[accept]
+        self.last_fc[accept] = fc
+        self.age[accept] = 0
+        self.t_last[accept] = t
+        self.last_conf[accept] = np.clip(conf[accept], 0.0, 1.0)
+        self.pending_count[accept] = 0
+
+        # dropouts of known rows
+        drop = self.known & ~accept
+        self.counts.dropouts += int(drop.sum())
+        self.age[drop] += 1
+        frac_f = self.age / (self.hold_frames + 1.0)
+        frac_t = (t - self.t_last) / self.hold_seconds if self.hold_seconds > 0 else np.full(self.n, np.inf)
+        frac = np.maximum(frac_f, frac_t)
+        expired = drop & ((self.age > self.hold_frames) | (frac >= 1.0))
+        held = drop & ~expired
+        self.counts.expired += int(expired.sum())
+        self.counts.held += int(held.sum())
+        if expired.any():
+            self.known[expired] = False
+            self.pending_count[expired] = 0
+            self.hold_abs[expired] = np.nan
+            self.hold_rel[expired] = np.nan
+
+        held_xy = np.full((self.n, 2), np.nan)
+        if held.any():
+            use_rel = held & np.isfinite(self.hold_rel).all(axis=1) & (face_c is not None)
+            held_xy[held] = self.hold_abs[held]
+            if use_rel.any():
+                held_xy[use_rel] = fc + self.hold_rel[use_rel] * scale
+        held_conf = np.where(held, self.held_conf * self.last_conf * np.clip(1.0 - frac, 0.0, 1.0), 0.0)
+        return FixationStep(accept, relocate, held, expired, held_xy, held_conf)
+
+    def store(self, rows: np.ndarray, out_xy: np.ndarray, face_c: tuple[float, float] | None,
+              scale: float) -> None:
+        """Remember the output positions of the accepted ``rows`` (bool mask) as their hold values."""
+        self.hold_abs[rows] = out_xy[rows]
+        if face_c is not None and scale > 0:
+            self.hold_rel[rows] = (out_xy[rows] - np.asarray(face_c, dtype=np.float64)) / scale
+        else:
+            self.hold_rel[rows] = np.nan

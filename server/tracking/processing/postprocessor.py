@@ -1,0 +1,246 @@
+"""PostProcessor: detector output (raw TrackResult) in, smoothed points and channels out.
+
+Order per frame: input checks -> fixation (dropouts, jumps) -> smoothing (accepted points) ->
+hold positions for dropped-out points -> face-aligned frame -> features -> neutral
+calibration (if running) -> channels.  No I/O; the only clock read is the stage timing.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import replace
+
+import numpy as np
+from pydantic import ValidationError
+
+from protocol.names import CHANNEL_NAMES, POINT_NAMES
+from server.tracking.processing.channels import channels_from_features, measure_features
+from server.tracking.processing.config import ProcessingConfig
+from server.tracking.processing.face_frame import FaceFrame, face_frame
+from server.tracking.processing.filters import FilterEvents, PointFilter, make_filter
+from server.tracking.processing.fixation import Fixation
+from server.tracking.processing.neutral import FACE_W_PER_IPD, Neutral, NeutralAccumulator, population_neutral
+from server.tracking.result import PointObs, TrackResult
+
+log = logging.getLogger(__name__)
+
+_INDEX = {name: i for i, name in enumerate(POINT_NAMES)}
+_N = len(POINT_NAMES)
+_FILTER_OPTIONS = {"smoothing", "min_cutoff", "beta", "d_cutoff", "buffer_size", "max_gap_s"}
+
+
+class PostProcessor:
+    """Stateful per-stream post-processing of detector results (one instance per video stream)."""
+
+    def __init__(self, config: ProcessingConfig | None = None) -> None:
+        self.config = config if config is not None else ProcessingConfig()
+        self.neutral: Neutral | None = population_neutral()
+        self.relative: dict[str, tuple[float, float]] = {}  # last frame's points in face units
+        self.frame: FaceFrame | None = None  # last frame's face-aligned frame
+        self.features: dict[str, float | None] = {}
+        self.dropped: dict[str, int] = {"bad_results": 0, "unknown_points": 0, "bad_points": 0}
+        self._calib: NeutralAccumulator | None = None
+        self._filter_events = FilterEvents()
+        self._build()
+
+    # ------------------------------------------------------------------ state
+    def _build(self) -> None:
+        c = self.config
+        self._filter: PointFilter = make_filter(c.smoothing, _N, min_cutoff=c.min_cutoff, beta=c.beta,
+                                                d_cutoff=c.d_cutoff, buffer_size=c.buffer_size,
+                                                max_gap_s=c.max_gap_s)
+        self._fix = Fixation(_N, hold_frames=c.hold_frames, hold_seconds=c.hold_seconds, conf_floor=c.conf_floor,
+                             jump_max=c.jump_max, jump_confirm=c.jump_confirm, held_conf=c.held_conf)
+
+    def reset(self) -> None:
+        """Forget filters and held points (keeps the neutral and any running calibration)."""
+        self._accumulate_events()
+        self._filter.reset()
+        self._fix.reset()
+        self.relative, self.frame, self.features = {}, None, {}
+
+    def _accumulate_events(self) -> None:
+        e = self._filter.events
+        self._filter_events.duplicate_t += e.duplicate_t
+        self._filter_events.backwards_t += e.backwards_t
+        self._filter_events.gaps += e.gaps
+        e.duplicate_t = e.backwards_t = e.gaps = 0
+
+    @property
+    def stats(self) -> dict[str, int]:
+        """Cumulative counts of what was dropped, held, rejected or repaired."""
+        e = self._filter.events
+        out = dict(self.dropped)
+        out.update(self._fix.counts.as_dict())
+        out["duplicate_t"] = self._filter_events.duplicate_t + e.duplicate_t
+        out["backwards_t"] = self._filter_events.backwards_t + e.backwards_t
+        out["time_gaps"] = self._filter_events.gaps + e.gaps
+        return out
+
+    def set_option(self, name: str, value: object) -> None:
+        """Change one :class:`ProcessingConfig` field, validated; unknown name or bad value -> ValueError."""
+        fields = ProcessingConfig.model_fields
+        if name not in fields:
+            raise ValueError(f"unknown processing option {name!r}; valid options: {', '.join(sorted(fields))}")
+        try:
+            new = ProcessingConfig.model_validate({**self.config.model_dump(), name: value})
+        except ValidationError as exc:
+            msg = "; ".join(e["msg"] for e in exc.errors())
+            raise ValueError(f"invalid value {value!r} for processing option {name!r}: {msg}") from None
+        old = self.config
+        self.config = new
+        if name in _FILTER_OPTIONS and getattr(old, name) != getattr(new, name):
+            if name in ("min_cutoff", "beta", "d_cutoff") and hasattr(self._filter, name):
+                setattr(self._filter, name, float(getattr(new, name)))  # live tweak, keeps state
+            else:
+                self._accumulate_events()
+                self._filter = make_filter(new.smoothing, _N, min_cutoff=new.min_cutoff, beta=new.beta,
+                                           d_cutoff=new.d_cutoff, buffer_size=new.buffer_size,
+                                           max_gap_s=new.max_gap_s)
+        elif name not in _FILTER_OPTIONS:
+            setattr(self._fix, name, getattr(new, name))
+        log.info("processing option %s = %r", name, getattr(new, name))
+
+    # ------------------------------------------------------------ calibration
+    def calibrate_neutral(self, frames: int = 15) -> None:
+        """Average the next ``frames`` face frames into the neutral (replaces it when done)."""
+        if not isinstance(frames, int) or isinstance(frames, bool) or frames < 1:
+            raise ValueError(f"calibrate_neutral needs a positive frame count, got {frames!r}")
+        self._calib = NeutralAccumulator(frames, self.neutral or population_neutral())
+
+    @property
+    def calibrating(self) -> bool:
+        return self._calib is not None
+
+    def set_neutral(self, neutral: Neutral | dict | None) -> None:
+        """Install a neutral (a Neutral, its ``to_dict()``, or None = population average)."""
+        if neutral is None:
+            self.neutral = population_neutral()
+        elif isinstance(neutral, Neutral):
+            self.neutral = replace(neutral)
+        elif isinstance(neutral, dict):
+            self.neutral = Neutral.from_dict(neutral)
+        else:
+            raise ValueError(f"neutral must be a Neutral, a dict or None, got {type(neutral).__name__}")
+
+    # ---------------------------------------------------------------- process
+    def process(self, raw: TrackResult) -> TrackResult:
+        """Smoothed, fixated points and every protocol channel for one detector result."""
+        t0 = time.perf_counter()
+        if not isinstance(raw, TrackResult):
+            raise TypeError(f"process() needs a TrackResult, got {type(raw).__name__}")
+        t = float(raw.t) if isinstance(raw.t, (int, float)) and math.isfinite(raw.t) else math.nan
+        face = _check_face(raw.face)
+        if math.isnan(t) or (raw.face is not None and face is None):
+            self.dropped["bad_results"] += 1
+            log.debug("dropping a result with bad t=%r or face=%r", raw.t, raw.face)
+            return self._empty(raw, "face_lost", "bad timestamp or face box")
+
+        xy = np.full((_N, 2), np.nan)
+        valid = np.zeros(_N, dtype=bool)
+        conf = np.zeros(_N)
+        for name, p in raw.points.items():
+            i = _INDEX.get(name)
+            if i is None:
+                self.dropped["unknown_points"] += 1
+                continue
+            try:
+                x, y, c = float(p.x), float(p.y), float(p.conf)
+            except (AttributeError, TypeError, ValueError):
+                self.dropped["bad_points"] += 1
+                continue
+            if not (math.isfinite(x) and math.isfinite(y)):
+                self.dropped["bad_points"] += 1
+                continue
+            xy[i] = (x, y)
+            valid[i] = bool(p.valid)
+            conf[i] = c if math.isfinite(c) else 0.0
+
+        has_face = face is not None or bool(valid.any())
+        face_c = None if face is None else (face[0] + face[2] / 2.0, face[1] + face[3] / 2.0)
+        scale = _face_scale(face, xy, raw.width)
+        if not has_face:
+            self._fix.step(t, xy, valid, conf, None, scale)  # ages held points towards expiry
+            return self._empty(raw, "face_lost", raw.message, t0)
+
+        step = self._fix.step(t, xy, valid, conf, face_c, scale)
+        restart = step.relocate | step.expired
+        if restart.any():
+            self._filter.reset(np.flatnonzero(restart))
+        smooth = self._filter.update(t, xy, step.accept, scale)
+        self._fix.store(step.accept, smooth, face_c, scale)
+
+        points: dict[str, PointObs] = {}
+        pix: dict[str, tuple[float, float]] = {}
+        for i in np.flatnonzero(step.accept | step.held):
+            name = POINT_NAMES[i]
+            if step.accept[i]:
+                x, y, c, ok = smooth[i, 0], smooth[i, 1], min(1.0, max(0.0, conf[i])), True
+            else:
+                x, y, c, ok = step.held_xy[i, 0], step.held_xy[i, 1], step.held_conf[i], False
+            if not (math.isfinite(x) and math.isfinite(y)):
+                continue
+            points[name] = PointObs(float(x), float(y), float(c), ok)
+            pix[name] = (float(x), float(y))
+
+        self.frame = face_frame(points)
+        self.relative = {} if self.frame is None else {n: self.frame.to_face(*p) for n, p in pix.items()}
+        self.features = measure_features(pix, self.frame, raw.rois, face, raw.width, raw.height)
+        neutral = self.neutral if self.neutral is not None else population_neutral()
+        if neutral.head_size is None and self.features.get("head_size"):
+            neutral.head_size = self.features["head_size"]  # first face seen sets the head-scale neutral
+            self.neutral = neutral
+        if self._calib is not None:
+            self._calib.add(self.features)
+            if self._calib.done:
+                self.neutral = neutral = self._calib.result()
+                self._calib = None
+                log.info("neutral calibrated from %d frames: %s", neutral.frames, neutral.to_dict())
+        channels = channels_from_features(self.features, neutral)
+        timings = dict(raw.timings)
+        timings["processing"] = (time.perf_counter() - t0) * 1000.0
+        return TrackResult(t=raw.t, width=raw.width, height=raw.height, face=face, points=points,
+                           channels=channels, markers=list(raw.markers), state="tracking", mode=raw.mode,
+                           timings=timings, rois=dict(raw.rois), message=raw.message)
+
+    def _empty(self, raw: TrackResult, state: str, message: str = "", t0: float | None = None) -> TrackResult:
+        timings = dict(raw.timings) if isinstance(raw.timings, dict) else {}
+        if t0 is not None:
+            timings["processing"] = (time.perf_counter() - t0) * 1000.0
+        self.relative, self.frame, self.features = {}, None, {}
+        return TrackResult(t=raw.t if isinstance(raw.t, (int, float)) else 0.0, width=raw.width, height=raw.height,
+                           face=None, points={}, channels={name: None for name in CHANNEL_NAMES},
+                           markers=list(raw.markers or []), state=state, mode=raw.mode, timings=timings,
+                           rois={}, message=message)
+
+
+def _check_face(face: object) -> tuple[float, float, float, float] | None:
+    """The face box as 4 finite floats with positive size, or None when absent or malformed."""
+    if face is None:
+        return None
+    try:
+        x, y, w, h = (float(v) for v in face)  # type: ignore[union-attr]
+    except (TypeError, ValueError):
+        return None
+    if not all(math.isfinite(v) for v in (x, y, w, h)) or w <= 0 or h <= 0:
+        return None
+    return (x, y, w, h)
+
+
+def _face_scale(face: tuple[float, float, float, float] | None, xy: np.ndarray, width: int) -> float:
+    """Face width in pixels: the box, else pupils * population ratio, else the points' spread."""
+    if face is not None:
+        return face[2]
+    pl, pr = xy[_INDEX["pupil_l"]], xy[_INDEX["pupil_r"]]
+    if np.isfinite(pl).all() and np.isfinite(pr).all():
+        d = float(np.hypot(*(pl - pr)))
+        if d > 1.0:
+            return d * FACE_W_PER_IPD
+    finite = np.isfinite(xy).all(axis=1)
+    if finite.sum() >= 2:
+        span = float(np.ptp(xy[finite, 0]))
+        if span > 1.0:
+            return span * 1.3
+    return max(float(width) / 4.0, 1.0)
