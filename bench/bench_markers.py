@@ -1,0 +1,186 @@
+"""Colour-marker mode: accuracy on the painted-marker clips and per-frame cost.
+
+    python bench/bench_markers.py accuracy --out /tmp/markers_pred [--pupils none|simple|reference]
+    python ../shared/eval/score.py --pred /tmp/markers_pred
+    python bench/bench_markers.py speed [--frames 300]
+
+``accuracy`` writes one ``<clip>_markers.jsonl`` per clip in the scorer's format.  The face box
+comes from the Haar cascade haarcascade_frontalface_alt.xml (full-frame detection, the box
+closest to the last one, held through misses) -- a stand-in for the pipeline's face tracker.
+Pupils (needed by the scorer's brow signal and as the detector's eye line):
+``simple`` = a small dark-blob pupil finder below the brow markers (this script's own, a
+stand-in for the pipeline's pupil detector), ``reference`` = the reference pupils (diagnostic
+only, NOT a valid result), ``none`` = no pupils (brows/mouth NME still scored).
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import json
+import logging
+import os
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from server.tracking.markers import MarkerTracker, load_profile  # noqa: E402
+from server.tracking.result import PointObs  # noqa: E402
+
+SHARED = Path(os.environ.get("FACERELAY_SHARED", ROOT.parent / "shared")).resolve()
+CASCADE = os.path.join(cv2.data.haarcascades, "haarcascade_frontalface_alt.xml")
+
+
+class HaarFace:
+    """Full-frame Haar detection; keeps the detection nearest the last box; holds through misses."""
+
+    def __init__(self, hold: int = 15) -> None:
+        self.casc = cv2.CascadeClassifier(CASCADE)
+        self.last: tuple[float, float, float, float] | None = None
+        self.missed = 0
+        self.hold = hold
+
+    def __call__(self, frame: np.ndarray) -> tuple[float, float, float, float] | None:
+        gray = cv2.equalizeHist(cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY))
+        side = min(frame.shape[:2])
+        found = self.casc.detectMultiScale(gray, 1.1, 3, minSize=(side // 5, side // 5))
+        if len(found):
+            if self.last is None:
+                box = max(found, key=lambda r: r[2] * r[3])
+            else:
+                lx, ly, lw, lh = self.last
+                box = min(found, key=lambda r: abs(r[0] + r[2] / 2 - lx - lw / 2)
+                          + abs(r[1] + r[3] / 2 - ly - lh / 2) + abs(r[2] - lw))
+            self.last = tuple(float(v) for v in box)
+            self.missed = 0
+        else:
+            self.missed += 1
+            if self.missed > self.hold:
+                self.last = None
+        return self.last
+
+
+def simple_pupils(frame: np.ndarray, points: dict[str, PointObs], box) -> dict[str, PointObs]:
+    """Darkest-blob pupil per eye, searched below that side's brow markers (stand-in detector)."""
+    gray = cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
+    out: dict[str, PointObs] = {}
+    fw = box[2]
+    for side in ("l", "r"):
+        bs = [points[f"brow_{side}_{k}"] for k in ("inner", "mid", "outer") if f"brow_{side}_{k}" in points]
+        if len(bs) < 2:
+            continue
+        xs = [p.x for p in bs]
+        ymid = float(np.mean([p.y for p in bs]))
+        x0, x1 = int(min(xs)), int(max(xs))
+        y0, y1 = int(ymid + 0.04 * fw), int(ymid + 0.16 * fw)
+        x0, y0 = max(0, x0), max(0, y0)
+        patch = gray[y0:y1, x0:x1]
+        if patch.size < 20:
+            continue
+        blur = cv2.GaussianBlur(patch, (0, 0), max(1.0, 0.008 * fw))
+        thr = np.percentile(blur, 4)
+        ys, xs_ = np.nonzero(blur <= thr)
+        wts = (thr - blur[ys, xs_] + 1.0).astype(np.float64)
+        out[f"pupil_{side}"] = PointObs(x0 + float((xs_ * wts).sum() / wts.sum()),
+                                        y0 + float((ys * wts).sum() / wts.sum()), 0.5, True)
+    return out
+
+
+def accuracy(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    clips = sorted(glob.glob(str(SHARED / "data" / "clips_markers" / "*_markers.mp4")))
+    for clip in clips:
+        stem = Path(clip).stem
+        ref = json.load(open(SHARED / "data" / "reference" / f"{stem[:-len('_markers')]}.json"))
+        ref_frames = {f["i"]: f for f in ref["frames"]}
+        cap = cv2.VideoCapture(clip)
+        fps = cap.get(cv2.CAP_PROP_FPS) or 25.0
+        face = HaarFace()
+        tracker = MarkerTracker(load_profile(args.profile))
+        pupils: dict[str, PointObs] | None = None
+        states: dict[str, int] = {}
+        rows = []
+        i = 0
+        while True:
+            ok, frame = cap.read()
+            if not ok:
+                break
+            box = face(frame)
+            if args.pupils == "reference" and i in ref_frames:
+                rp = ref_frames[i]["points"]
+                pupils = {k: PointObs(*rp[k]) for k in ("pupil_l", "pupil_r")}
+            det = tracker.detect(frame, box, None, pupils if args.pupils != "none" else None)
+            if args.pupils == "simple" and box is not None:
+                pupils = simple_pupils(frame, det.points, box) or None
+            states[det.state] = states.get(det.state, 0) + 1
+            pts = {n: [round(p.x, 2), round(p.y, 2)] for n, p in det.points.items()}
+            if pupils and args.pupils != "none":
+                pts.update({n: [round(p.x, 2), round(p.y, 2)] for n, p in pupils.items()})
+            rows.append({"frame": i, "t": round(i / fps, 4), "face": list(box) if box else None, "points": pts})
+            i += 1
+        with open(out / f"{stem}.jsonl", "w") as fh:
+            for r in rows:
+                fh.write(json.dumps(r, separators=(",", ":")) + "\n")
+        print(f"{stem}: {i} frames, states {states}")
+    return 0
+
+
+def speed(args: argparse.Namespace) -> int:
+    cv2.setNumThreads(1)
+    clips = sorted(glob.glob(str(SHARED / "data" / "clips_markers" / "*_markers.mp4")))
+    face = HaarFace()
+    frames, boxes = [], []
+    for clip in clips:
+        cap = cv2.VideoCapture(clip)
+        face.last = None
+        for _ in range(args.frames // len(clips)):
+            ok, frame = cap.read()
+            if not ok:
+                break
+            frames.append(frame)
+            boxes.append(face(frame))
+    # also at 640x480 (the webcam size): the same frames letterboxed
+    results = {}
+    for label, fr, bx in (("clips", frames, boxes),
+                          ("640x480", [cv2.copyMakeBorder(f, 0, max(0, 480 - f.shape[0]), 0, 640 - f.shape[1],
+                                                          cv2.BORDER_CONSTANT) for f in frames], boxes)):
+        tracker = MarkerTracker(load_profile(args.profile))
+        ms = []
+        for _ in range(args.repeat):
+            tracker.reset()
+            for f, b in zip(fr, bx):
+                t0 = time.perf_counter()
+                tracker.detect(f, b)
+                ms.append((time.perf_counter() - t0) * 1e3)
+        a = np.array(ms)
+        results[label] = a
+        print(f"{label:8s} marker detect: mean {a.mean():.3f} ms  p50 {np.percentile(a, 50):.3f}  "
+              f"p99 {np.percentile(a, 99):.3f}  max {a.max():.3f}  ({len(a)} calls, 1 thread)")
+    return 0
+
+
+def main() -> int:
+    logging.basicConfig(level=logging.WARNING)
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="cmd", required=True)
+    a = sub.add_parser("accuracy")
+    a.add_argument("--out", default="/tmp/markers_pred")
+    a.add_argument("--profile", default="blue")
+    a.add_argument("--pupils", choices=("none", "simple", "reference"), default="simple")
+    s = sub.add_parser("speed")
+    s.add_argument("--profile", default="blue")
+    s.add_argument("--frames", type=int, default=400)
+    s.add_argument("--repeat", type=int, default=3)
+    args = p.parse_args()
+    return accuracy(args) if args.cmd == "accuracy" else speed(args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

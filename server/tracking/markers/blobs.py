@@ -1,0 +1,109 @@
+"""Colour segmentation of the face ROI into marker blobs (HSV threshold, clean-up, contours, centres)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from server.tracking.markers.profile import MarkerColor, MarkerProfile
+
+_KERNEL3 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
+
+
+@dataclass(slots=True)
+class Blob:
+    """One marker candidate in source pixels."""
+
+    x: float
+    y: float
+    diameter: float      # equivalent-area diameter, pixels
+    role: str            # the colour's role: "all" | "brows" | "mouth"
+    color: str
+
+
+@dataclass(slots=True)
+class BlobStats:
+    """What the segmentation dropped, for diagnostics."""
+
+    contours: int = 0
+    too_small: int = 0
+    too_large: int = 0
+    bad_shape: int = 0
+
+
+def color_mask(hsv: np.ndarray, color: MarkerColor, out: np.ndarray | None = None) -> np.ndarray:
+    """Binary mask (0/255) of the pixels inside the colour's HSV bounds, hue wrap-around handled."""
+    if not color.wraps:
+        return cv2.inRange(hsv, color.lo, color.hi, dst=out)
+    lo1, hi1 = color.lo, (179, color.hi[1], color.hi[2])
+    lo2, hi2 = (0, color.lo[1], color.lo[2]), color.hi
+    m = cv2.inRange(hsv, lo1, hi1, dst=out)
+    return cv2.bitwise_or(m, cv2.inRange(hsv, lo2, hi2), dst=m)
+
+
+def find_blobs(roi_bgr: np.ndarray, offset: tuple[int, int], face_width: float, profile: MarkerProfile,
+               stats: BlobStats | None = None) -> tuple[list[Blob], np.ndarray]:
+    """Blobs of every profile colour in ``roi_bgr`` (a view of the frame at ``offset``).
+
+    Returns the blobs (source coordinates) and the combined, cleaned binary mask (ROI-sized).
+    Size limits are relative to ``face_width``; shape limits use the fitted ellipse.
+    """
+    stats = stats if stats is not None else BlobStats()
+    hsv = cv2.cvtColor(roi_bgr, cv2.COLOR_BGR2HSV)
+    d_min = profile.min_size * face_width
+    d_max = profile.max_size * face_width
+    # opening removes speckle only when markers are big enough to survive a 3x3 erosion
+    do_open = d_min >= 4.0
+    ox, oy = offset
+    combined: np.ndarray | None = None
+    blobs: list[Blob] = []
+    for color in profile.colors:
+        mask = color_mask(hsv, color)
+        if do_open:
+            mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, _KERNEL3)
+        mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, _KERNEL3)  # fill specular pin-holes
+        combined = mask if combined is None else cv2.bitwise_or(combined, mask)
+        contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        stats.contours += len(contours)
+        for cnt in contours:
+            blob = _blob_from_contour(cnt, d_min, d_max, profile, stats)
+            if blob is not None:
+                bx, by, d = blob
+                blobs.append(Blob(bx + ox, by + oy, d, color.role, color.name))
+    if combined is None:  # pragma: no cover - profiles have >= 1 colour
+        combined = np.zeros(roi_bgr.shape[:2], np.uint8)
+    return blobs, combined
+
+
+def _blob_from_contour(cnt: np.ndarray, d_min: float, d_max: float, profile: MarkerProfile,
+                       stats: BlobStats) -> tuple[float, float, float] | None:
+    n = len(cnt)
+    # pixel area: polygon area of the boundary centres + half the perimeter (pixel half-widths)
+    area = cv2.contourArea(cnt) + 0.5 * cv2.arcLength(cnt, True) + 1.0
+    d = 2.0 * math.sqrt(area / math.pi)
+    if d < d_min:
+        stats.too_small += 1
+        return None
+    if d > d_max:
+        stats.too_large += 1
+        return None
+    if n >= 6:
+        (cx, cy), (a, b), _ = cv2.fitEllipse(cnt)
+        major, minor = max(a, b), min(a, b)
+        if minor <= 0.0 or major / minor > profile.max_elongation:
+            stats.bad_shape += 1
+            return None
+        # fitted on boundary pixel centres: the ellipse is ~1 px smaller than the pixel blob
+        ell_area = math.pi * (major + 1.0) * (minor + 1.0) / 4.0
+        if area / ell_area < profile.min_fill:
+            stats.bad_shape += 1
+            return None
+        return float(cx), float(cy), d
+    m = cv2.moments(cnt)
+    if m["m00"] > 1e-6:
+        return m["m10"] / m["m00"], m["m01"] / m["m00"], d
+    pts = cnt.reshape(-1, 2).astype(np.float64)
+    return float(pts[:, 0].mean()), float(pts[:, 1].mean()), d

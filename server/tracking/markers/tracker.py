@@ -1,0 +1,158 @@
+"""MarkerTracker: colour-marker detection on the face ROI, named onto the protocol's points."""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from server.tracking.markers.blobs import Blob, BlobStats, find_blobs
+from server.tracking.markers.layout import BROW_L, BROW_R
+from server.tracking.markers.naming import FaceFrame, MarkerNamer
+from server.tracking.markers.profile import MarkerProfile
+from server.tracking.result import Marker, PointObs
+
+log = logging.getLogger(__name__)
+
+Box = tuple[float, float, float, float]
+
+
+@dataclass
+class MarkerDetection:
+    """One frame's marker result.
+
+    - ``markers``: every accepted blob, numbered: named ones first with ``id`` = the point's
+      index in the layout (stable over time), then unassigned ones (``name`` None) by x;
+    - ``points``: point name -> PointObs for the named markers found this frame (missing = absent);
+    - ``state``: "ok" (every layout point found), "partial", or "no_markers" (none named);
+    - ``mask`` / ``mask_roi``: the cleaned binary mask of the face ROI and that ROI (x, y, w, h).
+    """
+
+    markers: list[Marker] = field(default_factory=list)
+    points: dict[str, PointObs] = field(default_factory=dict)
+    state: str = "no_markers"
+    mask: np.ndarray | None = None
+    mask_roi: tuple[int, int, int, int] | None = None
+    dropped: dict[str, int] = field(default_factory=dict)
+
+
+class MarkerTracker:
+    """Detects the profile's colour markers inside the face ROI and names them.
+
+    Call :meth:`detect` once per frame with the face box (and the pupils when known: they give
+    the eye line, so the naming is roll-aware; without them the roll is taken from the last
+    frame's brow markers).  Identity is kept from frame to frame; :meth:`reset` forgets it
+    (e.g. after the face was lost or the actor changed).
+    """
+
+    def __init__(self, profile: MarkerProfile) -> None:
+        self.set_profile(profile)
+
+    def set_profile(self, profile: MarkerProfile) -> None:
+        """Switch colours/layout; forgets identities (they belong to the old layout)."""
+        self.profile = profile
+        self.layout = profile.resolved_layout()
+        self._ids = {n: i for i, n in enumerate(self.layout.points)}
+        self._namer = MarkerNamer(self.layout)
+        self._last_brows: dict[str, tuple[float, float]] = {}
+        self.frames = 0
+        self.dropped = {"bad_face_box": 0, "bad_frame": 0}
+
+    def reset(self) -> None:
+        self._namer.reset()
+        self._last_brows = {}
+
+    # ---- per frame ------------------------------------------------------------------------
+    def detect(self, frame_bgr: np.ndarray, face_box: Box | None,
+               rois: dict[str, tuple[int, int, int, int]] | None = None,
+               pupils: dict[str, PointObs] | None = None) -> MarkerDetection:
+        """Markers of one frame.  ``rois`` is accepted for the pipeline's convenience and unused:
+        markers are searched in the enlarged face box, which contains every marker ROI."""
+        self.frames += 1
+        if not _is_bgr(frame_bgr):
+            self.dropped["bad_frame"] += 1
+            return MarkerDetection()
+        roi = self._roi(frame_bgr.shape, face_box)
+        if roi is None:
+            if face_box is not None:
+                self.dropped["bad_face_box"] += 1
+            return MarkerDetection()
+        x0, y0, w, h = roi
+        stats = BlobStats()
+        blobs, mask = find_blobs(frame_bgr[y0:y0 + h, x0:x0 + w], (x0, y0), float(face_box[2]),
+                                 self.profile, stats)
+        det = MarkerDetection(mask=mask, mask_roi=roi,
+                              dropped={"too_small": stats.too_small, "too_large": stats.too_large,
+                                       "bad_shape": stats.bad_shape})
+        if not blobs:
+            return det
+        frame = self._face_frame(face_box, pupils)
+        xy = np.array([(b.x, b.y) for b in blobs], dtype=np.float64)
+        uv = frame.to_face(xy)
+        assign = self._namer.assign(uv, [b.role for b in blobs], frame)
+        self._fill(det, blobs, assign)
+        self._last_brows = {n: (p.x, p.y) for n, p in det.points.items() if n.startswith("brow_")}
+        return det
+
+    def _roi(self, shape: tuple[int, ...], face_box: Box | None) -> tuple[int, int, int, int] | None:
+        if face_box is None:
+            return None
+        try:
+            x, y, w, h = (float(v) for v in face_box)
+        except (TypeError, ValueError):
+            return None
+        if not all(math.isfinite(v) for v in (x, y, w, h)) or w < 8 or h < 8:
+            return None
+        m = self.profile.roi_margin
+        H, W = shape[:2]
+        x0, y0 = max(0, int(x - m * w)), max(0, int(y - m * h))
+        x1, y1 = min(W, int(math.ceil(x + w + m * w))), min(H, int(math.ceil(y + h + m * h)))
+        if x1 - x0 < 8 or y1 - y0 < 8:
+            return None
+        return x0, y0, x1 - x0, y1 - y0
+
+    def _face_frame(self, face_box: Box, pupils: dict[str, PointObs] | None) -> FaceFrame:
+        if pupils:
+            pl, pr = pupils.get("pupil_l"), pupils.get("pupil_r")
+            if pl is not None and pr is not None:
+                f = FaceFrame.from_pupils_xy((pl.x, pl.y), (pr.x, pr.y))
+                if f is not None:
+                    return f
+        return FaceFrame.from_box(face_box, self._brow_roll())
+
+    def _brow_roll(self) -> float:
+        """Eye-line roll from last frame's brows: the line between matching left/right points."""
+        angles = []
+        for ln, rn in zip(BROW_L, BROW_R):
+            a, b = self._last_brows.get(ln), self._last_brows.get(rn)
+            if a is not None and b is not None and a[0] > b[0]:
+                angles.append(math.atan2(a[1] - b[1], a[0] - b[0]))
+        if not angles:
+            return 0.0
+        roll = float(np.median(angles))
+        return roll if abs(roll) < math.radians(45) else 0.0
+
+    def _fill(self, det: MarkerDetection, blobs: list[Blob], assign: dict[str, int]) -> None:
+        by_blob = {j: n for n, j in assign.items()}
+        named = sorted(assign.items(), key=lambda kv: self._ids[kv[0]])
+        for n, j in named:
+            b = blobs[j]
+            det.markers.append(Marker(self._ids[n], b.x, b.y, n))
+            det.points[n] = PointObs(b.x, b.y, 1.0, True)
+        rest = sorted((j for j in range(len(blobs)) if j not in by_blob), key=lambda j: blobs[j].x)
+        nid = len(self.layout.points)
+        for k, j in enumerate(rest):
+            det.markers.append(Marker(nid + k, blobs[j].x, blobs[j].y, None))
+        if not det.points:
+            det.state = "no_markers"
+        elif len(det.points) == len(self.layout.points):
+            det.state = "ok"
+        else:
+            det.state = "partial"
+
+
+def _is_bgr(frame: object) -> bool:
+    return (isinstance(frame, np.ndarray) and frame.ndim == 3 and frame.shape[2] == 3
+            and frame.dtype == np.uint8 and frame.shape[0] >= 8 and frame.shape[1] >= 8)
