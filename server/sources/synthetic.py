@@ -85,10 +85,11 @@ SCLERA = (228, 232, 236)
 IRIS = (70, 95, 60)
 PUPIL = (15, 15, 18)
 LASH = (28, 28, 36)
-SHIRT = (120, 70, 40)
+SHIRT = (92, 100, 108)         # low saturation: never marker-coloured
 
 _SHIFT = 4                      # sub-pixel bits for cv2 drawing
 _SCALE = float(1 << _SHIFT)
+_GAIN_UNIT = 96.0              # lighting gain 1.0 as a uint8 value (max gain 2.65)
 
 
 @dataclass
@@ -455,12 +456,13 @@ class SyntheticActor:
         tag = "l" if side > 0 else "r"
         ctrl = np.array([local[f"brow_{tag}_{k}"] for k in ("inner", "mid", "outer")], np.float64)
         # parabola y(x) through the three centre-line points, extended by 1.5 units at both ends
-        coef = np.polyfit(ctrl[:, 0], ctrl[:, 1], 2)
         ext = 1.5 * side
         xs = np.linspace(ctrl[0, 0] - ext, ctrl[2, 0] + ext, 14)
-        ys = np.polyval(coef, xs)
-        thick = np.interp(np.abs(xs), np.abs(ctrl[:, 0]) if side > 0 else np.abs(ctrl[:, 0]),
-                          BROW_THICK) * 0.5
+        (x0, y0), (x1, y1), (x2, y2) = ctrl
+        ys = (y0 * (xs - x1) * (xs - x2) / ((x0 - x1) * (x0 - x2))
+              + y1 * (xs - x0) * (xs - x2) / ((x1 - x0) * (x1 - x2))
+              + y2 * (xs - x0) * (xs - x1) / ((x2 - x0) * (x2 - x1)))
+        thick = np.interp(np.abs(xs), np.abs(ctrl[:, 0]), BROW_THICK) * 0.5
         d = np.gradient(np.stack([xs, ys], 1), axis=0)
         nrm = np.stack([-d[:, 1], d[:, 0]], 1)
         nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
@@ -512,6 +514,7 @@ class SyntheticActor:
         return float(x0), float(y0), float(x1 - x0), float(y1 - y0)
 
     def _apply_light(self, frame: np.ndarray, p: dict[str, float]) -> None:
+        """gain(x, y) = g * (1 + gx * (x/W - 1/2) + gy * (y/H - 1/2)), applied in two uint8 passes."""
         g, gx, gy = p["light_gain"], p["light_grad_x"], p["light_grad_y"]
         if abs(g - 1.0) < 1e-6 and abs(gx) < 1e-6 and abs(gy) < 1e-6:
             return
@@ -520,17 +523,10 @@ class SyntheticActor:
             ry = np.linspace(0, 255, self.height, dtype=np.float32)
             self._ramp_x = np.ascontiguousarray(np.broadcast_to(rx[None, :, None], frame.shape)).astype(np.uint8)
             self._ramp_y = np.ascontiguousarray(np.broadcast_to(ry[:, None, None], frame.shape)).astype(np.uint8)
-        # gain(x, y) = g * (1 - gx/2 + gx * rx) * ~(1 - gy/2 + gy * ry), linearised:
-        # g*(1 - |gx|/2 - |gy|/2) + g*|gx|*ramp_x' + g*|gy|*ramp_y'   (ramp' flipped when negative)
-        base = g * (1.0 - 0.5 * abs(gx) - 0.5 * abs(gy))
-        out = cv2.addWeighted(frame, base, frame, 0.0, 0.0)
-        for k, ramp in ((gx, self._ramp_x), (gy, self._ramp_y)):
-            if abs(k) < 1e-6:
-                continue
-            term = cv2.multiply(frame, ramp, scale=g * abs(k) / 255.0) if k > 0 else \
-                cv2.multiply(frame, cv2.bitwise_not(ramp), scale=g * abs(k) / 255.0)
-            out = cv2.add(out, term)
-        frame[...] = out
+        unit = _GAIN_UNIT
+        gain = cv2.addWeighted(self._ramp_x, unit * g * gx / 255.0, self._ramp_y, unit * g * gy / 255.0,
+                               unit * g * (1.0 - 0.5 * gx - 0.5 * gy))
+        cv2.multiply(frame, gain, dst=frame, scale=1.0 / unit)
 
     def _apply_noise(self, frame: np.ndarray, i: int) -> None:
         if self.noise <= 0:

@@ -84,8 +84,8 @@ _DEFAULT_EVENTS: tuple[_Event, ...] = (
     _Event("blink_l", 8.9, 9.2, 1.0, 0.12), _Event("blink_r", 8.9, 9.2, 1.0, 0.12),
     _Event("blink_l", 14.0, 14.4, 1.0, 0.15),
     # head roll both ways
-    _Event("head_roll", 13.7, 14.8, 15.0, 0.4),
-    _Event("head_roll", 14.9, 15.9, -15.0, 0.4),
+    _Event("head_roll", 13.7, 14.8, 14.0, 0.4),
+    _Event("head_roll", 14.9, 15.9, -14.0, 0.4),
 )
 DEFAULT_DURATION = 16.0
 
@@ -109,7 +109,9 @@ def default_script(seed: int) -> tuple[ScriptFn, float]:
         p["head_dx"] = 45.0 * math.sin(w * t + ph[0]) + 15.0 * math.sin(3 * w * t + ph[1])
         p["head_dy"] = 18.0 * math.sin(2 * w * t + ph[2])
         p["head_scale"] = 1.0 + 0.13 * math.sin(w * t + ph[3])
-        p["head_roll"] += 4.0 * math.sin(2 * w * t + ph[4])
+        # small roll wander, faded out during the scripted rolls so that |roll| stays <= 15 deg
+        calm = 1.0 - max(plateau(t, e.t0, e.t1, e.ramp) for e in events if e.param == "head_roll")
+        p["head_roll"] += 3.0 * calm * math.sin(2 * w * t + ph[4])
         p["light_gain"] = 0.92 + 0.2 * math.sin(w * t + ph[5])
         p["light_grad_x"] = 0.45 * math.sin(2 * w * t + ph[0] + 1.0)
         p["light_grad_y"] = 0.15 * math.sin(w * t + ph[1] + 2.0)
