@@ -21,8 +21,8 @@ class ProcessingConfig(BaseModel):
 
     smoothing: Smoothing = Field("one_euro", description="one_euro (default) | buffer (paper's memory buffer) | none")
     # One-Euro filter (Casiez et al. 2012), driven by the real frame timestamps.
-    min_cutoff: float = Field(1.0, gt=0.0, le=100.0, description="One-Euro cutoff at rest, Hz")
-    beta: float = Field(3.0, ge=0.0, le=1000.0,
+    min_cutoff: float = Field(0.7, gt=0.0, le=100.0, description="One-Euro cutoff at rest, Hz")
+    beta: float = Field(10.0, ge=0.0, le=1000.0,
                         description="One-Euro speed coefficient, Hz per (face width / s)")
     d_cutoff: float = Field(1.0, gt=0.0, le=100.0, description="cutoff of the One-Euro speed estimate, Hz")
     # Memory buffer (paper 3.3.6): moving average of the last N samples.

@@ -119,17 +119,19 @@ class NoFilter(PointFilter):
 class OneEuroFilter(PointFilter):
     """One-Euro filter (Casiez, Roussel & Vogel, CHI 2012) for a bank of 2D points.
 
-    Per sample: ``dx = (x - x_prev) / dt`` low-passed at ``d_cutoff``;
+    Per sample: ``dx = (x - x_raw_prev) / dt`` (the derivative of the RAW signal, as in the
+    paper and MediaPipe, so it does not depend on the frame rate) low-passed at ``d_cutoff``;
     ``cutoff = min_cutoff + beta * |dx| / scale``; ``x_hat = x_prev + alpha(cutoff, dt) (x - x_prev)``.
     """
 
-    def __init__(self, n: int, min_cutoff: float = 1.0, beta: float = 3.0, d_cutoff: float = 1.0,
+    def __init__(self, n: int, min_cutoff: float = 0.7, beta: float = 10.0, d_cutoff: float = 1.0,
                  max_gap_s: float = 1.0) -> None:
         super().__init__(n, max_gap_s)
         self.min_cutoff = float(min_cutoff)
         self.beta = float(beta)
         self.d_cutoff = float(d_cutoff)
         self.x = np.zeros((n, 2))
+        self.raw = np.zeros((n, 2))
         self.dx = np.zeros((n, 2))
 
     def update(self, t: float, values: np.ndarray, mask: np.ndarray, scale: float = 1.0) -> np.ndarray:
@@ -142,7 +144,7 @@ class OneEuroFilter(PointFilter):
         s = max(float(scale), 1e-9)
         x_prev = self.x[rows]
         dt_safe = np.where(restart, 1.0, dt)[:, None]
-        raw_dx = (v - x_prev) / dt_safe
+        raw_dx = (v - self.raw[rows]) / dt_safe
         a_d = _alpha(self.d_cutoff, dt_safe)
         dx = self.dx[rows] + a_d * (raw_dx - self.dx[rows])
         speed = np.hypot(dx[:, 0], dx[:, 1]) / s
@@ -152,6 +154,7 @@ class OneEuroFilter(PointFilter):
         x_hat = np.where(r, v, x_hat)
         dx = np.where(r, 0.0, dx)
         self.x[rows] = x_hat
+        self.raw[rows] = v
         self.dx[rows] = dx
         out[rows] = x_hat
         return out
@@ -160,6 +163,7 @@ class OneEuroFilter(PointFilter):
         sel = slice(None) if rows is None else rows
         self.clock.reset_rows(np.arange(self.n)[sel])
         self.x[sel] = 0.0
+        self.raw[sel] = 0.0
         self.dx[sel] = 0.0
 
 
@@ -204,7 +208,7 @@ class BufferFilter(PointFilter):
         self.head[sel] = 0
 
 
-def make_filter(kind: str, n: int, *, min_cutoff: float = 1.0, beta: float = 3.0, d_cutoff: float = 1.0,
+def make_filter(kind: str, n: int, *, min_cutoff: float = 0.7, beta: float = 10.0, d_cutoff: float = 1.0,
                 buffer_size: int = 5, max_gap_s: float = 1.0) -> PointFilter:
     """Build the bank for smoothing ``kind`` ("one_euro" | "buffer" | "none")."""
     if kind == "one_euro":

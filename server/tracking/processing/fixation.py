@@ -2,9 +2,8 @@
 
 Works on a bank of rows (one per protocol point), vectorised with numpy.  Per frame, an
 observation is a *dropout* when it is absent, not finite, not valid, below the confidence
-floor, or an implausible jump: its displacement since its last accepted observation, minus
-the face box's displacement over the same time, exceeds ``jump_max`` face widths per elapsed
-frame.  ``jump_confirm`` consecutive jumped observations that agree with each other are
+floor, or an implausible jump: its distance from where its last accepted observation would be
+had it moved and scaled with the face box exceeds ``jump_max`` face widths per elapsed frame.  ``jump_confirm`` consecutive jumped observations that agree with each other are
 accepted as a real relocation (the caller then restarts that row's filter).
 
 A dropped-out point is *held*: its last output position is kept relative to the face box
@@ -68,6 +67,7 @@ class Fixation:
         self.known = np.zeros(n, dtype=bool)
         self.last_raw = np.full((n, 2), np.nan)
         self.last_fc = np.zeros((n, 2))
+        self.last_scale = np.ones(n)
         self.age = np.zeros(n, dtype=np.int64)
         self.t_last = np.zeros(n)
         self.last_conf = np.zeros(n)
@@ -97,7 +97,10 @@ class Fixation:
         check = ok & self.known
         if check.any():
             allowed = self.jump_max * scale * (self.age + 1)
-            residual = (xy - self.last_raw) - (fc - self.last_fc)
+            # where the last observation would be now if it moved (and scaled) with the face box
+            ratio = (scale / np.maximum(self.last_scale, 1e-9))[:, None]
+            predicted = fc + (self.last_raw - self.last_fc) * ratio
+            residual = xy - predicted
             dist = np.hypot(residual[:, 0], residual[:, 1])
             jump = check & (dist > allowed)
             accept |= check & ~jump
@@ -118,6 +121,7 @@ class Fixation:
         self.known[accept] = True
         self.last_raw[accept] = xy[accept]
         self.last_fc[accept] = fc
+        self.last_scale[accept] = scale
         self.age[accept] = 0
         self.t_last[accept] = t
         self.last_conf[accept] = np.clip(conf[accept], 0.0, 1.0)

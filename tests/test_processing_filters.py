@@ -1,0 +1,135 @@
+"""Smoothing: One-Euro vs the paper's memory buffer (lag, jitter), real timestamps, scale invariance."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from server.tracking.processing import BufferFilter, NoFilter, OneEuroFilter, ProcessingConfig, make_filter
+
+FACE_W = 200.0  # pixels
+FPS = 30.0
+
+
+def _signal(seed: int, speed_fw: float = 0.5, sigma_fw: float = 0.01, fps: float = FPS, jitter: float = 0.2):
+    """Static 2 s, ramp 2 s at ``speed_fw`` face widths/s, static again; Gaussian noise; jittered dt."""
+    rng = np.random.default_rng(seed)
+    n = int(7 * fps)
+    dt = (1.0 / fps) * (1.0 + jitter * rng.uniform(-1.0, 1.0, n))
+    t = np.cumsum(dt)
+    speed = speed_fw * FACE_W
+    truth = np.where(t < 2, 0.0, np.where(t < 4, (t - 2) * speed, 2 * speed))
+    obs = truth + rng.normal(0.0, sigma_fw * FACE_W, n)
+    return t, truth, obs, speed
+
+
+def _run(filt, t, obs, scale=FACE_W):
+    out = np.empty_like(obs)
+    mask = np.array([True])
+    for k, (ti, o) in enumerate(zip(t, obs)):
+        out[k] = filt.update(float(ti), np.array([[o, -o]]), mask, scale)[0, 0]
+    return out
+
+
+def lag_and_jitter(make, seeds=range(6), speed_fw=0.5):
+    """(mean lag on the ramp in seconds, output noise std at rest / input noise std)."""
+    lags, jits = [], []
+    for seed in seeds:
+        t, truth, obs, speed = _signal(seed, speed_fw)
+        out = _run(make(), t, obs)
+        ramp = (t > 2.7) & (t < 4.0)  # steady part of the ramp
+        rest = ((t > 1.0) & (t < 2.0)) | (t > 5.0)
+        lags.append(np.mean(truth[ramp] - out[ramp]) / speed)
+        jits.append(np.std(out[rest] - truth[rest]) / (0.01 * FACE_W))
+    return float(np.mean(lags)), float(np.mean(jits))
+
+
+def test_buffer_lags_n_minus_1_over_2_frames():
+    lag, jitter = lag_and_jitter(lambda: BufferFilter(1, 5))
+    assert lag == pytest.approx(2.0 / FPS, rel=0.1)  # (N - 1) / 2 frames
+    assert jitter == pytest.approx(1.0 / np.sqrt(5.0), rel=0.15)
+
+
+@pytest.mark.parametrize("speed_fw", [0.25, 0.5, 1.0])
+def test_one_euro_lags_less_than_buffer_at_comparable_jitter(speed_fw):
+    cfg = ProcessingConfig()  # the defaults are what is compared
+    buf_lag, buf_jit = lag_and_jitter(lambda: BufferFilter(1, cfg.buffer_size), speed_fw=speed_fw)
+    oe_lag, oe_jit = lag_and_jitter(lambda: OneEuroFilter(1, cfg.min_cutoff, cfg.beta, cfg.d_cutoff),
+                                    speed_fw=speed_fw)
+    assert oe_jit <= buf_jit * 1.05, (oe_jit, buf_jit)  # at least as quiet at rest
+    assert oe_lag < 0.8 * buf_lag, (oe_lag, buf_lag)  # and clearly less lag while moving
+    assert oe_jit < 0.7  # and it does smooth
+
+
+def test_none_filter_passes_through():
+    t, _, obs, _ = _signal(1)
+    np.testing.assert_array_equal(_run(NoFilter(1), t, obs), obs)
+
+
+def test_one_euro_follows_time_not_frames():
+    """Sampled at 30 or 60 fps, the same motion gives about the same lag in SECONDS."""
+    lags = []
+    for fps in (30.0, 60.0):
+        t, truth, obs, speed = _signal(3, fps=fps, sigma_fw=0.0, jitter=0.3)
+        out = _run(OneEuroFilter(1, 1.0, 5.0, 1.0), t, obs)
+        ramp = (t > 2.7) & (t < 4.0)
+        lags.append(np.mean(truth[ramp] - out[ramp]) / speed)
+    assert lags[0] == pytest.approx(lags[1], rel=0.2), lags
+    # a frame-counting filter would lag half as much time at 60 fps
+    assert abs(lags[0] - 2 * lags[1]) > 0.3 * lags[0]
+
+
+def test_one_euro_is_face_size_invariant():
+    """Scaling the signal and the face width by the same factor scales the output exactly."""
+    t, _, obs, _ = _signal(4)
+    a = _run(OneEuroFilter(1, 1.0, 5.0, 1.0), t, obs, scale=FACE_W)
+    b = _run(OneEuroFilter(1, 1.0, 5.0, 1.0), t, 3.0 * obs, scale=3.0 * FACE_W)
+    np.testing.assert_allclose(b, 3.0 * a, rtol=1e-9, atol=1e-9)
+
+
+def test_duplicate_zero_and_backwards_timestamps():
+    f = OneEuroFilter(1, 1.0, 5.0, 1.0)
+    mask = np.array([True])
+    f.update(0.0, np.array([[0.0, 0.0]]), mask, FACE_W)
+    f.update(1 / 30, np.array([[1.0, 0.0]]), mask, FACE_W)
+    out = f.update(1 / 30, np.array([[2.0, 0.0]]), mask, FACE_W)  # duplicate timestamp
+    assert np.isfinite(out).all() and 1.0 > out[0, 0] > 0.0  # moved towards the sample, no blow-up
+    assert f.events.duplicate_t == 1
+    out = f.update(0.0, np.array([[50.0, 0.0]]), mask, FACE_W)  # clock went backwards: restart
+    assert out[0, 0] == 50.0 and f.events.backwards_t == 1
+    out = f.update(10.0, np.array([[-50.0, 0.0]]), mask, FACE_W)  # long gap: restart
+    assert out[0, 0] == -50.0 and f.events.gaps == 1
+
+
+def test_constant_signal_is_unchanged_under_any_timestamps():
+    rng = np.random.default_rng(0)
+    t = np.cumsum(rng.uniform(0.0, 0.1, 200))  # includes near-zero dt
+    for f in (OneEuroFilter(3), BufferFilter(3, 4)):
+        for ti in t:
+            out = f.update(float(ti), np.full((3, 2), 7.5), np.ones(3, bool), FACE_W)
+        np.testing.assert_allclose(out, 7.5)
+
+
+def test_rows_are_independent_and_masked_rows_pass_through():
+    f = OneEuroFilter(2)
+    vals = np.array([[0.0, 0.0], [100.0, 100.0]])
+    f.update(0.0, vals, np.array([True, True]), FACE_W)
+    out = f.update(0.04, np.array([[10.0, 0.0], [np.nan, np.nan]]), np.array([True, False]), FACE_W)
+    assert 0.0 < out[0, 0] < 10.0 and np.isnan(out[1]).all()
+    # row 1 resumes with its own dt (0.08 s since its last sample), from its own state
+    out = f.update(0.08, np.array([[10.0, 0.0], [100.0, 100.0]]), np.array([True, True]), FACE_W)
+    np.testing.assert_allclose(out[1], [100.0, 100.0])
+
+
+def test_buffer_is_the_moving_average():
+    f = BufferFilter(1, 3)
+    xs = [1.0, 2.0, 6.0, 10.0]
+    outs = [f.update(i / 30, np.array([[x, 0.0]]), np.array([True]))[0, 0] for i, x in enumerate(xs)]
+    assert outs == pytest.approx([1.0, 1.5, 3.0, 6.0])
+    f.reset()
+    assert f.update(1.0, np.array([[4.0, 0.0]]), np.array([True]))[0, 0] == 4.0
+
+
+def test_make_filter_rejects_unknown_kind():
+    with pytest.raises(ValueError, match="unknown smoothing"):
+        make_filter("kalman", 3)
