@@ -123,7 +123,6 @@ def test_points_lie_on_what_they_name(actor: SyntheticActor, script_truths: list
                 assert gray[int(round(pts[f"pupil_{tag}"][1])), int(round(pts[f"pupil_{tag}"][0]))] < 60
             brow = _px(img, pts[f"brow_{tag}_mid"]).mean()
             assert brow < 0.55 * _px(img, cheek).mean()
-            # the eye opening lies between the corners: its middle is not skin (sclera or iris)
         for name, toward in (("mouth_top", "mouth_bottom"), ("mouth_bottom", "mouth_top"),
                              ("mouth_l", "mouth_r"), ("mouth_r", "mouth_l")):
             inside = _toward(pts[name], pts[toward], 2.5)

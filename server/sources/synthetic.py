@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
 import cv2
@@ -87,6 +87,7 @@ PUPIL = (15, 15, 18)
 LASH = (28, 28, 36)
 SHIRT = (92, 100, 108)         # low saturation: never marker-coloured
 
+_Tf = Callable[[np.ndarray], np.ndarray]   # local (N, 2) -> image (N, 2)
 _SHIFT = 4                      # sub-pixel bits for cv2 drawing
 _SCALE = float(1 << _SHIFT)
 _GAIN_UNIT = 96.0              # lighting gain 1.0 as a uint8 value (max gain 2.65)
@@ -241,6 +242,8 @@ class SyntheticActor:
         self._noise_bank: np.ndarray | None = None
         self._ramp_x: np.ndarray | None = None
         self._ramp_y: np.ndarray | None = None
+        log.debug("synthetic actor %dx%d@%g seed=%d script=%s (%d frames), markers=%s",
+                  self.width, self.height, self.fps, self.seed, script, self.n_frames, self.marker_names)
 
     # ---- parameters ---------------------------------------------------------------------------
     def script_params(self, i: int) -> dict[str, float]:
@@ -301,13 +304,12 @@ class SyntheticActor:
             return pts @ a[:, :2].T + a[:, 2]
 
         frame = self._bg.copy()
-        self._draw_shoulders(frame, cx, cy, s)
+        self._draw_shoulders(frame, cx, cy)
         self._warp_head(frame, a)
         local = self._local_points(p)
-        eyes = [self._draw_eye(frame, tf, side, p) for side in (1.0, -1.0)]
-        del eyes
         for side in (1.0, -1.0):
-            self._draw_brow(frame, tf, local, side, s)
+            self._draw_eye(frame, tf, side, p, s)
+            self._draw_brow(frame, tf, local, side)
         self._draw_mouth(frame, tf, p, s)
 
         pts_img = tf(np.array(list(local.values()), np.float64))
@@ -325,7 +327,7 @@ class SyntheticActor:
             markers[name] = points[name]
             self._circle(frame, points[name], MARKER_R * s, colour)
 
-        distractor_box = self._draw_distractor(frame, tf, s) if self.distractor else None
+        distractor_box = self._draw_distractor(frame, tf) if self.distractor else None
         self._apply_light(frame, p)
         self._apply_noise(frame, i)
 
@@ -388,10 +390,10 @@ class SyntheticActor:
         cv2.circle(img, (int(round(centre[0] * _SCALE)), int(round(centre[1] * _SCALE))),
                    max(1, int(round(r * _SCALE))), colour, -1, cv2.LINE_AA, _SHIFT)
 
-    def _draw_shoulders(self, img: np.ndarray, cx: float, cy: float, s: float) -> None:
+    def _draw_shoulders(self, img: np.ndarray, cx: float, cy: float) -> None:
+        """Shoulders follow the head's position only (not its roll or scale)."""
         u = self.unit
         centre = (int(round(cx * _SCALE)), int(round((cy + 250.0 * u) * _SCALE)))
-        del s
         cv2.ellipse(img, centre, (int(210 * u * _SCALE), int(80 * u * _SCALE)), 0, 0, 360, SHIRT, -1,
                     cv2.LINE_AA, _SHIFT)
         cv2.rectangle(img, (int(cx - 210 * u), int(cy + 250 * u)), (int(cx + 210 * u), self.height), SHIRT, -1)
@@ -417,7 +419,8 @@ class SyntheticActor:
         roi = frame[y0:y1, x0:x1]
         cv2.copyTo(warped, mask, roi)
 
-    def _draw_eye(self, frame: np.ndarray, tf, side: float, p: dict[str, float]) -> None:
+    def _draw_eye(self, frame: np.ndarray, tf: _Tf, side: float, p: dict[str, float], s: float) -> None:
+        """Sclera inside the lid opening, iris/pupil clipped to it, lash line; blink closes the upper lid."""
         tag = "l" if side > 0 else "r"
         openness = 1.0 - min(1.0, max(0.0, p[f"blink_{tag}"]))
         n = 15
@@ -429,7 +432,6 @@ class SyntheticActor:
         xl = ex + xs * EYE_HALF_W
         upper = tf(np.stack([xl, EYE_Y + up_now], 1))
         lower = tf(np.stack([xl, EYE_Y + lo], 1))
-        s = math.hypot(*(tf(np.array([[1.0, 0.0]])) - tf(np.array([[0.0, 0.0]])))[0])
         if openness > 0.06:
             poly = np.concatenate([upper, lower[::-1]])
             self._fill(frame, poly, SCLERA)
@@ -451,8 +453,8 @@ class SyntheticActor:
         cv2.polylines(frame, [self._fix(upper)], False, LASH, th, cv2.LINE_AA, _SHIFT)
         cv2.polylines(frame, [self._fix(lower)], False, (70, 90, 120), max(1, int(round(s))), cv2.LINE_AA, _SHIFT)
 
-    def _draw_brow(self, frame: np.ndarray, tf, local: dict[str, tuple[float, float]], side: float,
-                   s: float) -> None:
+    def _draw_brow(self, frame: np.ndarray, tf: _Tf, local: dict[str, tuple[float, float]], side: float) -> None:
+        """A tapered band whose centre line passes through inner, mid and outer points."""
         tag = "l" if side > 0 else "r"
         ctrl = np.array([local[f"brow_{tag}_{k}"] for k in ("inner", "mid", "outer")], np.float64)
         # parabola y(x) through the three centre-line points, extended by 1.5 units at both ends
@@ -469,9 +471,8 @@ class SyntheticActor:
         centre = np.stack([xs, ys], 1)
         poly = np.concatenate([centre + nrm * thick[:, None], (centre - nrm * thick[:, None])[::-1]])
         self._fill(frame, tf(poly), BROW_COL)
-        del s
 
-    def _draw_mouth(self, frame: np.ndarray, tf, p: dict[str, float], s: float) -> None:
+    def _draw_mouth(self, frame: np.ndarray, tf: _Tf, p: dict[str, float], s: float) -> None:
         m = self._mouth_geometry(p)
         n = 17
         uu = np.linspace(-1.0, 1.0, n)
@@ -496,7 +497,7 @@ class SyntheticActor:
             cv2.polylines(frame, [self._fix(line)], False, (40, 35, 90), max(1, int(round(1.3 * s))),
                           cv2.LINE_AA, _SHIFT)
 
-    def _draw_distractor(self, frame: np.ndarray, tf, s: float) -> tuple[float, float, float, float]:
+    def _draw_distractor(self, frame: np.ndarray, tf: _Tf) -> tuple[float, float, float, float]:
         """A marker-coloured pen held beside the face (below the actor's right ear)."""
         colour = self.marker_colors.get("brows") or self.marker_colors.get("mouth") or MARKER_PRESETS_BGR["blue"]
         ang = math.radians(35.0)
@@ -510,7 +511,6 @@ class SyntheticActor:
         self._fill(frame, img_poly, colour)
         x0, y0 = img_poly.min(0)
         x1, y1 = img_poly.max(0)
-        del s
         return float(x0), float(y0), float(x1 - x0), float(y1 - y0)
 
     def _apply_light(self, frame: np.ndarray, p: dict[str, float]) -> None:
