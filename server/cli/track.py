@@ -1,0 +1,275 @@
+"""``python -m server track``: track video files or image folders offline into JSON Lines.
+
+One JSON object per frame, the format ``../shared/eval/score.py`` reads::
+
+    {"frame": i, "t": seconds, "face": [x, y, w, h] | null,
+     "points": {"pupil_l": [x, y] | null, ...}, "channels": {"mouth_open": v | null, ...}}
+
+Per input ``OUT/<input stem>.jsonl`` (or the file OUT itself for one input and an OUT
+ending in .jsonl); ``--annotate`` also writes ``<stem>.annotated.mp4`` beside it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from protocol.names import POINT_NAMES
+from server.tracking.config import TrackerConfig
+from server.tracking.result import TrackResult
+
+log = logging.getLogger(__name__)
+
+IMAGE_EXTS = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp"}
+DEFAULT_FOLDER_FPS = 30.0
+
+
+class InputError(Exception):
+    """An input that cannot be read (missing, not a video, empty folder...)."""
+
+
+@dataclass
+class FrameSource:
+    """Frames of one input: an iterator of (index, t seconds, BGR frame or None)."""
+
+    path: Path
+    fps: float
+    count: int  # 0 when unknown
+    frames: Iterator[tuple[int, float, np.ndarray | None]]
+    close: object = None
+
+
+def open_input(path: Path, folder_fps: float = DEFAULT_FOLDER_FPS) -> FrameSource:
+    """Open a video file or a folder of images; InputError with a clear reason otherwise."""
+    if not path.exists():
+        raise InputError(f"{path}: no such file or folder")
+    if path.is_dir():
+        files = sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_EXTS)
+        if not files:
+            raise InputError(f"{path}: folder has no images ({', '.join(sorted(IMAGE_EXTS))})")
+
+        def gen_images() -> Iterator[tuple[int, float, np.ndarray | None]]:
+            for i, f in enumerate(files):
+                img = cv2.imread(str(f), cv2.IMREAD_COLOR)
+                if img is None:
+                    log.warning("%s: cannot decode, frame %d skipped", f, i)
+                yield i, i / folder_fps, img
+
+        return FrameSource(path, folder_fps, len(files), gen_images())
+    cap = cv2.VideoCapture(str(path))
+    if not cap.isOpened():
+        raise InputError(f"{path}: cannot open as a video (not a video file, or corrupt)")
+    ok, first = cap.read()
+    if not ok or first is None:
+        cap.release()
+        raise InputError(f"{path}: no decodable video frame (corrupt or empty video)")
+    fps = cap.get(cv2.CAP_PROP_FPS)
+    fps = fps if fps and math.isfinite(fps) and 1.0 <= fps <= 1000.0 else DEFAULT_FOLDER_FPS
+    count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
+
+    def gen_video() -> Iterator[tuple[int, float, np.ndarray | None]]:
+        i, frame = 0, first
+        try:
+            while frame is not None:
+                yield i, i / fps, frame
+                i += 1
+                ok, frame = cap.read()
+                if not ok:
+                    frame = None
+        finally:
+            cap.release()
+
+    return FrameSource(path, fps, max(count, 0), gen_video())
+
+
+def result_row(index: int, result: TrackResult) -> dict:
+    """The scorer's JSON object for one frame."""
+    points: dict[str, list[float] | None] = {}
+    for name in POINT_NAMES:
+        p = result.points.get(name)
+        points[name] = None if p is None else [round(float(p.x), 2), round(float(p.y), 2)]
+    face = None if result.face is None else [round(float(v), 2) for v in result.face]
+    channels = {k: (None if v is None else round(float(v), 4)) for k, v in result.channels.items()}
+    return {"frame": index, "t": round(float(result.t), 6), "face": face, "points": points,
+            "channels": channels}
+
+
+@dataclass
+class Summary:
+    frames: int = 0
+    faces: int = 0
+    bad_frames: int = 0
+    seconds: float = 0.0
+    stage_ms: dict[str, float] = field(default_factory=dict)
+
+    def add(self, result: TrackResult) -> None:
+        self.frames += 1
+        self.faces += result.face is not None
+        for k, v in result.timings.items():
+            self.stage_ms[k] = self.stage_ms.get(k, 0.0) + v
+
+    def text(self, name: str) -> str:
+        n = max(self.frames, 1)
+        stages = ", ".join(f"{k} {v / n:.2f}" for k, v in self.stage_ms.items())
+        fps = self.frames / self.seconds if self.seconds > 0 else 0.0
+        return (f"{name}: {self.frames} frames, face in {self.faces} ({self.faces / n:.1%}), "
+                f"{self.bad_frames} unreadable, {fps:.0f} fps; ms/frame: {stages}")
+
+
+class Progress:
+    """A one-line progress bar on stderr (only redrawn a few times per second)."""
+
+    def __init__(self, name: str, total: int, enabled: bool) -> None:
+        self.name, self.total, self.enabled = name, total, enabled
+        self._last = 0.0
+        self._t0 = time.perf_counter()
+
+    def update(self, done: int, final: bool = False) -> None:
+        if not self.enabled:
+            return
+        now = time.perf_counter()
+        if not final and now - self._last < 0.2:
+            return
+        self._last = now
+        fps = done / max(now - self._t0, 1e-9)
+        if self.total > 0:
+            frac = min(1.0, done / self.total)
+            bar = "#" * int(frac * 30)
+            line = f"\r{self.name} [{bar:<30}] {done}/{self.total} {fps:.0f} fps"
+        else:
+            line = f"\r{self.name} {done} frames {fps:.0f} fps"
+        sys.stderr.write(line + ("\n" if final else ""))
+        sys.stderr.flush()
+
+
+def output_path(inp: Path, out: Path, single: bool) -> Path:
+    if single and out.suffix == ".jsonl":
+        return out
+    return out / f"{inp.stem}.jsonl"
+
+
+def make_tracker(args: argparse.Namespace):
+    from server.tracking.pipeline import Tracker
+
+    cfg = TrackerConfig(mode=args.mode, markers=args.markers or "blue")
+    return Tracker(cfg)
+
+
+def _sample_profile(args: argparse.Namespace, first: np.ndarray):
+    from server.tracking.markers import profile_from_sample
+
+    x, y = args.sample
+    return profile_from_sample(first, x, y)
+
+
+def track_one(inp: Path, dest: Path, args: argparse.Namespace, progress: bool) -> Summary:
+    src = open_input(inp)
+    tracker = make_tracker(args)
+    draw = None
+    writer = None
+    annotated = dest.with_name(dest.stem + ".annotated.mp4")
+    if args.annotate:
+        from server.tracking.draw import draw_annotations as draw
+    summary = Summary()
+    bar = Progress(inp.name, src.count, progress)
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    with open(dest, "w", encoding="utf-8") as fh:
+        for i, t, frame in src.frames:
+            if frame is None:
+                summary.bad_frames += 1
+            if i == 0 and args.sample is not None and frame is not None:
+                tracker.set_marker_profile(_sample_profile(args, frame))
+            result = tracker.process(frame, t)
+            summary.add(result)
+            fh.write(json.dumps(result_row(i, result), separators=(",", ":")) + "\n")
+            if draw is not None and frame is not None:
+                if writer is None:
+                    h, w = frame.shape[:2]
+                    writer = cv2.VideoWriter(str(annotated), cv2.VideoWriter_fourcc(*"mp4v"), src.fps, (w, h))
+                    if not writer.isOpened():
+                        log.error("%s: cannot write the annotated video", annotated)
+                        draw = None
+                        continue
+                img = frame.copy()
+                draw(img, result)
+                writer.write(img)
+            bar.update(i + 1)
+    summary.seconds = time.perf_counter() - t0
+    bar.update(summary.frames, final=True)
+    if writer is not None:
+        writer.release()
+    return summary
+
+
+def _xy(text: str) -> tuple[int, int]:
+    try:
+        x, y = (int(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected x,y in pixels, got {text!r}") from None
+    return x, y
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("inputs", nargs="+", metavar="INPUT", type=Path,
+                        help="video files or folders of images (sorted by name)")
+    parser.add_argument("--out", required=True, type=Path,
+                        help="output folder (OUT/<stem>.jsonl per input), or a .jsonl file for one input")
+    parser.add_argument("--annotate", action="store_true", help="also write an annotated video beside each jsonl")
+    parser.add_argument("--mode", choices=("markerless", "markers"), default="markerless")
+    parser.add_argument("--markers", default=None, metavar="PROFILE",
+                        help="marker profile: preset (blue/green/magenta/yellow) or a profile file")
+    parser.add_argument("--sample", type=_xy, default=None, metavar="X,Y",
+                        help="marker mode: take the marker colour from this pixel of the first frame")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    cv2.setNumThreads(1)
+    if args.sample is not None:
+        args.mode = "markers"
+    single = len(args.inputs) == 1
+    failed = 0
+    total = Summary()
+    try:
+        TrackerConfig(mode=args.mode, markers=args.markers or "blue")
+        if args.mode == "markers" and args.sample is None:
+            from server.tracking.markers import load_profile
+
+            load_profile(args.markers or "blue")
+    except (ValueError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    for inp in args.inputs:
+        dest = output_path(inp, args.out, single)
+        try:
+            s = track_one(inp, dest, args, progress=not args.quiet and sys.stderr.isatty() or not args.quiet)
+        except InputError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            failed += 1
+            continue
+        print(s.text(inp.name), file=sys.stderr)
+        total.frames += s.frames
+        total.faces += s.faces
+        total.bad_frames += s.bad_frames
+        total.seconds += s.seconds
+        for k, v in s.stage_ms.items():
+            total.stage_ms[k] = total.stage_ms.get(k, 0.0) + v
+        print(f"wrote {dest}", file=sys.stderr)
+    if len(args.inputs) > 1:
+        print(total.text("total"), file=sys.stderr)
+    if failed:
+        print(f"{failed} of {len(args.inputs)} inputs failed", file=sys.stderr)
+        return 1
+    return 0

@@ -1,0 +1,87 @@
+"""Tracker configuration (pydantic: it crosses the boundary from CLI / settings / UI).
+
+Every constant here is expressed relative to the face (fractions of the face-box width or
+of the inter-pupil distance) so that it holds at any resolution and any face size.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+class FaceConfig(_Section):
+    """Haar face detector + tracker."""
+
+    cascade: str = Field("haarcascade_frontalface_alt.xml",
+                         description="cascade file name (in cv2.data.haarcascades) or a path")
+    #: full-frame detection: smallest face as a fraction of the shorter image side
+    min_face_frac: float = Field(0.12, gt=0.0, le=1.0)
+    #: full-frame detection runs on an image scaled so that the smallest face is this many px
+    detect_min_px: int = Field(28, ge=20, le=200)
+    #: tracking: the search window is scaled so that the current face is this many px wide
+    track_px: int = Field(36, ge=24, le=256)
+    #: tracking: Haar pyramid step within the scale range
+    track_scale_factor: float = Field(1.08, gt=1.0, le=1.5)
+    #: tracking: search window = box grown by this fraction of its width on every side
+    search_margin: float = Field(0.35, ge=0.05, le=2.0)
+    #: tracking: accepted face size relative to the current one, both ways (1.25 = +-25%)
+    scale_range: float = Field(1.25, gt=1.0, le=3.0)
+    #: a full-frame re-detection runs at least this often while tracking (seconds; 0 = never)
+    redetect_interval_s: float = Field(3.0, ge=0.0)
+    #: missed detections in the tracking window are bridged (box held) for this long
+    hold_s: float = Field(0.25, ge=0.0)
+    #: Haar neighbours required (higher = fewer false faces)
+    min_neighbors: int = Field(3, ge=1, le=20)
+    #: stabilisation (One-Euro on the box): cut-off at rest (Hz) for position / size, and
+    #: how fast the cut-off rises with speed (per face width per second)
+    min_cutoff: float = Field(1.0, gt=0.0)
+    scale_cutoff: float = Field(0.5, gt=0.0)
+    beta: float = Field(8.0, ge=0.0)
+    #: stabilisation: the box only moves by the part of a change beyond this fraction of
+    #: its width (position) / this relative size change (scale)
+    deadband_pos: float = Field(0.01, ge=0.0, le=0.5)
+    deadband_scale: float = Field(0.02, ge=0.0, le=0.5)
+    #: equalise the histogram of the search window (robust to exposure, small cost)
+    equalize: bool = True
+
+
+class PupilConfig(_Section):
+    #: the CDF threshold keeps this darkest fraction of the (eye) pixels
+    cdf_fraction: float = Field(0.05, gt=0.0, lt=1.0)
+    #: maximum search threshold (fraction of the min..max range)
+    peak_fraction: float = Field(0.95, gt=0.0, le=1.0)
+    #: work size: the eye ROI is scaled so that its width is this many px
+    work_px: int = Field(48, ge=16, le=256)
+
+
+class BrowConfig(_Section):
+    work_px: int = Field(48, ge=16, le=256)
+
+
+class MouthConfig(_Section):
+    work_px: int = Field(64, ge=16, le=256)
+    inner: bool = Field(True, description="also detect the inner lip points (dark gap)")
+
+
+class TrackerConfig(_Section):
+    """The whole tracking core's configuration."""
+
+    mode: Literal["markerless", "markers"] = "markerless"
+    #: marker profile: preset name (blue/green/magenta/yellow) or a profile file path
+    markers: str = "blue"
+    face: FaceConfig = Field(default_factory=FaceConfig)
+    pupils: PupilConfig = Field(default_factory=PupilConfig)
+    brows: BrowConfig = Field(default_factory=BrowConfig)
+    mouth: MouthConfig = Field(default_factory=MouthConfig)
+    #: run the post-processing (smoothing, fixation, channels) when it is available
+    postprocess: bool = True
+    #: options handed to the post-processor (its own config model validates them)
+    processing: dict[str, Any] = Field(default_factory=dict)
+    #: frames smaller than this (either side, px) are rejected as "no face"
+    min_frame_px: int = Field(48, ge=8)

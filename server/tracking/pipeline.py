@@ -1,0 +1,188 @@
+"""The tracking core: one BGR frame + its timestamp in, one :class:`TrackResult` out.
+
+    tracker = Tracker(TrackerConfig(mode="markerless"))
+    result = tracker.process(frame_bgr, t)      # t = the frame's real timestamp in seconds
+
+Stages: face (Haar, tracked) -> ROIs (eq. 1-7) -> pupils (CDF) -> brows + mouth (marker-less
+detectors, or the colour-marker tracker in mode "markers") -> post-processing (smoothing,
+fixation, channels; :mod:`server.tracking.processing`).  Bad frames never raise: they give
+a "face_lost" result whose ``message`` says why.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from typing import Any
+
+import cv2
+import numpy as np
+
+from .brows import BrowDetector
+from .config import TrackerConfig
+from .face import FaceTracker
+from .frames import frame_problem
+from .mouth import MouthDetector
+from .pupils import PupilDetector
+from .result import PointObs, TrackResult
+from .rois import select_rois
+
+log = logging.getLogger(__name__)
+
+
+def _post_processor(config: TrackerConfig) -> Any | None:
+    """The colleague-owned post-processor, when it is in the tree (else None: raw results)."""
+    if not config.postprocess:
+        return None
+    try:
+        from .processing import PostProcessor, ProcessingConfig
+    except ImportError:  # pragma: no cover - only before server/tracking/processing exists
+        log.warning("server.tracking.processing not available: channels stay empty")
+        return None
+    return PostProcessor(ProcessingConfig(**config.processing))
+
+
+class _MarkerSeam:
+    """Small seam to the colour-marker tracker (``server.tracking.markers``)."""
+
+    def __init__(self, spec: str) -> None:
+        from .markers import MarkerTracker, load_profile
+
+        self.tracker = MarkerTracker(load_profile(spec))
+
+    def set_profile(self, profile: Any) -> None:
+        self.tracker.set_profile(profile)
+
+    def detect(self, frame: np.ndarray, face: tuple[float, float, float, float],
+               rois: dict[str, tuple[int, int, int, int]], pupils: dict[str, PointObs]) -> Any:
+        return self.tracker.detect(frame, face, rois, pupils)
+
+    def reset(self) -> None:
+        self.tracker.reset()
+
+
+class Tracker:
+    """Camera-free tracking core (see module docstring).  One instance per video stream."""
+
+    def __init__(self, config: TrackerConfig | None = None) -> None:
+        self.config = config or TrackerConfig()
+        self.face = FaceTracker(self.config.face)
+        self.pupils = PupilDetector(self.config.pupils)
+        self.brows = BrowDetector(self.config.brows)
+        self.mouth = MouthDetector(self.config.mouth)
+        self.post = _post_processor(self.config)
+        self._markers: _MarkerSeam | None = None
+        self.frames = 0
+        self.dropped: dict[str, int] = {"bad_frames": 0, "no_face": 0}
+        if self.config.mode == "markers":
+            self._markers = _MarkerSeam(self.config.markers)
+
+    # -- control -----------------------------------------------------------------------------
+    @property
+    def mode(self) -> str:
+        return self.config.mode
+
+    def set_mode(self, mode: str, markers: str | None = None) -> None:
+        """Switch between "markerless" and "markers" (optionally with a new marker profile)."""
+        if mode not in ("markerless", "markers"):
+            raise ValueError(f"unknown tracking mode {mode!r} (markerless|markers)")
+        if markers is not None:
+            self.config.markers = markers
+        if mode == "markers" and (self._markers is None or markers is not None):
+            self._markers = _MarkerSeam(self.config.markers)
+        self.config.mode = mode  # type: ignore[assignment]
+        if self.post is not None:
+            self.post.reset()
+
+    def set_marker_profile(self, profile: Any) -> None:
+        """Use a ready MarkerProfile (e.g. from ``profile_from_sample``); switches to markers."""
+        if self._markers is None:
+            self._markers = _MarkerSeam(self.config.markers)
+        self._markers.set_profile(profile)
+        self.config.mode = "markers"
+
+    def calibrate_neutral(self, frames: int = 15) -> None:
+        """The next ``frames`` face frames define the neutral face (channels 0 there)."""
+        if self.post is None:
+            raise RuntimeError("neutral calibration needs the post-processor (postprocess=True)")
+        self.post.calibrate_neutral(frames)
+
+    def reset(self) -> None:
+        """Forget the tracked face and all temporal state (e.g. on a new source)."""
+        self.face.reset()
+        if self._markers is not None:
+            self._markers.reset()
+        if self.post is not None:
+            self.post.reset()
+
+    # -- per frame ---------------------------------------------------------------------------
+    def _lost(self, t: float, w: int, h: int, message: str, timings: dict[str, float]) -> TrackResult:
+        raw = TrackResult(t=t, width=w, height=h, state="face_lost", mode=self.config.mode,
+                          timings=timings, message=message)
+        if self.post is not None:
+            try:
+                return self.post.process(raw)
+            except Exception:  # noqa: BLE001 - never let post-processing kill a frame
+                log.exception("post-processing failed on a face-lost frame")
+        return raw
+
+    def process(self, frame: np.ndarray, t: float) -> TrackResult:
+        """Track one BGR frame taken at time ``t`` (seconds)."""
+        self.frames += 1
+        t = float(t) if isinstance(t, (int, float)) else 0.0
+        problem = frame_problem(frame, self.config.min_frame_px)
+        if problem is not None:
+            self.dropped["bad_frames"] += 1
+            shape = getattr(frame, "shape", (0, 0))
+            h, w = (int(shape[0]), int(shape[1])) if len(shape) >= 2 else (0, 0)
+            return self._lost(t, w, h, problem, {})
+        h, w = frame.shape[:2]
+        timings: dict[str, float] = {}
+        t0 = time.perf_counter()
+        gray = cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
+        obs = self.face.update(gray, t)
+        t1 = time.perf_counter()
+        timings["face"] = (t1 - t0) * 1000.0
+        if obs is None:
+            self.dropped["no_face"] += 1
+            return self._lost(t, w, h, "no face", timings)
+        box = obs.box
+        rois = select_rois(box, w, h)
+        points: dict[str, PointObs] = {}
+        for side, inner_right in (("r", True), ("l", False)):
+            eye = self.pupils.detect(gray, rois[f"eye_{side}"], inner_right)
+            if eye.pupil is not None:
+                points[f"pupil_{side}"] = PointObs(eye.pupil[0], eye.pupil[1], eye.conf)
+            if eye.inner is not None and eye.outer is not None:
+                points[f"eye_{side}_inner"] = PointObs(eye.inner[0], eye.inner[1], eye.corner_conf)
+                points[f"eye_{side}_outer"] = PointObs(eye.outer[0], eye.outer[1], eye.corner_conf)
+        t2 = time.perf_counter()
+        timings["pupils"] = (t2 - t1) * 1000.0
+        message = ""
+        markers = []
+        if self.config.mode == "markers" and self._markers is not None:
+            det = self._markers.detect(frame, box, rois,
+                                       {k: v for k, v in points.items() if k.startswith("pupil_")})
+            points.update(det.points)
+            markers = list(det.markers)
+            message = det.state
+            timings["markers"] = (time.perf_counter() - t2) * 1000.0
+        else:
+            for name, p in self.brows.detect(gray, rois, points, box).items():
+                points[name] = p
+            t3 = time.perf_counter()
+            timings["brows"] = (t3 - t2) * 1000.0
+            rois.update(self.brows.last_rois)
+            for name, p in self.mouth.detect(frame, rois["mouth"], box).items():
+                points[name] = p
+            timings["mouth"] = (time.perf_counter() - t3) * 1000.0
+        raw = TrackResult(t=t, width=w, height=h, face=box, points=points, markers=markers,
+                          state="tracking", mode=self.config.mode, timings=timings, rois=rois,
+                          message=message)
+        if self.post is None:
+            return raw
+        try:
+            return self.post.process(raw)
+        except Exception:  # noqa: BLE001 - a processing bug must not stop tracking
+            log.exception("post-processing failed; returning the raw result")
+            return raw
