@@ -1,0 +1,127 @@
+"""Fixation through the PostProcessor: hold with decaying conf, expiry, jump rejection, conf floor."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from server.tracking.processing import PostProcessor, ProcessingConfig
+from server.tracking.processing.testing import make_face
+from server.tracking.result import PointObs
+
+DT = 1 / 30
+
+
+def _pp(**kw) -> PostProcessor:
+    return PostProcessor(ProcessingConfig(smoothing="none", **kw))
+
+
+def test_dropout_holds_then_expires():
+    pp = _pp(hold_frames=4, hold_seconds=10.0)
+    first = pp.process(make_face(t=0.0))
+    x0 = first.points["pupil_l"].x
+    confs = []
+    for k in range(1, 5):
+        r = pp.process(make_face(t=k * DT, drop=("pupil_l",)))
+        p = r.points["pupil_l"]
+        assert not p.valid and p.x == pytest.approx(x0)
+        confs.append(p.conf)
+        assert r.channels["gaze_x_l"] is not None  # the held point still feeds channels
+    assert all(a > b for a, b in zip(confs, confs[1:])) and confs[0] <= 0.5 and confs[-1] > 0
+    r = pp.process(make_face(t=5 * DT, drop=("pupil_l",)))
+    assert "pupil_l" not in r.points  # past the hold limit
+    assert pp.stats["expired"] == 1 and pp.stats["held"] == 4
+    # it comes back as soon as the detector sees it again
+    r = pp.process(make_face(t=6 * DT, gaze=0.5))
+    assert r.points["pupil_l"].valid
+
+
+def test_hold_seconds_limit_uses_timestamps():
+    pp = _pp(hold_frames=100, hold_seconds=0.2)
+    pp.process(make_face(t=0.0))
+    assert "mouth_l" in pp.process(make_face(t=0.1, drop=("mouth_l",))).points
+    assert "mouth_l" not in pp.process(make_face(t=0.25, drop=("mouth_l",))).points
+
+
+def test_held_point_follows_the_face_box():
+    pp = _pp()
+    a = pp.process(make_face(t=0.0, cx=320))
+    b = pp.process(make_face(t=DT, cx=330, drop=("brow_l_mid",)))
+    assert not b.points["brow_l_mid"].valid
+    assert b.points["brow_l_mid"].x == pytest.approx(a.points["brow_l_mid"].x + 10)
+
+
+def test_low_confidence_counts_as_dropout():
+    pp = _pp(conf_floor=0.3)
+    pp.process(make_face(t=0.0))
+    raw = make_face(t=DT, mouth_open=0.2)
+    raw.points["mouth_bottom"] = PointObs(raw.points["mouth_bottom"].x, raw.points["mouth_bottom"].y, 0.1, True)
+    r = pp.process(raw)
+    assert not r.points["mouth_bottom"].valid and pp.stats["low_conf"] == 1
+
+
+def test_invalid_and_nan_points_are_dropouts_not_crashes():
+    pp = _pp()
+    pp.process(make_face(t=0.0))
+    raw = make_face(t=DT)
+    raw.points["mouth_top"] = PointObs(math.nan, 5.0)
+    raw.points["mouth_l"] = PointObs(1.0, 2.0, 1.0, False)
+    raw.points["nose_tip"] = PointObs(1.0, 2.0)
+    r = pp.process(raw)
+    assert not r.points["mouth_top"].valid and not r.points["mouth_l"].valid
+    assert "nose_tip" not in r.points
+    assert pp.stats["bad_points"] == 1 and pp.stats["unknown_points"] == 1
+
+
+def test_single_frame_jump_is_rejected_and_a_lasting_move_is_accepted():
+    pp = _pp(jump_max=0.2, jump_confirm=2)
+    a = pp.process(make_face(t=0.0))
+    x0 = a.points["mouth_l"].x
+    fw = a.face[2]
+    raw = make_face(t=DT)
+    p = raw.points["mouth_l"]
+    raw.points["mouth_l"] = PointObs(p.x + 0.5 * fw, p.y)  # glitch: half a face width in one frame
+    r = pp.process(raw)
+    assert r.points["mouth_l"].x == pytest.approx(x0) and not r.points["mouth_l"].valid
+    assert pp.stats["jumps"] == 1
+    r = pp.process(make_face(t=2 * DT))  # back to normal: accepted
+    assert r.points["mouth_l"].valid and r.points["mouth_l"].x == pytest.approx(x0)
+    # the same far position twice in a row is a real relocation
+    for k in (3, 4):
+        raw = make_face(t=k * DT)
+        raw.points["mouth_l"] = PointObs(p.x + 0.5 * fw, p.y)
+        r = pp.process(raw)
+    assert r.points["mouth_l"].valid and r.points["mouth_l"].x == pytest.approx(p.x + 0.5 * fw)
+    assert pp.stats["relocations"] == 1
+
+
+def test_whole_face_motion_is_not_a_jump():
+    pp = _pp(jump_max=0.2)
+    pp.process(make_face(t=0.0, cx=320, ipd=80))
+    r = pp.process(make_face(t=DT, cx=420, ipd=100))  # fast head move and approach
+    assert all(p.valid for p in r.points.values()) and pp.stats["jumps"] == 0
+
+
+def test_face_lost_gives_no_points_and_all_channels_none():
+    pp = _pp()
+    pp.process(make_face(t=0.0))
+    raw = make_face(t=DT)
+    raw.face, raw.points = None, {}
+    r = pp.process(raw)
+    assert r.state == "face_lost" and r.points == {} and r.face is None
+    assert set(r.channels) and all(v is None for v in r.channels.values())
+    # back within the hold limit: tracking resumes normally
+    r = pp.process(make_face(t=2 * DT))
+    assert r.state == "tracking" and r.points["pupil_l"].valid
+
+
+def test_reset_forgets_held_points_but_keeps_the_neutral():
+    pp = _pp()
+    pp.calibrate_neutral(1)
+    pp.process(make_face(t=0.0, mouth_wide=0.5))
+    neutral = pp.neutral
+    pp.reset()
+    r = pp.process(make_face(t=DT, drop=("pupil_l",)))
+    assert "pupil_l" not in r.points
+    assert pp.neutral == neutral and neutral.source == "calibrated"
