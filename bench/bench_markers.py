@@ -55,14 +55,23 @@ class HaarFace:
                 box = max(found, key=lambda r: r[2] * r[3])
             else:
                 lx, ly, lw, lh = self.last
-                box = min(found, key=lambda r: abs(r[0] + r[2] / 2 - lx - lw / 2)
+                # a tracker's continuity: only a box of similar size near the last one
+                near = [r for r in found if 0.7 < r[2] / lw < 1.4
+                        and abs(r[0] + r[2] / 2 - lx - lw / 2) < 0.5 * lw
+                        and abs(r[1] + r[3] / 2 - ly - lh / 2) < 0.5 * lh]
+                if not near:
+                    return self._miss()
+                box = min(near, key=lambda r: abs(r[0] + r[2] / 2 - lx - lw / 2)
                           + abs(r[1] + r[3] / 2 - ly - lh / 2) + abs(r[2] - lw))
             self.last = tuple(float(v) for v in box)
             self.missed = 0
-        else:
-            self.missed += 1
-            if self.missed > self.hold:
-                self.last = None
+            return self.last
+        return self._miss()
+
+    def _miss(self) -> tuple[float, float, float, float] | None:
+        self.missed += 1
+        if self.missed > self.hold:
+            self.last = None
         return self.last
 
 

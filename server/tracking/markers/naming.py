@@ -57,28 +57,39 @@ class FaceFrame:
         v = (d[:, 0] * self.ay - d[:, 1] * self.ax) / self.ipd
         return np.stack([u, v], axis=1)
 
+    def to_image(self, uv: np.ndarray) -> np.ndarray:
+        """(N, 2) face coordinates -> (N, 2) source pixels (inverse of :meth:`to_face`)."""
+        u, v = uv[:, 0] * self.ipd, uv[:, 1] * self.ipd
+        return np.stack([self.ox + u * self.ax + v * self.ay, self.oy + u * self.ay - v * self.ax], axis=1)
+
     @property
     def roll(self) -> float:
         return math.atan2(self.ay, self.ax)
 
 
 def _greedy_match(cands: np.ndarray, names: tuple[str, ...], prior: dict[str, tuple[float, float]],
-                  gate: float) -> dict[str, int]:
-    """Nearest-neighbour assignment: closest (name, candidate) pairs first, each used once, within gate."""
-    named = [n for n in names if n in prior]
+                  gate: float, allowed: np.ndarray | None = None) -> dict[str, int]:
+    """Nearest-neighbour assignment: closest (name, candidate) pairs first, each used once, within gate.
+
+    ``allowed`` (len(names) x len(cands) bool), when given, forbids some pairs (colour roles).
+    """
+    named = [i for i, n in enumerate(names) if n in prior]
     if not named or len(cands) == 0:
         return {}
-    p = np.array([prior[n] for n in named])
+    p = np.array([prior[names[i]] for i in named])
     d = np.linalg.norm(cands[None, :, :] - p[:, None, :], axis=2)  # (names, cands)
+    if allowed is not None:
+        d = np.where(allowed[named], d, np.inf)
     out: dict[str, int] = {}
     used: set[int] = set()
     for flat in np.argsort(d, axis=None):
         i, j = divmod(int(flat), d.shape[1])
-        if d[i, j] > gate:
+        if not d[i, j] <= gate:
             break
-        if named[i] in out or j in used:
+        name = names[named[i]]
+        if name in out or j in used:
             continue
-        out[named[i]] = j
+        out[name] = j
         used.add(j)
     return out
 
@@ -102,7 +113,9 @@ def _order_ok(assign: dict[str, int], uv: np.ndarray) -> bool:
         if (ml is not None and um >= ml) or (mr is not None and um <= mr):
             return False
     if "mouth_top" in assign and "mouth_bottom" in assign:
-        if uv[assign["mouth_top"], 1] <= uv[assign["mouth_bottom"], 1]:
+        top, bot = uv[assign["mouth_top"]], uv[assign["mouth_bottom"]]
+        # top above bottom, both near the mouth's midline
+        if top[1] <= bot[1] or abs(top[0] - bot[0]) > 0.3:
             return False
     return True
 
@@ -153,23 +166,41 @@ def _order_mouth(idx: list[int], uv: np.ndarray, names: tuple[str, ...]) -> dict
 
 @dataclass(slots=True)
 class Memory:
-    """Last known face coordinates of each named marker and how many frames ago it was seen."""
+    """Last known position (image and face coordinates) of each named marker, and its age in frames."""
 
+    xy: dict[str, tuple[float, float]]
     uv: dict[str, tuple[float, float]]
     age: dict[str, int]
 
 
+def _role_allows(role: str, name: str) -> bool:
+    return role == "all" or (role == "brows") == name.startswith("brow_")
+
+
 class MarkerNamer:
-    """Assigns blob indices to layout point names, keeping identity across frames."""
+    """Assigns blob indices to layout point names, keeping identity across frames.
+
+    Per unit (actor's left brow, right brow, mouth):
+    1. nearest-neighbour against the last known positions of the unit's markers (image space,
+       compensated for the head's global shift, gate ``gate`` IPD) -- if it names the whole
+       unit consistently, done;
+    2. else geometric ordering of the blobs in the unit's face region (complete unit, or the
+       mouth with one point missing), accepted unless it contradicts the remembered positions;
+    3. else the partial nearest-neighbour result (the missing marker stays missing);
+    4. else, only when the unit has no recent history, the template positions.
+    The face frame matters only for regions and ordering; identity does not depend on it, so a
+    face box that lags for a few frames does not shuffle or drop the markers.
+    """
 
     def __init__(self, layout: Layout, max_age: int = 8, gate: float = 0.16) -> None:
         self.layout = layout
         self.max_age = max_age
         self.gate = gate
-        self.memory = Memory({}, {})
+        self.memory = Memory({}, {}, {})
+        self._moved: dict[str, tuple[float, float]] = {}  # remembered markers moved to this frame
 
     def reset(self) -> None:
-        self.memory = Memory({}, {})
+        self.memory = Memory({}, {}, {})
 
     def regions(self, uv: np.ndarray, roles: list[str], frame: FaceFrame) -> tuple[list[int], list[int]]:
         """Indices of candidates in the brow and mouth regions, by colour role and position."""
@@ -185,13 +216,43 @@ class MarkerNamer:
                 mouth.append(j)
         return brows, mouth
 
-    def assign(self, uv: np.ndarray, roles: list[str], frame: FaceFrame) -> dict[str, int]:
-        brow_idx, mouth_idx = self.regions(uv, roles, frame)
-        out: dict[str, int] = {}
-        prior = {n: p for n, p in self.memory.uv.items() if self.memory.age.get(n, 99) <= self.max_age}
+    # ---- identity from the previous frames --------------------------------------------------
+    def _nearest(self, xy: np.ndarray, roles: list[str], frame: FaceFrame) -> dict[str, int]:
+        """NN against the remembered markers, moved by the best of several motion hypotheses.
 
-        # ---- brows: split sides, then each side --------------------------------------------
-        bl, br = self.layout.unit(BROW_L), self.layout.unit(BROW_R)
+        Hypotheses: the face frame's own motion (remembered face coordinates mapped through
+        this frame), no motion, and every shift that carries a just-seen marker onto a blob.
+        The one that brings most remembered markers within the gate of a blob wins (ties: the
+        smaller total distance), so neither a lagging face box nor a fast head move breaks identity.
+        """
+        self._moved = {}
+        names = [n for n in self.memory.xy if self.memory.age.get(n, 99) <= self.max_age]
+        if not names or len(xy) == 0:
+            return {}
+        allowed = np.array([[_role_allows(r, n) for r in roles] for n in names])
+        gate = self.gate * frame.ipd
+        p_img = np.array([self.memory.xy[n] for n in names])
+        p_face = frame.to_image(np.array([self.memory.uv[n] for n in names]))
+        fresh = np.array([self.memory.age[n] == 0 for n in names])
+        shifts = (xy[None, :, :] - p_img[fresh][:, None, :]).reshape(-1, 2)
+        shifts = shifts[np.linalg.norm(shifts, axis=1) < 1.0 * frame.ipd]
+        hyps = np.concatenate([p_face[None], p_img[None], p_img[None] + shifts[:, None, :]], axis=0)
+        dist = np.linalg.norm(hyps[:, :, None, :] - xy[None, None, :, :], axis=3)   # (H, names, cands)
+        dist = np.where(allowed[None], dist, np.inf)
+        best = dist.min(axis=2)
+        inl = best < gate
+        score = inl.sum(axis=1) - np.where(inl, best, 0.0).sum(axis=1) / (gate * (len(names) + 1))
+        h = int(np.argmax(score))
+        prior = {n: (float(hyps[h, i, 0]), float(hyps[h, i, 1])) for i, n in enumerate(names)}
+        self._moved = prior
+        return _greedy_match(xy, tuple(names), prior, gate, allowed)
+
+    def assign(self, xy: np.ndarray, uv: np.ndarray, roles: list[str], frame: FaceFrame) -> dict[str, int]:
+        nn = self._nearest(xy, roles, frame)
+        brow_idx, mouth_idx = self.regions(uv, roles, frame)
+        bl, br, mn = self.layout.unit(BROW_L), self.layout.unit(BROW_R), self.layout.unit(MOUTH)
+        left_idx: list[int] = []
+        right_idx: list[int] = []
         if brow_idx:
             if len(brow_idx) == len(bl) + len(br):
                 s = sorted(brow_idx, key=lambda j: uv[j, 0])
@@ -199,56 +260,59 @@ class MarkerNamer:
             else:
                 left_idx = [j for j in brow_idx if uv[j, 0] >= 0.0]
                 right_idx = [j for j in brow_idx if uv[j, 0] < 0.0]
-            for names, idx, left in ((bl, left_idx, True), (br, right_idx, False)):
-                if names:
-                    out.update(self._unit(names, idx, uv, prior,
-                                          lambda i, n=names, lf=left: _order_brow_side(i, uv, n, lf)
-                                          if len(i) == len(n) else None))
-        # ---- mouth -------------------------------------------------------------------------
-        mn = self.layout.unit(MOUTH)
-        if mn and mouth_idx:
-            out.update(self._unit(mn, mouth_idx, uv, prior, lambda i: _order_mouth(i, uv, mn)))
+        units = (
+            (bl, left_idx, lambda i: _order_brow_side(i, uv, bl, True) if len(i) == len(bl) else None),
+            (br, right_idx, lambda i: _order_brow_side(i, uv, br, False) if len(i) == len(br) else None),
+            (mn, mouth_idx, lambda i: _order_mouth(i, uv, mn)),
+        )
+        out: dict[str, int] = {}
+        for names, idx, order in units:
+            if not names:
+                continue
+            got = self._unit(names, idx, uv, xy, nn, order, frame.ipd)
+            if set(got.values()) & set(out.values()):
+                continue  # a blob claimed by an earlier unit: leave this unit missing
+            out.update(got)
         if not _order_ok(out, uv):
             # each unit passed alone, so the brow sides crossed: drop the brows, not invent them
             out = {k: v for k, v in out.items() if k.startswith("mouth")}
-        self._remember(out, uv)
+        self._remember(out, xy, uv)
         return out
 
-    def _unit(self, names: tuple[str, ...], idx: list[int], uv: np.ndarray,
-              prior: dict[str, tuple[float, float]], order) -> dict[str, int]:
-        """One unit (a brow or the mouth): NN to last frame, else geometric order, else template."""
-        if not idx:
+    def _unit(self, names: tuple[str, ...], idx: list[int], uv: np.ndarray, xy: np.ndarray,
+              nn: dict[str, int], order, ipd: float) -> dict[str, int]:
+        u_nn = {n: nn[n] for n in names if n in nn}
+        if len(u_nn) == len(names) and _order_ok(u_nn, uv):
+            return u_nn
+        history = any(self.memory.age.get(n, 99) <= self.max_age for n in names)
+        geo = order(idx) if idx else None
+        if geo and _order_ok(geo, uv) and (not history or self._geo_plausible(geo, xy, ipd)):
+            return geo
+        if u_nn and _order_ok(u_nn, uv) and not (geo and len(idx) == len(names)):
+            return u_nn
+        if history or not idx:
+            # recent history but nothing matches it and geometry cannot name the blobs:
+            # report the unit missing rather than guess from the template
             return {}
-        sub = uv[idx]
-        nn: dict[str, int] | None = None
-        if any(n in prior for n in names):
-            m = _greedy_match(sub, names, prior, self.gate)
-            nn = {n: idx[j] for n, j in m.items()}
-            if len(nn) == len(names) and _order_ok(nn, uv):
-                return nn
-        geo = order(idx)
-        if geo is not None and _order_ok(geo, uv):
-            # a complete or recognisable set: trust geometry, unless a blob is far from every
-            # remembered point (a stray blob standing in for a missing marker)
-            if nn is None or self._geo_plausible(geo, uv, prior):
-                return geo
-        if nn and _order_ok(nn, uv):
-            return nn
-        m = _greedy_match(sub, names, self.layout.template, 2.0 * self.gate)
+        m = _greedy_match(uv[idx], names, self.layout.template, 2.0 * self.gate)
         tm = {n: idx[j] for n, j in m.items()}
+        if len(names) >= 2 and len(tm) < 2:
+            return {}  # a lone blob is not named from the template alone
         return tm if _order_ok(tm, uv) else {}
 
-    def _geo_plausible(self, geo: dict[str, int], uv: np.ndarray, prior: dict[str, tuple[float, float]]) -> bool:
-        far = 2.5 * self.gate
+    def _geo_plausible(self, geo: dict[str, int], xy: np.ndarray, ipd: float) -> bool:
+        """Geometry must not put a name on a blob far from where that marker is expected."""
+        far = 3.0 * self.gate * ipd
         for n, j in geo.items():
-            if n in prior and math.dist(prior[n], uv[j]) > far:
+            if n in self._moved and self.memory.age.get(n, 99) <= 1 and math.dist(self._moved[n], xy[j]) > far:
                 return False
         return True
 
-    def _remember(self, out: dict[str, int], uv: np.ndarray) -> None:
+    def _remember(self, out: dict[str, int], xy: np.ndarray, uv: np.ndarray) -> None:
         for n in self.layout.points:
             if n in out:
                 j = out[n]
+                self.memory.xy[n] = (float(xy[j, 0]), float(xy[j, 1]))
                 self.memory.uv[n] = (float(uv[j, 0]), float(uv[j, 1]))
                 self.memory.age[n] = 0
             elif n in self.memory.age:

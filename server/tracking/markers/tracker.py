@@ -91,7 +91,7 @@ class MarkerTracker:
         frame = self._face_frame(face_box, pupils)
         xy = np.array([(b.x, b.y) for b in blobs], dtype=np.float64)
         uv = frame.to_face(xy)
-        assign = self._namer.assign(uv, [b.role for b in blobs], frame)
+        assign = self._namer.assign(xy, uv, [b.role for b in blobs], frame)
         self._fill(det, blobs, assign)
         self._last_brows = {n: (p.x, p.y) for n, p in det.points.items() if n.startswith("brow_")}
         return det
