@@ -25,6 +25,9 @@ from .rois import Rect
 #: expected mouth centre in the ROI (fractions of its width / height), from eq. 6-7's ROI
 #: and the average face (mouth at ~0.80 of the face width below the box top)
 EXPECT_X, EXPECT_Y = 0.5, 0.48
+#: the ROI part whose histogram sets the lip threshold (cheeks + lips, no nose, no background)
+CORE_X0, CORE_X1, CORE_Y0, CORE_Y1 = 0.2, 0.8, 0.3, 0.8
+LIP_FRAC_MIN, LIP_FRAC_MAX = 0.05, 0.30
 
 
 class MouthDetector:
@@ -41,13 +44,23 @@ class MouthDetector:
         img = crop if s >= 1.0 else cv2.resize(crop, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
         h, w = img.shape[:2]
         f = img.astype(np.float32)
-        lip = (2.0 * f[:, :, 2] - 2.0 * f[:, :, 1] + 0.5 * f[:, :, 0]) / 4.0  # -I: lips high
+        # -I of eq. 9 (lips high), divided by the brightness so that shading and the light
+        # level do not read as lip colour (eq. 9 itself scales with the brightness)
+        lip = (2.0 * f[:, :, 2] - 2.0 * f[:, :, 1] + 0.5 * f[:, :, 0]) / (4.0 * (f.sum(axis=2) + 30.0))
         lip = cv2.GaussianBlur(lip, (3, 3), 0)
         lo, hi = float(lip.min()), float(lip.max())
-        if hi - lo < 2.0:
+        if hi - lo < 1e-3:
             return {}
         l8 = ((lip - lo) * (255.0 / (hi - lo))).astype(np.uint8)
-        _, mask = cv2.threshold(l8, 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
+        # Otsu on the ROI's centre (lips + skin), so background and hair at the ROI's
+        # sides do not take part in choosing the lip/skin threshold
+        core = l8[int(CORE_Y0 * h):int(CORE_Y1 * h), int(CORE_X0 * w):int(CORE_X1 * w)]
+        level, _ = cv2.threshold(core, 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
+        # lips cover roughly 5-30 % of the core: keep Otsu within those bounds (a unimodal
+        # histogram, e.g. pale lips, would otherwise split the skin)
+        q_lo, q_hi = np.quantile(core, (1.0 - LIP_FRAC_MAX, 1.0 - LIP_FRAC_MIN))
+        level = float(min(max(level, q_lo), q_hi))
+        mask = (l8 > level).astype(np.uint8) * 255
         mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, np.ones((2, 2), np.uint8))
         contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
         if not contours:

@@ -29,6 +29,16 @@ from .config import PupilConfig
 from .rois import Rect
 
 
+#: Gaussian sigma of the pupil blur as a fraction of the eye ROI width: a quarter of the
+#: iris diameter (iris ~11.7 mm, IPD ~63 mm -> 0.19 IPD; eye ROI width = 0.318 W ~ 0.85 IPD)
+IRIS_SIGMA = 0.035
+#: rows of the eye ROI above this fraction of its height hold the brow, not the eye
+EYE_TOP_FRAC = 0.45
+#: the disc is opened this far (fraction of the ROI width, ~1.5 iris diameters) beyond the
+#: first dark ring, so the whole iris is disclosed even when the ring hit its inner edge
+REACH_MARGIN = 0.33
+
+
 @dataclass(slots=True)
 class EyeObs:
     pupil: tuple[float, float] | None
@@ -69,7 +79,10 @@ class PupilDetector:
         s = min(1.0, self.cfg.work_px / rw)
         img = crop if s >= 1.0 else cv2.resize(crop, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
         h, w = img.shape
-        dark = 255 - cv2.GaussianBlur(img, (5, 5), 0)  # blur + invert
+        # blur at the iris' scale (diameter ~0.2 IPD ~ 0.22 of the eye ROI width), invert:
+        # the darkness maximum is then the iris centre, not a lash or a lid shadow
+        sigma = IRIS_SIGMA * w
+        dark = 255 - cv2.GaussianBlur(img, (0, 0), sigma)
         # 2. restrict to the eye: grow a disc from the lower inner corner
         rad = self._radius(h, w, inner_right)
         nr = int(rad.max()) + 1
@@ -85,8 +98,11 @@ class PupilDetector:
                 if ring[r] >= level and ring[r] >= ring[r + 1] and ring[r] >= ring[r - 1]:
                     stop = r
                     break
-        reach = stop + int(round(0.15 * w))
+        reach = stop + int(round(REACH_MARGIN * w))
         region = rad <= reach
+        # and below the brow line: in the average face the brows end ~0.45 of the eye ROI's
+        # height from its top, the pupils sit at 0.57-0.80 of it
+        region[: int(EYE_TOP_FRAC * h)] = False
         vals = dark[region]
         if vals.size < 10:
             return EyeObs(None, 0.0)
