@@ -1,0 +1,137 @@
+"""Logic shared by the asyncio and sync clients: event handling, state, buffering, callbacks."""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+from collections.abc import Callable
+from typing import Any, ContextManager
+
+from .buffer import DropBuffer
+from .config import ClientConfig
+from .connection import (
+    ClientConnection, ConnectionState, ControlAnswered, Event, Fatal, FrameReceived, HelloReceived, Stale,
+    StateReceived, Stats, ServerErrorReceived,
+)
+from .errors import FaceRelayError
+from .frame import Frame, Layout, ServerState
+from .url import ServerURL, parse_url
+
+log = logging.getLogger("facerelay")
+
+StateCallback = Callable[[ConnectionState], Any]
+
+
+class ClientBase:
+    """State every client has; subclasses do the I/O and resolve control futures."""
+
+    def __init__(self, url: str, *, on_state: StateCallback | None = None,
+                 lock: ContextManager[Any] | None = None, **options: Any) -> None:
+        self.url: ServerURL = parse_url(url)
+        self.config = ClientConfig(**options)
+        c = self.config
+        self._conn = ClientConnection(
+            transport="udp" if self.url.transport == "udp" else "ws",
+            client_name=c.client_name, streams=c.streams, token=c.token, control_timeout=c.control_timeout,
+            retry_interval=c.retry_interval, stale_after=c.stale_after, renew_interval=c.renew_interval,
+        )
+        self._buffer: DropBuffer[Frame] = DropBuffer(c.buffer)
+        self._lock: ContextManager[Any] = lock if lock is not None else contextlib.nullcontext()
+        self._on_state = on_state
+        self._state = ConnectionState.CLOSED
+        self._latest: Frame | None = None
+        self._connected_once = False
+        #: the error that stopped the client (VersionMismatch, ServerError, ConnectionLost), if any
+        self.error: FaceRelayError | None = None
+
+    # ---- public read-only state ------------------------------------------------------------------
+
+    @property
+    def state(self) -> ConnectionState:
+        """The connection state (connecting, connected, reconnecting, closed)."""
+        return self._state
+
+    @property
+    def stats(self) -> Stats:
+        """Counters: frames, duplicates, late, lost, buffer_dropped, server_dropped, reconnects, ..."""
+        return self._conn.stats
+
+    @property
+    def layout(self) -> Layout | None:
+        """What the latest ``hello`` said (names, ARKit map, session, server version); None before it."""
+        return self._conn.layout
+
+    @property
+    def server_state(self) -> ServerState | None:
+        """The latest ``state`` message (tracking state, fps, recording, ...), None before one arrives."""
+        return self._conn.server_state
+
+    @property
+    def transport(self) -> str:
+        """``"ws"`` or ``"udp"``."""
+        return self.url.transport
+
+    def latest(self) -> Frame | None:
+        """The newest frame received (it stays available after being read); None before the first."""
+        return self._latest
+
+    # ---- hooks -----------------------------------------------------------------------------------
+
+    def _resolve(self, answer: ControlAnswered) -> None:
+        raise NotImplementedError
+
+    def _frame_pushed(self, frame: Frame) -> None:
+        """Called (lock held) after a frame went into the buffer."""
+
+    def _connected(self) -> None:
+        """Called after a (re)connection's hello."""
+
+    # ---- shared logic ----------------------------------------------------------------------------
+
+    def _set_state(self, state: ConnectionState) -> None:
+        if state == self._state:
+            return
+        log.info("facerelay %s: %s -> %s", self.url.url, self._state.value, state.value)
+        self._state = state
+        if self._on_state is not None:
+            try:
+                self._on_state(state)
+            except Exception:  # a broken callback must not kill the connection
+                log.exception("on_state callback raised")
+
+    def _handle(self, events: list[Event]) -> tuple[str | None, list[Frame]]:
+        """Apply events (lock held); returns (reason to drop the connection or None, new frames).
+
+        Raises the error of a :class:`Fatal` event.
+        """
+        end: str | None = None
+        frames: list[Frame] = []
+        for ev in events:
+            if isinstance(ev, FrameReceived):
+                self._latest = ev.frame
+                self._conn.stats.buffer_dropped += self._buffer.push(ev.frame)
+                frames.append(ev.frame)
+                self._frame_pushed(ev.frame)
+            elif isinstance(ev, StateReceived):
+                if ev.state.state == "closing" and self.url.transport == "udp":
+                    end = "the server is shutting down"
+            elif isinstance(ev, ControlAnswered):
+                self._resolve(ev)
+            elif isinstance(ev, HelloReceived):
+                if ev.session_changed:
+                    log.info("facerelay %s: new server session %s", self.url.url, ev.layout.session)
+                if ev.new_connection:
+                    if self._connected_once:
+                        self._conn.stats.reconnects += 1
+                    self._connected_once = True
+                    self._set_state(ConnectionState.CONNECTED)
+                    self._connected()
+            elif isinstance(ev, ServerErrorReceived):
+                log.warning("facerelay %s: %s", self.url.url, ev.error)
+                if ev.error.fatal:
+                    end = str(ev.error)
+            elif isinstance(ev, Stale):
+                end = f"no message from the server for {ev.silent_for:.1f} s"
+            elif isinstance(ev, Fatal):
+                raise ev.error
+        return end, frames

@@ -1,0 +1,320 @@
+"""The asyncio client: ``async with facerelay.connect(url) as client: async for frame in client.frames()``."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from collections.abc import AsyncIterator, Generator
+from types import TracebackType
+from typing import Any
+
+from .._base import ClientBase, StateCallback
+from .. import _control
+from ..connection import ConnectionState, ControlAnswered
+from ..errors import ClientClosed, ConnectionLost, FaceRelayError
+from ..frame import Frame
+from .transport import open_transport
+
+log = logging.getLogger("facerelay")
+
+#: longest wait in the receive loop (keeps timers and close responsive)
+POLL = 0.1
+
+
+class AsyncClient(ClientBase):
+    """A FaceRelay client on an asyncio event loop, with automatic reconnection.
+
+    Use :func:`connect`; options are those of :class:`facerelay.config.ClientConfig`
+    (``reconnect``, ``backoff``, ``buffer``, ``open_timeout``, ``control_timeout``, ``token``, ...),
+    plus ``on_state(state)``, called on every :class:`ConnectionState` change.
+    """
+
+    def __init__(self, url: str, *, on_state: StateCallback | None = None, **options: Any) -> None:
+        super().__init__(url, on_state=on_state, **options)
+        self._task: asyncio.Task[None] | None = None
+        self._ready: asyncio.Future[None] | None = None
+        self._frame_event: asyncio.Event | None = None
+        self._waiters: dict[int, asyncio.Future[dict[str, Any]]] = {}
+        self._transport: Any = None
+        self._closing = False
+
+    # ---- life ------------------------------------------------------------------------------------
+
+    async def start(self) -> AsyncClient:
+        """Connect and wait for the server's hello (up to ``open_timeout``).
+
+        Raises :class:`VersionMismatch` for an incompatible server, :class:`ConnectionLost` when no
+        connection could be made in time (or at all, with ``reconnect=False``).
+        """
+        if self._task is not None:
+            raise RuntimeError("client already started")
+        loop = asyncio.get_running_loop()
+        self._ready = loop.create_future()
+        self._frame_event = asyncio.Event()
+        self._set_state(ConnectionState.CONNECTING)
+        self._task = asyncio.create_task(self._run(), name=f"facerelay {self.url.url}")
+        try:
+            await asyncio.wait_for(asyncio.shield(self._ready), self.config.open_timeout)
+        except asyncio.TimeoutError:
+            await self.close()
+            raise ConnectionLost(f"could not connect to {self.url.url} within {self.config.open_timeout:g} s"
+                                 + (f" (last error: {self._last_error})" if self._last_error else "")) from None
+        except BaseException:
+            await self.close()
+            raise
+        return self
+
+    _last_error: str = ""
+
+    async def close(self) -> None:
+        """Stop: unsubscribe (UDP), close the socket, end the background task, wake every waiter."""
+        if self._closing:
+            if self._task is not None:
+                await asyncio.gather(self._task, return_exceptions=True)
+            return
+        self._closing = True
+        for answer in self._conn.close():
+            self._resolve(answer)
+        transport = self._transport
+        if transport is not None:
+            for data in self._conn.data_to_send():
+                try:
+                    await transport.send(data)
+                except Exception:
+                    pass
+        if self._task is not None:
+            self._task.cancel()
+            await asyncio.gather(self._task, return_exceptions=True)
+        self._fail_waiters(ClientClosed("the client was closed"))
+        self._set_state(ConnectionState.CLOSED)
+        if self._frame_event is not None:
+            self._frame_event.set()
+
+    async def __aenter__(self) -> AsyncClient:
+        if self._task is None:
+            await self.start()
+        return self
+
+    async def __aexit__(self, et: type[BaseException] | None, e: BaseException | None,
+                        tb: TracebackType | None) -> None:
+        await self.close()
+
+    @property
+    def closed(self) -> bool:
+        return self._closing or (self._task is not None and self._task.done())
+
+    # ---- frames ----------------------------------------------------------------------------------
+
+    async def recv(self, timeout: float | None = None) -> Frame:
+        """The next frame (latest-frame semantics unless ``buffer=N``); waits for one.
+
+        Raises ClientClosed after :meth:`close`, the stopping error (VersionMismatch, ConnectionLost)
+        if the client gave up, TimeoutError after ``timeout`` seconds.
+        """
+        event = self._frame_event
+        if event is None:
+            raise RuntimeError("client not started: use 'async with facerelay.connect(url)' or await start()")
+        while True:
+            frame = self._buffer.pop()
+            if frame is not None:
+                return frame
+            if self.error is not None:
+                raise self.error
+            if self._closing:
+                raise ClientClosed("the client was closed")
+            event.clear()
+            if timeout is None:
+                await event.wait()
+            else:
+                await asyncio.wait_for(event.wait(), timeout)
+
+    async def frames(self) -> AsyncIterator[Frame]:
+        """Iterate over frames as they arrive until the client is closed.
+
+        A slow loop body skips frames (it always gets the newest; ``stats.buffer_dropped`` counts the
+        skipped ones) unless the client was made with ``buffer=N``.  Raises the error that stopped the
+        client, if any (e.g. VersionMismatch).
+        """
+        while True:
+            try:
+                frame = await self.recv()
+            except ClientClosed:
+                return
+            yield frame
+
+    def __aiter__(self) -> AsyncIterator[Frame]:
+        return self.frames()
+
+    # ---- control ---------------------------------------------------------------------------------
+
+    async def calibrate_neutral(self, frames: int | None = None) -> dict[str, Any]:
+        """Take the actor's current face as neutral (averaged over ``frames``, server default 15)."""
+        return await self.control(*_control.calibrate_neutral(frames))
+
+    async def start_recording(self, name: str | None = None) -> dict[str, Any]:
+        """Start recording a take on the server; result has ``take``."""
+        return await self.control(*_control.start_recording(name))
+
+    async def stop_recording(self) -> dict[str, Any]:
+        """Stop the take; result has ``take`` and ``frames``."""
+        return await self.control(*_control.stop_recording())
+
+    async def set_option(self, name: str, value: str | int | float | bool | None) -> dict[str, Any]:
+        """Set a server option (``smoothing``, ``min_cutoff``, ``beta``, ``buffer_size``, ...)."""
+        return await self.control(*_control.set_option(name, value))
+
+    async def set_markers(self, colors: list[dict[str, Any]]) -> dict[str, Any]:
+        """Set marker colour thresholds: ``[{name, lo: [h,s,v], hi: [h,s,v], role}]`` (OpenCV HSV)."""
+        return await self.control(*_control.set_markers(colors))
+
+    async def set_mode(self, mode: str) -> dict[str, Any]:
+        """Switch tracking mode: ``"markerless"`` or ``"markers"``."""
+        return await self.control(*_control.set_mode(mode))
+
+    async def get_status(self) -> dict[str, Any]:
+        """The server's status map."""
+        return await self.control(*_control.get_status())
+
+    async def control(self, op: str, args: dict[str, Any] | None = None, *,
+                      timeout: float | None = None) -> dict[str, Any]:
+        """Send a control request and return the ack's ``result``.
+
+        Raises :class:`ControlError` (server error, ``.code``), :class:`ControlTimeout`,
+        :class:`ConnectionLost` (WebSocket closed before the answer), ValueError (bad arguments).
+        """
+        if self._task is None or self._closing:
+            raise ClientClosed("the client is not running")
+        rid = self._conn.send_control(op, args, timeout=timeout)
+        fut: asyncio.Future[dict[str, Any]] = asyncio.get_running_loop().create_future()
+        self._waiters[rid] = fut
+        await self._flush()
+        try:
+            return await fut
+        finally:
+            self._waiters.pop(rid, None)
+            self._conn.cancel_control(rid)
+
+    # ---- internals -------------------------------------------------------------------------------
+
+    def _resolve(self, answer: ControlAnswered) -> None:
+        fut = self._waiters.pop(answer.request_id, None)
+        if fut is None or fut.done():
+            return
+        if answer.error is not None:
+            fut.set_exception(answer.error)
+        else:
+            fut.set_result(answer.result or {})
+
+    def _frame_pushed(self, frame: Frame) -> None:
+        if self._frame_event is not None:
+            self._frame_event.set()
+
+    def _connected(self) -> None:
+        if self._ready is not None and not self._ready.done():
+            self._ready.set_result(None)
+
+    def _fail_waiters(self, exc: FaceRelayError) -> None:
+        for fut in self._waiters.values():
+            if not fut.done():
+                fut.set_exception(exc)
+        self._waiters.clear()
+
+    def _stop(self, exc: FaceRelayError) -> None:
+        self.error = exc
+        if self._ready is not None and not self._ready.done():
+            self._ready.set_exception(exc)
+        self._fail_waiters(exc)
+        self._set_state(ConnectionState.CLOSED)
+        if self._frame_event is not None:
+            self._frame_event.set()
+
+    async def _flush(self) -> None:
+        transport = self._transport
+        if transport is None:
+            return
+        for data in self._conn.data_to_send():
+            await transport.send(data)
+
+    async def _run(self) -> None:
+        failures = 0
+        backoff = self.config.backoff
+        try:
+            while not self._closing:
+                if self._connected_once:
+                    self._set_state(ConnectionState.RECONNECTING)
+                reason = ""
+                was_connected = False
+                try:
+                    self._transport = await open_transport(self.url, self.config.open_timeout)
+                    self._conn.connection_made()
+                    was_connected, reason = await self._session()
+                except ConnectionLost as exc:
+                    reason = str(exc)
+                finally:
+                    for answer in self._conn.connection_lost():
+                        self._resolve(answer)
+                    transport, self._transport = self._transport, None
+                    if transport is not None:
+                        try:
+                            await transport.close()
+                        except Exception:
+                            log.debug("error closing the transport", exc_info=True)
+                if self._closing:
+                    return
+                self._last_error = reason
+                log.warning("facerelay %s: connection lost: %s", self.url.url, reason)
+                failures = 0 if was_connected else failures + 1
+                if not self.config.reconnect:
+                    self._stop(ConnectionLost(f"connection to {self.url.url} lost: {reason} (reconnect disabled)"))
+                    return
+                if backoff.gives_up(failures):
+                    self._stop(ConnectionLost(f"gave up on {self.url.url} after {failures} attempts: {reason}"))
+                    return
+                self._set_state(ConnectionState.RECONNECTING if self._connected_once else ConnectionState.CONNECTING)
+                await asyncio.sleep(backoff.delay(failures))
+        except asyncio.CancelledError:
+            pass
+        except FaceRelayError as exc:  # Fatal: version mismatch, unauthorized
+            log.error("facerelay %s: %s", self.url.url, exc)
+            self._stop(exc)
+
+    async def _session(self) -> tuple[bool, str]:
+        """Drive one transport connection; returns (got a hello, why it ended)."""
+        conn = self._conn
+        transport = self._transport
+        await self._flush()
+        got_hello = False
+        while True:
+            deadline = conn.next_deadline()
+            now = time.monotonic()
+            wait = POLL if deadline is None else min(POLL, max(0.0, deadline - now))
+            data = await transport.recv(wait)
+            events = conn.receive(data) if data is not None else []
+            events += conn.tick()
+            end, _ = self._handle(events)
+            got_hello = got_hello or conn.connected
+            await self._flush()
+            if end is not None:
+                return got_hello, end
+
+
+class connect:
+    """Open a client: ``async with facerelay.connect(url, **options) as client`` or
+    ``client = await facerelay.connect(url)`` (then ``await client.close()``).
+
+    ``url`` is ``ws://HOST:PORT`` or ``udp://HOST:PORT``; options as :class:`AsyncClient`.
+    """
+
+    def __init__(self, url: str, **options: Any) -> None:
+        self.client = AsyncClient(url, **options)
+
+    def __await__(self) -> Generator[Any, None, AsyncClient]:
+        return self.client.start().__await__()
+
+    async def __aenter__(self) -> AsyncClient:
+        return await self.client.start()
+
+    async def __aexit__(self, et: type[BaseException] | None, e: BaseException | None,
+                        tb: TracebackType | None) -> None:
+        await self.client.close()

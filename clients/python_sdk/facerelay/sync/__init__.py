@@ -1,0 +1,5 @@
+"""Threaded I/O layer for non-async programs: :class:`Client`."""
+
+from .client import Client
+
+__all__ = ["Client"]
