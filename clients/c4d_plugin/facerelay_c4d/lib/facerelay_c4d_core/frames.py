@@ -1,0 +1,96 @@
+"""Frames with names: a wire ``frame`` read through the ``hello`` that says what its arrays mean.
+
+Point and channel order come from ``hello`` (PROTOCOL.md 4.1), never from a hard-coded list; names
+this client does not know are simply carried along.  ARKit values follow PROTOCOL.md 5.3.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Dict, List, Optional, Tuple
+
+from .messages import Frame, Hello
+
+Point = Tuple[float, float, float, bool]
+
+
+def clamp01(x: float) -> float:
+    return 0.0 if x < 0.0 else 1.0 if x > 1.0 else x
+
+
+@dataclass(frozen=True)
+class ArkitSpec:
+    """How ARKit-named values derive from channels: (arkit name, channel name, gain) rows."""
+
+    rows: Tuple[Tuple[str, str, float], ...]
+
+    def values(self, channels: Dict[str, float]) -> Dict[str, float]:
+        """ARKit values (0..1) from channel values; missing channels give no value."""
+        out: Dict[str, float] = {}
+        for name, channel, gain in self.rows:
+            if name == "browInnerUp" and "brow_l_raise" in channels and "brow_r_raise" in channels:
+                out[name] = clamp01(0.5 * (channels["brow_l_raise"] + channels["brow_r_raise"]))
+                continue
+            v = channels.get(channel)
+            if v is not None:
+                out[name] = clamp01(gain * v)
+        return out
+
+    @property
+    def names(self) -> Tuple[str, ...]:
+        return tuple(r[0] for r in self.rows)
+
+
+@dataclass(frozen=True)
+class FaceFrame:
+    """One decoded frame with named points and channels (None entries dropped)."""
+
+    stream: int
+    seq: int
+    t_cap: int  # µs since the Unix epoch, server clock
+    t: float  # source time, seconds
+    state: str
+    mode: str
+    size: Tuple[int, int]
+    conf: float
+    face: Optional[Tuple[float, float, float, float]]
+    points: Dict[str, Point]
+    channels: Dict[str, float]
+    arkit_spec: ArkitSpec
+    received: float = 0.0  # local monotonic time of arrival
+
+    @property
+    def tracking(self) -> bool:
+        return self.state == "tracking"
+
+    def arkit(self, channels: Optional[Dict[str, float]] = None) -> Dict[str, float]:
+        """ARKit values from this frame's channels, or from ``channels`` (e.g. calibrated ones)."""
+        return self.arkit_spec.values(self.channels if channels is None else channels)
+
+
+class Schema:
+    """Names of a server's points and channels, from its ``hello``."""
+
+    def __init__(self, hello: Hello) -> None:
+        self.hello = hello
+        self.points: List[str] = list(hello.points)
+        self.channels: List[str] = list(hello.channels)
+        rows = []
+        for name, idx, gain in hello.arkit:
+            if 0 <= idx < len(self.channels):
+                rows.append((name, self.channels[idx], float(gain)))
+        self.arkit = ArkitSpec(tuple(rows))
+        self.session = hello.session
+
+    def named(self, frame: Frame, received: float = 0.0) -> FaceFrame:
+        points: Dict[str, Point] = {}
+        for name, p in zip(self.points, frame.points):
+            if p is not None:
+                points[name] = p
+        channels: Dict[str, float] = {}
+        for name, c in zip(self.channels, frame.channels):
+            if c is not None:
+                channels[name] = c
+        return FaceFrame(stream=frame.stream, seq=frame.seq, t_cap=frame.t_cap, t=frame.t, state=frame.state,
+                         mode=frame.mode, size=frame.size, conf=frame.conf, face=frame.face, points=points,
+                         channels=channels, arkit_spec=self.arkit, received=received)
