@@ -1,0 +1,231 @@
+"""Reading takes: header, records up to the last whole one, clear errors for corrupt files."""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, BinaryIO
+
+import msgpack
+
+from protocol.codec import MAX_SERVER_MESSAGE, ProtocolError, decode
+from protocol.messages import Frame, StateMsg
+
+from .format import (
+    KIND_END,
+    KIND_FRAME,
+    KIND_NAMES,
+    KIND_STATE,
+    MAX_HEADER,
+    MAX_RECORD,
+    REC_HEAD,
+    U32,
+    TakeError,
+    TakeHeader,
+    crc32,
+    parse_prelude,
+)
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(slots=True)
+class Record:
+    """One record: its kind (format.KIND_*), payload bytes, index and byte offset in the file."""
+
+    kind: int
+    payload: bytes
+    index: int
+    offset: int
+
+
+@dataclass
+class TakeStats:
+    """What a full scan of a take found."""
+
+    frames: int = 0
+    states: int = 0
+    first_t: float | None = None
+    last_t: float | None = None
+    first_t_cap: int | None = None
+    last_t_cap: int | None = None
+    state_counts: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def duration(self) -> float:
+        """Source-time span from the first to the last frame, seconds."""
+        if self.first_t is None or self.last_t is None:
+            return 0.0
+        return max(0.0, self.last_t - self.first_t)
+
+
+class TakeReader:
+    """An open take.  Iterating stops at the last whole record of a truncated take.
+
+    After iterating to the end: ``truncated`` says whether the file ended inside a record (or
+    without the clean-stop ``end`` record: see ``complete``), ``end`` is the stop summary when present.
+    Corrupt data (bad magic, checksum mismatch, impossible lengths, a record that is not a protocol
+    message) raises :class:`TakeError` with the byte offset.
+    """
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        self.path = Path(path)
+        self._where = str(self.path)
+        try:
+            self._file: BinaryIO = open(self.path, "rb")  # noqa: SIM115 - closed by close()
+        except FileNotFoundError:
+            raise TakeError(f"{self._where}: no such take") from None
+        except IsADirectoryError:
+            raise TakeError(f"{self._where}: is a directory, not a take") from None
+        except OSError as exc:
+            raise TakeError(f"{self._where}: cannot open ({exc.strerror or exc})") from None
+        try:
+            head = self._file.read(MAX_HEADER + 64)
+            self.header, self.data_offset = parse_prelude(head, self._where)
+        except BaseException:
+            self._file.close()
+            raise
+        self.size = os.fstat(self._file.fileno()).st_size
+        #: True once iteration hit a partial record at the end of the file
+        self.truncated = False
+        #: byte offset where the whole records end (valid after a full iteration)
+        self.valid_size = self.data_offset
+        #: summary map of the ``end`` record, when the recording was stopped cleanly
+        self.end: dict[str, Any] | None = None
+        #: bytes after the ``end`` record (ignored)
+        self.trailing = 0
+
+    # ---- context manager ------------------------------------------------------------------------
+    def __enter__(self) -> TakeReader:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self._file.close()
+
+    @property
+    def complete(self) -> bool:
+        """The take ends with the ``end`` record a clean stop writes."""
+        return self.end is not None
+
+    # ---- records --------------------------------------------------------------------------------
+    def records(self, *, progress: Any = None) -> Iterator[Record]:
+        """Every whole record from the start; ``progress(bytes_done)`` is called now and then."""
+        f = self._file
+        f.seek(self.data_offset)
+        offset = self.data_offset
+        index = 0
+        self.truncated = False
+        self.end = None
+        self.trailing = 0
+        hsize = REC_HEAD.size
+        while True:
+            head = f.read(hsize)
+            if len(head) < hsize:
+                if head:
+                    self._mark_truncated(offset, head)
+                break
+            length, kind = REC_HEAD.unpack(head)
+            if kind not in KIND_NAMES or length > MAX_RECORD:
+                if self._zero_tail(offset):
+                    self._mark_truncated(offset, b"")
+                    break
+                what = f"unknown record kind {kind}" if kind not in KIND_NAMES else f"impossible length {length}"
+                raise TakeError(f"{self._where}: corrupt record #{index} at byte {offset}: {what}")
+            body = f.read(length + U32.size)
+            if len(body) < length + U32.size:
+                self._mark_truncated(offset, body)
+                break
+            payload = body[:length]
+            (crc,) = U32.unpack_from(body, length)
+            if crc != crc32(kind, payload):
+                if self._zero_tail(offset):
+                    self._mark_truncated(offset, b"")
+                    break
+                raise TakeError(f"{self._where}: corrupt record #{index} at byte {offset}: checksum mismatch")
+            start = offset
+            offset += hsize + length + U32.size
+            self.valid_size = offset
+            if kind == KIND_END:
+                try:
+                    summary = msgpack.unpackb(payload, raw=False)
+                except Exception:
+                    raise TakeError(f"{self._where}: corrupt end record at byte {start}") from None
+                self.end = summary if isinstance(summary, dict) else {}
+                self.trailing = self.size - offset
+                if self.trailing:
+                    log.warning("%s: %d bytes after the end record ignored", self._where, self.trailing)
+                yield Record(kind, payload, index, start)
+                break
+            yield Record(kind, payload, index, start)
+            index += 1
+            if progress is not None and index % 256 == 0:
+                progress(offset)
+        if progress is not None:
+            progress(self.size)
+
+    def _mark_truncated(self, offset: int, _partial: bytes) -> None:
+        self.truncated = True
+        log.info("%s: truncated at byte %d (partial last record dropped)", self._where, offset)
+
+    def _zero_tail(self, offset: int) -> bool:
+        """Whether everything from ``offset`` to the end is zero bytes (a file extended by a crash)."""
+        pos = self._file.tell()
+        try:
+            self._file.seek(offset)
+            while chunk := self._file.read(1 << 16):
+                if chunk.count(0) != len(chunk):
+                    return False
+            return True
+        finally:
+            self._file.seek(pos)
+
+    def _decode(self, rec: Record) -> Frame | StateMsg:
+        try:
+            msg = decode(rec.payload, max_size=MAX_SERVER_MESSAGE)
+        except ProtocolError as exc:
+            raise TakeError(f"{self._where}: record #{rec.index} at byte {rec.offset} is not a valid "
+                            f"protocol message ({exc.code}: {exc.message})") from None
+        want = Frame if rec.kind == KIND_FRAME else StateMsg
+        if not isinstance(msg, want):
+            raise TakeError(f"{self._where}: record #{rec.index} at byte {rec.offset}: expected a "
+                            f"{KIND_NAMES[rec.kind]} message, found {msg.type!r}")
+        return msg
+
+    def messages(self, *, progress: Any = None) -> Iterator[Frame | StateMsg]:
+        """Decoded frame and state messages in file order."""
+        for rec in self.records(progress=progress):
+            if rec.kind in (KIND_FRAME, KIND_STATE):
+                yield self._decode(rec)
+
+    def frames(self, *, progress: Any = None) -> Iterator[Frame]:
+        """Decoded frames in file order (state records skipped)."""
+        for rec in self.records(progress=progress):
+            if rec.kind == KIND_FRAME:
+                msg = self._decode(rec)
+                assert isinstance(msg, Frame)
+                yield msg
+
+    def scan(self, *, progress: Any = None) -> TakeStats:
+        """Read (and validate) every record; counts, time span and states."""
+        st = TakeStats()
+        for msg in self.messages(progress=progress):
+            if isinstance(msg, Frame):
+                st.frames += 1
+                if st.first_t is None:
+                    st.first_t, st.first_t_cap = msg.t, msg.t_cap
+                st.last_t, st.last_t_cap = msg.t, msg.t_cap
+                st.state_counts[msg.state] = st.state_counts.get(msg.state, 0) + 1
+            else:
+                st.states += 1
+        return st
+
+
+def open_take(path: str | os.PathLike[str]) -> TakeReader:
+    """Open a take for reading (raises TakeError with a readable message)."""
+    return TakeReader(path)
