@@ -1,0 +1,235 @@
+"""The capture thread: reads a Source and always hands over the NEWEST frame.
+
+A slow tracker never builds a queue of stale frames: the thread writes into a one-item
+:class:`LatestSlot`; a frame that is replaced before the tracker took it is counted in
+``dropped``.  The thread also owns the source's life cycle:
+
+- a source that fails to open or throws while reading is reported (``source_lost``) and
+  re-opened with exponential back-off (``searching`` before each attempt), whatever its kind;
+- a finite source (file, folder) that ends is rewound when looping, else reported
+  (``source_ended``) and the thread idles until stopped;
+- non-self-paced sources are paced at their own frame rate when ``realtime`` is set.
+
+Callbacks run ON THIS THREAD; the server wraps them with ``loop.call_soon_threadsafe``.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from protocol.codec import now_us
+
+from .sources.base import Source
+
+log = logging.getLogger(__name__)
+
+#: source states reported through ``on_state`` ("ok" = frames are flowing again)
+SOURCE_STATES = ("searching", "source_lost", "source_ended", "ok")
+
+
+@dataclass(slots=True)
+class Captured:
+    """A frame as handed to the tracker."""
+
+    image: np.ndarray
+    #: source time (s), monotonic within the stream (looping adds the loop offset)
+    t: float
+    #: capture wall-clock time, µs since the epoch
+    t_cap: int
+    #: capture counter (0, 1, ...)
+    index: int
+
+
+class LatestSlot:
+    """A thread-safe one-item slot: ``put`` replaces, ``take`` empties."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._item: Captured | None = None
+        #: items replaced before anyone took them
+        self.dropped = 0
+
+    def put(self, item: Captured) -> bool:
+        """Store ``item``; True when it replaced an item nobody took (counted as dropped)."""
+        with self._lock:
+            replaced = self._item is not None
+            if replaced:
+                self.dropped += 1
+            self._item = item
+            return replaced
+
+    def take(self) -> Captured | None:
+        with self._lock:
+            item, self._item = self._item, None
+            return item
+
+
+class RateMeter:
+    """Exponentially smoothed event rate (events per second)."""
+
+    def __init__(self, alpha: float = 0.1) -> None:
+        self.alpha = alpha
+        self._last: float | None = None
+        self._interval = 0.0
+
+    def tick(self, now: float) -> None:
+        if self._last is not None:
+            dt = now - self._last
+            self._interval = dt if self._interval == 0.0 else self._interval + self.alpha * (dt - self._interval)
+        self._last = now
+
+    def rate(self, now: float | None = None) -> float:
+        if self._interval <= 0.0 or self._last is None:
+            return 0.0
+        now = time.monotonic() if now is None else now
+        if now - self._last > max(2.0, 5 * self._interval):  # nothing for a while
+            return 0.0
+        return 1.0 / self._interval
+
+
+class CaptureThread(threading.Thread):
+    """Runs ``source`` until :meth:`stop`; see the module docstring."""
+
+    def __init__(
+        self,
+        source: Source,
+        *,
+        on_frame: Callable[[], None],
+        on_state: Callable[[str, str], None],
+        loop: bool = False,
+        realtime: bool = True,
+        retry_min: float = 0.25,
+        retry_max: float = 5.0,
+        opened: bool = False,
+    ) -> None:
+        super().__init__(name=f"capture[{source.description}]", daemon=True)
+        self.source = source
+        self.slot = LatestSlot()
+        self._on_frame = on_frame
+        self._on_state = on_state
+        self._loop = loop
+        self._realtime = realtime
+        self._retry_min = retry_min
+        self._retry_max = retry_max
+        self._opened = opened
+        self._stop_event = threading.Event()
+        self.meter = RateMeter()
+        self.captured = 0
+        self.failures = 0
+        self.state = "searching"
+
+    # ---- control -----------------------------------------------------------------------------
+    def stop(self) -> None:
+        self._stop_event.set()
+
+    @property
+    def stopping(self) -> bool:
+        return self._stop_event.is_set()
+
+    @property
+    def dropped(self) -> int:
+        return self.slot.dropped
+
+    def fps(self) -> float:
+        return self.meter.rate()
+
+    # ---- thread ------------------------------------------------------------------------------
+    def _set_state(self, state: str, text: str = "") -> None:
+        if state != self.state or state != "ok":
+            self.state = state
+            try:
+                self._on_state(state, text)
+            except Exception:  # the loop may be gone at shutdown
+                log.debug("state callback failed", exc_info=True)
+
+    def run(self) -> None:
+        backoff = self._retry_min
+        while not self.stopping:
+            if not self._opened:
+                self._set_state("searching", f"opening {self.source.description}")
+                try:
+                    self.source.open()
+                except Exception as exc:
+                    self.failures += 1
+                    text = f"{self.source.description}: {exc}"
+                    log.warning("source unavailable (%s); retrying in %.2f s", text, backoff)
+                    self._set_state("source_lost", f"{text}; retrying in {backoff:.1f} s")
+                    self._stop_event.wait(backoff)
+                    backoff = min(backoff * 2.0, self._retry_max)
+                    continue
+                self._opened = True
+            outcome = self._pump()
+            if outcome == "failed":
+                self._opened = False
+                self._stop_event.wait(backoff)
+                backoff = min(backoff * 2.0, self._retry_max)
+            elif outcome == "ended":
+                self._stop_event.wait()
+            else:
+                backoff = self._retry_min
+        try:
+            self.source.close()
+        except Exception:
+            log.debug("closing the source failed", exc_info=True)
+
+    def _pump(self) -> str:
+        """Read frames until the source fails ('failed'), ends ('ended') or we stop ('stopped')."""
+        source = self.source
+        offset = 0.0
+        last_t = 0.0
+        pace_wall: float | None = None
+        pace_t = 0.0
+        first = True
+        while not self.stopping:
+            try:
+                frame = source.read()
+            except Exception as exc:
+                self.failures += 1
+                log.warning("source %s failed: %s", source.description, exc)
+                self._set_state("source_lost", f"{source.description}: {exc}")
+                try:
+                    source.close()
+                except Exception:
+                    log.debug("close after failure failed", exc_info=True)
+                return "failed"
+            if frame is None:
+                if self._loop and source.rewind():
+                    period = 1.0 / source.fps if source.fps > 0 else 0.0
+                    offset = last_t + period
+                    pace_wall = None
+                    log.info("source %s: looping", source.description)
+                    continue
+                log.info("source %s ended", source.description)
+                self._set_state("source_ended", f"{source.description} ended")
+                return "ended"
+            t = offset + frame.t
+            if not source.self_paced and self._realtime:
+                now = time.monotonic()
+                if pace_wall is None or t < pace_t:
+                    pace_wall, pace_t = now, t
+                else:
+                    delay = pace_wall + (t - pace_t) - now
+                    if delay > 0:
+                        if self._stop_event.wait(delay):
+                            return "stopped"
+                    elif delay < -1.0:  # far behind: re-anchor instead of racing
+                        pace_wall, pace_t = now, t
+            last_t = t
+            item = Captured(frame.image, t, now_us(), self.captured)
+            self.captured += 1
+            self.meter.tick(time.monotonic())
+            self.slot.put(item)
+            if first:
+                self._set_state("ok", "")
+                first = False
+            try:
+                self._on_frame()
+            except Exception:
+                log.debug("frame callback failed", exc_info=True)
+        return "stopped"

@@ -1,0 +1,524 @@
+"""The hub: TrackResult -> protocol Frame, encoded ONCE, fanned out to every subscriber.
+
+Runs on the event loop only (no locks).  It owns the stream's state machine (tracking /
+face_lost / searching / source_lost / source_ended / error / closing), the per-stream ``seq``,
+heartbeats (``state`` to every subscriber at least once per ``heartbeat`` seconds, at once on a
+change), control requests (PROTOCOL.md 4.5) and the preview stream.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hmac
+import logging
+import secrets
+import time
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, Awaitable, Callable
+
+import msgpack
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from protocol.codec import encode, now_us, to_wire
+from protocol.messages import Ack, Control, Error, Hello, Message, Preview, StateMsg, StreamInfo
+from protocol.names import ARKIT_MAP, CHANNEL_NAMES, MODES, POINT_NAMES
+
+from server import __version__
+from server.tracking.result import TrackResult
+
+from .convert import result_to_frame
+from .engine import TrackingEngine, Unsupported
+from .preview import PreviewEncoder
+from .recorder import Recorder, RecorderError
+from .subscriber import Subscriber
+
+if TYPE_CHECKING:
+    from server.capture import Captured, CaptureThread
+    from server.config import ServerSettings
+
+log = logging.getLogger(__name__)
+
+U32 = 0xFFFFFFFF
+MAX_UDP = 1200
+
+
+class BadRequest(ValueError):
+    """A control request's args are invalid (error ``bad_request``)."""
+
+
+class OpFailed(RuntimeError):
+    """A control operation failed (error ``failed``)."""
+
+
+def pack(wire: dict[str, Any]) -> bytes:
+    """Encode a wire map exactly as protocol.codec.encode does."""
+    return msgpack.packb(wire, use_bin_type=True, use_single_float=True)
+
+
+@dataclass
+class Peer:
+    """Who sent a control request: transport name, address key, and its subscriber if any."""
+
+    transport: str
+    key: str
+    subscriber: Subscriber | None = None
+
+
+class _SetOption(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    name: str = Field(min_length=1, max_length=64)
+    value: None | bool | int | float | str = None
+
+
+class _Calibrate(BaseModel):
+    model_config = ConfigDict(extra="ignore")
+    frames: int = Field(15, ge=1, le=10000)
+
+
+class _SetMode(BaseModel):
+    model_config = ConfigDict(extra="ignore")
+    mode: str
+
+
+class _RecordStart(BaseModel):
+    model_config = ConfigDict(extra="ignore")
+    name: str | None = Field(None, max_length=64, pattern=r"^[A-Za-z0-9_.-]*$")
+
+
+class _PreviewArgs(BaseModel):
+    model_config = ConfigDict(extra="ignore")
+    on: bool = True
+    fps: float | None = Field(None, gt=0.0, le=30.0)
+    width: int | None = Field(None, ge=64, le=1920)
+
+
+class _MarkerColorArgs(BaseModel):
+    model_config = ConfigDict(extra="ignore")
+    name: str = Field(min_length=1, max_length=64)
+    lo: tuple[int, int, int]
+    hi: tuple[int, int, int]
+    role: str = "all"
+
+
+class _SetMarkers(BaseModel):
+    model_config = ConfigDict(extra="ignore")
+    colors: list[_MarkerColorArgs] = Field(min_length=1, max_length=16)
+
+
+def _args(model: type[BaseModel], args: dict[str, Any]) -> Any:
+    try:
+        return model.model_validate(args)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(p) for p in first.get("loc", ())) or "args"
+        raise BadRequest(f"{where}: {first.get('msg', 'invalid')}") from None
+
+
+@dataclass
+class HubStats:
+    frames: int = 0
+    encode_errors: int = 0
+    track_errors: int = 0
+    udp_oversize: int = 0
+    previews: int = 0
+    dropped_gone: dict[str, int] = field(default_factory=lambda: {"ws": 0, "udp": 0})
+
+
+class Hub:
+    def __init__(
+        self,
+        settings: "ServerSettings",
+        engine: TrackingEngine,
+        *,
+        recorder: Recorder | None = None,
+        preview: PreviewEncoder | None = None,
+        tracker_name: str = "",
+    ) -> None:
+        self.settings = settings
+        self.engine = engine
+        self.recorder = recorder
+        self.preview = preview
+        self.tracker_name = tracker_name
+        self.session = secrets.token_hex(8)
+        self.started = time.monotonic()
+        self.subscribers: dict[str, Subscriber] = {}
+        self.capture: "CaptureThread | None" = None
+        self.source_desc = settings.source
+        self.width = settings.width
+        self.height = settings.height
+        self.nominal_fps = settings.fps
+        self.mode = settings.mode
+        self.seq = U32  # last sent; the first frame is seq 0
+        self.state = "searching"
+        self.state_text = ""
+        self._source_blocking = True  # source state overrides tracking state
+        self.stats = HubStats()
+        self.closing = False
+        self._hello: dict[bool, bytes] = {}
+        self._last_preview = 0.0
+        self._tasks: set[asyncio.Task[Any]] = set()
+        self._listeners: list[Callable[[str], None]] = []
+        self._ops: dict[str, Callable[[dict[str, Any], Peer], Awaitable[dict[str, Any]]]] = {
+            "set_option": self._op_set_option,
+            "calibrate_neutral": self._op_calibrate,
+            "record_start": self._op_record_start,
+            "record_stop": self._op_record_stop,
+            "set_markers": self._op_set_markers,
+            "set_mode": self._op_set_mode,
+            "get_status": self._op_get_status,
+            "preview": self._op_preview,
+        }
+
+    # ------------------------------------------------------------------ subscribers
+    def add(self, sub: Subscriber) -> None:
+        old = self.subscribers.get(sub.key)
+        if old is not None and old is not sub:
+            self.remove(old)
+        self.subscribers[sub.key] = sub
+        log.info("subscribed: %s (%d %s subscribers)", sub.describe(), self.count(sub.transport), sub.transport)
+        self.send_state(sub)
+
+    def remove(self, sub: Subscriber) -> None:
+        if self.subscribers.get(sub.key) is sub:
+            del self.subscribers[sub.key]
+            self.stats.dropped_gone[sub.transport] = self.stats.dropped_gone.get(sub.transport, 0) + sub.dropped
+            log.info("unsubscribed: %s (skipped %d frames)", sub.describe(), sub.dropped)
+
+    def count(self, transport: str) -> int:
+        return sum(1 for s in self.subscribers.values() if s.transport == transport)
+
+    def dropped_total(self, transport: str) -> int:
+        live = sum(s.dropped for s in self.subscribers.values() if s.transport == transport)
+        return live + self.stats.dropped_gone.get(transport, 0)
+
+    # ------------------------------------------------------------------ hello / state
+    def stream_info(self) -> StreamInfo:
+        return StreamInfo(id=0, source=self.source_desc[:512], mode=self.mode,
+                          width=max(0, min(65535, self.width)), height=max(0, min(65535, self.height)),
+                          fps=max(0.0, min(1000.0, float(self.nominal_fps))))
+
+    def hello_bytes(self) -> bytes:
+        data = self._hello.get(True)
+        if data is None:
+            hello = Hello(
+                server_version=__version__,
+                session=self.session,
+                streams=[self.stream_info()],
+                points=list(POINT_NAMES),
+                channels=list(CHANNEL_NAMES),
+                arkit=[(name, CHANNEL_NAMES.index(ch), gain) for name, ch, gain in ARKIT_MAP],
+                heartbeat=self.settings.heartbeat,
+                udp_ttl=self.settings.udp_ttl,
+                control_token_required=self.settings.control_token_required,
+            )
+            data = encode(hello, max_size=MAX_UDP)
+            self._hello[True] = data
+        return data
+
+    def _invalidate_hello(self) -> None:
+        self._hello.clear()
+
+    def set_source_info(self, description: str, width: int, height: int, fps: float) -> None:
+        self.source_desc, self.width, self.height, self.nominal_fps = description, width, height, fps
+        self._invalidate_hello()
+
+    def _state_wire(self) -> dict[str, Any]:
+        capture = self.capture
+        msg = StateMsg(
+            stream=0,
+            seq=0 if self.seq == U32 and self.stats.frames == 0 else self.seq,
+            t_send=now_us(),
+            state=self.state,
+            source=self.source_desc[:512],
+            fps=max(0.0, min(1000.0, capture.fps() if capture is not None else 0.0)),
+            track_ms=max(0.0, min(1e6, self.engine.track_ms)),
+            recording=bool(self.recorder is not None and self.recorder.recording),
+            text=self.state_text[:512],
+        )
+        return to_wire(msg)
+
+    def send_state(self, sub: Subscriber, wire: dict[str, Any] | None = None) -> None:
+        wire = dict(self._state_wire() if wire is None else wire)
+        wire["dropped"] = min(sub.dropped, 0xFFFFFFFFFFFFFFFF)
+        sub.last_state = time.monotonic()
+        sub.send(pack(wire))
+
+    def broadcast_state(self) -> None:
+        wire = self._state_wire()
+        for sub in list(self.subscribers.values()):
+            self.send_state(sub, wire)
+
+    def _set_state(self, state: str, text: str = "") -> None:
+        text = text[:512]
+        if state == self.state and text == self.state_text:
+            return
+        changed = state != self.state
+        self.state, self.state_text = state, text
+        if changed:
+            log.info("state: %s%s", state, f" ({text})" if text else "")
+            for cb in self._listeners:
+                cb(state)
+        self.broadcast_state()
+
+    def add_state_listener(self, cb: Callable[[str], None]) -> None:
+        self._listeners.append(cb)
+
+    def on_source_state(self, state: str, text: str = "") -> None:
+        """From the capture thread (via the loop): searching / source_lost / source_ended / ok."""
+        if self.closing:
+            return
+        if state == "ok":
+            self._source_blocking = False
+            if self.capture is not None:
+                src = self.capture.source
+                w, h = src.size
+                self.set_source_info(src.description, w or self.width, h or self.height, src.fps or self.nominal_fps)
+            return
+        self._source_blocking = True
+        self._set_state(state, text)
+
+    def on_track_error(self, exc: BaseException) -> None:
+        self.stats.track_errors += 1
+        self._set_state("error", f"tracking failed: {type(exc).__name__}: {exc}")
+
+    # ------------------------------------------------------------------ frames
+    def publish(self, result: TrackResult, captured: "Captured") -> bytes | None:
+        """Broadcast one tracked frame; returns its wire bytes (None when it could not be encoded)."""
+        if self.closing:
+            return None
+        seq = (self.seq + 1) & U32
+        try:
+            frame = result_to_frame(result, seq=seq, t_cap=captured.t_cap, t_send=now_us(),
+                                    t=captured.t, stream=0)
+            data = encode(frame)
+        except Exception as exc:  # a result the wire cannot carry: report, keep going
+            self.stats.encode_errors += 1
+            log.warning("frame %d could not be encoded: %s", seq, exc)
+            self._set_state("error", f"frame could not be encoded: {exc}")
+            return None
+        self.seq = seq
+        self.stats.frames += 1
+        if frame.size != (self.width, self.height) and frame.size[0] > 0:
+            self.width, self.height = frame.size
+            self._invalidate_hello()
+        fits_udp = len(data) <= MAX_UDP
+        if not fits_udp:
+            self.stats.udp_oversize += 1
+        for sub in self.subscribers.values():
+            if sub.transport == "udp" and not fits_udp:
+                sub.dropped += 1
+                continue
+            sub.offer_frame(data)
+        if self.recorder is not None and self.recorder.recording:
+            try:
+                self.recorder.write(data, frame)
+            except Exception:
+                log.exception("recorder failed to write frame %d", seq)
+        self._source_blocking = False
+        self._set_state(frame.state, "" if frame.state in ("tracking", "face_lost") else result.message)
+        self._maybe_preview(captured.image, result, seq, captured.t_cap)
+        return data
+
+    # ------------------------------------------------------------------ preview
+    def preview_watchers(self) -> list[Subscriber]:
+        return [s for s in self.subscribers.values() if s.preview_on]
+
+    def _maybe_preview(self, image: np.ndarray, result: TrackResult | None, seq: int, t_cap: int) -> None:
+        if self.preview is None or self.preview.busy:
+            return
+        watchers = self.preview_watchers()
+        if not watchers:
+            return
+        now = time.monotonic()
+        fps = max(w.preview_fps for w in watchers)
+        if now - self._last_preview < 1.0 / fps:
+            return
+        self._last_preview = now
+        width = max(w.preview_width for w in watchers)
+        self._spawn(self._preview(image, result, seq, t_cap, width))
+
+    async def _preview(self, image: np.ndarray, result: TrackResult | None, seq: int, t_cap: int, width: int) -> None:
+        assert self.preview is not None
+        try:
+            out = await self.preview.submit(image, result, width)
+        except Exception:
+            log.warning("preview encoding failed", exc_info=True)
+            return
+        if out is None or self.closing:
+            return
+        jpeg, w, h = out
+        data = encode(Preview(stream=0, seq=seq, t_cap=t_cap, width=w, height=h, jpeg=jpeg))
+        self.stats.previews += 1
+        now = time.monotonic()
+        for sub in self.preview_watchers():
+            if now - sub.last_preview >= 0.9 / sub.preview_fps:
+                sub.last_preview = now
+                sub.offer_preview(data)
+
+    def _spawn(self, coro: Awaitable[Any]) -> None:
+        task = asyncio.ensure_future(coro)
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+
+    # ------------------------------------------------------------------ periodic
+    def tick(self) -> None:
+        """A few times a second: subscriber polls (flush / watchdog / expiry) and heartbeats."""
+        now = time.monotonic()
+        wire: dict[str, Any] | None = None
+        for sub in list(self.subscribers.values()):
+            if not sub.poll(now):
+                self.remove(sub)
+                continue
+            if now - sub.last_state >= self.settings.heartbeat:
+                if wire is None:
+                    wire = self._state_wire()
+                self.send_state(sub, wire)
+
+    async def shutdown(self, text: str = "server shutting down") -> None:
+        """Send the closing state to everyone (the last message); stop accepting control."""
+        if self.closing:
+            return
+        self._set_state("closing", text)
+        self.closing = True
+        for task in list(self._tasks):
+            task.cancel()
+        if self.recorder is not None:
+            try:
+                self.recorder.close()
+            except Exception:
+                log.exception("closing the recorder failed")
+
+    # ------------------------------------------------------------------ status
+    def status(self) -> dict[str, Any]:
+        capture = self.capture
+        return {
+            "server_version": __version__,
+            "session": self.session,
+            "uptime": round(time.monotonic() - self.started, 1),
+            "source": self.source_desc[:128],
+            "state": self.state,
+            "mode": self.mode,
+            "tracker": self.tracker_name,
+            "size": [self.width, self.height],
+            "fps": round(capture.fps(), 2) if capture is not None else 0.0,
+            "track_ms": round(self.engine.track_ms, 2),
+            "seq": 0 if self.stats.frames == 0 else self.seq,
+            "frames": self.stats.frames,
+            "clients": {"ws": self.count("ws"), "udp": self.count("udp")},
+            "dropped": {
+                "capture": capture.dropped if capture is not None else 0,
+                "ws": self.dropped_total("ws"),
+                "udp": self.dropped_total("udp"),
+            },
+            "errors": self.stats.track_errors + self.stats.encode_errors,
+            "recording": bool(self.recorder is not None and self.recorder.recording),
+        }
+
+    # ------------------------------------------------------------------ control
+    def token_ok(self, token: str | None) -> bool:
+        expected = self.settings.token_value
+        if expected is None:
+            return True
+        return token is not None and hmac.compare_digest(token.encode(), expected.encode())
+
+    async def control(self, msg: Control, peer: Peer) -> Message:
+        """Answer one control request with an Ack or an Error (never raises)."""
+        if self.closing:
+            return Error(code="shutting_down", message="the server is shutting down", id=msg.id)
+        if self.settings.control_token_required and not self.token_ok(msg.token):
+            return Error(code="unauthorized",
+                         message="control requests need the server's token" if msg.token is None
+                         else "wrong token", id=msg.id)
+        handler = self._ops.get(msg.op)
+        if handler is None:
+            return Error(code="unknown_op", message=f"unknown control operation {msg.op[:32]!r}", id=msg.id)
+        try:
+            result = await handler(dict(msg.args), peer)
+        except BadRequest as exc:
+            return Error(code="bad_request", message=f"{msg.op}: {exc}"[:512], id=msg.id)
+        except (Unsupported, OpFailed, RecorderError) as exc:
+            return Error(code="failed", message=f"{msg.op}: {exc}"[:512], id=msg.id)
+        except (ValueError, TypeError, KeyError) as exc:  # the tracker refused the value
+            return Error(code="bad_request", message=f"{msg.op}: {exc}"[:512], id=msg.id)
+        except Exception as exc:
+            log.exception("control %s failed", msg.op)
+            return Error(code="failed", message=f"{msg.op}: {type(exc).__name__}: {exc}"[:512], id=msg.id)
+        log.info("control %s from %s:%s -> %s", msg.op, peer.transport, peer.key, result if msg.op != "get_status" else "status")
+        return Ack(id=msg.id, op=msg.op, result=result)
+
+    async def _op_set_option(self, args: dict[str, Any], peer: Peer) -> dict[str, Any]:
+        a = _args(_SetOption, args)
+        applied = await self.engine.call("set_option", a.name, a.value)
+        value = a.value if applied is None else applied
+        if not isinstance(value, (type(None), bool, int, float, str)):
+            value = str(value)[:64]
+        return {"name": a.name, "value": value}
+
+    async def _op_calibrate(self, args: dict[str, Any], peer: Peer) -> dict[str, Any]:
+        a = _args(_Calibrate, args)
+        if self.engine.accepts_args("calibrate_neutral"):
+            await self.engine.call("calibrate_neutral", a.frames)
+        else:
+            await self.engine.call("calibrate_neutral")
+        return {"frames": a.frames}
+
+    async def _op_set_mode(self, args: dict[str, Any], peer: Peer) -> dict[str, Any]:
+        a = _args(_SetMode, args)
+        if a.mode not in MODES:
+            raise BadRequest(f"mode must be one of {', '.join(MODES)}, got {a.mode[:32]!r}")
+        await self.engine.call("set_mode", a.mode)
+        self.mode = a.mode
+        self._invalidate_hello()
+        return {"mode": a.mode}
+
+    async def _op_set_markers(self, args: dict[str, Any], peer: Peer) -> dict[str, Any]:
+        a = _args(_SetMarkers, args)
+        colors = [c.model_dump() for c in a.colors]
+        try:
+            from server.tracking.markers.profile import MarkerColor, MarkerProfile
+        except ImportError as exc:
+            raise OpFailed(f"marker profiles are not available: {exc}") from None
+        try:
+            profile = MarkerProfile(name="custom", colors=[MarkerColor(**c) for c in colors])
+        except ValidationError as exc:
+            first = exc.errors()[0]
+            where = ".".join(str(p) for p in first.get("loc", ())) or "colors"
+            raise BadRequest(f"{where}: {first.get('msg', 'invalid')}") from None
+        await self.engine.call("set_marker_profile", profile)
+        return {"colors": len(colors)}
+
+    async def _op_get_status(self, args: dict[str, Any], peer: Peer) -> dict[str, Any]:
+        return self.status()
+
+    async def _op_record_start(self, args: dict[str, Any], peer: Peer) -> dict[str, Any]:
+        a = _args(_RecordStart, args)
+        if self.recorder is None:
+            raise OpFailed("recording is not available in this build (no takes engine is installed)")
+        take = self.recorder.start(a.name or None)
+        self.broadcast_state()
+        return {"take": str(take)[:512]}
+
+    async def _op_record_stop(self, args: dict[str, Any], peer: Peer) -> dict[str, Any]:
+        if self.recorder is None:
+            raise OpFailed("recording is not available in this build (no takes engine is installed)")
+        out = dict(self.recorder.stop())
+        self.broadcast_state()
+        return {"take": str(out.get("take", ""))[:512], "frames": int(out.get("frames", 0)),
+                **{k: v for k, v in out.items() if k not in ("take", "frames") and isinstance(v, (int, float, str, bool))}}
+
+    async def _op_preview(self, args: dict[str, Any], peer: Peer) -> dict[str, Any]:
+        a = _args(_PreviewArgs, args)
+        if peer.transport != "ws":
+            raise BadRequest("preview images are sent over WebSocket only")
+        sub = peer.subscriber
+        if sub is None:
+            raise BadRequest("subscribe first: preview images go to subscribers")
+        if self.preview is None:
+            raise OpFailed("preview is disabled on this server")
+        sub.preview_on = a.on
+        if a.fps is not None:
+            sub.preview_fps = a.fps
+        if a.width is not None:
+            sub.preview_width = a.width
+        return {"on": sub.preview_on, "fps": sub.preview_fps, "width": sub.preview_width}

@@ -1,0 +1,71 @@
+"""A camera through OpenCV's VideoCapture (``camera:N`` or a device path)."""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import cv2
+
+from .base import SourceError, SourceFrame
+
+log = logging.getLogger(__name__)
+
+
+class CameraSource:
+    """A live camera.  ``read`` blocks until the camera delivers (it paces itself)."""
+
+    live = True
+    self_paced = True
+
+    def __init__(self, device: int | str, width: int = 640, height: int = 480, fps: float = 30.0) -> None:
+        self.device = device
+        self.description = f"camera:{device}"
+        self._want = (width, height, fps)
+        self._cap: cv2.VideoCapture | None = None
+        self._t0 = 0.0
+        self._size = (0, 0)
+        self._fps = 0.0
+
+    def open(self) -> None:
+        self.close()
+        cap = cv2.VideoCapture(self.device)
+        if not cap.isOpened():
+            cap.release()
+            raise SourceError(f"cannot open {self.description}")
+        width, height, fps = self._want
+        cap.set(cv2.CAP_PROP_FRAME_WIDTH, width)
+        cap.set(cv2.CAP_PROP_FRAME_HEIGHT, height)
+        cap.set(cv2.CAP_PROP_FPS, fps)
+        cap.set(cv2.CAP_PROP_BUFFERSIZE, 1)  # we want the newest frame, not a queue
+        self._size = (int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)))
+        self._fps = float(cap.get(cv2.CAP_PROP_FPS) or 0.0)
+        self._cap = cap
+        if not self._t0:
+            self._t0 = time.monotonic()
+        log.info("opened %s at %dx%d, %.1f fps", self.description, *self._size, self._fps)
+
+    def read(self) -> SourceFrame | None:
+        if self._cap is None:
+            raise SourceError(f"{self.description} is not open")
+        ok, image = self._cap.read()
+        if not ok or image is None:
+            raise SourceError(f"{self.description} stopped delivering frames")
+        self._size = (image.shape[1], image.shape[0])
+        return SourceFrame(image, time.monotonic() - self._t0)
+
+    def close(self) -> None:
+        if self._cap is not None:
+            self._cap.release()
+            self._cap = None
+
+    @property
+    def fps(self) -> float:
+        return self._fps
+
+    @property
+    def size(self) -> tuple[int, int]:
+        return self._size
+
+    def rewind(self) -> bool:
+        return False

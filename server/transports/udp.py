@@ -1,0 +1,259 @@
+"""UDP transport (asyncio datagram endpoint), PROTOCOL.md 3.2.
+
+- ``subscribe`` from an address starts or renews its subscription (answered by ``hello``
+  every time); it expires after ``udp_ttl`` seconds without renewal; ``unsubscribe`` ends it.
+- Every datagram either way is <= 1200 bytes; longer ones are answered with ``too_large``.
+- Floods: subscribes are rate-limited per source address (token bucket, ``rate_limited``)
+  and per IP; error replies are rate-limited too (no amplification); the subscriber count is
+  capped; all per-address tables are bounded (LRU).
+- ``control`` is answered by datagram and idempotent per (address, id): a retry of a request
+  gets the first answer again (or nothing while the first is still running).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from collections import OrderedDict
+from typing import TYPE_CHECKING, Any
+
+from protocol.codec import MAX_DATAGRAM, ProtocolError, VersionError, decode, encode
+from protocol.messages import Control, Error, Message, Subscribe, Unsubscribe
+
+from server.hub.hub import Hub, Peer
+from server.hub.subscriber import Subscriber
+
+if TYPE_CHECKING:
+    from server.config import ServerSettings
+
+log = logging.getLogger(__name__)
+
+Addr = tuple[str, int]
+
+#: frames are skipped for everyone's sake while this much waits in the socket's user-space buffer
+UDP_HIGH_WATER = 256 * 1024
+#: bounded tables
+MAX_TRACKED_ADDRESSES = 4096
+MAX_CONTROL_CACHE = 1024
+CONTROL_CACHE_TTL = 60.0
+
+
+class TokenBucket:
+    __slots__ = ("rate", "burst", "tokens", "stamp")
+
+    def __init__(self, rate: float, burst: float, now: float) -> None:
+        self.rate, self.burst, self.tokens, self.stamp = rate, burst, burst, now
+
+    def take(self, now: float) -> bool:
+        self.tokens = min(self.burst, self.tokens + (now - self.stamp) * self.rate)
+        self.stamp = now
+        if self.tokens >= 1.0:
+            self.tokens -= 1.0
+            return True
+        return False
+
+
+class BucketTable:
+    """Token buckets per key, LRU-bounded."""
+
+    def __init__(self, rate: float, burst: float, size: int = MAX_TRACKED_ADDRESSES) -> None:
+        self.rate, self.burst, self.size = rate, burst, size
+        self._buckets: OrderedDict[Any, TokenBucket] = OrderedDict()
+
+    def allow(self, key: Any, now: float) -> bool:
+        bucket = self._buckets.get(key)
+        if bucket is None:
+            bucket = TokenBucket(self.rate, self.burst, now)
+            self._buckets[key] = bucket
+            if len(self._buckets) > self.size:
+                self._buckets.popitem(last=False)
+        else:
+            self._buckets.move_to_end(key)
+        return bucket.take(now)
+
+    def __len__(self) -> int:
+        return len(self._buckets)
+
+
+class UdpSubscriber(Subscriber):
+    transport = "udp"
+
+    def __init__(self, addr: Addr, owner: "UdpTransport", client: str, streams: list[int] | None) -> None:
+        super().__init__(key=f"{addr[0]}:{addr[1]}", client=client, streams=streams)
+        self.addr = addr
+        self.owner = owner
+        self.expires = time.monotonic() + owner.settings.udp_ttl
+
+    def renew(self, client: str, streams: list[int] | None) -> None:
+        self.client, self.streams = client, streams
+        self.expires = time.monotonic() + self.owner.settings.udp_ttl
+
+    def offer_frame(self, data: bytes) -> None:
+        if self.owner.buffered() > UDP_HIGH_WATER:
+            self.dropped += 1
+            return
+        self.owner.sendto(data, self.addr)
+        self.frames_sent += 1
+
+    def send(self, data: bytes) -> None:
+        self.owner.sendto(data, self.addr)
+
+    def poll(self, now: float) -> bool:
+        if now >= self.expires:
+            log.info("UDP subscription %s expired (not renewed for %g s)", self.describe(), self.owner.settings.udp_ttl)
+            self.owner.subscribers.pop(self.addr, None)
+            return False
+        return True
+
+
+class UdpTransport(asyncio.DatagramProtocol):
+    def __init__(self, hub: Hub, settings: "ServerSettings") -> None:
+        self.hub = hub
+        self.settings = settings
+        self.transport: asyncio.DatagramTransport | None = None
+        self.subscribers: dict[Addr, UdpSubscriber] = {}
+        now = time.monotonic()
+        self._sub_rate = BucketTable(settings.udp_subscribe_rate, settings.udp_subscribe_burst)
+        self._ip_rate = BucketTable(settings.udp_subscribe_rate * 20, settings.udp_subscribe_burst * 20)
+        self._err_rate = BucketTable(5.0, 10.0)
+        self._control: OrderedDict[tuple[Addr, int], tuple[float, bytes | None]] = OrderedDict()
+        self._tasks: set[asyncio.Task[Any]] = set()
+        self.port = 0
+        self.stats = {"received": 0, "rejected": 0, "rate_limited": 0, "full": 0, "errors_suppressed": 0}
+        self._started = now
+
+    # ---- lifecycle -----------------------------------------------------------------------------
+    async def start(self) -> None:
+        loop = asyncio.get_running_loop()
+        transport, _ = await loop.create_datagram_endpoint(
+            lambda: self, local_addr=(self.settings.host, self.settings.udp_port)
+        )
+        self.transport = transport  # type: ignore[assignment]
+        self.port = transport.get_extra_info("sockname")[1]
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        self.transport = transport  # type: ignore[assignment]
+
+    def error_received(self, exc: Exception) -> None:
+        # e.g. ICMP port unreachable from a client that went away: its subscription expires
+        log.debug("UDP error: %s", exc)
+
+    async def close(self) -> None:
+        for task in list(self._tasks):
+            task.cancel()
+        if self.transport is not None:
+            self.transport.close()
+        self.subscribers.clear()
+
+    # ---- sending -------------------------------------------------------------------------------
+    def buffered(self) -> int:
+        return self.transport.get_write_buffer_size() if self.transport is not None else 0
+
+    def sendto(self, data: bytes, addr: Addr) -> None:
+        if self.transport is None or self.transport.is_closing() or len(data) > MAX_DATAGRAM:
+            return
+        try:
+            self.transport.sendto(data, addr)
+        except OSError:
+            log.debug("sendto %s failed", addr, exc_info=True)
+
+    def _error(self, addr: Addr, code: str, message: str, request_id: int | None = None,
+               fatal: bool = False) -> None:
+        if not self._err_rate.allow(addr, time.monotonic()):
+            self.stats["errors_suppressed"] += 1
+            return
+        self.sendto(encode(Error(code=code, message=message[:300], id=request_id, fatal=fatal)), addr)
+
+    # ---- receiving -----------------------------------------------------------------------------
+    def datagram_received(self, data: bytes, addr: Addr) -> None:  # type: ignore[override]
+        self.stats["received"] += 1
+        addr = (addr[0], addr[1])
+        if self.hub.closing:
+            return
+        if len(data) > MAX_DATAGRAM:
+            self.stats["rejected"] += 1
+            self._error(addr, "too_large", f"{len(data)}-byte datagram exceeds the {MAX_DATAGRAM}-byte limit")
+            return
+        try:
+            msg = decode(data, max_size=MAX_DATAGRAM)
+        except VersionError as exc:
+            self.stats["rejected"] += 1
+            self._drop(addr)
+            self._error(addr, "version_mismatch", exc.message, fatal=True)
+            return
+        except ProtocolError as exc:
+            self.stats["rejected"] += 1
+            self._error(addr, exc.code, exc.message, exc.request_id)
+            return
+        except Exception:  # decode promises ProtocolError only; never let a datagram kill us
+            self.stats["rejected"] += 1
+            log.exception("unexpected failure decoding a datagram from %s", addr)
+            return
+        if isinstance(msg, Subscribe):
+            self._on_subscribe(msg, addr)
+        elif isinstance(msg, Unsubscribe):
+            self._drop(addr)
+        elif isinstance(msg, Control):
+            self._on_control(msg, addr)
+        elif isinstance(msg, Error):
+            log.info("UDP client %s:%s reported error %s: %s", addr[0], addr[1], msg.code, msg.message)
+        else:
+            self._error(addr, "bad_message", f"a client does not send {msg.type!r} messages")
+
+    def _drop(self, addr: Addr) -> None:
+        sub = self.subscribers.pop(addr, None)
+        if sub is not None:
+            self.hub.remove(sub)
+
+    def _on_subscribe(self, msg: Subscribe, addr: Addr) -> None:
+        now = time.monotonic()
+        if not (self._sub_rate.allow(addr, now) and self._ip_rate.allow(addr[0], now)):
+            self.stats["rate_limited"] += 1
+            self._error(addr, "rate_limited", "too many subscribe datagrams; renew every udp_ttl/3 seconds")
+            return
+        if self.settings.read_token_required and not self.hub.token_ok(msg.token):
+            self._drop(addr)
+            self._error(addr, "unauthorized", "this server requires a token to subscribe", fatal=True)
+            return
+        sub = self.subscribers.get(addr)
+        if sub is None:
+            if len(self.subscribers) >= self.settings.udp_max_subscribers:
+                self.stats["full"] += 1
+                self._error(addr, "failed", f"the server has its maximum of {self.settings.udp_max_subscribers} "
+                                            f"UDP subscribers")
+                return
+            sub = UdpSubscriber(addr, self, msg.client, msg.streams)
+            self.subscribers[addr] = sub
+            self.sendto(self.hub.hello_bytes(), addr)
+            self.hub.add(sub)
+        else:
+            sub.renew(msg.client, msg.streams)
+            self.sendto(self.hub.hello_bytes(), addr)
+
+    def _on_control(self, msg: Control, addr: Addr) -> None:
+        now = time.monotonic()
+        key = (addr, msg.id)
+        cached = self._control.get(key)
+        if cached is not None and now - cached[0] < CONTROL_CACHE_TTL:
+            if cached[1] is not None:  # a retry: the same answer again
+                self.sendto(cached[1], addr)
+            return  # still running: the answer will come
+        self._control[key] = (now, None)
+        self._control.move_to_end(key)
+        while len(self._control) > MAX_CONTROL_CACHE:
+            self._control.popitem(last=False)
+        task = asyncio.ensure_future(self._run_control(msg, addr, key))
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+
+    async def _run_control(self, msg: Control, addr: Addr, key: tuple[Addr, int]) -> None:
+        answer: Message = await self.hub.control(msg, Peer("udp", f"{addr[0]}:{addr[1]}", self.subscribers.get(addr)))
+        try:
+            data = encode(answer, max_size=MAX_DATAGRAM)
+        except ProtocolError:
+            data = encode(Error(code="failed", message="the answer does not fit in a datagram; use WebSocket",
+                                id=msg.id))
+        if key in self._control:
+            self._control[key] = (time.monotonic(), data)
+        self.sendto(data, addr)
