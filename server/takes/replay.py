@@ -187,7 +187,8 @@ class ReplaySource:
     self_paced = True
 
     def __init__(self, path: str | os.PathLike[str], *, speed: float = 1.0, pace: bool = True,
-                 max_lag: float = 0.25, clock: Callable[[], float] = time.monotonic) -> None:
+                 max_lag: float = 0.25, clock: Callable[[], float] = time.monotonic,
+                 wait: Callable[[float], bool] | None = None) -> None:
         self._take = TakeSource(path, speed=speed, loop=False, max_lag=max_lag)
         self.path = self._take.path
         self.header = self._take.header
@@ -197,6 +198,8 @@ class ReplaySource:
         self.max_lag = max_lag
         self._clock = clock
         self._wake = threading.Event()
+        #: waits up to N seconds; True = interrupted by close() (tests inject a fake clock's wait)
+        self._wait = wait if wait is not None else self._wake.wait
         self._it: Iterator[tuple[float, Frame]] | None = None
         self._start: float | None = None
         self._base = 0.0
@@ -262,7 +265,7 @@ class ReplaySource:
                 self._start = now - due
             delay = self._start + due - now
             if delay > 0:
-                if self._wake.wait(delay):
+                if self._wait(delay):
                     return None
             elif -delay > self.max_lag:
                 self._start += -delay  # behind: shift the schedule rather than burst
