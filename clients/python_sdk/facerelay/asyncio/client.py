@@ -20,6 +20,12 @@ log = logging.getLogger("facerelay")
 
 #: longest wait in the receive loop (keeps timers and close responsive)
 POLL = 0.1
+#: a connection that lasted this long after its hello resets the back-off
+STABLE_AFTER = 1.0
+
+
+def _stable(hello_at: float | None) -> bool:
+    return hello_at is not None and time.monotonic() - hello_at >= STABLE_AFTER
 
 
 class AsyncClient(ClientBase):
@@ -264,6 +270,7 @@ class AsyncClient(ClientBase):
                     return
                 self._last_error = reason
                 log.warning("facerelay %s: connection lost: %s", self.url.url, reason)
+                # a connection that got its hello and lasted resets the back-off; a flapping one does not
                 failures = 0 if was_connected else failures + 1
                 if not self.config.reconnect:
                     self._stop(ConnectionLost(f"connection to {self.url.url} lost: {reason} (reconnect disabled)"))
@@ -280,11 +287,11 @@ class AsyncClient(ClientBase):
             self._stop(exc)
 
     async def _session(self) -> tuple[bool, str]:
-        """Drive one transport connection; returns (got a hello, why it ended)."""
+        """Drive one transport connection; returns (it was stable, why it ended)."""
         conn = self._conn
         transport = self._transport
         await self._flush()
-        got_hello = False
+        hello_at: float | None = None
         while True:
             deadline = conn.next_deadline()
             now = time.monotonic()
@@ -293,10 +300,11 @@ class AsyncClient(ClientBase):
             events = conn.receive(data) if data is not None else []
             events += conn.tick()
             end, _ = self._handle(events)
-            got_hello = got_hello or conn.connected
+            if hello_at is None and conn.connected:
+                hello_at = time.monotonic()
             await self._flush()
             if end is not None:
-                return got_hello, end
+                return _stable(hello_at), end
 
 
 class connect:

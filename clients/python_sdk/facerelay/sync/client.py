@@ -20,6 +20,12 @@ from .transport import open_transport
 log = logging.getLogger("facerelay")
 
 POLL = 0.1
+#: a connection that lasted this long after its hello resets the back-off
+STABLE_AFTER = 1.0
+
+
+def _stable(hello_at: float | None) -> bool:
+    return hello_at is not None and time.monotonic() - hello_at >= STABLE_AFTER
 FrameCallback = Callable[[Frame], Any]
 
 
@@ -256,6 +262,7 @@ class Client(ClientBase):
                     return
                 self._last_error = reason
                 log.warning("facerelay %s: connection lost: %s", self.url.url, reason)
+                # a connection that got its hello and lasted resets the back-off; a flapping one does not
                 failures = 0 if was_connected else failures + 1
                 if not self.config.reconnect:
                     self._stop(ConnectionLost(f"connection to {self.url.url} lost: {reason} (reconnect disabled)"))
@@ -277,7 +284,7 @@ class Client(ClientBase):
         conn = self._conn
         with self._rlock:
             self._flush()
-        got_hello = False
+        hello_at: float | None = None
         while not self._stop_flag.is_set():
             with self._rlock:
                 deadline = conn.next_deadline()
@@ -288,7 +295,8 @@ class Client(ClientBase):
                 events = conn.receive(data) if data is not None else []
                 events += conn.tick()
                 end, frames = self._handle(events)
-                got_hello = got_hello or conn.connected
+                if hello_at is None and conn.connected:
+                    hello_at = time.monotonic()
                 self._flush()
             if self._on_frame is not None:
                 for frame in frames:
@@ -297,5 +305,5 @@ class Client(ClientBase):
                     except Exception:
                         log.exception("on_frame callback raised")
             if end is not None:
-                return got_hello, end
-        return got_hello, "closed"
+                return _stable(hello_at), end
+        return _stable(hello_at), "closed"
