@@ -254,7 +254,7 @@ def run(args: argparse.Namespace) -> int:
     for inp in args.inputs:
         dest = output_path(inp, args.out, single)
         try:
-            s = track_one(inp, dest, args, progress=not args.quiet and sys.stderr.isatty() or not args.quiet)
+            s = track_one(inp, dest, args, progress=not args.quiet)
         except InputError as exc:
             print(f"error: {exc}", file=sys.stderr)
             failed += 1

@@ -214,7 +214,9 @@ class FaceTracker:
         for cand in self.detect_full(gray):
             if current is not None and _iou(cand, current) > 0.3:
                 return self.detect_near(gray, current)  # the face we track is the largest
-            confirmed = self.detect_near(gray, cand, margin=0.25, scale_range=1.5)
+            confirmed = self.detect_near(gray, cand, scale_range=1.5)
+            if confirmed is not None:  # settle at the tracking scale range at once
+                confirmed = self.detect_near(gray, confirmed) or confirmed
             if confirmed is not None:
                 return confirmed
         return None

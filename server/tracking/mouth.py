@@ -71,6 +71,8 @@ class MouthDetector:
             area = cv2.contourArea(c)
             if area < 0.004 * w * h:
                 continue
+            if cv2.boundingRect(c)[2] < 0.12 * w:
+                continue  # a nostril or a spot, not lips (the mouth is >0.25 of the ROI width)
             bx, by, bw, bh = cv2.boundingRect(c)
             cx, cy = bx + bw / 2.0, by + bh / 2.0
             cost = np.hypot((cx - ex) / w, (cy - ey) / h) - 2.0 * area / (w * h)
@@ -86,7 +88,10 @@ class MouthDetector:
                 continue
             cx, cy, cw, ch = cv2.boundingRect(c)
             overlap = min(bx + bw, cx + cw) - max(bx, cx)
-            if overlap > 0.4 * min(bw, cw) and abs((cy + ch / 2) - (by + bh / 2)) < 0.35 * h:
+            # a lip piece overlaps the blob horizontally and touches its band; the nostrils
+            # (narrow, well above the lips) do not
+            gap = max(by - (cy + ch), cy - (by + bh))
+            if overlap > 0.4 * min(bw, cw) and cw > 0.35 * bw and gap < 0.08 * h:
                 pts.append(c.reshape(-1, 2))
         allp = np.concatenate(pts).astype(np.float32)
         hull = cv2.convexHull(allp).reshape(-1, 2).astype(np.float64)
