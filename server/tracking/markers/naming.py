@@ -8,6 +8,7 @@ perpendicular to it, up the face.  Head translation, scale and roll cancel in th
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -185,7 +186,7 @@ class MarkerNamer:
        compensated for the head's global shift, gate ``gate`` IPD) -- if it names the whole
        unit consistently, done;
     2. else geometric ordering of the blobs in the unit's face region (complete unit, or the
-       mouth with one point missing), accepted unless it contradicts the remembered positions;
+       mouth with one point missing);
     3. else the partial nearest-neighbour result (the missing marker stays missing);
     4. else, only when the unit has no recent history, the template positions.
     The face frame matters only for regions and ordering; identity does not depend on it, so a
@@ -197,7 +198,6 @@ class MarkerNamer:
         self.max_age = max_age
         self.gate = gate
         self.memory = Memory({}, {}, {})
-        self._moved: dict[str, tuple[float, float]] = {}  # remembered markers moved to this frame
 
     def reset(self) -> None:
         self.memory = Memory({}, {}, {})
@@ -225,7 +225,6 @@ class MarkerNamer:
         The one that brings most remembered markers within the gate of a blob wins (ties: the
         smaller total distance), so neither a lagging face box nor a fast head move breaks identity.
         """
-        self._moved = {}
         names = [n for n in self.memory.xy if self.memory.age.get(n, 99) <= self.max_age]
         if not names or len(xy) == 0:
             return {}
@@ -244,7 +243,6 @@ class MarkerNamer:
         score = inl.sum(axis=1) - np.where(inl, best, 0.0).sum(axis=1) / (gate * (len(names) + 1))
         h = int(np.argmax(score))
         prior = {n: (float(hyps[h, i, 0]), float(hyps[h, i, 1])) for i, n in enumerate(names)}
-        self._moved = prior
         return _greedy_match(xy, tuple(names), prior, gate, allowed)
 
     def assign(self, xy: np.ndarray, uv: np.ndarray, roles: list[str], frame: FaceFrame) -> dict[str, int]:
@@ -269,7 +267,7 @@ class MarkerNamer:
         for names, idx, order in units:
             if not names:
                 continue
-            got = self._unit(names, idx, uv, xy, nn, order, frame.ipd)
+            got = self._unit(names, idx, uv, nn, order)
             if set(got.values()) & set(out.values()):
                 continue  # a blob claimed by an earlier unit: leave this unit missing
             out.update(got)
@@ -279,16 +277,19 @@ class MarkerNamer:
         self._remember(out, xy, uv)
         return out
 
-    def _unit(self, names: tuple[str, ...], idx: list[int], uv: np.ndarray, xy: np.ndarray,
-              nn: dict[str, int], order, ipd: float) -> dict[str, int]:
+    def _unit(self, names: tuple[str, ...], idx: list[int], uv: np.ndarray, nn: dict[str, int],
+              order: Callable[[list[int]], dict[str, int] | None]) -> dict[str, int]:
         u_nn = {n: nn[n] for n in names if n in nn}
         if len(u_nn) == len(names) and _order_ok(u_nn, uv):
             return u_nn
         history = any(self.memory.age.get(n, 99) <= self.max_age for n in names)
         geo = order(idx) if idx else None
-        if geo and _order_ok(geo, uv) and (not history or self._geo_plausible(geo, xy, ipd)):
+        # a complete (or recognisable) set named by geometry beats a partial NN result: after a
+        # fast move or dropped frames NN may recognise only some markers, while stray blobs are
+        # kept out of the unit's region by the size, shape and region filters
+        if geo and _order_ok(geo, uv):
             return geo
-        if u_nn and _order_ok(u_nn, uv) and not (geo and len(idx) == len(names)):
+        if u_nn and _order_ok(u_nn, uv):
             return u_nn
         if history or not idx:
             # recent history but nothing matches it and geometry cannot name the blobs:
@@ -299,14 +300,6 @@ class MarkerNamer:
         if len(names) >= 2 and len(tm) < 2:
             return {}  # a lone blob is not named from the template alone
         return tm if _order_ok(tm, uv) else {}
-
-    def _geo_plausible(self, geo: dict[str, int], xy: np.ndarray, ipd: float) -> bool:
-        """Geometry must not put a name on a blob far from where that marker is expected."""
-        far = 3.0 * self.gate * ipd
-        for n, j in geo.items():
-            if n in self._moved and self.memory.age.get(n, 99) <= 1 and math.dist(self._moved[n], xy[j]) > far:
-                return False
-        return True
 
     def _remember(self, out: dict[str, int], xy: np.ndarray, uv: np.ndarray) -> None:
         for n in self.layout.points:

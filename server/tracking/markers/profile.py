@@ -170,6 +170,10 @@ def load_profile(spec: str) -> MarkerProfile:
                        f"and no such file")
 
 
+#: A sampled pixel must be at least this saturated to be a sticker (skin is ~60-150, stickers >150).
+MIN_SAMPLE_SATURATION = 110
+
+
 def profile_from_sample(frame_bgr: np.ndarray, x: int, y: int, name: str = "sample",
                         radius: int = 3, layout: str = "3+3+4") -> MarkerProfile:
     """Thresholds from the colour around a clicked pixel.
@@ -177,8 +181,8 @@ def profile_from_sample(frame_bgr: np.ndarray, x: int, y: int, name: str = "samp
     Takes the (2*radius+1)^2 patch around (x, y), keeps the pixels whose hue is close to the
     patch's circular median hue and that are saturated (so a click near a sticker's edge
     does not pull skin into the range), and sets bounds from robust percentiles with margins:
-    hue +-max(8, 2*spread), saturation and value down to 60% of their 10th percentile (shadows),
-    up to 255.  Raises ProfileError when the pixel is outside the frame or not a saturated colour.
+    hue +-max(8, 2*spread), saturation down to 60% and value down to 35% of their 10th
+    percentiles (shadows and dimmer light keep the hue and saturation but lose value), up to 255.  Raises ProfileError when the pixel is outside the frame or not a saturated colour.
     """
     if not isinstance(frame_bgr, np.ndarray) or frame_bgr.ndim != 3 or frame_bgr.shape[2] != 3 \
             or frame_bgr.dtype != np.uint8:
@@ -193,7 +197,7 @@ def profile_from_sample(frame_bgr: np.ndarray, x: int, y: int, name: str = "samp
     weights = hsv[:, 1]  # saturated pixels define the hue
     centre = float(np.arctan2((np.sin(ang) * weights).sum(), (np.cos(ang) * weights).sum()) * 90.0 / np.pi) % 180.0
     dh = (hsv[:, 0] - centre + 90.0) % 180.0 - 90.0  # signed hue distance, wrap-aware
-    keep = (np.abs(dh) <= 12.0) & (hsv[:, 1] >= 60)
+    keep = (np.abs(dh) <= 12.0) & (hsv[:, 1] >= MIN_SAMPLE_SATURATION)
     if keep.sum() < max(3, hsv.shape[0] // 5):
         sat = float(np.median(hsv[:, 1]))
         raise ProfileError(f"sample at ({x}, {y}) is not a saturated colour marker "
@@ -205,7 +209,7 @@ def profile_from_sample(frame_bgr: np.ndarray, x: int, y: int, name: str = "samp
     h_lo = int(round(centre - half)) % 180
     h_hi = int(round(centre + half)) % 180
     s_lo = int(np.clip(0.6 * np.percentile(s, 10), 50, 255))
-    v_lo = int(np.clip(0.6 * np.percentile(v, 10), 30, 255))
+    v_lo = int(np.clip(0.35 * np.percentile(v, 10), 30, 255))
     color = MarkerColor(name=name, lo=(h_lo, s_lo, v_lo), hi=(h_hi, 255, 255))
     log.info("marker colour %s from sample (%d, %d): lo %s hi %s", name, x, y, color.lo, color.hi)
     return MarkerProfile(name=name, colors=[color], layout=layout)
