@@ -16,6 +16,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 from .calibration import Calibration
 from .frames import FaceFrame
 from .mapping import Mapper, MappingRow, PointsConfig, Target
+from .seqnum import seq_diff
 
 Key = Tuple[int, float]
 
@@ -36,8 +37,18 @@ class BakePlan:
 
 
 def measured_fps(frames: Sequence[FaceFrame], time_source: str = "t_cap") -> float:
-    """The recording's frame rate from the median interval between consecutive frames."""
+    """The recording's source frame rate.
+
+    Frames carry ``seq`` (+1 per server frame), so ``seq`` span / time span counts the frames the
+    server produced even where some were lost or arrived with jitter; the median interval is the
+    fallback when the sequence numbers do not increase (e.g. mixed sessions).
+    """
     times = [_time(f, time_source) for f in frames]
+    if len(frames) >= 2 and times[-1] > times[0]:
+        seqs = [f.seq for f in frames]
+        steps = [seq_diff(b, a) for a, b in zip(seqs, seqs[1:])]
+        if all(s > 0 for s in steps):
+            return sum(steps) / (times[-1] - times[0])
     deltas = sorted(b - a for a, b in zip(times, times[1:]) if b > a)
     if not deltas:
         return 0.0

@@ -172,11 +172,13 @@ def match_source(name: str, sources: Sequence[str]) -> Optional[str]:
     for s in sources:
         if _norm(s) == n:
             return s
-    for sep in (".", ":", "|", "_", " ", "-"):
-        if sep in name:
-            tail = name.rsplit(sep, 1)[1]
+    for i, ch in enumerate(name):  # longest tail after a separator first
+        if ch in ".:|_ -":
+            tail = _norm(name[i + 1:])
+            if not tail:
+                continue
             for s in sources:
-                if _norm(s) == _norm(tail) and _norm(tail):
+                if _norm(s) == tail:
                     return s
     return None
 
