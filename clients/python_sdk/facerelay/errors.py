@@ -44,7 +44,7 @@ class ControlError(FaceRelayError):
     """
 
     def __init__(self, code: str, message: str, op: str = "", request_id: int | None = None) -> None:
-        text = f"{op or 'control'} failed: {code}"
+        text = f"{op or 'control'} failed ({code})"
         if message:
             text += f": {message}"
         super().__init__(text)
