@@ -78,7 +78,7 @@ def _quick_summary(path: Path) -> dict[str, Any]:
             if isinstance(a, Frame) and isinstance(b, Frame):
                 duration = max(0.0, b.t - a.t)
         h = r.header
-        return {"take": str(path), "name": h.name, "frames": frames, "states": states, "duration": duration,
+        return {"take": str(path), "name": path.stem, "frames": frames, "states": states, "duration": duration,
                 "start_us": h.start_us, "start": _iso(h.start_us), "source": h.source, "origin": h.origin,
                 "size": [h.width, h.height], "fps": h.fps, "status": _status(r), "bytes": r.size}
 
