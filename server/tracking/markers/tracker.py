@@ -10,7 +10,7 @@ import numpy as np
 
 from server.tracking.markers.blobs import Blob, BlobStats, find_blobs
 from server.tracking.markers.layout import BROW_L, BROW_R
-from server.tracking.markers.naming import FaceFrame, MarkerNamer
+from server.tracking.markers.naming import BOX_EYE_X, BOX_EYE_Y, FaceFrame, MarkerNamer
 from server.tracking.markers.profile import MarkerProfile
 from server.tracking.result import Marker, PointObs
 
@@ -57,12 +57,14 @@ class MarkerTracker:
         self._ids = {n: i for i, n in enumerate(self.layout.points)}
         self._namer = MarkerNamer(self.layout)
         self._last_brows: dict[str, tuple[float, float]] = {}
+        self._last_xy: list[tuple[float, float]] = []
         self.frames = 0
-        self.dropped = {"bad_face_box": 0, "bad_frame": 0}
+        self.dropped = {"bad_face_box": 0, "bad_frame": 0, "implausible_pupils": 0}
 
     def reset(self) -> None:
         self._namer.reset()
         self._last_brows = {}
+        self._last_xy = []
 
     # ---- per frame ------------------------------------------------------------------------
     def detect(self, frame_bgr: np.ndarray, face_box: Box | None,
@@ -78,6 +80,7 @@ class MarkerTracker:
         if roi is None:
             if face_box is not None:
                 self.dropped["bad_face_box"] += 1
+            self._last_xy = []
             return MarkerDetection()
         x0, y0, w, h = roi
         stats = BlobStats()
@@ -87,6 +90,7 @@ class MarkerTracker:
                               dropped={"too_small": stats.too_small, "too_large": stats.too_large,
                                        "bad_shape": stats.bad_shape})
         if not blobs:
+            self._last_xy = []
             return det
         frame = self._face_frame(face_box, pupils)
         xy = np.array([(b.x, b.y) for b in blobs], dtype=np.float64)
@@ -94,6 +98,7 @@ class MarkerTracker:
         assign = self._namer.assign(xy, uv, [b.role for b in blobs], frame)
         self._fill(det, blobs, assign)
         self._last_brows = {n: (p.x, p.y) for n, p in det.points.items() if n.startswith("brow_")}
+        self._last_xy = [(p.x, p.y) for p in det.points.values()]
         return det
 
     def _roi(self, shape: tuple[int, ...], face_box: Box | None) -> tuple[int, int, int, int] | None:
@@ -107,8 +112,15 @@ class MarkerTracker:
             return None
         m = self.profile.roi_margin
         H, W = shape[:2]
-        x0, y0 = max(0, int(x - m * w)), max(0, int(y - m * h))
-        x1, y1 = min(W, int(math.ceil(x + w + m * w))), min(H, int(math.ceil(y + h + m * h)))
+        bx0, by0, bx1, by1 = x - m * w, y - m * h, x + w + m * w, y + h + m * h
+        if self._last_xy:
+            # a face box that lags a fast head must not cut off last frame's markers
+            xs, ys = [p[0] for p in self._last_xy], [p[1] for p in self._last_xy]
+            pad = 0.15 * w
+            bx0, by0 = min(bx0, min(xs) - pad), min(by0, min(ys) - pad)
+            bx1, by1 = max(bx1, max(xs) + pad), max(by1, max(ys) + pad)
+        x0, y0 = max(0, int(bx0)), max(0, int(by0))
+        x1, y1 = min(W, int(math.ceil(bx1))), min(H, int(math.ceil(by1)))
         if x1 - x0 < 8 or y1 - y0 < 8:
             return None
         return x0, y0, x1 - x0, y1 - y0
@@ -118,8 +130,9 @@ class MarkerTracker:
             pl, pr = pupils.get("pupil_l"), pupils.get("pupil_r")
             if pl is not None and pr is not None:
                 f = FaceFrame.from_pupils_xy((pl.x, pl.y), (pr.x, pr.y))
-                if f is not None:
+                if f is not None and _plausible_eyes(f, face_box):
                     return f
+                self.dropped["implausible_pupils"] += 1
         return FaceFrame.from_box(face_box, self._brow_roll())
 
     def _brow_roll(self) -> float:
@@ -151,6 +164,16 @@ class MarkerTracker:
             det.state = "ok"
         else:
             det.state = "partial"
+
+
+def _plausible_eyes(f: FaceFrame, box: Box) -> bool:
+    """Pupils that can be this face's: IPD 0.22-0.6 of the box width, roll < 40 degrees, the
+    eye-line centre near the box's expected eye position.  A pupil detector's miss (a brow or
+    a glasses rim taken for a pupil) must not rotate or shift the face frame."""
+    x, y, w, h = box
+    ex, ey = x + BOX_EYE_X * w, y + BOX_EYE_Y * h
+    return (0.22 * w <= f.ipd <= 0.6 * w and abs(f.roll) < math.radians(40)
+            and abs(f.ox - ex) < 0.2 * w and abs(f.oy - ey) < 0.2 * h)
 
 
 def _is_bgr(frame: object) -> bool:
