@@ -156,8 +156,18 @@ def test_record_that_is_not_a_frame(tmp_path: Path) -> None:
     w = TakeWriter.create_at(p, TakeHeader())
     w.write_frame(b"\x93\x01\x02\x03")  # a msgpack array, not a protocol map
     w.close()
-    with TakeReader(p) as r, pytest.raises(TakeError, match="not a valid protocol message"):
+    with TakeReader(p) as r, pytest.raises(TakeError, match="record #0 at byte .*expected a frame message"):
         list(r.frames())
+    w = TakeWriter.create_at(p, TakeHeader(), overwrite=True)
+    w.write_frame(b"\xc1")  # not msgpack at all
+    w.write_frame(encode(Frame(seq=0, t_cap=1, t_send=1, size=(4, 4))).replace(b"seq", b"sex"))
+    w.close()
+    with TakeReader(p) as r, pytest.raises(TakeError, match="record #0 .*not a valid protocol message .malformed"):
+        list(r.frames())
+    with TakeReader(p) as r:
+        recs = list(r.records())
+        with pytest.raises(TakeError, match="record #1 .*not a valid protocol message .seq: Field required"):
+            r._decode(recs[1])
     w = TakeWriter.create_at(p, TakeHeader(), overwrite=True)
     w.write_frame(encode(StateMsg(t_send=1, state="tracking")))
     w.close()

@@ -5,15 +5,15 @@ TrackResult -> Frame is the hub's converter (server.hub.convert.result_to_frame)
 
 from __future__ import annotations
 
-import struct
 from collections.abc import Sequence
 from typing import Any
+
+import numpy as np
 
 from protocol.messages import Frame
 from protocol.names import CHANNEL_NAMES, POINT_NAMES
 from server.tracking.result import Marker, PointObs, TrackResult
 
-_F32 = struct.Struct("<f")
 U32_MASK = 0xFFFFFFFF
 
 
@@ -62,12 +62,7 @@ def remap_frame(frame: Frame, points_from: Sequence[str], channels_from: Sequenc
 
 def f32str(v: float) -> str:
     """The shortest decimal text that reads back as the same float32 (wire floats are float32)."""
-    f = _F32.unpack(_F32.pack(v))[0]
-    for digits in (6, 7, 8):
-        s = "%.*g" % (digits, f)
-        if _F32.unpack(_F32.pack(float(s)))[0] == f:
-            return s
-    return "%.9g" % f
+    return str(np.float32(v))
 
 
 def _short(v: float) -> float:

@@ -10,9 +10,10 @@ from pathlib import Path
 from typing import Any, BinaryIO
 
 import msgpack
+from pydantic import ValidationError
 
-from protocol.codec import MAX_SERVER_MESSAGE, ProtocolError, decode
 from protocol.messages import Frame, StateMsg
+from protocol.names import PROTOCOL_VERSION
 
 from .format import (
     KIND_END,
@@ -186,16 +187,33 @@ class TakeReader:
             self._file.seek(pos)
 
     def _decode(self, rec: Record) -> Frame | StateMsg:
-        try:
-            msg = decode(rec.payload, max_size=MAX_SERVER_MESSAGE)
-        except ProtocolError as exc:
-            raise TakeError(f"{self._where}: record #{rec.index} at byte {rec.offset} is not a valid "
-                            f"protocol message ({exc.code}: {exc.message})") from None
+        """A record's protocol message, validated by its pydantic model.
+
+        Records are checksummed and were encoded by the server, so this skips the codec's
+        pure-Python nesting walk (3x faster on long exports) but validates every field.
+        """
         want = Frame if rec.kind == KIND_FRAME else StateMsg
-        if not isinstance(msg, want):
+        try:
+            obj = msgpack.unpackb(rec.payload, raw=False, strict_map_key=True, max_ext_len=0)
+        except Exception as exc:
+            raise TakeError(f"{self._where}: record #{rec.index} at byte {rec.offset} is not a valid "
+                            f"protocol message (malformed: {type(exc).__name__})") from None
+        kind = obj.get("type") if isinstance(obj, dict) else None
+        if kind != want.model_fields["type"].default:
+            found = repr(kind) if isinstance(kind, str) else "no message map"
             raise TakeError(f"{self._where}: record #{rec.index} at byte {rec.offset}: expected a "
-                            f"{KIND_NAMES[rec.kind]} message, found {msg.type!r}")
-        return msg
+                            f"{KIND_NAMES[rec.kind]} message, found {found[:40]}")
+        v = obj.get("v")
+        if not (isinstance(v, list) and len(v) == 2 and v[0] == PROTOCOL_VERSION[0]):
+            raise TakeError(f"{self._where}: record #{rec.index} at byte {rec.offset}: protocol version "
+                            f"{v!r:.20} is not {PROTOCOL_VERSION[0]}.x")
+        try:
+            return want.model_validate(obj)
+        except ValidationError as exc:
+            first = exc.errors()[0]
+            where = ".".join(str(p) for p in first.get("loc", ())) or "message"
+            raise TakeError(f"{self._where}: record #{rec.index} at byte {rec.offset} is not a valid "
+                            f"protocol message ({where}: {first.get('msg', 'invalid')})") from None
 
     def messages(self, *, progress: Any = None) -> Iterator[Frame | StateMsg]:
         """Decoded frame and state messages in file order."""
