@@ -85,7 +85,8 @@ class TakeReader:
             raise TakeError(f"{self._where}: cannot open ({exc.strerror or exc})") from None
         try:
             head = self._file.read(MAX_HEADER + 64)
-            self.header, self.data_offset = parse_prelude(head, self._where)
+            header, self.data_offset = parse_prelude(head, self._where)
+            self.header: TakeHeader = header
         except BaseException:
             self._file.close()
             raise
