@@ -34,9 +34,9 @@ from protocol.names import CHANNEL_NAMES, POINT_NAMES
 
 log = logging.getLogger("server")
 
-#: modules imported (when present) before the source and recorder are built, so that they can
-#: register source schemes (replay:TAKE) and a recorder factory
-PLUGIN_MODULES = ("server.takes",)
+#: modules imported (when present) before the source and recorder are built; their ``install()``
+#: registers source schemes (replay:TAKE) and a recorder factory
+PLUGIN_MODULES = ("server.takes.integration",)
 
 TICK_S = 0.05
 
@@ -54,6 +54,9 @@ def load_plugins() -> list[str]:
             if exc.name is not None and name.startswith(exc.name):
                 continue
             raise
+        install = getattr(sys.modules[name], "install", None)
+        if callable(install):
+            install()
         loaded.append(name)
     return loaded
 

@@ -109,6 +109,9 @@ class ServerSettings(BaseSettings):
         None, description="record every run as a new take under this folder (needs the takes engine)"
     )
 
+    record_video: bool = Field(False, description="with recording: also write the source video beside each take")
+    speed: float = Field(1.0, gt=0.0, le=100.0, description="replay speed factor for --source replay:TAKE")
+
     # --- operation ---
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = Field("INFO", description="logging level")
     status_interval: float = Field(10.0, ge=0.0, le=3600.0,

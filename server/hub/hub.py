@@ -222,6 +222,12 @@ class Hub:
     def set_source_info(self, description: str, width: int, height: int, fps: float) -> None:
         self.source_desc, self.width, self.height, self.nominal_fps = description, width, height, fps
         self._invalidate_hello()
+        update = getattr(self.recorder, "update_source", None)
+        if callable(update):
+            try:
+                update(source=description, width=width, height=height, fps=fps, mode=self.mode)
+            except Exception:
+                log.debug("recorder.update_source failed", exc_info=True)
 
     def _state_wire(self) -> dict[str, Any]:
         capture = self.capture
@@ -248,6 +254,16 @@ class Hub:
         wire = self._state_wire()
         for sub in list(self.subscribers.values()):
             self.send_state(sub, wire)
+        self._record_state(wire)
+
+    def _record_state(self, wire: dict[str, Any]) -> None:
+        rec = self.recorder
+        write_state = getattr(rec, "write_state", None)
+        if rec is not None and rec.recording and callable(write_state):
+            try:
+                write_state(pack(wire))
+            except Exception:
+                log.exception("recorder failed to write a state message")
 
     def _set_state(self, state: str, text: str = "") -> None:
         text = text[:512]
@@ -313,10 +329,14 @@ class Hub:
         if self.recorder is not None and self.recorder.recording:
             try:
                 self.recorder.write(data, frame)
+                if self.settings.record_video:
+                    write_video = getattr(self.recorder, "write_video", None)
+                    if callable(write_video):
+                        write_video(captured.image, captured.t)
             except Exception:
                 log.exception("recorder failed to write frame %d", seq)
-        self._source_blocking = False
-        self._set_state(frame.state, "" if frame.state in ("tracking", "face_lost") else result.message)
+        if not self._source_blocking:  # a late frame does not hide "source_ended"/"source_lost"
+            self._set_state(frame.state, "" if frame.state in ("tracking", "face_lost") else result.message)
         self._maybe_preview(captured.image, result, seq, captured.t_cap)
         return data
 

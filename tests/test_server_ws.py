@@ -1,0 +1,393 @@
+"""The WebSocket transport against an in-process server (fake source + fake tracker, free ports)."""
+
+from __future__ import annotations
+
+import asyncio
+import socket
+import time
+import urllib.request
+from typing import Any
+
+import cv2
+import msgpack
+import numpy as np
+import pytest
+import websockets
+from websockets.exceptions import ConnectionClosed
+
+from protocol.codec import decode
+from protocol.names import CHANNEL_NAMES, POINT_NAMES
+from server.hub.testing import FakeRecorder, FakeTracker, running_server
+from server.sources.fake import FakeSource
+
+pytestmark = pytest.mark.timeout(60)
+
+V = [1, 0]
+
+
+def pk(obj: dict[str, Any]) -> bytes:
+    return msgpack.packb(obj, use_bin_type=True)
+
+
+def up(data: bytes) -> dict[str, Any]:
+    return msgpack.unpackb(data, raw=False)
+
+
+def url(server: Any) -> str:
+    return f"ws://127.0.0.1:{server.ws_port}/"
+
+
+async def recv_until(ws: Any, pred: Any, timeout: float = 5.0) -> dict[str, Any]:
+    """The first message for which pred(msg) is true (others are skipped)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        left = deadline - time.monotonic()
+        if left <= 0:
+            raise AssertionError("expected message did not arrive")
+        msg = up(await asyncio.wait_for(ws.recv(), left))
+        if pred(msg):
+            return msg
+
+
+async def subscribed(server: Any, **sub: Any) -> tuple[Any, dict[str, Any]]:
+    ws = await websockets.connect(url(server), max_size=2 << 20, close_timeout=0.5)
+    hello = up(await ws.recv())
+    await ws.send(pk({"v": V, "type": "subscribe", "client": "test", **sub}))
+    return ws, hello
+
+
+def run(coro: Any) -> Any:
+    return asyncio.run(coro)
+
+
+def test_hello_subscribe_frames_state() -> None:
+    async def main() -> None:
+        async with running_server(source=FakeSource(fps=60), tracker=FakeTracker()) as server:
+            ws, hello = await subscribed(server)
+            # hello is a valid protocol message that names the arrays
+            assert decode(pk(hello)).type == "hello"
+            assert hello["points"] == list(POINT_NAMES) and hello["channels"] == list(CHANNEL_NAMES)
+            assert hello["streams"][0]["width"] == 160 and hello["control_token_required"] is False
+            state = await recv_until(ws, lambda m: m["type"] == "state")
+            assert state["dropped"] == 0
+            frames = []
+            while len(frames) < 10:
+                m = up(await asyncio.wait_for(ws.recv(), 5))
+                if m["type"] == "frame":
+                    decode(pk(m))  # every frame validates
+                    frames.append(m)
+            seqs = [f["seq"] for f in frames]
+            assert seqs == list(range(seqs[0], seqs[0] + 10))
+            f = frames[-1]
+            assert f["state"] == "tracking" and f["size"] == [160, 120]
+            assert len(f["points"]) == len(POINT_NAMES) and len(f["channels"]) == len(CHANNEL_NAMES)
+            # mouth_open is the fake tracker's grey level = frame index / 255
+            assert f["channels"][CHANNEL_NAMES.index("mouth_open")] == pytest.approx(
+                (f["t"] * 60) % 256 / 255.0, abs=1e-3)
+            assert f["t_send"] >= f["t_cap"]
+            await ws.close()
+    run(main())
+
+
+def test_heartbeat_without_frames() -> None:
+    """A source that ended: no frames, yet state arrives every heartbeat."""
+    async def main() -> None:
+        src = FakeSource(n_frames=3, live=False)
+        async with running_server(source=src, tracker=FakeTracker(), heartbeat=0.2) as server:
+            ws, _ = await subscribed(server)
+            await recv_until(ws, lambda m: m["type"] == "state" and m["state"] == "source_ended")
+            stamps = []
+            while len(stamps) < 4:
+                m = await recv_until(ws, lambda m: True)
+                if m["type"] == "frame":  # captured before the end, tracked after it
+                    assert m["seq"] < 3
+                    continue
+                assert m["type"] == "state"
+                assert m["state"] == "source_ended" and "ended" in m["text"]
+                stamps.append(m["t_send"])
+            await ws.close()
+    run(main())
+
+
+def test_bad_messages_answered_and_connection_kept() -> None:
+    async def main() -> None:
+        async with running_server(source=FakeSource(), tracker=FakeTracker()) as server:
+            ws, _ = await subscribed(server)
+            cases = [
+                (b"\xc1", "malformed"),                                   # never-used msgpack byte
+                (pk({"v": V, "type": "subscribe"})[:-3], "malformed"),   # truncated
+                (pk([1, 2, 3]), "malformed"),                             # not a map
+                (pk({"v": V, "type": "subscribe"}) + b"\x00", "malformed"),  # trailing bytes
+                (pk({"v": V, "type": "dance"}), "unknown_type"),
+                (pk({"type": "subscribe"}), "bad_message"),               # no version
+                (pk({"v": V, "type": "control", "op": "get_status"}), "bad_message"),  # no id
+                (pk({"v": V, "type": "frame", "seq": 1, "t_cap": 1, "t_send": 1, "size": [1, 1]}), "bad_message"),
+            ]
+            for data, code in cases:
+                await ws.send(data)
+                err = await recv_until(ws, lambda m: m["type"] == "error")
+                assert err["code"] == code and err["fatal"] is False, (data, err)
+            await ws.send("hello?")  # a text frame
+            err = await recv_until(ws, lambda m: m["type"] == "error")
+            assert err["code"] == "malformed" and "binary" in err["message"]
+            # still served
+            await recv_until(ws, lambda m: m["type"] == "frame")
+            await ws.close()
+    run(main())
+
+
+def test_oversized_message_too_large_then_closed() -> None:
+    async def main() -> None:
+        async with running_server(source=FakeSource(), tracker=FakeTracker()) as server:
+            ws, _ = await subscribed(server)
+            other, _ = await subscribed(server)
+            await ws.send(pk({"v": V, "type": "subscribe", "client": "x" * 20000}))
+            err = await recv_until(ws, lambda m: m["type"] == "error")
+            assert err["code"] == "too_large" and err["fatal"] is True
+            with pytest.raises(ConnectionClosed):
+                for _ in range(200):
+                    await asyncio.wait_for(ws.recv(), 5)
+            assert ws.close_code == 1009
+            # a huge one is refused by the library's limit (close 1009) without a reply
+            ws2, _ = await subscribed(server)
+            await ws2.send(b"\x00" * (200 * 1024))
+            with pytest.raises(ConnectionClosed):
+                for _ in range(200):
+                    await asyncio.wait_for(ws2.recv(), 5)
+            assert ws2.close_code == 1009
+            await recv_until(other, lambda m: m["type"] == "frame")  # others unaffected
+            await other.close()
+    run(main())
+
+
+def test_wrong_major_version_mismatch_then_close() -> None:
+    async def main() -> None:
+        async with running_server(source=FakeSource(), tracker=FakeTracker()) as server:
+            ws = await websockets.connect(url(server))
+            await ws.recv()
+            await ws.send(pk({"v": [2, 0], "type": "subscribe", "client": "future"}))
+            err = await recv_until(ws, lambda m: m["type"] == "error")
+            assert err["code"] == "version_mismatch" and err["fatal"] is True
+            with pytest.raises(ConnectionClosed):
+                await asyncio.wait_for(ws.recv(), 5)
+            assert ws.close_code == 1002
+            # a newer MINOR is accepted
+            ws, _ = await subscribed(server, v=[1, 7], future_key=True)
+            await recv_until(ws, lambda m: m["type"] == "frame")
+            await ws.close()
+    run(main())
+
+
+def test_control_ops_and_errors() -> None:
+    async def main() -> None:
+        tracker = FakeTracker()
+        recorder = FakeRecorder()
+        async with running_server(source=FakeSource(), tracker=tracker, recorder=recorder) as server:
+            ws, _ = await subscribed(server)
+
+            async def ctl(i: int, op: str, **args: Any) -> dict[str, Any]:
+                await ws.send(pk({"v": V, "type": "control", "id": i, "op": op, "args": args}))
+                return await recv_until(ws, lambda m: m["type"] in ("ack", "error") and m.get("id") == i)
+
+            a = await ctl(1, "set_option", name="smoothing", value="buffer")
+            assert a["type"] == "ack" and a["result"] == {"name": "smoothing", "value": "buffer"}
+            e = await ctl(2, "set_option", name="smoothing", value="wobbly")
+            assert e["type"] == "error" and e["code"] == "bad_request" and "smoothing" in e["message"]
+            a = await ctl(3, "calibrate_neutral", frames=20)
+            assert a["result"] == {"frames": 20} and ("calibrate_neutral", (20,)) in tracker.calls
+            a = await ctl(4, "set_mode", mode="markers")
+            assert a["result"] == {"mode": "markers"}
+            f = await recv_until(ws, lambda m: m["type"] == "frame" and m["mode"] == "markers")
+            assert f["mode"] == "markers"
+            e = await ctl(5, "set_mode", mode="telepathy")
+            assert e["code"] == "bad_request"
+            a = await ctl(6, "set_markers", colors=[{"name": "blue", "lo": [100, 120, 60], "hi": [130, 255, 255]}])
+            assert a["result"] == {"colors": 1}
+            e = await ctl(7, "set_markers", colors=[{"name": "x", "lo": [200, 0, 0], "hi": [10, 255, 255]}])
+            assert e["code"] == "bad_request"
+            a = await ctl(8, "get_status")
+            assert a["result"]["clients"]["ws"] == 1 and a["result"]["state"] == "tracking"
+            a = await ctl(9, "record_start", name="take_a")
+            assert a["result"] == {"take": "take_a"}
+            st = await recv_until(ws, lambda m: m["type"] == "state" and m["recording"])
+            assert st["recording"] is True
+            await recv_until(ws, lambda m: m["type"] == "frame")
+            a = await ctl(10, "record_stop")
+            assert a["result"]["take"] == "take1" and a["result"]["frames"] >= 1
+            e = await ctl(11, "record_stop")
+            assert e["code"] == "failed" and "not recording" in e["message"]
+            e = await ctl(12, "teleport")
+            assert e["code"] == "unknown_op"
+            e = await ctl(13, "calibrate_neutral", frames=-1)
+            assert e["code"] == "bad_request"
+            await ws.close()
+    run(main())
+
+
+def test_record_without_takes_engine_fails_clearly() -> None:
+    async def main() -> None:
+        async with running_server(source=FakeSource(), tracker=FakeTracker()) as server:
+            server.hub.recorder = None  # as in a build without the takes engine
+            ws, _ = await subscribed(server)
+            await ws.send(pk({"v": V, "type": "control", "id": 1, "op": "record_start", "args": {}}))
+            e = await recv_until(ws, lambda m: m["type"] == "error")
+            assert e["code"] == "failed" and "not available" in e["message"] and e["id"] == 1
+            await ws.close()
+    run(main())
+
+
+def test_token_required_for_control_and_optionally_read() -> None:
+    async def main() -> None:
+        async with running_server(source=FakeSource(), tracker=FakeTracker(), token="s3cret") as server:
+            ws, hello = await subscribed(server)  # anonymous read allowed by default
+            assert hello["control_token_required"] is True
+            await recv_until(ws, lambda m: m["type"] == "frame")
+            await ws.send(pk({"v": V, "type": "control", "id": 1, "op": "get_status", "args": {}}))
+            e = await recv_until(ws, lambda m: m["type"] == "error")
+            assert e["code"] == "unauthorized" and e["id"] == 1
+            await ws.send(pk({"v": V, "type": "control", "id": 2, "op": "get_status", "args": {}, "token": "nope"}))
+            e = await recv_until(ws, lambda m: m["type"] == "error")
+            assert e["code"] == "unauthorized"
+            await ws.send(pk({"v": V, "type": "control", "id": 3, "op": "get_status", "args": {}, "token": "s3cret"}))
+            a = await recv_until(ws, lambda m: m["type"] == "ack")
+            assert a["id"] == 3
+            await ws.close()
+        async with running_server(source=FakeSource(), tracker=FakeTracker(), token="s3cret",
+                                  allow_anonymous_read=False) as server:
+            ws, _ = await subscribed(server)
+            e = await recv_until(ws, lambda m: m["type"] == "error")
+            assert e["code"] == "unauthorized" and e["fatal"] is True
+            with pytest.raises(ConnectionClosed):
+                await asyncio.wait_for(ws.recv(), 5)
+            ws, _ = await subscribed(server, token="s3cret")
+            await recv_until(ws, lambda m: m["type"] == "frame")
+            await ws.close()
+    run(main())
+
+
+def test_client_that_never_reads_is_dropped_others_keep_up() -> None:
+    async def main() -> None:
+        # big frames (many markers would be more realistic; a big source makes the same point)
+        async with running_server(source=FakeSource(fps=100), tracker=FakeTracker(), ws_max_behind=0.5,
+                                  ws_sndbuf=4096) as server:
+            # a raw TCP client that handshakes, subscribes, then never reads
+            sock = socket.create_connection(("127.0.0.1", server.ws_port))
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+            key = "dGhlIHNhbXBsZSBub25jZQ=="
+            sock.sendall((f"GET / HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+                          f"Sec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n\r\n").encode())
+            payload = pk({"v": V, "type": "subscribe", "client": "stalled"})
+            mask = b"\x01\x02\x03\x04"
+            masked = bytes(b ^ mask[i % 4] for i, b in enumerate(payload))
+            sock.sendall(bytes([0x82, 0x80 | len(payload)]) + mask + masked)
+            good, _ = await subscribed(server)
+            t0 = time.monotonic()
+            got = 0
+            while time.monotonic() - t0 < 6.0:
+                m = up(await asyncio.wait_for(good.recv(), 5))
+                if m["type"] == "frame":
+                    got += 1
+                stalled = [c for c in server.ws.clients if c.client == "stalled"]
+                if got > 50 and not stalled:
+                    break
+            assert not [c for c in server.ws.clients if c.client == "stalled"], "stalled client not dropped"
+            assert got > 50
+            st = server.hub.status()
+            assert st["dropped"]["ws"] > 0  # the stalled one skipped frames before it was dropped
+            sock.close()
+            await good.close()
+    run(main())
+
+
+def test_client_disconnecting_mid_message() -> None:
+    async def main() -> None:
+        async with running_server(source=FakeSource(), tracker=FakeTracker()) as server:
+            good, _ = await subscribed(server)
+            for _ in range(3):
+                r, w = await asyncio.open_connection("127.0.0.1", server.ws_port)
+                w.write(b"GET / HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+                        b"Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n\r\n")
+                assert b"101" in await asyncio.wait_for(r.readline(), 5)
+                # a binary frame announcing 100 bytes, of which only 5 are sent
+                w.write(bytes([0x82, 0x80 | 100]) + b"\x00\x00\x00\x00" + b"\x85\xa1v\x92\x01")
+                await w.drain()
+                w.close()
+                # and one that drops in the middle of the handshake
+                r, w = await asyncio.open_connection("127.0.0.1", server.ws_port)
+                w.write(b"GET / HTTP/1.1\r\nHost: x\r\nUpg")
+                await w.drain()
+                w.close()
+            await asyncio.sleep(0.3)
+            await recv_until(good, lambda m: m["type"] == "frame")
+            # the broken connections are gone
+            assert [c.client for c in server.ws.clients] == ["test"]
+            await good.close()
+    run(main())
+
+
+def test_tracker_exception_is_state_error_not_fatal() -> None:
+    async def main() -> None:
+        tracker = FakeTracker(fail_on={5, 6, 7})
+        async with running_server(source=FakeSource(fps=60), tracker=tracker) as server:
+            ws, _ = await subscribed(server)
+            err = await recv_until(ws, lambda m: m["type"] == "state" and m["state"] == "error")
+            assert "fake tracker failure" in err["text"]
+            await recv_until(ws, lambda m: m["type"] == "state" and m["state"] == "tracking")
+            f = await recv_until(ws, lambda m: m["type"] == "frame")
+            assert f["state"] == "tracking"
+            await ws.close()
+    run(main())
+
+
+def test_preview_images_only_for_watchers() -> None:
+    async def main() -> None:
+        async with running_server(source=FakeSource(320, 240, fps=30), tracker=FakeTracker()) as server:
+            plain, _ = await subscribed(server)
+            watcher, _ = await subscribed(server, preview=True)
+            p = await recv_until(watcher, lambda m: m["type"] == "preview")
+            img = cv2.imdecode(np.frombuffer(p["jpeg"], np.uint8), cv2.IMREAD_COLOR)
+            assert img is not None and img.shape[1] == p["width"] == 320 and img.shape[0] == p["height"]
+            # change rate/size through the control op
+            await watcher.send(pk({"v": V, "type": "control", "id": 1, "op": "preview",
+                                   "args": {"on": True, "fps": 5, "width": 160}}))
+            a = await recv_until(watcher, lambda m: m["type"] == "ack")
+            assert a["result"] == {"on": True, "fps": 5.0, "width": 160}
+            p = await recv_until(watcher, lambda m: m["type"] == "preview" and m["width"] == 160)
+            assert p["height"] == 120
+            # the plain subscriber never gets previews
+            for _ in range(30):
+                m = up(await asyncio.wait_for(plain.recv(), 5))
+                assert m["type"] != "preview"
+            await plain.close()
+            await watcher.close()
+    run(main())
+
+
+def test_http_static_and_traversal() -> None:
+    async def main() -> None:
+        async with running_server(source=FakeSource(), tracker=FakeTracker()) as server:
+            base = f"http://127.0.0.1:{server.ws_port}"
+
+            def get(path: str) -> tuple[int, bytes, str]:
+                try:
+                    with urllib.request.urlopen(base + path, timeout=5) as r:
+                        return r.status, r.read(), r.headers.get("Content-Type", "")
+                except urllib.error.HTTPError as e:
+                    return e.code, b"", ""
+
+            loop = asyncio.get_running_loop()
+            status, body, ctype = await loop.run_in_executor(None, get, "/")
+            assert status == 200 and b"<html" in body.lower() and ctype.startswith("text/html")
+            status, body, ctype = await loop.run_in_executor(None, get, "/status.json")
+            assert status == 200 and b'"clients"' in body
+            for bad in ("/../pyproject.toml", "/%2e%2e/pyproject.toml", "/..%2fpyproject.toml",
+                        "//etc/passwd", "/.hidden", "/nope.html"):
+                status, _, _ = await loop.run_in_executor(None, get, bad)
+                assert status == 404, bad
+            # raw request with a literal ../ that urllib would normalise
+            r, w = await asyncio.open_connection("127.0.0.1", server.ws_port)
+            w.write(b"GET /../../etc/passwd HTTP/1.1\r\nHost: x\r\n\r\n")
+            line = await asyncio.wait_for(r.readline(), 5)
+            assert b"404" in line
+            w.close()
+    run(main())
