@@ -23,6 +23,8 @@ from .replay import ReplaySource, open_replay_source  # noqa: F401 - re-exported
 log = logging.getLogger(__name__)
 
 DEFAULT_DIR = os.environ.get("FACERELAY_TAKES", "takes")
+#: longest ``stop`` waits for the writer thread to drain (it is normally a few ms)
+STOP_WAIT = 2.0
 
 
 def _recorder_error(exc: Exception) -> Exception:
@@ -50,8 +52,10 @@ class HubRecorder:
             raise _recorder_error(exc) from None
 
     def stop(self) -> dict[str, Any]:
+        """Ends the take; waits at most STOP_WAIT s for the writer (``complete`` False if it is still
+        draining: it finishes in the background).  Call via ``asyncio.to_thread`` to never block the loop."""
         try:
-            return self.takes.stop()
+            return self.takes.stop(timeout=STOP_WAIT)
         except TakeError as exc:
             raise _recorder_error(exc) from None
 
