@@ -203,3 +203,23 @@ def test_async_iteration(demo: Path) -> None:
         return [f async for f in TakeSource(demo, speed=100.0).aframes()]
 
     assert asyncio.run(collect()) == recorded(demo)
+
+
+def test_take_with_other_name_order_is_remapped(tmp_path: Path) -> None:
+    from protocol.names import CHANNEL_NAMES, POINT_NAMES
+
+    points = ["future_point", *reversed(POINT_NAMES)]
+    channels = list(reversed(CHANNEL_NAMES))[:-1]  # the take lacks the first channel
+    p = tmp_path / "order.frtake"
+    w = TakeWriter.create_at(p, TakeHeader(points=points, channels=channels))
+    wire_points = [(1.0, 1.0, 1.0, True)] + [(float(i), 0.5, 1.0, True) for i, _ in enumerate(reversed(POINT_NAMES))]
+    w.write_frame(encode(Frame(seq=0, t_cap=1, t_send=1, size=(8, 8), points=wire_points,
+                               channels=[float(i) for i in range(len(channels))])))
+    w.close()
+    (_, f), = list(TakeSource(p).planned())
+    assert len(f.points) == len(POINT_NAMES) and len(f.channels) == len(CHANNEL_NAMES)
+    for j, name in enumerate(POINT_NAMES):
+        assert f.points[j][0] == float(list(reversed(POINT_NAMES)).index(name))
+    assert f.channels[0] is None
+    for j, name in enumerate(CHANNEL_NAMES[1:], start=1):
+        assert f.channels[j] == float(channels.index(name))
