@@ -1,16 +1,28 @@
 """Mouth detector (the paper's section 3.3.4): lip colour transform, threshold, hull, corners.
 
 1. the mouth ROI is scaled to a small work size and transformed with equation 9,
-   ``I = (2G - 2R - 0.5B) / 4``: lips (red dominant) are low, skin is higher;
-2. an Otsu threshold inside the ROI gives the lip mask (adaptive to light and skin tone);
-3. contours; the lip blob is the large blob nearest the ROI's expected mouth position
-   (the nostrils, also separated by eq. 9, sit at the ROI's top);
-4. the convex hull smooths the rugged contour; its extreme points give the corners
-   (centroid of the three extreme hull-contour points each side), and its boundary at the
-   middle column gives the outer top and bottom;
-5. inner points: along the middle columns the lip mask has two runs (upper, lower lip)
+   ``I = (2G - 2R - 0.5B) / 4``, negated (lips high) and divided by the brightness so that
+   shading and the light level do not read as lip colour;
+2. a geometric window from face proportions (below) says where a mouth can be: it keeps
+   the nostrils / nose shadow above and the chin shadow below out of the statistics;
+3. the face's own skin statistics in that window (median and robust spread, MAD) turn the
+   colour map into a z-score per pixel; the threshold is adaptive: Otsu on the window,
+   bounded to ``[Z_LOW, Z_SEED]`` skin spreads, with hysteresis (a blob is kept only if it
+   holds a clearly-lip seed pixel, ``z > Z_SEED``), so pale lips and noisy skin both work;
+4. contours; lip blobs = the blobs near the expected mouth centre, nostril-like blobs (small,
+   above the mouth centre) rejected, the pieces of a split lip merged;
+5. the convex hull smooths the rugged contour; its extreme points along the mouth axis give
+   the corners (centroid of the three extreme points each side), and its boundary along the
+   perpendicular through the middle gives the outer top and bottom;
+6. inner points: along the middle columns the lip mask has two runs (upper, lower lip)
    when the mouth is open; the gap between them is the opening.  Closed: one run, the
    inner points meet on the lip line (the darkest row of the grey image inside the lips).
+
+Geometry (fractions of the face box width W, the Haar box's unit; the average face):
+the mouth centre lies ~0.78 W below the box top (1.0-1.3 inter-pupil distances below the
+pupil line with IPD ~0.27-0.37 W), at the box's middle; the window spans the mouth at
+its widest (~1.1 IPD ~0.4 W) plus head-turn slack, from the upper lip (nostrils are
+~0.62 W below the box top) to an open jaw.
 """
 
 from __future__ import annotations
@@ -22,20 +34,26 @@ from .config import MouthConfig
 from .result import PointObs
 from .rois import Rect
 
-#: expected mouth centre in the ROI (fractions of its width / height), from eq. 6-7's ROI
-#: and the average face (mouth at ~0.80 of the face width below the box top)
-EXPECT_X, EXPECT_Y = 0.5, 0.48
-#: the ROI part whose histogram sets the lip threshold (cheeks + lips, no nose, no background)
-CORE_X0, CORE_X1, CORE_Y0, CORE_Y1 = 0.2, 0.8, 0.3, 0.8
-LIP_FRAC_MIN, LIP_FRAC_MAX = 0.05, 0.30
+#: expected mouth centre below the box top / across from its left, in box widths W
+EXPECT_DY, EXPECT_DX = 0.78, 0.50
+#: search window around the expected centre, in W: half width, extent above and below
+WIN_HALF_W, WIN_UP, WIN_DOWN = 0.30, 0.12, 0.22
+#: lip threshold bounds in robust skin spreads (z = (c - median) / (1.4826 MAD)) over the window
+Z_LOW, Z_SEED = 1.0, 3.0
+#: a blob whose centre is this far (W) above the expected centre and narrower than
+#: NOSTRIL_W is a nostril / nose shadow, not lips
+NOSTRIL_UP, NOSTRIL_W = 0.05, 0.18
+#: outer top/bottom edge search: column band half width and reach beyond the hull, in W
+EDGE_BAND, EDGE_REACH = 0.04, 0.05
 
 
 class MouthDetector:
     def __init__(self, config: MouthConfig | None = None) -> None:
         self.cfg = config or MouthConfig()
+        self.debug: dict[str, np.ndarray] = {}
 
-    def detect(self, frame: np.ndarray, roi: Rect, face: tuple[float, float, float, float]
-               ) -> dict[str, PointObs]:
+    def detect(self, frame: np.ndarray, roi: Rect, face: tuple[float, float, float, float],
+               pupils: dict[str, PointObs] | None = None) -> dict[str, PointObs]:
         x0, y0, rw, rh = roi
         if rw < 12 or rh < 12:
             return {}
@@ -44,56 +62,62 @@ class MouthDetector:
         img = crop if s >= 1.0 else cv2.resize(crop, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
         h, w = img.shape[:2]
         f = img.astype(np.float32)
-        # -I of eq. 9 (lips high), divided by the brightness so that shading and the light
-        # level do not read as lip colour (eq. 9 itself scales with the brightness)
         lip = (2.0 * f[:, :, 2] - 2.0 * f[:, :, 1] + 0.5 * f[:, :, 0]) / (4.0 * (f.sum(axis=2) + 30.0))
         lip = cv2.GaussianBlur(lip, (3, 3), 0)
-        lo, hi = float(lip.min()), float(lip.max())
-        if hi - lo < 1e-3:
+        # geometry in work pixels
+        fx, fy, fw, _ = face
+        U = fw * s
+        ex, ey = (fx + EXPECT_DX * fw - x0) * s, (fy + EXPECT_DY * fw - y0) * s
+        wx0, wx1 = int(max(0, ex - WIN_HALF_W * U)), int(min(w, ex + WIN_HALF_W * U + 1))
+        wy0, wy1 = int(max(0, ey - WIN_UP * U)), int(min(h, ey + WIN_DOWN * U + 1))
+        if wx1 - wx0 < 6 or wy1 - wy0 < 6:
             return {}
-        l8 = ((lip - lo) * (255.0 / (hi - lo))).astype(np.uint8)
-        # Otsu on the ROI's centre (lips + skin), so background and hair at the ROI's
-        # sides do not take part in choosing the lip/skin threshold
-        core = l8[int(CORE_Y0 * h):int(CORE_Y1 * h), int(CORE_X0 * w):int(CORE_X1 * w)]
-        level, _ = cv2.threshold(core, 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
-        # lips cover roughly 5-30 % of the core: keep Otsu within those bounds (a unimodal
-        # histogram, e.g. pale lips, would otherwise split the skin)
-        q_lo, q_hi = np.quantile(core, (1.0 - LIP_FRAC_MAX, 1.0 - LIP_FRAC_MIN))
-        level = float(min(max(level, q_lo), q_hi))
-        mask = (l8 > level).astype(np.uint8) * 255
+        win = lip[wy0:wy1, wx0:wx1]
+        med = float(np.median(win))
+        sig = 1.4826 * float(np.median(np.abs(win - med))) + 1e-6
+        z = (win - med) / sig
+        zc = np.clip(z, -4.0, 8.0)
+        z8 = ((zc + 4.0) * (255.0 / 12.0)).astype(np.uint8)
+        level, _ = cv2.threshold(z8, 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
+        zt = float(level) * 12.0 / 255.0 - 4.0
+        zt = min(max(zt, Z_LOW), Z_SEED)
+        mask = (z > zt).astype(np.uint8)
         mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, np.ones((2, 2), np.uint8))
-        contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-        if not contours:
+        n, labels, stats, cents = cv2.connectedComponentsWithStats(mask, connectivity=8)
+        if n <= 1:
             return {}
-        ex, ey = EXPECT_X * w, EXPECT_Y * h
-        best, best_cost = None, np.inf
-        for c in contours:
-            area = cv2.contourArea(c)
-            if area < 0.004 * w * h:
+        seeds = np.zeros(n, bool)
+        seeds[np.unique(labels[z > Z_SEED])] = True
+        self.debug = {"z": z, "mask": mask, "win": np.array([wx0, wy0, wx1, wy1])}
+        wh = (wy1 - wy0) * (wx1 - wx0)
+        lex, ley = ex - wx0, ey - wy0
+        best, best_cost = -1, np.inf
+        for k in range(1, n):
+            bx, by, bw, bh, area = stats[k]
+            if not seeds[k] or area < 0.01 * wh or bw < 0.08 * U:
                 continue
-            if cv2.boundingRect(c)[2] < 0.12 * w:
-                continue  # a nostril or a spot, not lips (the mouth is >0.25 of the ROI width)
-            bx, by, bw, bh = cv2.boundingRect(c)
-            cx, cy = bx + bw / 2.0, by + bh / 2.0
-            cost = np.hypot((cx - ex) / w, (cy - ey) / h) - 2.0 * area / (w * h)
+            cx, cy = cents[k]
+            if cy < ley - NOSTRIL_UP * U and bw < NOSTRIL_W * U:
+                continue
+            cost = np.hypot((cx - lex) / U, (cy - ley) / U) - 1.0 * area / wh
             if cost < best_cost:
-                best, best_cost = c, cost
-        if best is None:
+                best, best_cost = k, cost
+        if best < 0:
             return {}
-        # merge the pieces of a split lip (upper / lower lip apart when the mouth opens)
-        bx, by, bw, bh = cv2.boundingRect(best)
-        pts = [best.reshape(-1, 2)]
-        for c in contours:
-            if c is best or cv2.contourArea(c) < 0.002 * w * h:
+        bx, by, bw, bh, _ = stats[best]
+        keep = [best]
+        for k in range(1, n):
+            if k == best or not seeds[k] or stats[k, 4] < 0.005 * wh:
                 continue
-            cx, cy, cw, ch = cv2.boundingRect(c)
+            cx, cy, cw, ch, _ = stats[k]
             overlap = min(bx + bw, cx + cw) - max(bx, cx)
-            # a lip piece overlaps the blob horizontally and touches its band; the nostrils
-            # (narrow, well above the lips) do not
             gap = max(by - (cy + ch), cy - (by + bh))
-            if overlap > 0.4 * min(bw, cw) and cw > 0.35 * bw and gap < 0.08 * h:
-                pts.append(c.reshape(-1, 2))
-        allp = np.concatenate(pts).astype(np.float32)
+            above_nose = cy + ch < by and cents[k][1] < ley - NOSTRIL_UP * U and cw < NOSTRIL_W * U
+            if overlap > 0.4 * min(bw, cw) and gap < 0.08 * U and not above_nose:
+                keep.append(k)
+        sel = np.isin(labels, keep)
+        ys, xs = np.nonzero(sel)
+        allp = np.stack([xs + wx0, ys + wy0], axis=1).astype(np.float32)
         hull = cv2.convexHull(allp).reshape(-1, 2).astype(np.float64)
         if len(hull) < 3:
             return {}
@@ -104,9 +128,14 @@ class MouthDetector:
         ytop, ybot = self._hull_column(hull, midx)
         if ytop is None or ybot is None:
             return {}
-        to_src = lambda x, y: (x0 + (x + 0.5) / s - 0.5, y0 + (y + 0.5) / s - 0.5)  # noqa: E731
-        width = (right[0] - left[0]) / w
-        conf = float(max(0.0, min(1.0, width * 2.0)))
+
+        ytop, ybot = self._edges(lip, midx, ytop, ybot, wy0, wy1, U)
+
+        def to_src(x: float, y: float) -> tuple[float, float]:
+            return (x0 + (x + 0.5) / s - 0.5, y0 + (y + 0.5) / s - 0.5)
+
+        width = (right[0] - left[0]) / U
+        conf = float(max(0.0, min(1.0, width * 4.0)))
         out = {
             "mouth_r": PointObs(*to_src(*left), conf),   # actor's right = image left
             "mouth_l": PointObs(*to_src(*right), conf),
@@ -114,24 +143,51 @@ class MouthDetector:
             "mouth_bottom": PointObs(*to_src(midx, ybot), conf),
         }
         if self.cfg.inner:
-            inner = self._inner(mask, img, midx, ytop, ybot)
+            full = np.zeros((h, w), np.uint8)
+            full[wy0:wy1, wx0:wx1] = sel
+            inner = self._inner(full, img, midx, ytop, ybot)
             if inner is not None:
                 out["mouth_inner_top"] = PointObs(*to_src(midx, inner[0]), conf * 0.8)
                 out["mouth_inner_bottom"] = PointObs(*to_src(midx, inner[1]), conf * 0.8)
         return out
 
     @staticmethod
+    def _edges(lip: np.ndarray, midx: float, ytop: float, ybot: float, wy0: int, wy1: int, U: float
+               ) -> tuple[float, float]:
+        """Outer lip edges on the vertical profile of the colour map through the mouth middle.
+
+        The hull's top/bottom only bracket the lips (a pale philtrum or a flushed chin can join
+        the lip blob); the lip boundary itself is the sharpest colour edge near each: skin->lip
+        (rising) above the middle, lip->skin (falling) below it.
+        """
+        w = lip.shape[1]
+        half = max(1, int(round(EDGE_BAND * U)))
+        c0, c1 = max(0, int(round(midx)) - half), min(w, int(round(midx)) + half + 1)
+        prof = lip[wy0:wy1, c0:c1].mean(axis=1)
+        if prof.size < 5:
+            return ytop, ybot
+        grad = np.gradient(prof)
+        mid = 0.5 * (ytop + ybot) - wy0
+        reach = EDGE_REACH * U
+        ys = np.arange(prof.size, dtype=np.float64)
+        up = (ys >= ytop - wy0 - reach) & (ys <= mid)
+        dn = (ys >= mid) & (ys <= ybot - wy0 + reach)
+        if up.any():
+            ytop = wy0 + float(ys[up][np.argmax(grad[up])])
+        if dn.any():
+            ybot = wy0 + float(ys[dn][np.argmin(grad[dn])])
+        return ytop, ybot
+
+    @staticmethod
     def _hull_column(hull: np.ndarray, x: float) -> tuple[float | None, float | None]:
         """Top and bottom y where the vertical line at ``x`` crosses the hull polygon."""
-        ys = []
-        n = len(hull)
-        for i in range(n):
-            (x1, y1), (x2, y2) = hull[i], hull[(i + 1) % n]
-            if (x1 - x) * (x2 - x) <= 0 and x1 != x2:
-                ys.append(y1 + (x - x1) * (y2 - y1) / (x2 - x1))
-        if len(ys) < 2:
+        a, b = hull, np.roll(hull, -1, axis=0)
+        cross = ((a[:, 0] - x) * (b[:, 0] - x) <= 0) & (a[:, 0] != b[:, 0])
+        if cross.sum() < 2:
             return None, None
-        return min(ys), max(ys)
+        a, b = a[cross], b[cross]
+        ys = a[:, 1] + (x - a[:, 0]) * (b[:, 1] - a[:, 1]) / (b[:, 0] - a[:, 0])
+        return float(ys.min()), float(ys.max())
 
     @staticmethod
     def _inner(mask: np.ndarray, img: np.ndarray, midx: float, ytop: float, ybot: float
@@ -143,7 +199,6 @@ class MouthDetector:
         if b - t < 3:
             return None
         col = (mask[t:b, c0:c1] > 0).mean(axis=1) >= 0.5
-        # gap = the longest run of non-lip rows strictly inside the lips
         idx = np.flatnonzero(col)
         if idx.size == 0:
             return None
@@ -155,7 +210,6 @@ class MouthDetector:
             k = int(np.argmax(ends - starts))
             if ends[k] - starts[k] >= 1:
                 return (t + first + starts[k] - 0.5, t + first + ends[k] - 0.5)
-        # closed: the lip line = the darkest row inside the lips
         g = cv2.cvtColor(img[t + first:t + last + 1, c0:c1], cv2.COLOR_BGR2GRAY).mean(axis=1)
         yl = t + first + float(np.argmin(g))
         return (yl, yl)
