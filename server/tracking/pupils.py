@@ -39,6 +39,52 @@ EYE_TOP_FRAC = 0.45
 REACH_MARGIN = 0.33
 
 
+#: temporal prior: weight (the rest is flat) and sigma (fraction of the eye ROI width, ~0.2
+#: IPD: a saccade moves the iris at most about its own diameter between frames)
+PRIOR_WEIGHT = 0.5
+PRIOR_SIGMA = 0.22
+#: sub-pixel centre: centroid of the objective above this fraction of its maximum
+SUBPIX_FRAC = 0.8
+#: iris radius as a fraction of the eye ROI width (iris diameter ~0.19 IPD, ROI ~0.86 IPD)
+IRIS_R = 0.11
+
+
+def timm_barth(img: np.ndarray, region: np.ndarray, sigma: float, darkf: np.ndarray,
+               max_grad: int = 160) -> np.ndarray:
+    """Timm & Barth (2011) eye-centre objective on ``img`` for the pixels of ``region``.
+
+    For a centre c: mean over strong gradients g_i at x_i of max(0, d_i . g_i)^2, d_i the
+    unit vector c -> x_i (the iris is darker than the sclera: its edge gradients point
+    away from the centre), weighted by the darkness at c.  Vectorised: centres x gradients.
+    """
+    sm = cv2.GaussianBlur(img, (0, 0), max(0.6, 0.35 * sigma)).astype(np.float32)
+    gx = cv2.Sobel(sm, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(sm, cv2.CV_32F, 0, 1, ksize=3)
+    mag = np.hypot(gx, gy)
+    grow = cv2.dilate(region.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    mv = mag[grow]
+    out = np.full(img.shape, -1.0, np.float32)
+    if mv.size < 8:
+        return out
+    thr = float(mv.mean() + 0.3 * mv.std())
+    gys, gxs = np.nonzero(grow & (mag > thr))
+    if gxs.size < 4:
+        return out
+    gm = mag[gys, gxs]
+    if gxs.size > max_grad:
+        keep = np.argpartition(gm, -max_grad)[-max_grad:]
+        gys, gxs, gm = gys[keep], gxs[keep], gm[keep]
+    ux, uy = gx[gys, gxs] / gm, gy[gys, gxs] / gm
+    cys, cxs = np.nonzero(region)
+    dx = gxs[None, :] - cxs[:, None].astype(np.float32)
+    dy = gys[None, :] - cys[:, None].astype(np.float32)
+    nrm = np.sqrt(dx * dx + dy * dy) + 1e-6
+    dot = np.maximum(0.0, (dx * ux[None, :] + dy * uy[None, :]) / nrm)
+    obj = (dot * dot).mean(axis=1)
+    out[cys, cxs] = obj * darkf[cys, cxs]
+    return out
+
+
 @dataclass(slots=True)
 class EyeObs:
     pupil: tuple[float, float] | None
@@ -60,6 +106,10 @@ class PupilDetector:
     def __init__(self, config: PupilConfig | None = None) -> None:
         self.cfg = config or PupilConfig()
         self._grid_cache: dict[tuple[int, int, bool], np.ndarray] = {}
+        self._disc_cache: dict[int, np.ndarray] = {}
+        self._mgrid: dict[tuple[int, int], np.ndarray] = {}
+        #: last pupil per eye (inner_right) in ROI-width units from the ROI's top-left
+        self._prev: dict[bool, tuple[float, float]] = {}
 
     def _radius(self, h: int, w: int, inner_right: bool) -> np.ndarray:
         key = (h, w, inner_right)
@@ -113,32 +163,62 @@ class PupilDetector:
         peak_level = vmin + self.cfg.peak_fraction * (vmax - vmin)
         level = min(float(cdf_level), peak_level)
         mask = ((dark >= level) & region).astype(np.uint8)
-        n, labels, stats, cents = cv2.connectedComponentsWithStats(mask, connectivity=8)
+        n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
         if n <= 1:
             return EyeObs(None, 0.0)
         darkf = dark.astype(np.float32)
-        best, best_score = -1, -1.0
-        for i in range(1, n):
-            area = stats[i, cv2.CC_STAT_AREA]
-            if area < 2:
-                continue
-            m = labels == i
-            score = float(darkf[m].sum() - level * area)
-            if score > best_score:
-                best, best_score = i, score
-        if best < 0:
-            return EyeObs(None, 0.0)
-        m = labels == best
-        wts = darkf[m] - level + 1.0
-        ys, xs = np.nonzero(m)
-        px = float((xs * wts).sum() / wts.sum())
-        py = float((ys * wts).sum() / wts.sum())
+        px, py = self._refine(img, darkf, labels, region, w, inner_right)
+        self._prev[inner_right] = (px / w, py / w)
         contrast = (vmax - float(np.median(vals))) / 255.0
         conf = float(min(1.0, contrast * 4.0))
         pupil = (x0 + (px + 0.5) / s - 0.5, y0 + (py + 0.5) / s - 0.5)
         inner, outer, cconf = self._corners(dark, px, py, w, h, inner_right)
         to_src = (lambda p: None if p is None else (x0 + (p[0] + 0.5) / s - 0.5, y0 + (p[1] + 0.5) / s - 0.5))
         return EyeObs(pupil, conf, to_src(inner), to_src(outer), cconf)
+
+    def _refine(self, img: np.ndarray, darkf: np.ndarray, labels: np.ndarray, region: np.ndarray,
+                w: int, key: bool) -> tuple[float, float]:
+        # 5. best-rated candidate: CDF blobs rated by the Timm & Barth objective (iris edges
+        # pointing away from the centre) x darkness, at their best pixel
+        tb = timm_barth(img, region, IRIS_SIGMA * w, darkf)
+        cand = labels > 0
+        # the iris may extend an iris radius beyond the CDF blob (pale irises: the blob is
+        # the dark pupil / lash part of it)
+        r = max(1, int(round(IRIS_R * w)))
+        cand = cv2.dilate(cand.astype(np.uint8), self._disc(r)) > 0
+        sc = np.where(cand & region, tb, -1.0)
+        prev = self._prev.get(key)
+        if prev is not None and PRIOR_WEIGHT > 0:
+            # temporal prior: the pupil moved little since the last frame (ROI-relative)
+            yy, xx = self._grid(*sc.shape)
+            d2 = (xx - prev[0] * w) ** 2 + (yy - prev[1] * w) ** 2
+            prior = (1.0 - PRIOR_WEIGHT) + PRIOR_WEIGHT * np.exp(-d2 / (2.0 * (PRIOR_SIGMA * w) ** 2))
+            sc = np.where(sc > 0, sc * prior, sc)
+        iy, ix = np.unravel_index(int(np.argmax(sc)), sc.shape)
+        # sub-pixel: centroid of the objective's top within ~half an iris radius
+        r = max(1, int(round(0.5 * IRIS_R * w)))
+        ya, yb, xa, xb = max(0, iy - r), iy + r + 1, max(0, ix - r), ix + r + 1
+        win = sc[ya:yb, xa:xb]
+        top = float(sc[iy, ix])
+        wts = np.clip(win - SUBPIX_FRAC * top, 0, None)
+        yy, xx = np.mgrid[ya:ya + win.shape[0], xa:xa + win.shape[1]]
+        sw = float(wts.sum())
+        if sw <= 0:
+            return float(ix), float(iy)
+        cx, cy = float((xx * wts).sum() / sw), float((yy * wts).sum() / sw)
+        return cx, cy
+
+    def _grid(self, h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+        g = self._mgrid.get((h, w))
+        if g is None:
+            g = self._mgrid[(h, w)] = np.mgrid[0:h, 0:w].astype(np.float32)
+        return g[0], g[1]
+
+    def _disc(self, r: int) -> np.ndarray:
+        k = self._disc_cache.get(r)
+        if k is None:
+            k = self._disc_cache[r] = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+        return k
 
     def _corners(self, dark: np.ndarray, px: float, py: float, w: int, h: int, inner_right: bool
                  ) -> tuple[tuple[float, float] | None, tuple[float, float] | None, float]:
