@@ -89,9 +89,12 @@ class AsyncClient(ClientBase):
                     await transport.send(data)
                 except Exception:
                     pass
-        if self._task is not None:
-            self._task.cancel()
-            await asyncio.gather(self._task, return_exceptions=True)
+        task = self._task
+        if task is not None:
+            # the loop also checks _closing: asyncio.wait_for in Python 3.11 can swallow a cancellation
+            while not task.done():
+                task.cancel()
+                await asyncio.wait({task}, timeout=0.5)
         self._fail_waiters(ClientClosed("the client was closed"))
         self._set_state(ConnectionState.CLOSED)
         if self._frame_event is not None:
@@ -292,7 +295,7 @@ class AsyncClient(ClientBase):
         transport = self._transport
         await self._flush()
         hello_at: float | None = None
-        while True:
+        while not self._closing:
             deadline = conn.next_deadline()
             now = time.monotonic()
             wait = POLL if deadline is None else min(POLL, max(0.0, deadline - now))
@@ -305,6 +308,7 @@ class AsyncClient(ClientBase):
             await self._flush()
             if end is not None:
                 return _stable(hello_at), end
+        return _stable(hello_at), "closed"
 
 
 class connect:

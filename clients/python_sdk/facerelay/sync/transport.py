@@ -34,6 +34,9 @@ class WebSocketTransport:
         try:
             ws = ws_connect(url.url, max_size=codec.MAX_SERVER_MESSAGE, open_timeout=timeout, compression=None,
                             user_agent_header=f"facerelay-python/{__version__}", max_queue=64)
+            # entering the context gives the connection whether connect() returned it (websockets < 18)
+            # or a connecter (the announced future default); it also avoids the 17.x legacy warning
+            ws = ws.__enter__()
         except (InvalidURI, InvalidHandshake, OSError, TimeoutError) as exc:
             raise ConnectionLost(f"cannot connect to {url.url}: {exc or type(exc).__name__}") from exc
         return cls(ws)

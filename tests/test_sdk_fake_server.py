@@ -1,0 +1,302 @@
+"""SDK clients (asyncio and threaded, WebSocket and UDP) against the in-process facerelay.testing.FakeServer."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import threading
+import time
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import pytest
+
+facerelay = pytest.importorskip("facerelay", reason="SDK not installed: pip install ./clients/python_sdk")
+from facerelay import Backoff, ConnectionState  # noqa: E402
+from facerelay.testing import FakeServer  # noqa: E402
+
+pytestmark = pytest.mark.timeout(60)
+FAST = Backoff(initial=0.05, maximum=0.2, jitter=0.0)
+
+
+@pytest.fixture
+def server() -> Iterator[FakeServer]:
+    srv = FakeServer(fps=100).start()
+    yield srv
+    srv.stop()
+
+
+def _url(srv: FakeServer, transport: str) -> str:
+    return srv.ws_url if transport == "ws" else srv.udp_url
+
+
+def _wait_until(cond: Callable[[], bool], limit: float = 10.0) -> None:
+    end = time.monotonic() + limit
+    while not cond():
+        if time.monotonic() > end:
+            raise AssertionError("condition not reached")
+        time.sleep(0.01)
+
+
+def _sdk_threads() -> list[threading.Thread]:
+    return [t for t in threading.enumerate() if t.name.startswith("facerelay ")]
+
+
+def _open_fds() -> int:
+    return len(os.listdir("/proc/self/fd")) if os.path.isdir("/proc/self/fd") else 0
+
+
+@pytest.mark.parametrize("transport", ["ws", "udp"])
+def test_async_frames_are_typed_and_ordered(server: FakeServer, transport: str) -> None:
+    async def main() -> list[facerelay.Frame]:
+        got = []
+        async with facerelay.connect(_url(server, transport), buffer=100) as client:
+            assert client.state is ConnectionState.CONNECTED
+            assert client.layout is not None and client.layout.session == server.session
+            async for frame in client.frames():
+                got.append(frame)
+                if len(got) == 20:
+                    break
+        assert client.state is ConnectionState.CLOSED
+        return got
+
+    frames = asyncio.run(main())
+    seqs = [f.seq for f in frames]
+    assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
+    f = frames[-1]
+    assert isinstance(f.points["pupil_l"], facerelay.Point) and f.points["pupil_l"].valid
+    assert isinstance(f.channels.mouth_open, float) and f.channels["head_scale"] == f.channels.head_scale
+    assert set(f.arkit) <= set(n for n, _, _ in f.layout.arkit) and "jawOpen" in f.arkit
+    assert f.state == "tracking" and f.face is not None and isinstance(f.latency, float)
+
+
+@pytest.mark.parametrize("transport", ["ws", "udp"])
+def test_async_control_ack_error_and_timeout(transport: str) -> None:
+    srv = FakeServer(control_errors={"set_mode": ("failed", "no markers configured")}).start()
+
+    async def main() -> None:
+        async with facerelay.connect(_url(srv, transport), control_timeout=0.5) as client:
+            assert await client.calibrate_neutral() == {"frames": 15}
+            assert await client.calibrate_neutral(30) == {"frames": 30}
+            assert await client.start_recording("t1") == {"take": "t1"}
+            assert (await client.stop_recording())["frames"] == 42
+            assert await client.set_option("smoothing", "none") == {"name": "smoothing", "value": "none"}
+            colors = [{"name": "blue", "lo": [100, 120, 60], "hi": [130, 255, 255], "role": "all"}]
+            assert await client.set_markers(colors) == {"colors": 1}
+            assert (await client.get_status())["session"] == srv.session
+            with pytest.raises(facerelay.ControlError) as exc:
+                await client.set_mode("markers")
+            assert exc.value.code == "failed" and "no markers" in str(exc.value)
+            with pytest.raises(facerelay.ControlError) as exc2:
+                await client.control("no_such_op")
+            assert exc2.value.code == "unknown_op"
+            srv.answer_controls = False
+            with pytest.raises(facerelay.ControlTimeout):
+                await client.get_status()
+            assert client._conn.pending_controls == 0
+
+    try:
+        asyncio.run(main())
+    finally:
+        srv.stop()
+
+
+def test_udp_control_is_retried_with_the_same_id() -> None:
+    srv = FakeServer(drop_udp_controls=2).start()
+
+    async def main() -> dict[str, Any]:
+        async with facerelay.connect(srv.udp_url, retry_interval=0.05, control_timeout=5.0) as client:
+            result = await client.calibrate_neutral()
+            assert client.stats.control_retries >= 2
+            return result
+
+    try:
+        assert asyncio.run(main()) == {"frames": 15}
+        ids = [c.id for t, c in srv.controls if t == "udp"]
+        assert len(ids) >= 3 and len(set(ids)) == 1
+    finally:
+        srv.stop()
+
+
+@pytest.mark.parametrize("transport", ["ws", "udp"])
+def test_version_mismatch_is_a_clear_error(transport: str) -> None:
+    srv = FakeServer(version=(2, 0)).start()
+    try:
+        async def main() -> None:
+            async with facerelay.connect(_url(srv, transport)):
+                pass
+
+        with pytest.raises(facerelay.VersionMismatch, match="2.0"):
+            asyncio.run(main())
+        with pytest.raises(facerelay.VersionMismatch):
+            facerelay.Client(_url(srv, transport)).start()
+        assert not _sdk_threads()
+    finally:
+        srv.stop()
+
+
+@pytest.mark.parametrize("transport", ["ws", "udp"])
+def test_async_reconnects_after_server_restart(server: FakeServer, transport: str) -> None:
+    states: list[ConnectionState] = []
+
+    async def main() -> None:
+        async with facerelay.connect(_url(server, transport), backoff=FAST, on_state=states.append,
+                                     stale_after=1.0) as client:
+            first = await client.recv(timeout=5)
+            old_session = first.session
+            await asyncio.to_thread(server.restart)
+            while True:
+                frame = await client.recv(timeout=10)
+                if frame.session != old_session:
+                    break
+            assert frame.session == server.session
+            assert client.stats.reconnects >= 1 and client.state is ConnectionState.CONNECTED
+            assert await client.get_status() is not None
+
+    asyncio.run(main())
+    assert states[0] is ConnectionState.CONNECTING and ConnectionState.RECONNECTING in states
+    i = states.index(ConnectionState.RECONNECTING)
+    assert ConnectionState.CONNECTED in states[i:] and states[-1] is ConnectionState.CLOSED
+
+
+def test_without_reconnect_the_iterator_raises_connection_lost(server: FakeServer) -> None:
+    async def main() -> None:
+        async with facerelay.connect(server.ws_url, reconnect=False) as client:
+            await client.recv(timeout=5)
+            await asyncio.to_thread(server.stop)
+            with pytest.raises(facerelay.ConnectionLost):
+                async for _ in client.frames():
+                    pass
+            assert client.state is ConnectionState.CLOSED and isinstance(client.error, facerelay.ConnectionLost)
+
+    asyncio.run(main())
+
+
+@pytest.mark.parametrize("transport", ["ws", "udp"])
+def test_no_server_gives_up_clearly(transport: str) -> None:
+    srv = FakeServer().start()
+    url = _url(srv, transport)
+    srv.stop()  # nothing listens on these ports now
+
+    async def main() -> None:
+        async with facerelay.connect(url, backoff=Backoff(initial=0.01, jitter=0.0, max_attempts=2),
+                                     stale_after=0.3, open_timeout=20):
+            pass
+
+    with pytest.raises(facerelay.ConnectionLost):
+        asyncio.run(main())
+
+    async def main2() -> None:
+        async with facerelay.connect(url, open_timeout=0.3, stale_after=0.2):
+            pass
+
+    with pytest.raises(facerelay.ConnectionLost, match="could not connect"):
+        asyncio.run(main2())
+
+
+def test_slow_consumer_latest_frame_semantics(server: FakeServer) -> None:
+    async def main() -> None:
+        async with facerelay.connect(server.ws_url) as client:
+            await client.recv(timeout=5)
+            before = client.stats.frames
+            await asyncio.sleep(0.5)  # the application is busy; frames keep arriving
+            assert client.stats.frames > before + 5
+            assert len(client._buffer) <= 1
+            frame = await client.recv(timeout=5)
+            assert frame is client.latest() or frame.seq < client.latest().seq
+            assert client.stats.buffer_dropped >= client.stats.frames - before - 2
+
+    asyncio.run(main())
+
+
+def test_slow_consumer_bounded_buffer(server: FakeServer) -> None:
+    async def main() -> None:
+        async with facerelay.connect(server.udp_url, buffer=5) as client:
+            await client.recv(timeout=5)
+            await asyncio.sleep(0.5)
+            assert len(client._buffer) == 5
+            seqs = [(await client.recv(timeout=1)).seq for _ in range(5)]
+            assert seqs == list(range(seqs[0], seqs[0] + 5))  # the newest 5, in order
+            assert client.stats.buffer_dropped > 0
+
+    asyncio.run(main())
+
+
+@pytest.mark.parametrize("transport", ["ws", "udp"])
+def test_sync_client_latest_callback_control_and_clean_close(server: FakeServer, transport: str) -> None:
+    fds = _open_fds()
+    seen: list[int] = []
+    client = facerelay.Client(_url(server, transport), on_frame=lambda f: seen.append(f.seq))
+    assert client.latest() is None and client.state is ConnectionState.CLOSED
+    client.start()
+    try:
+        assert client.state is ConnectionState.CONNECTED and client.running
+        _wait_until(lambda: len(seen) >= 10)
+        latest = client.latest()
+        assert latest is not None and latest.channels.mouth_open is not None
+        assert client.calibrate_neutral() == {"frames": 15}
+        assert client.get_status()["session"] == server.session
+        frame = client.recv(timeout=5)
+        assert frame.seq >= latest.seq
+        if transport == "udp":
+            _wait_until(lambda: server.udp_subscribers == 1)
+    finally:
+        client.close()
+    assert not client.running and not _sdk_threads() and client.state is ConnectionState.CLOSED
+    assert seen == sorted(seen)
+    with pytest.raises(facerelay.ClientClosed):
+        client.get_status()
+    if transport == "udp":
+        _wait_until(lambda: server.udp_subscribers == 0)  # unsubscribed on close
+    else:
+        _wait_until(lambda: server.ws_clients == 0)
+    if fds:
+        _wait_until(lambda: _open_fds() <= fds)
+
+
+@pytest.mark.parametrize("transport", ["ws", "udp"])
+def test_sync_client_reconnects_after_server_restart(server: FakeServer, transport: str) -> None:
+    states: list[ConnectionState] = []
+    with facerelay.Client(_url(server, transport), backoff=FAST, on_state=states.append, stale_after=1.0) as client:
+        _wait_until(lambda: client.latest() is not None)
+        old = client.latest().session
+        server.restart()
+        _wait_until(lambda: client.latest() is not None and client.latest().session != old)
+        assert client.stats.reconnects >= 1
+        assert client.set_mode("markers") == {"mode": "markers"}
+    assert ConnectionState.RECONNECTING in states and states[-1] is ConnectionState.CLOSED
+    assert not _sdk_threads()
+
+
+def test_sync_frames_iterator_ends_on_close(server: FakeServer) -> None:
+    client = facerelay.Client(server.ws_url, buffer=10).start()
+    got: list[int] = []
+
+    def reader() -> None:
+        for f in client.frames():
+            got.append(f.seq)
+
+    t = threading.Thread(target=reader)
+    t.start()
+    _wait_until(lambda: len(got) >= 5)
+    client.close()
+    t.join(5)
+    assert not t.is_alive() and got == sorted(got)
+
+
+def test_async_close_wakes_waiting_readers(server: FakeServer) -> None:
+    async def main() -> None:
+        client = await facerelay.connect(server.ws_url)
+        async def consume() -> int:
+            n = 0
+            async for _ in client.frames():
+                n += 1
+            return n
+        task = asyncio.create_task(consume())
+        await asyncio.sleep(0.2)
+        await client.close()
+        assert await asyncio.wait_for(task, 5) > 0
+        with pytest.raises(facerelay.ClientClosed):
+            await client.get_status()
+
+    asyncio.run(main())
