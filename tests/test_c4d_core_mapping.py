@@ -265,8 +265,8 @@ def test_bake_with_reduction_and_points():
     frames = [make_frame(schema, i, {"mouth_open": 0.25}, t_cap=T0 + i * 33_333,
                          points={"pupil_l": (320.0 + i, 240.0)}) for i in range(30)]
     plan = bake.plan_bake(frames, [mp.MappingRow("mouth_open", mp.Target("userdata", "u"))], doc_fps=30,
-                          points=mp.PointsConfig(enabled=True, scale=1.0), tolerance=1e-4)
-    assert plan.tracks[mp.Target("userdata", "u")] == [(0, 0.25), (28, 0.25)]  # 0..0.967 s at 30 fps
+                          points=mp.PointsConfig(enabled=True, scale=1.0), tolerance=1e-3)
+    assert plan.tracks[mp.Target("userdata", "u")] == [(0, 0.25), (29, 0.25)]  # frames 0..29 at 30 fps
     xs = plan.tracks[mp.Target("psr", "FR_pupil_l", "pos.x")]
     assert len(xs) == 2 and xs[0][1] == pytest.approx(0.0) and plan.keys_before_reduction > plan.key_count
-    assert xs[-1][0] == 28 and math.isclose(xs[-1][1], 28.0, rel_tol=1e-3)  # 1 px per frame
+    assert xs[-1][0] == 29 and math.isclose(xs[-1][1], 29.0, rel_tol=1e-3)  # 1 px per frame

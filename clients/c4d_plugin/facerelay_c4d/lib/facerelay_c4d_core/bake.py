@@ -10,6 +10,7 @@ linear interpolation between the kept ones reproduces; baked keys are meant to b
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Dict, List, Optional, Sequence, Tuple
 
@@ -19,6 +20,7 @@ from .mapping import Mapper, MappingRow, PointsConfig, Target
 from .seqnum import seq_diff
 
 Key = Tuple[int, float]
+FRAME_SLACK = 0.01
 
 
 @dataclass(frozen=True)
@@ -136,8 +138,10 @@ def plan_bake(frames: Sequence[FaceFrame], rows: Sequence[MappingRow], doc_fps: 
     last_frame = start_frame
     for target, s in samples.items():
         t_first, t_last = s[0][0], s[-1][0]
-        k0 = int(-(-t_first * fps // 1))  # ceil
-        k1 = int(t_last * fps + 1e-9)
+        # frames within 1/100 frame of a sample count as covered (capture times in whole µs
+        # make 30 frames at 33333 µs end a hair before 1 s)
+        k0 = int(math.ceil(t_first * fps - FRAME_SLACK))
+        k1 = int(math.floor(t_last * fps + FRAME_SLACK))
         keys: List[Key] = []
         hint = 0
         for k in range(k0, k1 + 1):

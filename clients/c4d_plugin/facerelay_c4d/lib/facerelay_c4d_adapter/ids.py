@@ -1,0 +1,67 @@
+"""Plugin and parameter IDs.  Parameter IDs must equal res/description/tfacerelay.h (a test checks it).
+
+PLUGIN IDS ARE PLACEHOLDERS: 1000001 and 1000002 are in Maxon's range for local testing
+(1000001-1000010).  Before distributing the plugin, get two unique IDs from
+https://developers.maxon.net/forum/pid and put them here (nothing else needs to change).
+"""
+
+PLUGIN_ID_TAG = 1000001  # placeholder: test range, replace with a registered ID
+PLUGIN_ID_MESSAGE = 1000002  # placeholder: test range, replace with a registered ID
+
+DESCRIPTION = "Tfacerelay"
+
+# connection
+FR_GROUP_CONNECTION = 1000
+FR_TRANSPORT = 1001
+FR_TRANSPORT_UDP = 0
+FR_TRANSPORT_WS = 1
+FR_HOST = 1002
+FR_UDP_PORT = 1003
+FR_WS_PORT = 1004
+FR_TOKEN = 1005
+FR_STREAM = 1006
+FR_CONNECT = 1007
+FR_DISCONNECT = 1008
+FR_AUTOCONNECT = 1009
+FR_LIVE = 1010
+FR_STATUS = 1011
+
+# mapping
+FR_GROUP_MAPPING = 1100
+FR_MAPPING = 1101
+FR_FILL_DEFAULT = 1102
+FR_MAPPING_INFO = 1103
+FR_POINTS_ENABLE = 1110
+FR_POINTS_SCALE = 1111
+FR_POINTS_MIRROR = 1112
+FR_POINTS_CREATE = 1113
+
+# calibration
+FR_GROUP_CALIBRATION = 1200
+FR_NEUTRAL_MODE = 1201
+FR_NEUTRAL_SERVER = 0
+FR_NEUTRAL_LOCAL = 1
+FR_SET_NEUTRAL = 1202
+FR_RANGE_START = 1203
+FR_RANGE_STOP = 1204
+FR_CALIB_RESET = 1205
+FR_CALIB_DATA = 1206
+FR_CALIB_INFO = 1207
+
+# recording and baking
+FR_GROUP_RECORD = 1300
+FR_REC_ARM = 1301
+FR_REC_STOP = 1302
+FR_REC_INFO = 1303
+FR_BAKE = 1304
+FR_BAKE_START = 1305
+FR_BAKE_REDUCE = 1306
+FR_BAKE_TOLERANCE = 1307
+FR_BAKE_MATCH_FPS = 1308
+FR_BAKE_CLEAR = 1309
+FR_BAKE_TIME = 1310
+FR_BAKE_TIME_CAPTURE = 0
+FR_BAKE_TIME_SOURCE = 1
+
+#: parameters shown greyed out (written by the plugin, read by the user)
+READ_ONLY = (FR_STATUS, FR_MAPPING_INFO, FR_CALIB_DATA, FR_CALIB_INFO, FR_REC_INFO)

@@ -1,0 +1,109 @@
+"""Key writing (MAIN THREAD ONLY: called from the tag's button handler, never from Execute).
+
+One undo step for the whole bake: ``StartUndo`` ... ``EndUndo``.  One track per target: an existing
+track for the same DescID is reused (its keys optionally flushed), a new one is created with
+``CTrack(node, descid)`` + ``InsertTrackSorted`` + ``AddUndo(UNDOTYPE_NEWOBJ)``.  Keys are added with
+``CCurve.AddKey(BaseTime(frame, fps))``, ``CKey.SetValue``, ``SetKeyDefault`` and linear interpolation
+(the bake plan's key reduction assumes linear segments).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, List
+
+import c4d
+
+from facerelay_c4d_core.bake import BakePlan
+from facerelay_c4d_core.mapping import Target
+
+from .sink import Sink
+
+
+@dataclass
+class BakeReport:
+    tracks_created: int = 0
+    tracks_reused: int = 0
+    keys: int = 0
+    skipped: List[Target] = field(default_factory=list)
+    fps: int = 0
+
+    def text(self) -> str:
+        out = "baked %d keys on %d tracks at %d fps" % (self.keys, self.tracks_created + self.tracks_reused, self.fps)
+        if self.skipped:
+            out += "; %d targets not found (%s)" % (len(self.skipped), ", ".join(t.text() for t in self.skipped[:4]))
+        return out
+
+
+def write_plan(doc: Any, host: Any, plan: BakePlan, sink: Sink, clear_existing: bool = True) -> BakeReport:
+    report = BakeReport(fps=plan.fps)
+    doc.StartUndo()
+    try:
+        if plan.set_document_fps:
+            doc.AddUndo(c4d.UNDOTYPE_CHANGE_SMALL, doc)
+            doc.SetFps(plan.set_document_fps)
+        fps = plan.fps
+        for target, keys in plan.tracks.items():
+            handle = sink.resolve(host, doc, target)
+            if handle is None:
+                report.skipped.append(target)
+                continue
+            node, descid = handle.node, handle.track_descid
+            track = node.FindCTrack(descid)
+            if track is None:
+                track = c4d.CTrack(node, descid)
+                node.InsertTrackSorted(track)
+                doc.AddUndo(c4d.UNDOTYPE_NEWOBJ, track)
+                report.tracks_created += 1
+            else:
+                doc.AddUndo(c4d.UNDOTYPE_CHANGE, track)
+                report.tracks_reused += 1
+            curve = track.GetCurve()
+            if clear_existing:
+                curve.FlushKeys()
+            for frame, value in keys:
+                added = curve.AddKey(c4d.BaseTime(frame, fps))
+                if added is None:
+                    continue
+                key = added["key"]
+                key.SetValue(curve, value * handle.scale)
+                curve.SetKeyDefault(doc, added["nidx"])
+                key.SetInterpolation(curve, c4d.CINTERPOLATION_LINEAR)
+                report.keys += 1
+        if plan.tracks and doc.GetMaxTime().GetFrame(fps) < plan.last_frame:
+            doc.AddUndo(c4d.UNDOTYPE_CHANGE_SMALL, doc)
+            doc.SetMaxTime(c4d.BaseTime(plan.last_frame, fps))
+    finally:
+        doc.EndUndo()
+    c4d.EventAdd()
+    return report
+
+
+def create_point_nulls(doc: Any, host: Any, names: List[str], prefix: str, sink: Sink) -> int:
+    """Null objects ``prefix + name`` under a "FaceRelay Points" null below ``host`` (one undo)."""
+    created = 0
+    doc.StartUndo()
+    try:
+        parent = None
+        for child in host.GetChildren():
+            if child.GetName() == "FaceRelay Points":
+                parent = child
+        if parent is None:
+            parent = c4d.BaseObject(c4d.Onull)
+            parent.SetName("FaceRelay Points")
+            parent.InsertUnder(host)
+            doc.AddUndo(c4d.UNDOTYPE_NEWOBJ, parent)
+        for name in names:
+            full = prefix + name
+            if Sink.find_object(host, doc, full) is not None:
+                continue
+            null = c4d.BaseObject(c4d.Onull)
+            null.SetName(full)
+            null.InsertUnderLast(parent)
+            doc.AddUndo(c4d.UNDOTYPE_NEWOBJ, null)
+            created += 1
+    finally:
+        doc.EndUndo()
+    sink.invalidate()
+    c4d.EventAdd()
+    return created
