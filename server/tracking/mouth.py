@@ -11,12 +11,15 @@
    holds a clearly-lip seed pixel, ``z > Z_SEED``), so pale lips and noisy skin both work;
 4. contours; lip blobs = the blobs near the expected mouth centre, nostril-like blobs (small,
    above the mouth centre) rejected, the pieces of a split lip merged;
-5. the convex hull smooths the rugged contour; its extreme points along the mouth axis give
-   the corners (centroid of the three extreme points each side), and its boundary along the
-   perpendicular through the middle gives the outer top and bottom;
-6. inner points: along the middle columns the lip mask has two runs (upper, lower lip)
-   when the mouth is open; the gap between them is the opening.  Closed: one run, the
-   inner points meet on the lip line (the darkest row of the grey image inside the lips).
+5. the convex hull smooths the rugged contour; its boundary on the middle column brackets
+   the lips, and the outer top / bottom are the sharpest colour edges near it on the
+   vertical profile through the middle (skin->lip rising above, lip->skin falling below);
+   the corners are the extreme lip pixels (centroid of the three extreme ones each side)
+   within a band around the middle line between top and bottom;
+6. no inner lip points: measured on the real clips, the gap between the lip runs (teeth,
+   a red tongue, a moustache) put them off by 0.1-0.35 IPD and their opening correlated
+   worse with the reference than the outer top/bottom distance, so the detector reports
+   the outer points only (``MouthConfig.inner`` is currently not used).
 
 Geometry (fractions of the face box width W, the Haar box's unit; the average face):
 the mouth centre lies ~0.78 W below the box top (1.0-1.3 inter-pupil distances below the
@@ -37,14 +40,18 @@ from .rois import Rect
 #: expected mouth centre below the box top / across from its left, in box widths W
 EXPECT_DY, EXPECT_DX = 0.78, 0.50
 #: search window around the expected centre, in W: half width, extent above and below
-WIN_HALF_W, WIN_UP, WIN_DOWN = 0.30, 0.12, 0.22
+WIN_HALF_W, WIN_UP, WIN_DOWN = 0.25, 0.12, 0.22
 #: lip threshold bounds in robust skin spreads (z = (c - median) / (1.4826 MAD)) over the window
-Z_LOW, Z_SEED = 1.0, 3.0
+Z_LOW, Z_SEED = 1.0, 3.5
 #: a blob whose centre is this far (W) above the expected centre and narrower than
 #: NOSTRIL_W is a nostril / nose shadow, not lips
 NOSTRIL_UP, NOSTRIL_W = 0.05, 0.18
 #: outer top/bottom edge search: column band half width and reach beyond the hull, in W
 EDGE_BAND, EDGE_REACH = 0.04, 0.05
+#: the corners are taken from the lip pixels within this distance (W) of the mouth's middle
+#: line (half way between the outer top and bottom): the corners lie on that line, while a
+#: flushed cheek or a moustache joins the lip blob above or below it
+CORNER_BAND = 0.05
 
 
 class MouthDetector:
@@ -130,6 +137,12 @@ class MouthDetector:
             return {}
 
         ytop, ybot = self._edges(lip, midx, ytop, ybot, wy0, wy1, U)
+        near = np.abs(allp[:, 1] - 0.5 * (ytop + ybot)) < CORNER_BAND * U + 0.5 * max(0.0, ybot - ytop) * 0.5
+        if near.sum() >= 6:
+            band = allp[near]
+            order = np.argsort(band[:, 0])
+            left = band[order[:3]].astype(np.float64).mean(axis=0)
+            right = band[order[-3:]].astype(np.float64).mean(axis=0)
 
         def to_src(x: float, y: float) -> tuple[float, float]:
             return (x0 + (x + 0.5) / s - 0.5, y0 + (y + 0.5) / s - 0.5)
@@ -142,13 +155,6 @@ class MouthDetector:
             "mouth_top": PointObs(*to_src(midx, ytop), conf),
             "mouth_bottom": PointObs(*to_src(midx, ybot), conf),
         }
-        if self.cfg.inner:
-            full = np.zeros((h, w), np.uint8)
-            full[wy0:wy1, wx0:wx1] = sel
-            inner = self._inner(full, img, midx, ytop, ybot)
-            if inner is not None:
-                out["mouth_inner_top"] = PointObs(*to_src(midx, inner[0]), conf * 0.8)
-                out["mouth_inner_bottom"] = PointObs(*to_src(midx, inner[1]), conf * 0.8)
         return out
 
     @staticmethod
@@ -188,28 +194,3 @@ class MouthDetector:
         a, b = a[cross], b[cross]
         ys = a[:, 1] + (x - a[:, 0]) * (b[:, 1] - a[:, 1]) / (b[:, 0] - a[:, 0])
         return float(ys.min()), float(ys.max())
-
-    @staticmethod
-    def _inner(mask: np.ndarray, img: np.ndarray, midx: float, ytop: float, ybot: float
-               ) -> tuple[float, float] | None:
-        h, w = mask.shape
-        cx = int(round(midx))
-        c0, c1 = max(0, cx - 1), min(w, cx + 2)
-        t, b = max(0, int(np.floor(ytop))), min(h, int(np.ceil(ybot)) + 1)
-        if b - t < 3:
-            return None
-        col = (mask[t:b, c0:c1] > 0).mean(axis=1) >= 0.5
-        idx = np.flatnonzero(col)
-        if idx.size == 0:
-            return None
-        first, last = idx[0], idx[-1]
-        inside = ~col[first:last + 1]
-        if inside.any():
-            runs = np.diff(np.concatenate(([0], inside.astype(np.int8), [0])))
-            starts, ends = np.flatnonzero(runs == 1), np.flatnonzero(runs == -1)
-            k = int(np.argmax(ends - starts))
-            if ends[k] - starts[k] >= 1:
-                return (t + first + starts[k] - 0.5, t + first + ends[k] - 0.5)
-        g = cv2.cvtColor(img[t + first:t + last + 1, c0:c1], cv2.COLOR_BGR2GRAY).mean(axis=1)
-        yl = t + first + float(np.argmin(g))
-        return (yl, yl)
