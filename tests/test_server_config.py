@@ -1,0 +1,83 @@
+"""The server's settings model: command line > environment > TOML file > defaults, validation."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import pytest
+
+from server.config import ServerSettings, SettingsError, add_arguments, load_settings, settings_from_args
+
+
+@pytest.fixture(autouse=True)
+def clean_env(monkeypatch: pytest.MonkeyPatch) -> None:
+    import os
+
+    for key in list(os.environ):
+        if key.startswith("FACERELAY_"):
+            monkeypatch.delenv(key)
+
+
+def parse(*argv: str) -> ServerSettings:
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    return settings_from_args(p.parse_args(list(argv)))
+
+
+def test_defaults_are_documented_values() -> None:
+    s = parse()
+    assert (s.host, s.ws_port, s.udp_port) == ("127.0.0.1", 8765, 8766)
+    assert s.source == "auto" and s.realtime and not s.loop and s.allow_anonymous_read
+    assert s.heartbeat == 1.0 and s.udp_ttl == 5.0 and s.ws_max_behind == 5.0
+    assert not s.control_token_required
+
+
+def test_priority_cli_over_env_over_toml(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    cfg = tmp_path / "server.toml"
+    cfg.write_text('ws_port = 9001\nudp_port = 9002\nsource = "synthetic"\nloop = true\n')
+    s = parse("--config", str(cfg))
+    assert (s.ws_port, s.udp_port, s.source, s.loop) == (9001, 9002, "synthetic", True)
+    monkeypatch.setenv("FACERELAY_WS_PORT", "9100")
+    monkeypatch.setenv("FACERELAY_LOOP", "false")
+    s = parse("--config", str(cfg))
+    assert (s.ws_port, s.udp_port, s.loop) == (9100, 9002, False)
+    s = parse("--config", str(cfg), "--ws-port", "9200", "--loop", "--no-realtime", "--log-level", "debug")
+    assert (s.ws_port, s.loop, s.realtime, s.log_level) == (9200, True, False, "DEBUG")
+
+
+def test_token_from_env_and_required_beyond_loopback(monkeypatch: pytest.MonkeyPatch) -> None:
+    with pytest.raises(SettingsError, match="--token"):
+        parse("--host", "0.0.0.0")
+    monkeypatch.setenv("FACERELAY_TOKEN", "abc")
+    s = parse("--host", "0.0.0.0")
+    assert s.control_token_required and s.token_value == "abc" and not s.read_token_required
+    assert "abc" not in repr(s)  # the secret is not logged
+    s = parse("--host", "0.0.0.0", "--no-allow-anonymous-read")
+    assert s.read_token_required
+    monkeypatch.delenv("FACERELAY_TOKEN")
+    with pytest.raises(SettingsError, match="needs --token"):
+        parse("--no-allow-anonymous-read")
+    assert parse("--host", "::1").is_loopback and parse("--host", "localhost").is_loopback
+
+
+def test_clear_messages_for_bad_values(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    with pytest.raises(SettingsError) as e:
+        load_settings({"ws_port": 70000, "heartbeat": 0})
+    text = str(e.value)
+    assert "--ws-port (env FACERELAY_WS_PORT)" in text and "--heartbeat" in text
+    monkeypatch.setenv("FACERELAY_UDP_TTL", "lots")
+    with pytest.raises(SettingsError, match="--udp-ttl"):
+        load_settings({})
+    monkeypatch.delenv("FACERELAY_UDP_TTL")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("ws_prot = 1\n")
+    with pytest.raises(SettingsError, match="unknown setting 'ws_prot'"):
+        load_settings({}, bad)
+    bad.write_text("ws_port = [\n")
+    with pytest.raises(SettingsError, match="not valid TOML"):
+        load_settings({}, bad)
+    with pytest.raises(SettingsError, match="not found"):
+        load_settings({}, tmp_path / "missing.toml")
+    with pytest.raises(SystemExit):
+        parse("--tracker", "magic")  # choices are enforced by the parser

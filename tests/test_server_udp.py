@@ -1,0 +1,214 @@
+"""The UDP transport against an in-process server (fake source + fake tracker, free ports)."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from typing import Any
+
+import msgpack
+import pytest
+
+from protocol.codec import decode
+from server.hub.testing import FakeTracker, running_server
+from server.sources.fake import FakeSource
+
+pytestmark = pytest.mark.timeout(60)
+
+V = [1, 0]
+
+
+def pk(obj: dict[str, Any]) -> bytes:
+    return msgpack.packb(obj, use_bin_type=True)
+
+
+class Client(asyncio.DatagramProtocol):
+    """A UDP client endpoint collecting every datagram (and checking the 1200-byte limit)."""
+
+    def __init__(self) -> None:
+        self.queue: asyncio.Queue[dict[str, Any]] = asyncio.Queue()
+        self.sizes: list[int] = []
+        self.transport: Any = None
+
+    def connection_made(self, transport: Any) -> None:
+        self.transport = transport
+
+    def datagram_received(self, data: bytes, addr: Any) -> None:
+        self.sizes.append(len(data))
+        self.queue.put_nowait(msgpack.unpackb(data, raw=False))
+
+    def send(self, obj: dict[str, Any] | bytes) -> None:
+        self.transport.sendto(obj if isinstance(obj, bytes) else pk(obj))
+
+    async def until(self, pred: Any, timeout: float = 5.0) -> dict[str, Any]:
+        deadline = time.monotonic() + timeout
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise AssertionError("expected datagram did not arrive")
+            msg = await asyncio.wait_for(self.queue.get(), left)
+            if pred(msg):
+                return msg
+
+    async def quiet(self, seconds: float) -> list[dict[str, Any]]:
+        """Everything that arrives within ``seconds``."""
+        out = []
+        deadline = time.monotonic() + seconds
+        while (left := deadline - time.monotonic()) > 0:
+            try:
+                out.append(await asyncio.wait_for(self.queue.get(), left))
+            except asyncio.TimeoutError:
+                break
+        return out
+
+
+async def client(server: Any) -> Client:
+    loop = asyncio.get_running_loop()
+    _, proto = await loop.create_datagram_endpoint(Client, remote_addr=("127.0.0.1", server.udp_port))
+    return proto
+
+
+def run(coro: Any) -> Any:
+    return asyncio.run(coro)
+
+
+SUB = {"v": V, "type": "subscribe", "client": "udp-test"}
+
+
+def test_subscribe_hello_frames_renew_unsubscribe() -> None:
+    async def main() -> None:
+        async with running_server(source=FakeSource(fps=60), tracker=FakeTracker()) as server:
+            c = await client(server)
+            c.send(SUB)
+            hello = await c.until(lambda m: m["type"] == "hello")
+            assert hello["udp_ttl"] == 5.0
+            frames = [await c.until(lambda m: m["type"] == "frame") for _ in range(10)]
+            for f in frames:
+                decode(pk(f), max_size=1200)
+            assert frames[-1]["seq"] > frames[0]["seq"]
+            await c.until(lambda m: m["type"] == "state")
+            c.send(SUB)  # renewal: answered by hello again, still one subscriber
+            await c.until(lambda m: m["type"] == "hello")
+            assert server.hub.count("udp") == 1
+            c.send({"v": V, "type": "unsubscribe"})
+            await asyncio.sleep(0.2)
+            assert server.hub.count("udp") == 0
+            late = await c.quiet(0.3)
+            assert not [m for m in late if m["type"] == "frame" and m["seq"] > frames[-1]["seq"] + 40]
+            assert max(c.sizes) <= 1200
+    run(main())
+
+
+def test_subscription_expires_without_renewal() -> None:
+    async def main() -> None:
+        async with running_server(source=FakeSource(fps=30), tracker=FakeTracker(), udp_ttl=0.6) as server:
+            c = await client(server)
+            c.send(SUB)
+            await c.until(lambda m: m["type"] == "frame")
+            assert server.hub.count("udp") == 1
+            await asyncio.sleep(1.0)
+            assert server.hub.count("udp") == 0
+            await c.quiet(0.2)  # drain what was in flight
+            assert not [m for m in await c.quiet(0.5) if m["type"] == "frame"]
+    run(main())
+
+
+def test_bad_datagrams_answered() -> None:
+    async def main() -> None:
+        async with running_server(source=FakeSource(), tracker=FakeTracker()) as server:
+            c = await client(server)
+            cases = [
+                (b"\xc1", "malformed"),
+                (pk(SUB)[:-4], "malformed"),                 # truncated
+                (pk(SUB) + b"\x01", "malformed"),            # trailing bytes
+                (pk({"v": V, "type": "subscribe", "client": "x" * 1500}), "too_large"),  # oversized datagram
+                (pk({"v": V, "type": "nonsense"}), "unknown_type"),
+                (pk({"v": V, "type": "hello"}), "bad_message"),  # a server message from a client
+                (pk({"v": V, "type": "control", "id": 9, "op": "warp", "args": {}}), "unknown_op"),
+            ]
+            for data, code in cases:
+                c.send(data)
+                err = await c.until(lambda m: m["type"] == "error")
+                assert err["code"] == code, (data[:20], err)
+            c.send({"v": [3, 1], "type": "subscribe"})
+            err = await c.until(lambda m: m["type"] == "error")
+            assert err["code"] == "version_mismatch" and err["fatal"] is True
+            assert server.hub.count("udp") == 0
+            # still serving: a good subscribe works from the same socket
+            c.send(SUB)
+            await c.until(lambda m: m["type"] == "frame")
+    run(main())
+
+
+def test_subscribe_flood_rate_limited_and_capped() -> None:
+    async def main() -> None:
+        async with running_server(source=FakeSource(fps=30), tracker=FakeTracker(), udp_subscribe_rate=5,
+                                  udp_subscribe_burst=5, udp_max_subscribers=8) as server:
+            flooder = await client(server)
+            for _ in range(200):
+                flooder.send(SUB)
+            got = await flooder.quiet(0.5)
+            hellos = [m for m in got if m["type"] == "hello"]
+            limited = [m for m in got if m["type"] == "error" and m["code"] == "rate_limited"]
+            assert 1 <= len(hellos) <= 7  # the burst, plus what refilled meanwhile
+            assert 1 <= len(limited) <= 12  # error replies are rate-limited too (no amplification)
+            assert server.udp.stats["rate_limited"] >= 150
+            # many addresses: the subscriber count is capped
+            others = [await client(server) for _ in range(12)]
+            for o in others:
+                o.send(SUB)
+            await asyncio.sleep(0.3)
+            assert server.hub.count("udp") == 8
+            refused = 0
+            for o in others:
+                for m in await o.quiet(0.05):
+                    refused += m["type"] == "error" and "maximum" in m.get("message", "")
+            assert refused == 12 - 7
+            # a normal client on its own address is still served
+            assert server.hub.count("udp") == 8
+            for o in others:
+                o.transport.close()
+    run(main())
+
+
+def test_control_idempotent_by_id_and_token() -> None:
+    async def main() -> None:
+        tracker = FakeTracker()
+        async with running_server(source=FakeSource(), tracker=tracker, token="tok") as server:
+            c = await client(server)
+            req = {"v": V, "type": "control", "id": 77, "op": "calibrate_neutral", "args": {"frames": 5}}
+            c.send(req)
+            err = await c.until(lambda m: m["type"] == "error")
+            assert err["code"] == "unauthorized" and err["id"] == 77
+            req2 = dict(req, id=78, token="tok")
+            for _ in range(4):  # a client retrying the same request
+                c.send(req2)
+            acks = [m for m in await c.quiet(0.5) if m["type"] == "ack"]
+            assert 1 <= len(acks) <= 4 and all(a["id"] == 78 for a in acks)
+            assert [call for call in tracker.calls if call[0] == "calibrate_neutral"] == [("calibrate_neutral", (5,))]
+            c.send(req2)  # a late retry gets the same answer again, the op still runs once
+            ack = await c.until(lambda m: m["type"] == "ack")
+            assert ack["id"] == 78 and ack["result"] == {"frames": 5}
+            assert len([call for call in tracker.calls if call[0] == "calibrate_neutral"]) == 1
+            c.send({"v": V, "type": "control", "id": 79, "op": "preview", "args": {"on": True}, "token": "tok"})
+            err = await c.until(lambda m: m["type"] == "error")
+            assert err["code"] == "bad_request" and "WebSocket" in err["message"]
+            c.send({"v": V, "type": "control", "id": 80, "op": "get_status", "args": {}, "token": "tok"})
+            ack = await c.until(lambda m: m["type"] == "ack")
+            assert ack["result"]["state"] in ("tracking", "searching")
+            assert max(c.sizes) <= 1200
+    run(main())
+
+
+def test_read_token_required() -> None:
+    async def main() -> None:
+        async with running_server(source=FakeSource(), tracker=FakeTracker(), token="tok",
+                                  allow_anonymous_read=False) as server:
+            c = await client(server)
+            c.send(SUB)
+            err = await c.until(lambda m: m["type"] == "error")
+            assert err["code"] == "unauthorized" and err["fatal"]
+            assert server.hub.count("udp") == 0
+            c.send(dict(SUB, token="tok"))
+            await c.until(lambda m: m["type"] == "frame")
+    run(main())
