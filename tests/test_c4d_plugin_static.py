@@ -1,0 +1,111 @@
+"""C4D plugin: every file parses as Python 3.9, imports only the standard library and itself, the core
+never imports c4d, no top-level third-party package names, and the description files agree."""
+
+from __future__ import annotations
+
+import ast
+import re
+import sys
+from pathlib import Path
+
+import pytest
+
+from fake_c4d.paths import LIB_DIR, PLUGIN_DIR
+
+PY_FILES = sorted(list(PLUGIN_DIR.rglob("*.py")) + list(PLUGIN_DIR.rglob("*.pyp")))
+OWN = {"facerelay_c4d_core", "facerelay_c4d_adapter"}
+C4D_MODULES = {"c4d", "maxon"}
+STDLIB = set(sys.stdlib_module_names)
+
+
+def _imports(tree: ast.AST):
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            for alias in node.names:
+                yield node.lineno, alias.name.split(".")[0], 0
+        elif isinstance(node, ast.ImportFrom):
+            yield node.lineno, (node.module or "").split(".")[0], node.level
+
+
+def test_plugin_has_python_files():
+    names = {p.name for p in PY_FILES}
+    assert {"facerelay_c4d.pyp", "receiver.py", "tag.py", "msgpack_lite.py", "smoke_test_c4dpy.py"} <= names
+
+
+@pytest.mark.parametrize("path", PY_FILES, ids=[str(p.relative_to(PLUGIN_DIR)) for p in PY_FILES])
+def test_parses_as_python_3_9(path: Path):
+    src = path.read_text(encoding="utf-8")
+    tree = ast.parse(src, filename=str(path), feature_version=(3, 9))
+    # feature_version does not catch every newer construct: check the ones 3.9 lacks at run time
+    for node in ast.walk(tree):
+        assert not isinstance(node, getattr(ast, "Match", ())), "match statement in %s" % path
+        if isinstance(node, ast.With) and len(node.items) > 1 and src.splitlines()[node.lineno - 1].rstrip().endswith("("):
+            pytest.fail("parenthesised context managers in %s:%d" % (path, node.lineno))
+    # `X | Y` in annotations is fine only with postponed evaluation
+    if re.search(r":\s*\w[\w\[\], ]*\s\|\s", src) or re.search(r"->\s*\w[\w\[\], ]*\s\|\s", src):
+        assert "from __future__ import annotations" in src, "PEP 604 unions need postponed annotations (3.9)"
+
+
+@pytest.mark.parametrize("path", PY_FILES, ids=[str(p.relative_to(PLUGIN_DIR)) for p in PY_FILES])
+def test_imports_only_stdlib_c4d_and_itself(path: Path):
+    tree = ast.parse(path.read_text(encoding="utf-8"), feature_version=(3, 9))
+    in_core = LIB_DIR / "facerelay_c4d_core" in path.parents
+    for lineno, top, level in _imports(tree):
+        if level > 0 or top == "__future__":
+            continue
+        where = "%s:%d" % (path.relative_to(PLUGIN_DIR), lineno)
+        if in_core:
+            assert top not in C4D_MODULES, "the core must not import c4d (%s)" % where
+        assert top in STDLIB or top in OWN or top in C4D_MODULES, "non-stdlib import %r at %s" % (top, where)
+
+
+def test_no_top_level_third_party_package_names():
+    lib_entries = {p.name for p in LIB_DIR.iterdir()}
+    assert lib_entries <= OWN, lib_entries
+    # nothing importable as a top-level third-party name: only the two private packages in lib/,
+    # and the plugin folder itself holds no modules besides the .pyp and the c4dpy smoke test
+    root_modules = {p.name for p in PLUGIN_DIR.iterdir() if p.suffix in (".py", ".pyp") or (p / "__init__.py").exists()}
+    assert root_modules == {"facerelay_c4d.pyp", "smoke_test_c4dpy.py"}, root_modules
+
+
+# ------------------------------------------------------------------------- description files
+
+RES = PLUGIN_DIR / "res"
+
+
+def _h_ids():
+    text = (RES / "description" / "tfacerelay.h").read_text()
+    return {m.group(1): int(m.group(2)) for m in re.finditer(r"^\s*(FR_\w+)\s*=\s*(\d+),", text, re.M)}
+
+
+def test_header_matches_python_ids():
+    from fake_c4d.paths import core_on_path
+
+    core_on_path()
+    src = (LIB_DIR / "facerelay_c4d_adapter" / "ids.py").read_text()
+    py = {m.group(1): int(m.group(2)) for m in re.finditer(r"^(FR_\w+) = (\d+)", src, re.M)}
+    assert py == _h_ids() and py
+    plugin_ids = [int(v) for v in re.findall(r"^PLUGIN_ID_\w+ = (\d+)", src, re.M)]
+    assert all(1000001 <= v <= 1000010 for v in plugin_ids), "placeholder IDs must stay in the test range"
+
+
+def test_res_and_str_agree():
+    res = (RES / "description" / "tfacerelay.res").read_text()
+    assert res.count("{") == res.count("}")
+    assert re.search(r"CONTAINER Tfacerelay\s*\{\s*NAME Tfacerelay;\s*INCLUDE Texpression;", res)
+    used = set(re.findall(r"\b(FR_\w+)\b", res))
+    h = _h_ids()
+    assert used <= set(h), used - set(h)
+    groups = {n for n in h if n.startswith("FR_GROUP_")}
+    assert groups <= used
+    strings = [RES / "strings_us" / "description" / "tfacerelay.str",
+               RES / "strings_en-US" / "description" / "tfacerelay.str"]
+    assert strings[0].read_text() == strings[1].read_text()
+    text = strings[0].read_text()
+    assert text.strip().startswith("STRINGTABLE Tfacerelay") and text.count("{") == text.count("}")
+    named = set(re.findall(r"^\s*(FR_\w+)\s+\"", text, re.M))
+    assert used <= named, used - named  # every parameter and cycle entry has a label
+    assert '"FaceRelay"' in text
+    assert "_DUMMY_ELEMENT_" in (RES / "c4d_symbols.h").read_text()
+    png = (RES / "icons" / "tfacerelay.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n"
