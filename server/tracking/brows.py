@@ -25,7 +25,19 @@ from .result import PointObs
 from .rois import Rect
 
 #: brow ROI around the pupil, in IPD: (outward, inward, top above pupil, bottom above pupil)
-BROW_OUT, BROW_IN, BROW_TOP, BROW_BOTTOM = 0.62, 0.45, 0.80, 0.10
+BROW_OUT, BROW_IN, BROW_TOP, BROW_BOTTOM = 0.60, 0.42, 0.60, 0.10
+#: blur sigmas in IPD: coarse (wrinkles and lashes gone), fine (pixel noise)
+COARSE_SIGMA, FINE_SIGMA = 0.05, 0.015
+#: half the brow's thickness in IPD (brows are ~0.08-0.12 IPD thick at the head)
+BROW_HALF = 0.045
+#: a brow spans at least this many IPD
+MIN_SPAN = 0.3
+#: the brow's mid point (arch peak) lies ~2/3 of the way from the inner to the outer end
+MID_FRAC = 0.64
+#: hysteresis: low threshold as a fraction of the Otsu level of the band response
+HYST_FRAC = 0.3
+#: horizontal gaps up to this many IPD (sparse hairs of the tail, a lighter head) are bridged
+GAP = 0.06
 #: population IPD as a fraction of the Haar face-box width (measured over all clip frames)
 IPD_PER_FACE_W = 0.37
 
@@ -67,7 +79,7 @@ class BrowDetector:
                 continue
             roi = self.brow_roi(side, (p.x, p.y), ipd, w, h)
             self.last_rois[f"brow_{side}"] = roi
-            found = self._detect_one(gray, roi, side)
+            found = self._detect_one(gray, roi, side, ipd)
             if found is not None:
                 inner, mid, outer, conf = found
                 out[f"brow_{side}_inner"] = PointObs(inner[0], inner[1], conf)
@@ -75,19 +87,23 @@ class BrowDetector:
                 out[f"brow_{side}_outer"] = PointObs(outer[0], outer[1], conf)
         return out
 
-    def _detect_one(self, gray: np.ndarray, roi: Rect, side: str):
+    def _detect_one(self, gray: np.ndarray, roi: Rect, side: str, ipd: float):
         x0, y0, rw, rh = roi
         if rw < 8 or rh < 6:
             return None
         crop = gray[y0:y0 + rh, x0:x0 + rw]
-        s = min(1.0, self.cfg.work_px / rw)
+        # work scale: ``work_px`` pixels per IPD (the ROI is ~1 IPD wide)
+        s = min(1.0, self.cfg.work_px / max(ipd, 1.0))
         img = crop if s >= 1.0 else cv2.resize(crop, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
         h, w = img.shape
-        # coarse: strong blur + vertical Sobel + adaptive threshold -> thickest blob = anchor
-        k = max(3, (w // 6) | 1)
-        strong = cv2.GaussianBlur(img, (k, k), 0)
+        u = ipd * s  # one IPD in work pixels
+        if h < 6 or w < 8:
+            return None
+        # coarse: strong blur (wrinkles, lashes gone) + vertical Sobel + adaptive threshold:
+        # the thickest "bright above, dark below" blob (the brow's upper edge) = anchor
+        strong = cv2.GaussianBlur(img, (0, 0), max(1.0, COARSE_SIGMA * u))
         dy = cv2.Sobel(strong, cv2.CV_32F, 0, 1, ksize=3)
-        top_edge = np.clip(-dy, 0, None)  # bright above, dark below: the brow's upper edge
+        top_edge = np.clip(-dy, 0, None)
         if float(top_edge.max()) < 1.0:
             return None
         te = cv2.normalize(top_edge, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
@@ -95,21 +111,41 @@ class BrowDetector:
         n, labels, stats, cents = cv2.connectedComponentsWithStats(coarse, connectivity=8)
         if n <= 1:
             return None
-        # thickest = largest area (ties: widest)
         a = int(np.argmax(stats[1:, cv2.CC_STAT_AREA] * 1000 + stats[1:, cv2.CC_STAT_WIDTH])) + 1
         ax, ay = float(cents[a][0]), float(cents[a][1])
-        # fine: Gaussian blur + darkness band below the anchor edge
-        fine = cv2.GaussianBlur(img, (3, 3), 0)
-        _, band = cv2.threshold(fine, 0, 255, cv2.THRESH_BINARY_INV | cv2.THRESH_OTSU)
-        n2, lab2, st2, c2 = cv2.connectedComponentsWithStats(band, connectivity=8)
+        # fine: Gaussian blur + Sobel; the brow is a dark *band*: a falling edge half a brow
+        # thickness above and a rising edge half a thickness below (hair has no bright skin
+        # above it, a thin glasses rim no band width) -> band response, Otsu, blobs
+        fine = cv2.GaussianBlur(img, (0, 0), max(0.7, FINE_SIGMA * u))
+        fdy = cv2.Sobel(fine, cv2.CV_32F, 0, 1, ksize=3)
+        t = max(1, int(round(BROW_HALF * u)))
+        fall = np.zeros_like(fdy)
+        rise = np.zeros_like(fdy)
+        fall[t:] = -fdy[:-t]      # edge above: bright -> dark going down
+        rise[:-t] = fdy[t:]       # edge below: dark -> bright going down
+        band = np.minimum(fall, rise)
+        band = np.clip(band, 0, None)
+        if float(band.max()) < 1.0:
+            return None
+        bn = cv2.normalize(band, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+        thr, bmask = cv2.threshold(bn, 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
+        n2, lab2, st2, c2 = cv2.connectedComponentsWithStats(bmask, connectivity=8)
         if n2 <= 1:
             return None
-        d = np.hypot(c2[1:, 0] - ax, c2[1:, 1] - ay) - 0.02 * st2[1:, cv2.CC_STAT_AREA]
-        big = st2[1:, cv2.CC_STAT_WIDTH] >= 0.3 * w
+        # candidate nearest the anchor (big blobs favoured: a brow spans > 0.3 IPD)
+        d = np.hypot(c2[1:, 0] - ax, c2[1:, 1] - ay) - 0.5 * st2[1:, cv2.CC_STAT_WIDTH]
+        big = st2[1:, cv2.CC_STAT_WIDTH] >= MIN_SPAN * u
         if big.any():
             d = np.where(big, d, np.inf)
         b = int(np.argmin(d)) + 1
-        blob = (lab2 == b).astype(np.uint8)
+        # hysteresis: the brow's thin tail is weaker than its head; grow the chosen blob
+        # into the connected pixels above a fraction of the Otsu level
+        low = (bn >= HYST_FRAC * thr).astype(np.uint8)
+        gap = max(1, int(round(GAP * u)))
+        low = cv2.morphologyEx(low, cv2.MORPH_CLOSE, np.ones((1, 2 * gap + 1), np.uint8))
+        _, lab3 = cv2.connectedComponents(low, connectivity=8)
+        ids = np.unique(lab3[lab2 == b])
+        blob = np.isin(lab3, ids[ids > 0]).astype(np.uint8)
         contours, _ = cv2.findContours(blob, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
         if not contours:
             return None
@@ -119,16 +155,21 @@ class BrowDetector:
         order = np.argsort(cnt[:, 0])
         left = cnt[order[:3]].mean(axis=0)
         right = cnt[order[-3:]].mean(axis=0)
-        # centre line at the middle column of the blob
-        ys, xs = np.nonzero(blob)
-        midx = 0.5 * (left[0] + right[0])
-        sel = np.abs(xs - midx) <= max(1.0, 0.05 * w)
-        if not sel.any():
+        # centre line: per column, band-weighted mean row of the blob
+        wb = band * blob
+        colw = wb.sum(axis=0)
+        rows = np.arange(h, dtype=np.float32)
+        cols = np.nonzero(colw > 0)[0]
+        if cols.size < 3:
             return None
-        mid = np.array([midx, float(ys[sel].mean())])
-        span = (right[0] - left[0]) / w
+        cy = (wb[:, cols] * rows[:, None]).sum(axis=0) / colw[cols]
+        line = lambda x: float(np.interp(x, cols, cy))  # noqa: E731
+        inner_pt, outer_pt = (left, right) if side == "l" else (right, left)
+        mx = inner_pt[0] + MID_FRAC * (outer_pt[0] - inner_pt[0])
+        inner = np.array([inner_pt[0], line(inner_pt[0])])
+        outer = np.array([outer_pt[0], line(outer_pt[0])])
+        mid = np.array([mx, line(mx)])
+        span = (right[0] - left[0]) / u
         conf = float(max(0.0, min(1.0, span * 1.5)))
         to_src = lambda p: (x0 + (p[0] + 0.5) / s - 0.5, y0 + (p[1] + 0.5) / s - 0.5)  # noqa: E731
-        # actor's left brow (image right): inner = image-left end; right brow: inner = image-right end
-        inner, outer = (left, right) if side == "l" else (right, left)
         return to_src(inner), to_src(mid), to_src(outer), conf
