@@ -428,3 +428,12 @@ def test_client_options_are_validated() -> None:
         facerelay.Client("ws://127.0.0.1:1", buffer=0)
     with pytest.raises(Exception):
         facerelay.Client("ws://127.0.0.1:1", no_such_option=1)
+
+
+def test_version_matches_pyproject() -> None:
+    import tomllib
+    from pathlib import Path
+
+    meta = tomllib.loads((Path(__file__).resolve().parent.parent / "clients" / "python_sdk" / "pyproject.toml").read_text())
+    assert facerelay.__version__ == meta["project"]["version"]
+    assert set(meta["project"]["dependencies"]) == {"websockets>=13", "msgpack>=1.0.5", "pydantic>=2.6"}
