@@ -1,0 +1,81 @@
+"""Mouth detector against the synthetic actor's exact truth: opening, width, nose shadow, bad ROIs."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from server.sources.synthetic import SyntheticActor
+from server.tracking.config import TrackerConfig
+from server.tracking.mouth import MouthDetector
+from server.tracking.pipeline import Tracker
+
+
+@pytest.fixture(scope="module")
+def actor() -> SyntheticActor:
+    return SyntheticActor(640, 480, seed=3)
+
+
+def _detect(img: np.ndarray, draw=None) -> tuple[dict, tuple]:
+    r = Tracker(TrackerConfig(postprocess=False)).process(img, 0.0)
+    assert r.face is not None
+    if draw is not None:
+        draw(img, r.face)
+    return MouthDetector().detect(img, r.rois["mouth"], r.face), r.face
+
+
+def _ipd(truth) -> float:
+    return float(np.hypot(*np.subtract(truth.points["pupil_l"], truth.points["pupil_r"])))
+
+
+@pytest.mark.parametrize("mouth_open", [0.0, 0.4, 0.8])
+def test_outer_points_follow_the_truth(actor: SyntheticActor, mouth_open: float) -> None:
+    img, truth = actor.render_params({"mouth_open": mouth_open}, 0)
+    pts, _ = _detect(img)
+    ipd = _ipd(truth)
+    for name in ("mouth_l", "mouth_r", "mouth_top", "mouth_bottom"):
+        p, t = pts[name], truth.points[name]
+        assert np.hypot(p.x - t[0], p.y - t[1]) / ipd < 0.12, (name, mouth_open)
+    # the detector reports no inner points (unreliable on real lips, see mouth.py)
+    assert "mouth_inner_top" not in pts
+
+
+def test_opening_and_width_are_monotonic(actor: SyntheticActor) -> None:
+    gaps, widths = [], []
+    for k, (o, w) in enumerate([(0.0, 0.0), (0.3, 0.0), (0.6, 0.0), (0.9, 0.0), (0.0, 0.5), (0.0, 1.0)]):
+        img, truth = actor.render_params({"mouth_open": o, "mouth_wide": w}, k)
+        pts, _ = _detect(img)
+        ipd = _ipd(truth)
+        gaps.append((pts["mouth_bottom"].y - pts["mouth_top"].y) / ipd)
+        widths.append((pts["mouth_l"].x - pts["mouth_r"].x) / ipd)
+    assert gaps[0] < gaps[1] < gaps[2] < gaps[3]
+    assert widths[0] < widths[4] < widths[5]
+    # the truth's outer gap grows by 0.5 IPD per unit of mouth_open
+    assert gaps[3] - gaps[0] == pytest.approx(0.45, abs=0.12)
+
+
+def test_nose_shadow_above_the_lips_is_rejected(actor: SyntheticActor) -> None:
+    """Reddish-dark nostrils (narrow, above the mouth) must not pull the top point up."""
+    img, truth = actor.render_params({}, 0)
+    ipd = _ipd(truth)
+    tx, ty = truth.points["mouth_top"]
+
+    def nostrils(frame: np.ndarray, face: tuple) -> None:
+        y = int(ty - 0.35 * ipd)
+        for dx in (-0.18, 0.18):
+            cv2.ellipse(frame, (int(tx + dx * ipd), y), (int(0.07 * ipd), int(0.04 * ipd)), 0, 0, 360,
+                        (40, 45, 110), -1)
+
+    pts, _ = _detect(img.copy(), nostrils)
+    assert abs(pts["mouth_top"].y - ty) / ipd < 0.12
+
+
+def test_bad_rois_give_nothing(actor: SyntheticActor) -> None:
+    img, _ = actor.render_params({}, 0)
+    det = MouthDetector()
+    assert det.detect(img, (10, 10, 5, 5), (0.0, 0.0, 20.0, 20.0)) == {}
+    flat = np.full((200, 200, 3), 128, np.uint8)  # no colour contrast at all
+    assert det.detect(flat, (20, 100, 160, 100), (20.0, 30.0, 160.0, 160.0)) == {}
+    # a face box far from the ROI: the window is empty, not an exception
+    assert det.detect(img, (0, 0, 40, 40), (600.0, 400.0, 300.0, 300.0)) == {}
