@@ -432,6 +432,7 @@ class Hub:
                 "udp": self.dropped_total("udp"),
             },
             "errors": self.stats.track_errors + self.stats.encode_errors,
+            "tasks": len(asyncio.all_tasks()),
             "recording": bool(self.recorder is not None and self.recorder.recording),
         }
 
