@@ -107,7 +107,11 @@ def unpack(data: bytes | bytearray | memoryview, *, max_size: int = MAX_CLIENT_M
 
 
 def decode(data: bytes | bytearray | memoryview, *, max_size: int = MAX_CLIENT_MESSAGE) -> Message:
-    """msgpack bytes -> a validated message model; raises ProtocolError only."""
+    """msgpack bytes -> a validated message model; raises ProtocolError only.
+
+    ``max_size`` defaults to the client -> server WebSocket limit; a client decoding server
+    messages passes ``MAX_SERVER_MESSAGE`` (WebSocket) or ``MAX_DATAGRAM`` (UDP).
+    """
     obj = unpack(data, max_size=max_size)
     kind = obj["type"]
     model = MESSAGE_TYPES.get(kind)

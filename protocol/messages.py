@@ -8,9 +8,23 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal, Union
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field
 
 from .names import PROTOCOL_MAJOR, PROTOCOL_MINOR
+
+
+
+def _first(n: int) -> BeforeValidator:
+    """Accept arrays longer than ``n`` and keep their first ``n`` elements (PROTOCOL.md section 1:
+    a later minor version may append elements; receivers ignore them)."""
+
+    def cut(value: Any) -> Any:
+        if isinstance(value, (list, tuple)) and len(value) > n:
+            return value[:n]
+        return value
+
+    return BeforeValidator(cut)
+
 
 U32 = Annotated[int, Field(ge=0, le=0xFFFFFFFF)]
 U64 = Annotated[int, Field(ge=0, le=0xFFFFFFFFFFFFFFFF)]
@@ -19,13 +33,15 @@ ShortStr = Annotated[str, Field(max_length=64)]
 Text = Annotated[str, Field(max_length=512)]
 Coord = Annotated[float, Field(allow_inf_nan=False)]
 Unit = Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)]
-Version = tuple[Annotated[int, Field(ge=0, le=255)], Annotated[int, Field(ge=0, le=255)]]
+Version = Annotated[tuple[Annotated[int, Field(ge=0, le=255)], Annotated[int, Field(ge=0, le=255)]], _first(2)]
 
 #: A point on the wire: [x, y, conf, valid], or None when the point is unknown.
-WirePoint = Union[tuple[Coord, Coord, Unit, bool], None]
+WirePoint = Union[Annotated[tuple[Coord, Coord, Unit, bool], _first(4)], None]
 #: A raw marker on the wire: [id, x, y].
-WireMarker = tuple[Annotated[int, Field(ge=0, le=255)], Coord, Coord]
-Box = tuple[Coord, Coord, Coord, Coord]
+WireMarker = Annotated[tuple[Annotated[int, Field(ge=0, le=255)], Coord, Coord], _first(3)]
+Box = Annotated[tuple[Coord, Coord, Coord, Coord], _first(4)]
+Size = Annotated[tuple[Annotated[int, Field(ge=0, le=65535)], Annotated[int, Field(ge=0, le=65535)]], _first(2)]
+ArkitEntry = Annotated[tuple[ShortStr, Annotated[int, Field(ge=0, le=63)], float], _first(3)]
 
 State = Literal["tracking", "face_lost", "searching", "source_lost", "source_ended", "error", "closing"]
 Mode = Literal["markerless", "markers"]
@@ -65,7 +81,7 @@ class Hello(Message):
     points: Annotated[list[ShortStr], Field(max_length=64)] = []
     channels: Annotated[list[ShortStr], Field(max_length=64)] = []
     #: [arkit_name, channel_index, gain]: arkit = clamp(gain * channels[channel_index], 0, 1)
-    arkit: Annotated[list[tuple[ShortStr, Annotated[int, Field(ge=0, le=63)], float]], Field(max_length=64)] = []
+    arkit: Annotated[list[ArkitEntry], Field(max_length=64)] = []
     heartbeat: Annotated[float, Field(gt=0.0, le=60.0)] = 1.0
     udp_ttl: Annotated[float, Field(gt=0.0, le=600.0)] = 5.0
     control_token_required: bool = False
@@ -82,7 +98,7 @@ class Frame(Message):
     t: Annotated[float, Field(ge=0.0, allow_inf_nan=False)] = 0.0
     state: State = "tracking"
     mode: Mode = "markerless"
-    size: tuple[Annotated[int, Field(ge=0, le=65535)], Annotated[int, Field(ge=0, le=65535)]]
+    size: Size
     face: Box | None = None
     conf: Unit = 0.0
     points: Annotated[list[WirePoint], Field(max_length=64)] = []

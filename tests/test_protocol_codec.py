@@ -165,3 +165,16 @@ json_like = st.recursive(
 def test_fuzz_structured_maps(kind: str, fields: dict) -> None:
     fields.update(v=[1, 0], type=kind)
     _decode_or_protocol_error(msgpack.packb(fields, use_bin_type=True))
+
+
+def test_longer_arrays_from_a_newer_minor_are_accepted() -> None:
+    wire = codec.to_wire(full_frame(2))
+    wire["v"] = [1, 3]
+    wire["points"] = [list(p) + [42, "extra"] for p in wire["points"]]
+    wire["face"] = list(wire["face"]) + [0.5]
+    wire["size"] = list(wire["size"]) + [3]
+    wire["markers"] = [list(mk) + [7] for mk in wire["markers"]]
+    msg = codec.decode(msgpack.packb(wire, use_single_float=True), max_size=codec.MAX_DATAGRAM * 2)
+    assert isinstance(msg, m.Frame)
+    assert len(msg.points[0] or ()) == 4 and len(msg.face or ()) == 4 and msg.size == (7680, 4320)
+    assert len(msg.markers[0]) == 3
