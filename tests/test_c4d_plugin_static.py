@@ -109,3 +109,58 @@ def test_res_and_str_agree():
     assert "_DUMMY_ELEMENT_" in (RES / "c4d_symbols.h").read_text()
     png = (RES / "icons" / "tfacerelay.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+# --------------------------------------------------------------------- a real Python 3.9 run
+
+_PY39_PROBE = r"""
+import json, sys
+sys.path.insert(0, sys.argv[1])  # tests/ (for the fake c4d)
+from fake_c4d import c4d_fake
+from fake_c4d.scene import Scene, load_plugin
+c4d, module = load_plugin()
+from facerelay_c4d_core.messages import parse_message
+from facerelay_c4d_core.msgpack_lite import DecodeError
+vectors = sys.argv[2]
+m = json.load(open(vectors + "/manifest.json"))
+for v in m["valid"]:
+    parse_message(open(vectors + "/" + v["file"], "rb").read(), max_size=2 ** 20)
+codes = 0
+for v in m["invalid"]:
+    try:
+        parse_message(open(vectors + "/" + v["file"], "rb").read(), max_size=v["max_size"])
+    except DecodeError as exc:
+        codes += exc.code == v["error"]
+s = Scene(c4d)
+s.press(s.ids.FR_FILL_DEFAULT)
+print("OK", sys.version_info[:2], codes, len(m["invalid"]), s.tag[s.ids.FR_MAPPING].count("->"))
+"""
+
+
+def _python39():
+    import glob
+    import os
+    import shutil
+
+    cands = [os.environ.get("FACERELAY_PY39", "")] + sorted(glob.glob("/root/.pyenv/versions/3.9*/bin/python3.9"))
+    cands += sorted(glob.glob(os.path.expanduser("~/.pyenv/versions/3.9*/bin/python3.9")))
+    which = shutil.which("python3.9")
+    if which and ".pyenv/shims" not in which:
+        cands.append(which)
+    return next((c for c in cands if c and os.path.isfile(c)), None)
+
+
+def test_plugin_runs_on_a_real_python_3_9():
+    import subprocess
+
+    py = _python39()
+    if py is None:
+        pytest.skip("no CPython 3.9 interpreter here (set FACERELAY_PY39 to one)")
+    from fake_c4d.paths import ROOT, VECTORS
+
+    out = subprocess.run([py, "-c", _PY39_PROBE, str(ROOT / "tests"), str(VECTORS)], capture_output=True,
+                         text=True, timeout=60)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert out.stdout.startswith("OK (3, 9) "), out.stdout
+    right, total, rows = (int(x) for x in out.stdout.split()[-3:])
+    assert right == total > 0 and rows >= 5  # every invalid vector's code; default mapping rows
