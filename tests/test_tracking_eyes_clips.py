@@ -1,0 +1,68 @@
+"""Eye-region accuracy floors on the real clips (pupils, brows, eye corners; r brow/gaze/roll).
+
+Raw detector output (no post-processing) on the first frames of every clip, scored with
+../shared/eval.  The floors sit a little below what the detectors achieve (docs/tracking.md),
+so that regressions fail; they are not the targets.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from server.tracking.config import TrackerConfig
+from server.tracking.pipeline import Tracker
+
+N_FRAMES = 100  # per clip, consecutive (the pupil prior is temporal)
+
+
+def _measure(shared_data, shared_eval) -> tuple[dict[str, float], dict[str, float]]:
+    sys.path.insert(0, str(shared_eval))
+    import score  # type: ignore[import-not-found]
+
+    errs: dict[str, list[float]] = {"pupils": [], "brows": [], "eyes": []}
+    rs: dict[str, list[float]] = {"brow": [], "gaze": [], "roll": []}
+    for ref_path in sorted((shared_data / "reference").glob("*.json")):
+        ref = json.loads(ref_path.read_text())
+        ref["frames"] = ref["frames"][:N_FRAMES]
+        cap = cv2.VideoCapture(str(shared_data / "clips" / f"{ref_path.stem}.mp4"))
+        tracker = Tracker(TrackerConfig(postprocess=False))
+        pred = {}
+        for i in range(N_FRAMES):
+            ok, frame = cap.read()
+            if not ok:
+                break
+            r = tracker.process(frame, i / ref["fps"])
+            pts = {k: [p.x, p.y] for k, p in r.points.items()
+                   if k.startswith(("pupil_", "brow_", "eye_"))}
+            pred[i] = {"face": list(r.face) if r.face else None, "points": pts}
+        cap.release()
+        c = score.score_clip(ref, pred)
+        for g in errs:
+            errs[g] += c["errs"][g]
+        for k in rs:
+            if c["r"][k] is not None:
+                rs[k].append(c["r"][k])
+    return ({g: float(np.mean(v)) for g, v in errs.items()},
+            {k: float(np.mean(v)) if v else 0.0 for k, v in rs.items()})
+
+
+@pytest.mark.data
+def test_eye_region_floors_on_real_clips(shared_data, shared_eval) -> None:
+    nme, r = _measure(shared_data, shared_eval)
+    print("eyes clip floors:", nme, r)
+    assert nme["pupils"] < FLOORS["pupils"], (nme, r)
+    assert nme["brows"] < FLOORS["brows"], (nme, r)
+    assert nme["eyes"] < FLOORS["eyes"], (nme, r)
+    assert r["brow"] > FLOORS["r_brow"], (nme, r)
+    assert r["gaze"] > FLOORS["r_gaze"], (nme, r)
+    assert r["roll"] > FLOORS["r_roll"], (nme, r)
+
+
+#: measured on these frames: pupils 0.059, brows 0.105, eyes 0.117; r brow 0.53, gaze 0.14,
+#: roll 0.52 (before the Timm & Barth pupils / band brows: pupils ~0.09, brows ~0.19)
+FLOORS = {"pupils": 0.07, "brows": 0.12, "eyes": 0.13, "r_brow": 0.45, "r_gaze": 0.05, "r_roll": 0.45}
