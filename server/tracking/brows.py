@@ -2,15 +2,18 @@
 
 The brow ROI is cut above the detected pupil (inside the eye region, lower border above
 the eye), sized in inter-pupil distances (IPD) so it follows the face scale:
-x from 0.62 IPD outward to 0.45 IPD inward of the pupil, y from 0.80 to 0.10 IPD above it.
+x from 0.60 IPD outward to 0.42 IPD inward of the pupil, y from 0.60 to 0.10 IPD above it
+(reference brow ends lie 0.23-0.33 IPD inward and 0.34-0.49 outward, 0.16-0.47 up, over
+all frames of four faces).
 
 - coarse: strong blur (removes wrinkles), vertical Sobel, adaptive threshold; the thickest
   blob of "dark below bright" response (the brow's upper edge) is the *anchor*;
-- fine: Gaussian blur, Sobel, the brow's dark band (pixels darker than an Otsu threshold
-  whose vertical gradient pattern is that of a band: bright above, dark inside); the blob
-  nearest the anchor is the brow; its contour's extreme points give the corners (centroid of
-  the three extreme points each side), and the middle point is the centre line of the blob
-  at the middle column (the reference brow points are on the brow's centre line).
+- fine: Gaussian blur, Sobel; band response = min(falling edge half a brow thickness above,
+  rising edge half a thickness below) (hair has no bright skin above, a glasses rim no
+  width); Otsu, the blob nearest the anchor, grown by hysteresis and horizontal gap
+  bridging to the brow's ends; its contour's extreme points (centroid of three each side)
+  give the ends, placed on the centre line (band-weighted mean row per column); the mid
+  point is the centre line at MID_FRAC of the way from the inner to the outer end.
 """
 
 from __future__ import annotations

@@ -10,8 +10,10 @@ Per eye ROI (which also holds the brow and, at the top, maybe hair):
 3. the CDF threshold keeps the darkest ``cdf_fraction`` of the disclosed pixels;
 4. maximum search: the candidates are the kept pixels above ``peak_fraction`` of the
    min..max darkness range (at least the CDF set's darkest blob), as connected blobs;
-5. the best-rated blob (darkness x size, near the eye's expected row) is the pupil, its
-   darkness-weighted centroid the pupil centre (sub-pixel).
+5. best-rated candidate: the CDF blobs, dilated by an iris radius (a pale iris is wider
+   than its dark blob), are rated by the Timm & Barth (2011) gradient objective x darkness
+   x a soft temporal prior (last pupil, ROI-relative); the maximum, refined to sub-pixel
+   by the centroid of the objective's top, is the pupil centre.
 
 Eye corners: the eye opening (iris + lash line) is the dark blob through the pupil in a
 looser CDF threshold of a band around the pupil row; its horizontal extremes (centroid
