@@ -69,6 +69,7 @@ class WsClient(Subscriber):
         self.preview_dropped = 0
         self.errors_in_a_row = 0
         self.doomed = False
+        self._close_task: asyncio.Future[None] | None = None
 
     # ---- writing (never awaits) --------------------------------------------------------------
     def _buffered(self) -> int:
@@ -143,17 +144,15 @@ class WsClient(Subscriber):
         self.doomed = True
         self.pending = None
         log.warning("dropping %s: %s (%s)", self.describe(), code, message)
-        asyncio.ensure_future(self._close(close_code, code))
+        self._close_task = asyncio.ensure_future(self._close(close_code, code))
 
     async def _close(self, close_code: int, reason: str) -> None:
         try:
             await asyncio.wait_for(self.ws.close(close_code, reason[:120]), timeout=2.0)
         except (asyncio.TimeoutError, Exception):
             pass
-        if self.ws.transport is not None and not self.ws.transport.is_closing():
-            self.ws.transport.abort()
-        elif self.ws.transport is not None:
-            self.ws.transport.abort()
+        if self.ws.transport is not None:
+            self.ws.transport.abort()  # no-op when already closed; frees a client that never reads
 
     # ---- reading -------------------------------------------------------------------------------
     def reply(self, data: bytes) -> None:
