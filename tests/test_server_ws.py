@@ -283,13 +283,21 @@ def test_client_that_never_reads_is_dropped_others_keep_up() -> None:
             good, _ = await subscribed(server)
             t0 = time.monotonic()
             got = 0
+            max_buffered = 0
             while time.monotonic() - t0 < 6.0:
                 m = up(await asyncio.wait_for(good.recv(), 5))
                 if m["type"] == "frame":
                     got += 1
                 stalled = [c for c in server.ws.clients if c.client == "stalled"]
+                for c in stalled:
+                    if c.ws.transport is not None:
+                        max_buffered = max(max_buffered, c.ws.transport.get_write_buffer_size())
                 if got > 50 and not stalled:
                     break
+            # memory stays bounded while it is stalled: the write buffer never grows past the
+            # high-water mark plus one frame and a state message
+            from server.transports.websocket import FRAME_HIGH_WATER
+            assert max_buffered <= FRAME_HIGH_WATER + 4096
             assert not [c for c in server.ws.clients if c.client == "stalled"], "stalled client not dropped"
             assert got > 50
             st = server.hub.status()
