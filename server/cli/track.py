@@ -183,6 +183,12 @@ def track_one(inp: Path, dest: Path, args: argparse.Namespace, progress: bool) -
     summary = Summary()
     bar = Progress(inp.name, src.count, progress)
     dest.parent.mkdir(parents=True, exist_ok=True)
+    take = None
+    if args.take:
+        from server.takes import SUFFIX, ResultTakeWriter
+
+        take = ResultTakeWriter(dest.with_suffix(SUFFIX), fps=src.fps, source=str(inp),
+                                mode=args.mode, overwrite=True)
     t0 = time.perf_counter()
     with open(dest, "w", encoding="utf-8") as fh:
         for i, t, frame in src.frames:
@@ -193,6 +199,8 @@ def track_one(inp: Path, dest: Path, args: argparse.Namespace, progress: bool) -
             result = tracker.process(frame, t)
             summary.add(result)
             fh.write(json.dumps(result_row(i, result), separators=(",", ":")) + "\n")
+            if take is not None:
+                take.add(result)
             if draw is not None and frame is not None:
                 if writer is None:
                     h, w = frame.shape[:2]
@@ -206,6 +214,9 @@ def track_one(inp: Path, dest: Path, args: argparse.Namespace, progress: bool) -
                 writer.write(img)
             bar.update(i + 1)
     summary.seconds = time.perf_counter() - t0
+    if take is not None:
+        take.close()
+        log.info("wrote take %s", take.path)
     bar.update(summary.frames, final=True)
     if writer is not None:
         writer.release()
@@ -231,6 +242,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="marker profile: preset (blue/green/magenta/yellow) or a profile file")
     parser.add_argument("--sample", type=_xy, default=None, metavar="X,Y",
                         help="marker mode: take the marker colour from this pixel of the first frame")
+    parser.add_argument("--take", action="store_true",
+                        help="also write the tracked frames as a take (<stem>.frtake beside the jsonl), "
+                             "replayable with 'python -m server --source replay:TAKE'")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
