@@ -59,8 +59,8 @@ class MouthDetector:
         self.cfg = config or MouthConfig()
         self.debug: dict[str, np.ndarray] = {}
 
-    def detect(self, frame: np.ndarray, roi: Rect, face: tuple[float, float, float, float],
-               pupils: dict[str, PointObs] | None = None) -> dict[str, PointObs]:
+    def detect(self, frame: np.ndarray, roi: Rect, face: tuple[float, float, float, float]
+               ) -> dict[str, PointObs]:
         x0, y0, rw, rh = roi
         if rw < 12 or rh < 12:
             return {}
