@@ -52,12 +52,14 @@ IRIS_R = 0.11
 
 
 def timm_barth(img: np.ndarray, region: np.ndarray, sigma: float, darkf: np.ndarray,
-               max_grad: int = 160) -> np.ndarray:
+               max_grad: int = 160, centres: np.ndarray | None = None) -> np.ndarray:
     """Timm & Barth (2011) eye-centre objective on ``img`` for the pixels of ``region``.
 
     For a centre c: mean over strong gradients g_i at x_i of max(0, d_i . g_i)^2, d_i the
     unit vector c -> x_i (the iris is darker than the sclera: its edge gradients point
-    away from the centre), weighted by the darkness at c.  Vectorised: centres x gradients.
+    away from the centre), weighted by the darkness at c.  Vectorised: centres x gradients;
+    gradients come from ``region``, the objective is evaluated at ``centres`` (default:
+    ``region``), -1 elsewhere.
     """
     sm = cv2.GaussianBlur(img, (0, 0), max(0.6, 0.35 * sigma)).astype(np.float32)
     gx = cv2.Sobel(sm, cv2.CV_32F, 1, 0, ksize=3)
@@ -77,7 +79,7 @@ def timm_barth(img: np.ndarray, region: np.ndarray, sigma: float, darkf: np.ndar
         keep = np.argpartition(gm, -max_grad)[-max_grad:]
         gys, gxs, gm = gys[keep], gxs[keep], gm[keep]
     ux, uy = gx[gys, gxs] / gm, gy[gys, gxs] / gm
-    cys, cxs = np.nonzero(region)
+    cys, cxs = np.nonzero(region if centres is None else centres)
     dx = gxs[None, :] - cxs[:, None].astype(np.float32)
     dy = gys[None, :] - cys[:, None].astype(np.float32)
     nrm = np.sqrt(dx * dx + dy * dy) + 1e-6
@@ -182,13 +184,13 @@ class PupilDetector:
                 w: int, key: bool) -> tuple[float, float]:
         # 5. best-rated candidate: CDF blobs rated by the Timm & Barth objective (iris edges
         # pointing away from the centre) x darkness, at their best pixel
-        tb = timm_barth(img, region, IRIS_SIGMA * w, darkf)
         cand = labels > 0
         # the iris may extend an iris radius beyond the CDF blob (pale irises: the blob is
         # the dark pupil / lash part of it)
         r = max(1, int(round(IRIS_R * w)))
         cand = cv2.dilate(cand.astype(np.uint8), self._disc(r)) > 0
-        sc = np.where(cand & region, tb, -1.0)
+        cand &= region
+        sc = timm_barth(img, region, IRIS_SIGMA * w, darkf, centres=cand)
         prev = self._prev.get(key)
         if prev is not None and PRIOR_WEIGHT > 0:
             # temporal prior: the pupil moved little since the last frame (ROI-relative)
