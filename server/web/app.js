@@ -20,6 +20,7 @@
   var MAX_SERVER_MESSAGE = 1024 * 1024 + 4096;
   var CONTROL_TIMEOUT_MS = 5000;
   var STATUS_POLL_MS = 2000;
+  var RECENT = 64;
 
   /** PROTOCOL.md 5.2: [lo, hi, neutral, unit]; names the page does not know get -1..1. */
   var CHANNEL_SPECS = {
@@ -76,10 +77,13 @@
     profileName: "blue",
     layout: "3+3+4",
     markersTimer: null,
+    colorsDirty: false,
+    modePending: false,
     sampling: -1,
     cursor: null,
     statusTimer: null,
-    status: null
+    status: null,
+    recent: []
   };
 
   // ------------------------------------------------------------------------------ log
@@ -308,6 +312,10 @@
   function onFrame(msg) {
     S.frames += 1;
     S.lastFrame = msg;
+    // the last frames by seq, so a preview image (which carries its frame's seq) can be matched
+    // with that frame's face box and markers
+    S.recent[msg.seq % RECENT] = { seq: msg.seq, size: msg.size, face: msg.face, points: msg.points || [],
+      markers: msg.markers || [] };
     if (!S.renderQueued) {
       S.renderQueued = true;
       requestAnimationFrame(renderFrame);
@@ -354,11 +362,12 @@
   }
 
   function showMode(mode) {
+    if (S.mode !== mode && S.hello) log("tracking mode is now " + mode);
     S.mode = mode;
     $("st-mode").textContent = mode;
-    document.querySelectorAll("input[name=mode]").forEach(function (r) {
-      if (document.activeElement !== r) r.checked = r.value === mode;
-    });
+    if (!S.modePending) {
+      document.querySelectorAll("input[name=mode]").forEach(function (r) { r.checked = r.value === mode; });
+    }
     $("markers-group").dataset.active = mode === "markers" ? "yes" : "no";
   }
 
@@ -579,19 +588,49 @@
     if (index < 0) return;
     var img = previewPixels();
     if (!img) { $("sample-help").textContent = "No image yet to sample from."; return; }
-    var r;
-    try {
-      r = H.sampleColor(img, x, y, 3);
-    } catch (err) {
-      $("sample-help").textContent = "Could not sample: " + err.message;
-      return;
-    }
     var col = S.colors[index];
-    col.lo = r.lo;
-    col.hi = r.hi;
+    var frame = S.bitmapInfo ? frameFor(S.bitmapInfo.seq) : null;
+    var fw = frame && frame.size ? frame.size[0] : (S.lastFrame && S.lastFrame.size ? S.lastFrame.size[0] : img.width);
+    var fh = frame && frame.size ? frame.size[1] : (S.lastFrame && S.lastFrame.size ? S.lastFrame.size[1] : img.height);
+    var where = " at (" + Math.round(x) + ", " + Math.round(y) + ")";
+    // 1. the server samples its full-size, unannotated frame when it offers "sample_marker"
+    //    (not in protocol v1.0: see docs/preview.md); 2. otherwise the preview pixels are used
+    $("sample-help").textContent = "Sampling" + where + "…";
+    control("sample_marker", { x: x * fw / img.width, y: y * fh / img.height, name: col.name, role: col.role || "all" })
+      .then(function (r) {
+        var c = r && r.color;
+        if (!c || !Array.isArray(c.lo) || !Array.isArray(c.hi)) throw { code: "bad_answer", message: "no color in the answer" };
+        finishSample(index, c.lo, c.hi, "Sampled “" + col.name + "”" + where + " by the server");
+      })
+      .catch(function (e) {
+        if (e && e.code && e.code !== "unknown_op" && e.code !== "bad_answer" && e.code !== "timeout") {
+          if (e.code === "failed" || e.code === "bad_request") {
+            stopSampling("Could not sample: " + e.message);
+            return;
+          }
+        }
+        // profile_from_sample's 7x7 patch is in source pixels: scale it to the (smaller) preview,
+        // and a little wider, since the drawn point dot covers the sticker's middle
+        var radius = Math.max(2, Math.round(5 * img.width / Math.max(1, fw)));
+        var r;
+        try {
+          r = H.sampleColor(img, x, y, radius, { overlay: true });
+        } catch (err) {
+          stopSampling("Could not sample: " + err.message);
+          return;
+        }
+        finishSample(index, r.lo, r.hi, "Sampled “" + col.name + "”" + where + " from the preview image ("
+          + r.pixels + " pixels)");
+      });
+  }
+
+  function finishSample(index, lo, hi, text) {
+    var col = S.colors[index];
+    if (!col) return;
+    col.lo = lo.slice(0, 3);
+    col.hi = hi.slice(0, 3);
     renderColors();
-    stopSampling("Sampled “" + col.name + "” at (" + Math.round(x) + ", " + Math.round(y) + "): H " + r.lo[0] + "–" + r.hi[0]
-      + ", S ≥ " + r.lo[1] + ", V ≥ " + r.lo[2] + " (from " + r.pixels + " pixels)");
+    stopSampling(text + ": H " + col.lo[0] + "–" + col.hi[0] + ", S ≥ " + col.lo[1] + ", V ≥ " + col.lo[2]);
     sendMarkers();
   }
 
@@ -639,46 +678,51 @@
         sendMarkers();
       });
       var sliders = node.querySelector(".sliders");
-      for (var ch = 0; ch < 3; ch++) {
-        ["lo", "hi"].forEach(function (bound) {
-          sliders.appendChild(slider(col, node, index, ch, bound));
-        });
-      }
+      for (var ch = 0; ch < 3; ch++) sliders.appendChild(sliderRow(col, node, index, ch));
       updateSwatch(node, col);
       box.appendChild(node);
     });
   }
 
-  function slider(col, node, index, ch, bound) {
-    var id = "c" + index + "-" + bound + ch;
-    var wrap = document.createElement("div");
-    wrap.className = "slider";
-    var label = document.createElement("label");
-    label.htmlFor = id;
-    label.textContent = HSV_LABEL[ch] + (bound === "lo" ? " min" : " max");
-    var input = document.createElement("input");
-    input.type = "range";
-    input.id = id;
-    input.min = "0";
-    input.max = String(HSV_MAX[ch]);
-    input.step = "1";
-    input.value = String(col[bound][ch]);
-    input.dataset.bound = bound;
-    input.dataset.channel = String(ch);
-    var out = document.createElement("output");
-    out.htmlFor = id;
-    out.textContent = String(col[bound][ch]);
-    input.addEventListener("input", function () {
-      var v = parseInt(input.value, 10);
-      col[bound][ch] = v;
-      out.textContent = String(v);
-      updateSwatch(node, col);
-      sendMarkersSoon();
+  /** One HSV channel: its name, then the min and the max slider with their values. */
+  function sliderRow(col, node, index, ch) {
+    var row = document.createElement("div");
+    row.className = "slider-row";
+    var name = document.createElement("span");
+    name.className = "slider-name";
+    name.textContent = HSV_LABEL[ch];
+    row.appendChild(name);
+    ["lo", "hi"].forEach(function (bound) {
+      var id = "c" + index + "-" + bound + ch;
+      var label = document.createElement("label");
+      label.htmlFor = id;
+      label.className = "slider-bound";
+      label.textContent = bound === "lo" ? "min" : "max";
+      label.setAttribute("aria-label", col.name + " " + HSV_LABEL[ch] + (bound === "lo" ? " minimum" : " maximum"));
+      var input = document.createElement("input");
+      input.type = "range";
+      input.id = id;
+      input.min = "0";
+      input.max = String(HSV_MAX[ch]);
+      input.step = "1";
+      input.value = String(col[bound][ch]);
+      input.dataset.bound = bound;
+      input.dataset.channel = String(ch);
+      var out = document.createElement("output");
+      out.htmlFor = id;
+      out.textContent = String(col[bound][ch]);
+      input.addEventListener("input", function () {
+        var v = parseInt(input.value, 10);
+        col[bound][ch] = v;
+        out.textContent = String(v);
+        updateSwatch(node, col);
+        sendMarkersSoon();
+      });
+      row.appendChild(label);
+      row.appendChild(input);
+      row.appendChild(out);
     });
-    wrap.appendChild(label);
-    wrap.appendChild(input);
-    wrap.appendChild(out);
-    return wrap;
+    return row;
   }
 
   function updateSwatch(node, col) {
@@ -704,6 +748,14 @@
     S.markersTimer = null;
     if (!$("mask-figure").hidden) drawMask(null);
     var colors = markerColors();
+    if (S.mode !== "markers") {
+      // the tracker switches itself to marker mode when it gets colours: keep them here until
+      // the user chooses colour-marker mode (the mask view works meanwhile)
+      S.colorsDirty = true;
+      setResult("markers-result", "Kept in the page: sent to the server when you switch to colour markers.", "pending");
+      return;
+    }
+    S.colorsDirty = false;
     setResult("markers-result", "sending " + colors.length + " colour(s)…", "busy");
     control("set_markers", { colors: colors }).then(function (r) {
       var text = "Server applied " + r.colors + " colour(s): " + colors.map(function (c) {
@@ -803,10 +855,14 @@
       r.addEventListener("change", function () {
         if (!r.checked) return;
         setResult("mode-result", "switching to " + r.value + "…", "busy");
+        S.modePending = true;
         control("set_mode", { mode: r.value }).then(function (res) {
+          S.modePending = false;
           showMode(res.mode);
           setResult("mode-result", "Mode: " + res.mode, "ok");
+          if (res.mode === "markers" && S.colorsDirty) sendMarkers();
         }, function (e) {
+          S.modePending = false;
           setResult("mode-result", "Not switched — " + errText(e), "error");
           showMode(S.mode);
         });
@@ -887,5 +943,11 @@
   renderColors();
   bind();
   connect();
-  window.FRPage = { state: S, control: control }; // for debugging from the console
+  /** The frame with this seq among the last 64 received, or null. */
+  function frameFor(seq) {
+    var f = S.recent[seq % RECENT];
+    return f && f.seq === seq ? f : null;
+  }
+
+  window.FRPage = { state: S, control: control, frameFor: frameFor }; // for the console and tests
 })();

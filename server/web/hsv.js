@@ -15,6 +15,9 @@
 (function (root) {
   "use strict";
 
+  /** profile.py MIN_SAMPLE_SATURATION: pixels less saturated than this never define a marker colour. */
+  var MIN_SAMPLE_SATURATION = 110;
+
   function rgbToHsv(r, g, b) {
     var v = Math.max(r, g, b);
     var mn = Math.min(r, g, b);
@@ -52,9 +55,14 @@
   /**
    * {lo: [h,s,v], hi: [h,s,v], centre, pixels} from the (2r+1)^2 patch around (x, y) of an
    * ImageData, or throws Error with a readable reason (outside the image, not a saturated colour).
+   *
+   * opts.overlay: the image carries drawn annotations (the server's preview: a filled dot on every
+   * tracked point, a ring round every marker), so pure-colour pixels (S and V >= 245, as drawn)
+   * are ignored and the hue is the patch's dominant saturated hue rather than the weighted mean.
    */
-  function sampleColor(img, x, y, radius) {
+  function sampleColor(img, x, y, radius, opts) {
     radius = radius === undefined ? 3 : radius;
+    var overlay = !!(opts && opts.overlay);
     x = Math.round(x); y = Math.round(y);
     if (!(x >= 0 && y >= 0 && x < img.width && y < img.height)) {
       throw new Error("the point (" + x + ", " + y + ") is outside the " + img.width + "x" + img.height + " image");
@@ -63,34 +71,60 @@
     for (var yy = Math.max(0, y - radius); yy <= Math.min(img.height - 1, y + radius); yy++) {
       for (var xx = Math.max(0, x - radius); xx <= Math.min(img.width - 1, x + radius); xx++) {
         var k = (yy * img.width + xx) * 4;
-        hsv.push(rgbToHsv(img.data[k], img.data[k + 1], img.data[k + 2]));
+        var p = rgbToHsv(img.data[k], img.data[k + 1], img.data[k + 2]);
+        if (overlay && p[1] >= 245 && p[2] >= 245) continue; // a drawn annotation pixel
+        hsv.push(p);
       }
     }
-    var sx = 0, sy = 0;
+    var total = (Math.min(img.height - 1, y + radius) - Math.max(0, y - radius) + 1)
+      * (Math.min(img.width - 1, x + radius) - Math.max(0, x - radius) + 1);
+    var circDist = function (a, b) { return ((a - b + 90) % 180 + 180) % 180 - 90; };
+    var centre;
+    if (overlay) {
+      // dominant hue: the saturated pixel hue with the most saturated neighbours within 12
+      var sat = hsv.filter(function (p) { return p[1] >= MIN_SAMPLE_SATURATION; });
+      var best = -1, bestN = 0;
+      sat.forEach(function (p) {
+        var n = 0;
+        sat.forEach(function (q) { if (Math.abs(circDist(q[0], p[0])) <= 12) n++; });
+        if (n > bestN) { bestN = n; best = p[0]; }
+      });
+      var cx = 0, cy = 0;
+      sat.forEach(function (q) {
+        if (best >= 0 && Math.abs(circDist(q[0], best)) <= 12) {
+          cx += Math.cos(q[0] * Math.PI / 90) * q[1];
+          cy += Math.sin(q[0] * Math.PI / 90) * q[1];
+        }
+      });
+      centre = best < 0 ? 0 : ((Math.atan2(cy, cx) * 90 / Math.PI) % 180 + 180) % 180;
+    } else {
+      var sx = 0, sy = 0;
+      hsv.forEach(function (p) {
+        var a = p[0] * Math.PI / 90;
+        sx += Math.cos(a) * p[1];
+        sy += Math.sin(a) * p[1];
+      });
+      centre = ((Math.atan2(sy, sx) * 90 / Math.PI) % 180 + 180) % 180;
+    }
+    var dh = [], sats = [], val = [];
     hsv.forEach(function (p) {
-      var a = p[0] * Math.PI / 90;
-      sx += Math.cos(a) * p[1];
-      sy += Math.sin(a) * p[1];
+      var d = circDist(p[0], centre);
+      if (Math.abs(d) <= 12 && p[1] >= MIN_SAMPLE_SATURATION) { dh.push(d); sats.push(p[1]); val.push(p[2]); }
     });
-    var centre = ((Math.atan2(sy, sx) * 90 / Math.PI) % 180 + 180) % 180;
-    var dh = [], sat = [], val = [];
-    hsv.forEach(function (p) {
-      var d = ((p[0] - centre + 90) % 180 + 180) % 180 - 90;
-      if (Math.abs(d) <= 12 && p[1] >= 60) { dh.push(d); sat.push(p[1]); val.push(p[2]); }
-    });
-    if (dh.length < Math.max(3, Math.floor(hsv.length / 5))) {
+    var needed = overlay ? Math.max(3, Math.floor(total / 10)) : Math.max(3, Math.floor(hsv.length / 5));
+    if (dh.length < needed) {
       var allS = hsv.map(function (p) { return p[1]; }).sort(function (a, b) { return a - b; });
       throw new Error("not a saturated colour marker at (" + x + ", " + y + "): median saturation "
-        + Math.round(percentile(allS, 50)) + " of 255; click the middle of a sticker");
+        + Math.round(allS.length ? percentile(allS, 50) : 0) + " of 255; click the middle of a sticker");
     }
     var num = function (a, b) { return a - b; };
-    dh.sort(num); sat.sort(num); val.sort(num);
+    dh.sort(num); sats.sort(num); val.sort(num);
     var spread = Math.max(Math.abs(percentile(dh, 5)), Math.abs(percentile(dh, 95)));
     var half = Math.max(8, 2 * spread);
     var hLo = ((Math.round(centre - half) % 180) + 180) % 180;
     var hHi = ((Math.round(centre + half) % 180) + 180) % 180;
-    var sLo = Math.round(clamp(0.6 * percentile(sat, 10), 50, 255));
-    var vLo = Math.round(clamp(0.6 * percentile(val, 10), 30, 255));
+    var sLo = Math.floor(clamp(0.6 * percentile(sats, 10), 50, 255));
+    var vLo = Math.floor(clamp(0.35 * percentile(val, 10), 30, 255));
     return { lo: [hLo, sLo, vLo], hi: [hHi, 255, 255], centre: centre, pixels: dh.length };
   }
 

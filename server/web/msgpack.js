@@ -6,7 +6,7 @@
  * keys, invalid UTF-8 and nesting deeper than the protocol's limit -- all as FRMsgpack.Error with
  * code "malformed" (or "too_large" for a message over maxSize), never anything else.
  *
- * Encodes: null/undefined -> nil, booleans, integers (smallest format; BigInt for 64-bit),
+ * Encodes: null/undefined -> nil, booleans, safe integers (smallest format; BigInt for 64-bit),
  * other numbers as float32 (the protocol's float), FRMsgpack.Float32 / Float64 wrappers for an
  * explicit float format, strings, Uint8Array / ArrayBuffer -> bin, arrays, plain objects -> maps
  * (keys in insertion order; undefined values skipped).
@@ -296,7 +296,8 @@
     if (x === false) return this.u8(0xc2);
     var t = typeof x;
     if (t === "number") {
-      if (Number.isInteger(x) && !Object.is(x, -0)) return this.int(x);
+      // integers up to 2^53 as msgpack ints; larger "integers" are really floats (e.g. 3.4e38)
+      if (Number.isSafeInteger(x) && !Object.is(x, -0)) return this.int(x);
       this.u8(0xca); this.reserve(4); this.view.setFloat32(this.p, x); this.p += 4; return;
     }
     if (t === "bigint") return this.bigint(x);

@@ -1,0 +1,406 @@
+"""End-to-end: the preview page in real headless Chromium against a real server subprocess.
+
+``python -m server --source synthetic`` on free loopback ports; the page is loaded from the
+server's own HTTP port and must: connect and list every channel, show live preview images, move
+the mouth_open bar when the synthetic actor's scripted mouth opens (5.6-6.8 s into its 16 s loop),
+show the server's acknowledgement of "Set neutral", get an HSV slider change applied (acked) and
+validated (refused when min > max) by the server, show clients per transport, switch the mode,
+and -- against a second server in marker mode -- sample a marker's colour by clicking it in the
+image and show the marker mask.  Screenshots go to test-artifacts/ (gitignored).
+
+Skips when /usr/bin/chromium, the playwright package or server/cli/serve.py is missing.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+from typing import Any, Iterator
+
+import cv2
+import msgpack
+import numpy as np
+import pytest
+
+from protocol.names import CHANNEL_NAMES
+
+ROOT = Path(__file__).resolve().parent.parent
+ARTIFACTS = ROOT / "test-artifacts"
+CHROMIUM = Path("/usr/bin/chromium")
+CHROMIUM_ARGS = ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                 "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+WAIT_MS = 20_000  # upper bound for a condition to come true (a failure bound, not a timing assertion)
+
+if not CHROMIUM.exists():
+    pytest.skip(f"{CHROMIUM} not found (Debian package 'chromium'; tests/run.sh installs it)",
+                allow_module_level=True)
+if not (ROOT / "server" / "cli" / "serve.py").is_file():
+    pytest.skip("server/cli/serve.py (the live server, issue 5) is not in the tree yet", allow_module_level=True)
+sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed (pip install playwright)")
+
+
+def _free_port(kind: int) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class Server:
+    def __init__(self, tmp: Path, *extra: str) -> None:
+        self.ws_port = _free_port(socket.SOCK_STREAM)
+        self.udp_port = _free_port(socket.SOCK_DGRAM)
+        self.log_path = tmp / f"server-{self.ws_port}.log"
+        self._log = self.log_path.open("wb")
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "server", "--source", "synthetic", "--ws-port", str(self.ws_port),
+             "--udp-port", str(self.udp_port), "--log-level", "INFO", *extra],
+            cwd=ROOT, stdout=self._log, stderr=subprocess.STDOUT)
+        self.url = f"http://127.0.0.1:{self.ws_port}/"
+        deadline = time.monotonic() + 30.0
+        while True:
+            if self.proc.poll() is not None:
+                self.stop()
+                pytest.fail(f"server exited with {self.proc.returncode}:\n{self.log()}")
+            try:
+                with urllib.request.urlopen(self.url, timeout=1.0) as r:
+                    if r.status == 200:
+                        break
+            except OSError:
+                pass
+            if time.monotonic() > deadline:
+                self.stop()
+                pytest.fail(f"server did not serve {self.url} within 30 s:\n{self.log()}")
+            time.sleep(0.2)
+
+    def log(self) -> str:
+        return self.log_path.read_text(errors="replace")[-4000:]
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=5)
+        self._log.close()
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[Any]:
+    with sync_api.sync_playwright() as p:
+        b = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+        try:
+            yield b
+        finally:
+            b.close()
+
+
+def _open_page(browser: Any, server: Server) -> tuple[Any, list[str]]:
+    page = browser.new_page(viewport={"width": 1366, "height": 900})
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+    page.set_default_timeout(WAIT_MS)
+    page.goto(server.url)
+    page.wait_for_selector("#conn[data-state=live]")
+    return page, errors
+
+
+@pytest.fixture(scope="class")
+def live(browser: Any, tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Any, Server]]:
+    server = Server(tmp_path_factory.mktemp("preview"))
+    page, errors = _open_page(browser, server)
+    try:
+        yield page, server
+        assert not errors, f"page errors: {errors}"
+    finally:
+        page.close()
+        server.stop()
+
+
+def _wait(page: Any, js: str, arg: Any = None, timeout: int = WAIT_MS) -> Any:
+    return page.wait_for_function(js, arg=arg, timeout=timeout).json_value()
+
+
+# ---------------------------------------------------------------------------------- markerless
+
+
+def _acked(page: Any) -> Any:
+    return page.evaluate("() => JSON.parse(document.getElementById('markers-result').dataset.acked || 'null')")
+
+
+class TestMarkerless:
+    """One server on the synthetic actor in markerless mode (the default)."""
+
+    def test_page_connects_and_lists_channels(self, live: tuple[Any, Server]) -> None:
+        page, _ = live
+        names = page.eval_on_selector_all(".bar-track", "els => els.map((e) => e.dataset.channel)")
+        assert names == list(CHANNEL_NAMES)
+        assert page.get_attribute("#token-form", "data-required") == "no"
+        assert "not needed" in page.inner_text("#token-hint")
+        assert "synthetic" in page.inner_text("#st-source")
+
+
+    def test_live_image_updates(self, live: tuple[Any, Server]) -> None:
+        page, _ = live
+        _wait(page, "() => +document.getElementById('preview').dataset.count >= 2")
+        grab = """() => { const c = document.getElementById('preview');
+            const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+            const g = []; for (let k = 0; k < d.length; k += 4 * 97) g.push(d[k + 1]);
+            return { count: +c.dataset.count, seq: +c.dataset.seq, w: c.width, h: c.height, g }; }"""
+        a = page.evaluate(grab)
+        _wait(page, "(n) => +document.getElementById('preview').dataset.count >= n + 5", a["count"])
+        b = page.evaluate(grab)
+        assert (a["w"], a["h"]) == (480, 360)  # the server's default preview width, 4:3 source
+        assert 0 < (b["seq"] - a["seq"]) % 2**32 < 2**31, "preview seq must advance"
+        ga, gb = np.array(a["g"], float), np.array(b["g"], float)
+        assert ga.std() > 10, "the preview image is blank"
+        assert np.abs(ga - gb).mean() > 0.5, "the preview image content does not change"
+        info = page.inner_text("#preview-info")
+        assert "480×360" in info
+
+
+    def test_mouth_bar_moves_with_the_scripted_mouth(self, live: tuple[Any, Server]) -> None:
+        """The actor's mouth opens 5.6-6.8 s into each 16 s loop: the bar must go from closed to open."""
+        page, _ = live
+        page.evaluate("""() => { window.__mouth = { phase: 0, lo: null, hi: null };
+            window.__mouthTimer = setInterval(() => {
+              const t = document.querySelector('.bar-track[data-channel=mouth_open]');
+              const v = parseFloat(t.dataset.value); if (!isFinite(v)) return;
+              const m = window.__mouth;
+              if (m.phase === 0 && v <= 0.1) { m.phase = 1; m.lo = v; }
+              else if (m.phase === 1 && v >= 0.3) {
+                m.phase = 2; m.hi = v;
+                m.fill = parseFloat(t.querySelector('.bar-fill').style.width);
+                m.text = t.getAttribute('aria-valuetext');
+              }
+            }, 30); }""")
+        m = _wait(page, "() => window.__mouth.phase === 2 ? window.__mouth : null", timeout=40_000)
+        page.evaluate("() => clearInterval(window.__mouthTimer)")
+        assert m["lo"] <= 0.1 and m["hi"] >= 0.3
+        assert abs(m["fill"] - 100 * m["hi"]) < 3, m  # mouth_open 0..1: the fill is the value
+        ARTIFACTS.mkdir(exist_ok=True)
+        page.screenshot(path=str(ARTIFACTS / "preview.png"), full_page=True)
+
+
+    def test_neutral_button_is_acknowledged(self, live: tuple[Any, Server]) -> None:
+        page, _ = live
+        page.fill("#neutral-frames", "20")
+        page.focus("#neutral")
+        page.keyboard.press("Enter")
+        _wait(page, "() => document.getElementById('neutral-result').dataset.kind === 'ok'")
+        text = page.inner_text("#neutral-result")
+        assert "Neutral set" in text and "20 face frames" in text  # the ack's result.frames
+        assert "calibrate_neutral acknowledged (20 frames)" in page.inner_text("#log")
+
+
+    def test_status_shows_clients_per_transport(self, live: tuple[Any, Server]) -> None:
+        from websockets.sync.client import connect
+
+        page, server = live
+        assert float(page.get_attribute("#st-fps", "data-value")) > 0
+        assert float(page.get_attribute("#st-track", "data-value")) > 0
+        sub = msgpack.packb({"v": [1, 0], "type": "subscribe", "client": "test-extra"})
+        udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            with connect(f"ws://127.0.0.1:{server.ws_port}/", max_queue=None) as ws:
+                ws.recv(timeout=5)  # hello
+                ws.send(sub)
+                udp.sendto(sub, ("127.0.0.1", server.udp_port))
+                clients = _wait(page, """() => { const v = document.getElementById('st-clients').dataset.value;
+                    const c = v ? JSON.parse(v) : {}; return c.ws >= 2 && c.udp >= 1 ? c : null; }""")
+                assert clients["ws"] == 2 and clients["udp"] == 1  # this page + the extra client; one UDP
+                text = page.inner_text("#st-clients")
+                assert "ws 2" in text and "udp 1" in text
+        finally:
+            udp.close()
+        assert "this page" in page.inner_text("#st-drops")
+
+
+    def test_mode_switch_sends_the_colours_kept_meanwhile(self, live: tuple[Any, Server]) -> None:
+        """The tracker switches itself to marker mode when it gets colours, so in markerless mode the
+        page keeps colour edits and sends them when the user switches to colour markers."""
+        page, _ = live
+        s_min = "#c0-lo1"  # colour 0, saturation minimum
+        start = int(page.input_value(s_min))
+        page.focus(s_min)
+        page.keyboard.press("ArrowRight")
+        _wait(page, "() => document.getElementById('markers-result').dataset.kind === 'pending'")
+        assert _acked(page) is None
+        assert page.inner_text("#st-mode") == "markerless"
+        page.focus("input[name=mode][value=markerless]")
+        page.keyboard.press("ArrowRight")  # radio group: moves to and selects "markers"
+        _wait(page, "() => document.getElementById('mode-result').dataset.kind === 'ok'")
+        assert page.inner_text("#mode-result") == "Mode: markers"
+        _wait(page, "() => document.getElementById('st-mode').textContent === 'markers'")  # frames say so
+        _wait(page, "(v) => { const a = JSON.parse(document.getElementById('markers-result').dataset.acked || 'null');"
+                    " return a && a[0].lo[1] === v; }", start + 1)
+        page.keyboard.press("ArrowLeft")
+        _wait(page, "() => document.getElementById('mode-result').textContent === 'Mode: markerless'")
+        _wait(page, "() => document.getElementById('st-mode').textContent === 'markerless'")
+        assert page.is_checked("input[name=mode][value=markerless]")
+
+
+# ---------------------------------------------------------------------------------- marker mode
+
+
+@pytest.fixture(scope="class")
+def markers_live(browser: Any, tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Any, Server]]:
+    server = Server(tmp_path_factory.mktemp("preview-markers"), "--mode", "markers", "--markers", "blue")
+    page, errors = _open_page(browser, server)
+    try:
+        yield page, server
+        assert not errors, f"page errors: {errors}"
+    finally:
+        page.close()
+        server.stop()
+
+
+class TestMarkerMode:
+    """A second server whose synthetic actor wears blue markers, tracked in marker mode."""
+
+    def test_hsv_slider_reaches_the_server(self, markers_live: tuple[Any, Server]) -> None:
+        page, _ = markers_live
+        s_min, s_max = "#c0-lo1", "#c0-hi1"  # colour 0, saturation min / max
+        start = int(page.input_value(s_min))
+        page.focus(s_min)
+        for _ in range(5):
+            page.keyboard.press("ArrowRight")
+        assert page.input_value(s_min) == str(start + 5)
+        _wait(page, """(v) => { const r = document.getElementById('markers-result');
+            const a = JSON.parse(r.dataset.acked || 'null');
+            return r.dataset.kind === 'ok' && a && a[0].lo[1] === v; }""", start + 5)
+        assert "Server applied 1 colour" in page.inner_text("#markers-result")
+        # the server validates the values it received: max below min is refused, with its reason
+        page.focus(s_max)
+        page.keyboard.press("Home")
+        _wait(page, "() => document.getElementById('markers-result').dataset.kind === 'error'")
+        text = page.inner_text("#markers-result")
+        assert "bad_request" in text and "must not exceed" in text, text
+        assert page.get_attribute("fieldset.color", "data-invalid") == "yes"
+        page.keyboard.press("End")
+        _wait(page, """() => { const r = document.getElementById('markers-result');
+            const a = JSON.parse(r.dataset.acked || 'null');
+            return r.dataset.kind === 'ok' && a && a[0].hi[1] === 255; }""")
+        assert _acked(page)[0]["lo"][1] == start + 5
+
+
+    def test_click_in_the_image_samples_a_colour(self, markers_live: tuple[Any, Server]) -> None:
+        """Click-to-sample end to end: arm "Pick from image", click, the colour's sliders take the
+        sampled range and the server acknowledges it.  The click goes on the actor's upper lip
+        (saturated red, whose hue range wraps around 0) rather than on a sticker: the server's
+        preview draws a point dot over every tracked marker's middle (see docs/preview.md)."""
+        page, _ = markers_live
+        # wait for an image whose frame (matched by seq) has the mouth points, then freeze it
+        find = """() => { const c = document.getElementById('preview');
+            const f = c.dataset.seq ? FRPage.frameFor(+c.dataset.seq) : null; if (!f) return null;
+            const names = FRPage.state.hello.points, P = (n) => f.points[names.indexOf(n)];
+            const l = P('mouth_l'), t = P('mouth_top'), b = P('mouth_bottom');
+            if (!l || !t || !b) return null;
+            return { seq: f.seq, x: 0.5 * (l[0] + t[0]), y: 0.5 * (l[1] + 0.5 * (t[1] + b[1])) + 0.25 * (t[1] - b[1]),
+                     fw: f.size[0], fh: f.size[1] }; }"""
+        _wait(page, find)
+        page.uncheck("#preview-on")
+        _wait(page, "() => document.getElementById('preview').dataset.live === 'no'")
+        time.sleep(0.3)  # an image already on its way may still arrive: read the target after it
+        page.click("#colors fieldset.color .f-sample")  # arms sampling and focuses the image
+        assert page.get_attribute("#colors fieldset.color .f-sample", "aria-pressed") == "true"
+        target = page.evaluate(find)
+        assert target is not None
+        shot = page.evaluate("""(t) => { const c = document.getElementById('preview'); const r = c.getBoundingClientRect();
+            const x = t.x * c.width / t.fw, y = t.y * c.height / t.fh;
+            const d = c.getContext('2d').getImageData(Math.round(x), Math.round(y), 1, 1).data;
+            return { cx: r.left + x * r.width / c.width, cy: r.top + y * r.height / c.height, rgb: [d[0], d[1], d[2]] }; }""",
+                             target)
+        page.mouse.click(shot["cx"], shot["cy"])
+        _wait(page, "() => /^(Sampled|Could not)/.test(document.getElementById('sample-help').textContent)")
+        assert page.inner_text("#sample-help").startswith("Sampled"), page.inner_text("#sample-help")
+        _wait(page, "() => document.getElementById('markers-result').dataset.kind === 'ok'")
+        lo, hi = _acked(page)[0]["lo"], _acked(page)[0]["hi"]
+        r, g, b = shot["rgb"]
+        h, s_, v = (int(x) for x in cv2.cvtColor(np.array([[[b, g, r]]], np.uint8), cv2.COLOR_BGR2HSV)[0, 0])
+        inside = lo[0] <= h <= hi[0] if lo[0] <= hi[0] else (h >= lo[0] or h <= hi[0])
+        assert inside, (lo, hi, h)  # the sampled hue range holds the clicked pixel's hue
+        # the sampling rule's widest hue range is +-24; S/V minimums at or below the pixel's
+        assert (hi[0] - lo[0]) % 180 <= 48 and 50 <= lo[1] <= s_ and lo[2] <= v
+        assert int(page.input_value("#c0-lo0")) == lo[0]  # the sliders show the sampled range
+        assert int(page.input_value("#c0-hi0")) == hi[0]
+        page.check("#preview-on")
+        # the mask view of the sampled colour: white where the lips are (at the clicked point)
+        page.check("#show-mask")
+        assert page.is_visible("#mask")
+        mask = self._mask(page)
+        assert mask["on"] >= 30 and mask["in_mouth"] > 0.3 * mask["on"], mask
+        near = page.evaluate("""(t) => { const m = document.getElementById('mask');
+            const d = m.getContext('2d').getImageData(0, 0, m.width, m.height).data;
+            const x = Math.round(t.x * m.width / t.fw), y = Math.round(t.y * m.height / t.fh); let n = 0;
+            for (let dy = -1; dy <= 1; dy++) for (let dx = -1; dx <= 1; dx++) n += d[((y + dy) * m.width + x + dx) * 4] === 255;
+            return n; }""", target)
+        assert near >= 5, near  # the head barely moves between two preview images
+        ARTIFACTS.mkdir(exist_ok=True)
+        page.screenshot(path=str(ARTIFACTS / "preview-markers.png"), full_page=True)
+
+    @staticmethod
+    def _mask(page: Any, after: int = 0) -> Any:
+        """Stats of the mask canvas for the next preview image after image number ``after``."""
+        _wait(page, """(n) => +document.getElementById('preview').dataset.count > n
+            && document.getElementById('mask-info').textContent.includes('% of pixels')""", after)
+        return page.evaluate("""() => { const c = document.getElementById('preview');
+            const f = FRPage.frameFor(+c.dataset.seq); const m = document.getElementById('mask');
+            const d = m.getContext('2d').getImageData(0, 0, m.width, m.height).data;
+            const box = f && f.face ? f.face.map((v, i) => v * (i % 2 ? m.height / f.size[1] : m.width / f.size[0])) : null;
+            let on = 0, inMouth = 0;
+            for (let y = 0; y < m.height; y++) for (let x = 0; x < m.width; x++) {
+              if (d[(y * m.width + x) * 4] !== 255) continue;
+              on++;
+              if (box && x >= box[0] && x <= box[0] + box[2] && y >= box[1] + box[3] / 2 && y <= box[1] + box[3] * 1.1) inMouth++;
+            }
+            return { on, in_mouth: inMouth, count: +c.dataset.count, w: m.width, h: m.height, pw: c.width }; }""")
+
+    def test_mask_follows_the_colours(self, markers_live: tuple[Any, Server]) -> None:
+        """Back to the stickers' preset: the mask (computed in the page) shrinks from the lips to
+        what is left visible of the small blue stickers under the preview's drawn dots."""
+        page, _ = markers_live
+        page.check("#show-mask")
+        lips = self._mask(page)
+        page.select_option("#preset", "blue")
+        _wait(page, """() => { const a = JSON.parse(document.getElementById('markers-result').dataset.acked || 'null');
+            return a && a[0].name === 'blue' && a[0].lo[0] === 96; }""")
+        blue = self._mask(page, lips["count"])
+        assert (blue["w"], blue["h"]) == (lips["pw"], 360)  # the mask is the preview's size
+        assert blue["on"] < 0.5 * lips["on"], (lips, blue)
+        assert "Server applied 1 colour" in page.inner_text("#markers-result")
+
+    def test_profile_save_and_load_round_trip(self, markers_live: tuple[Any, Server], tmp_path: Path) -> None:
+        page, _ = markers_live
+        with page.expect_download() as dl:
+            page.click("#save-profile")
+        saved = tmp_path / "profile.json"
+        dl.value.save_as(saved)
+        data = json.loads(saved.read_text())
+        # the file is a server marker profile (python -m server --markers FILE)
+        from server.tracking.markers.profile import MarkerProfile
+
+        prof = MarkerProfile.load(saved)
+        assert [c.model_dump(mode="json") for c in prof.colors] == data["colors"]
+        data["colors"][0]["lo"] = [100, 140, 60]
+        data["colors"].append({"name": "green", "lo": [42, 110, 50], "hi": [85, 255, 255], "role": "mouth"})
+        edited = tmp_path / "edited.json"
+        edited.write_text(json.dumps(data))
+        page.set_input_files("#load-profile", str(edited))
+        _wait(page, """() => { const a = JSON.parse(document.getElementById('markers-result').dataset.acked || 'null');
+            return a && a.length === 2 && a[0].lo[0] === 100; }""")
+        assert "Server applied 2 colour" in page.inner_text("#markers-result")
+        assert page.eval_on_selector_all("#colors fieldset.color", "els => els.length") == 2
+        bad = tmp_path / "bad.json"
+        bad.write_text(json.dumps({"colors": [{"name": "x", "lo": [200, 0, 0], "hi": [10, 255, 255]}]}))
+        page.set_input_files("#load-profile", str(bad))
+        _wait(page, "() => document.getElementById('profile-result').dataset.kind === 'error'")
+        assert "H 0-179" in page.inner_text("#profile-result")
