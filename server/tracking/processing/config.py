@@ -24,6 +24,15 @@ class ProcessingConfig(BaseModel):
     min_cutoff: float = Field(0.7, gt=0.0, le=100.0, description="One-Euro cutoff at rest, Hz")
     beta: float = Field(10.0, ge=0.0, le=1000.0,
                         description="One-Euro speed coefficient, Hz per (face width / s)")
+    marker_min_cutoff: float = Field(
+        30.0, gt=0.0, le=1000.0,
+        description="One-Euro cutoff at rest for points measured from colour markers (sub-pixel ellipse "
+                    "centres: their noise is ~10x below the marker-less detectors', so the rest cut-off that "
+                    "gives the same output jitter is far higher; 30 Hz is nearly pass-through at 25-30 fps)")
+    motion_noise_sigmas: float = Field(
+        2.0, ge=0.0, le=10.0,
+        description="head motion (fitted to the points, moves filter state and held points) is shrunk by "
+                    "this many standard errors, so detector noise does not move a still head's points")
     d_cutoff: float = Field(1.0, gt=0.0, le=100.0, description="cutoff of the One-Euro speed estimate, Hz")
     # Memory buffer (paper 3.3.6): moving average of the last N samples.
     buffer_size: int = Field(5, ge=1, le=120, description="memory-buffer length in frames")

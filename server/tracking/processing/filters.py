@@ -31,6 +31,11 @@ def _alpha(cutoff: np.ndarray | float, dt: np.ndarray | float) -> np.ndarray:
     return 1.0 / (1.0 + tau / np.asarray(dt, dtype=np.float64))
 
 
+def _move(m: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """(k, 2) points moved by the 2x3 similarity ``m``."""
+    return xy @ m[:, :2].T + m[:, 2]
+
+
 @dataclass
 class FilterEvents:
     """Counts of timestamp anomalies a filter bank handled."""
@@ -93,11 +98,16 @@ class PointFilter:
     def events(self) -> FilterEvents:
         return self.clock.events
 
-    def update(self, t: float, values: np.ndarray, mask: np.ndarray, scale: float = 1.0) -> np.ndarray:
+    def update(self, t: float, values: np.ndarray, mask: np.ndarray, scale: float = 1.0,
+               motion: np.ndarray | None = None, min_cutoff: np.ndarray | None = None) -> np.ndarray:
         """Feed ``values[mask]`` (shape (n, 2), pixels) at time ``t``; return the filtered (n, 2).
 
         Rows outside ``mask`` are returned unchanged from ``values``.  ``scale`` is the face
-        width in pixels (speeds are divided by it).
+        width in pixels (speeds are divided by it).  ``motion`` (2x3 similarity, see
+        :mod:`.motion`) is the head's motion since the previous frame: every row's state is
+        moved by it first, so the filter smooths only what the head motion does not explain
+        (no lag on head moves).  ``min_cutoff`` (n,) overrides the rest cut-off per row
+        (One-Euro only; e.g. sub-pixel marker centres need far less smoothing).
         """
         raise NotImplementedError
 
@@ -109,7 +119,8 @@ class PointFilter:
 class NoFilter(PointFilter):
     """Pass-through (smoothing "none")."""
 
-    def update(self, t: float, values: np.ndarray, mask: np.ndarray, scale: float = 1.0) -> np.ndarray:
+    def update(self, t: float, values: np.ndarray, mask: np.ndarray, scale: float = 1.0,
+               motion: np.ndarray | None = None, min_cutoff: np.ndarray | None = None) -> np.ndarray:
         return np.array(values, dtype=np.float64, copy=True)
 
     def reset(self, rows: np.ndarray | None = None) -> None:
@@ -134,8 +145,14 @@ class OneEuroFilter(PointFilter):
         self.raw = np.zeros((n, 2))
         self.dx = np.zeros((n, 2))
 
-    def update(self, t: float, values: np.ndarray, mask: np.ndarray, scale: float = 1.0) -> np.ndarray:
+    def update(self, t: float, values: np.ndarray, mask: np.ndarray, scale: float = 1.0,
+               motion: np.ndarray | None = None, min_cutoff: np.ndarray | None = None) -> np.ndarray:
         out = np.array(values, dtype=np.float64, copy=True)
+        if motion is not None:
+            live = ~np.isnan(self.clock.t_prev)
+            if live.any():
+                self.x[live] = _move(motion, self.x[live])
+                self.raw[live] = _move(motion, self.raw[live])
         rows = np.flatnonzero(mask)
         if rows.size == 0:
             return out
@@ -148,7 +165,8 @@ class OneEuroFilter(PointFilter):
         a_d = _alpha(self.d_cutoff, dt_safe)
         dx = self.dx[rows] + a_d * (raw_dx - self.dx[rows])
         speed = np.hypot(dx[:, 0], dx[:, 1]) / s
-        a = _alpha(self.min_cutoff + self.beta * speed, dt_safe[:, 0])[:, None]
+        fc = self.min_cutoff if min_cutoff is None else np.asarray(min_cutoff, dtype=np.float64)[rows]
+        a = _alpha(fc + self.beta * speed, dt_safe[:, 0])[:, None]
         x_hat = x_prev + a * (v - x_prev)
         r = restart[:, None]
         x_hat = np.where(r, v, x_hat)
@@ -182,8 +200,13 @@ class BufferFilter(PointFilter):
         self.count = np.zeros(n, dtype=np.int64)
         self.head = np.zeros(n, dtype=np.int64)
 
-    def update(self, t: float, values: np.ndarray, mask: np.ndarray, scale: float = 1.0) -> np.ndarray:
+    def update(self, t: float, values: np.ndarray, mask: np.ndarray, scale: float = 1.0,
+               motion: np.ndarray | None = None, min_cutoff: np.ndarray | None = None) -> np.ndarray:
         out = np.array(values, dtype=np.float64, copy=True)
+        if motion is not None:
+            live = ~np.isnan(self.clock.t_prev)
+            if live.any():
+                self.buf[live] = _move(motion, self.buf[live].reshape(-1, 2)).reshape(-1, self.size, 2)
         rows = np.flatnonzero(mask)
         if rows.size == 0:
             return out

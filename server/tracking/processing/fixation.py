@@ -3,12 +3,14 @@
 Works on a bank of rows (one per protocol point), vectorised with numpy.  Per frame, an
 observation is a *dropout* when it is absent, not finite, not valid, below the confidence
 floor, or an implausible jump: its distance from where its last accepted observation would be
-had it moved and scaled with the face box exceeds ``jump_max`` face widths per elapsed frame.  ``jump_confirm`` consecutive jumped observations that agree with each other are
+had it moved with the head exceeds ``jump_max`` face widths per elapsed frame.  The head's
+motion is given per frame by the caller (a similarity fitted to the points themselves, see
+:mod:`.motion`); without one, the face box's motion (centre shift and scale) stands in.  ``jump_confirm`` consecutive jumped observations that agree with each other are
 accepted as a real relocation (the caller then restarts that row's filter).
 
-A dropped-out point is *held*: its last output position is kept relative to the face box
-(centre and width), so a held point follows the head rather than freezing in the image; without
-a face box it is held in image pixels.  Its confidence decays linearly from
+A dropped-out point is *held*: its last output position is moved with the head every frame
+(the same motion), so a held point follows the head rather than freezing in the image; with
+no motion and no face box it is held in image pixels.  Its confidence decays linearly from
 ``held_conf * last_conf`` to 0 at the hold limit (``hold_frames`` frames or ``hold_seconds``,
 whichever comes first); past the limit it is dropped (*expired*).
 """
@@ -18,6 +20,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+from server.tracking.processing.motion import IDENTITY, apply, box_motion
 
 
 @dataclass
@@ -65,27 +69,41 @@ class Fixation:
     def reset(self) -> None:
         n = self.n
         self.known = np.zeros(n, dtype=bool)
-        self.last_raw = np.full((n, 2), np.nan)
-        self.last_fc = np.zeros((n, 2))
-        self.last_scale = np.ones(n)
+        self.pred = np.full((n, 2), np.nan)  # last accepted observation, moved with the head since
+        self.last_box: tuple[float, float, float, float] | None = None  # last frame's (cx, cy, w, w)
         self.age = np.zeros(n, dtype=np.int64)
         self.t_last = np.zeros(n)
         self.last_conf = np.zeros(n)
-        self.hold_abs = np.full((n, 2), np.nan)
-        self.hold_rel = np.full((n, 2), np.nan)
-        self.pending = np.full((n, 2), np.nan)
-        self.pending_fc = np.zeros((n, 2))
+        self.hold_abs = np.full((n, 2), np.nan)  # last output position, moved with the head since
+        self.pending = np.full((n, 2), np.nan)  # last rejected jump, moved with the head since
         self.pending_count = np.zeros(n, dtype=np.int64)
 
     def step(self, t: float, xy: np.ndarray, valid: np.ndarray, conf: np.ndarray,
-             face_c: tuple[float, float] | None, scale: float) -> FixationStep:
+             face_c: tuple[float, float] | None, scale: float,
+             motion: np.ndarray | None = None) -> FixationStep:
         """Classify this frame's observations.
 
         ``xy`` (n, 2) pixels (NaN = absent), ``valid`` (n,) the detector's flag, ``conf`` (n,)
         the detector's confidence, ``face_c`` the face box centre (None = no box), ``scale`` the
-        face width in pixels.
+        face width in pixels, ``motion`` the head's 2x3 similarity since the last call (None:
+        the face box's motion, identity without a box).
         """
-        fc = np.zeros(2) if face_c is None else np.asarray(face_c, dtype=np.float64)
+        if motion is None:
+            s = float(scale)
+            box = None if face_c is None else (float(face_c[0]) - s / 2, float(face_c[1]) - s / 2, s, s)
+            if box is None or self.last_box is None:
+                motion = IDENTITY
+            else:
+                motion = box_motion(self.last_box, box)
+            if box is not None:
+                self.last_box = box
+        moved = self.known
+        if moved.any():
+            self.pred[moved] = apply(motion, self.pred[moved])
+            self.hold_abs[moved] = apply(motion, self.hold_abs[moved])
+            pend = moved & (self.pending_count > 0)
+            if pend.any():
+                self.pending[pend] = apply(motion, self.pending[pend])
         finite = np.isfinite(xy).all(axis=1)
         present = finite & valid
         low = present & (conf < self.conf_floor)
@@ -97,31 +115,25 @@ class Fixation:
         check = ok & self.known
         if check.any():
             allowed = self.jump_max * scale * (self.age + 1)
-            # where the last observation would be now if it moved (and scaled) with the face box
-            ratio = (scale / np.maximum(self.last_scale, 1e-9))[:, None]
-            predicted = fc + (self.last_raw - self.last_fc) * ratio
-            residual = xy - predicted
+            residual = xy - self.pred  # where the last observation would be had it moved with the head
             dist = np.hypot(residual[:, 0], residual[:, 1])
             jump = check & (dist > allowed)
             accept |= check & ~jump
             if jump.any():
                 self.counts.jumps += int(jump.sum())
-                pres = (xy - self.pending) - (fc - self.pending_fc)
+                pres = xy - self.pending
                 agree = jump & (self.pending_count > 0) & (np.hypot(pres[:, 0], pres[:, 1]) <= self.jump_max * scale)
                 new = jump & ~agree
                 self.pending_count[agree] += 1
                 self.pending_count[new] = 1
                 self.pending[jump] = xy[jump]
-                self.pending_fc[jump] = fc
                 relocate = jump & (self.pending_count >= self.jump_confirm)
                 accept |= relocate
                 self.counts.relocations += int(relocate.sum())
 
         # accepted rows
         self.known[accept] = True
-        self.last_raw[accept] = xy[accept]
-        self.last_fc[accept] = fc
-        self.last_scale[accept] = scale
+        self.pred[accept] = xy[accept]
         self.age[accept] = 0
         self.t_last[accept] = t
         self.last_conf[accept] = np.clip(conf[accept], 0.0, 1.0)
@@ -142,22 +154,19 @@ class Fixation:
             self.known[expired] = False
             self.pending_count[expired] = 0
             self.hold_abs[expired] = np.nan
-            self.hold_rel[expired] = np.nan
+            self.pred[expired] = np.nan
 
         held_xy = np.full((self.n, 2), np.nan)
         if held.any():
-            use_rel = held & np.isfinite(self.hold_rel).all(axis=1) & (face_c is not None)
             held_xy[held] = self.hold_abs[held]
-            if use_rel.any():
-                held_xy[use_rel] = fc + self.hold_rel[use_rel] * scale
         held_conf = np.where(held, self.held_conf * self.last_conf * np.clip(1.0 - frac, 0.0, 1.0), 0.0)
         return FixationStep(accept, relocate, held, expired, held_xy, held_conf)
 
-    def store(self, rows: np.ndarray, out_xy: np.ndarray, face_c: tuple[float, float] | None,
-              scale: float) -> None:
-        """Remember the output positions of the accepted ``rows`` (bool mask) as their hold values."""
+    def store(self, rows: np.ndarray, out_xy: np.ndarray, face_c: tuple[float, float] | None = None,
+              scale: float = 0.0) -> None:
+        """Remember the output positions of the accepted ``rows`` (bool mask) as their hold values.
+
+        (``face_c`` and ``scale`` are accepted for compatibility; the hold moves with the head
+        motion given to :meth:`step`.)
+        """
         self.hold_abs[rows] = out_xy[rows]
-        if face_c is not None and scale > 0:
-            self.hold_rel[rows] = (out_xy[rows] - np.asarray(face_c, dtype=np.float64)) / scale
-        else:
-            self.hold_rel[rows] = np.nan

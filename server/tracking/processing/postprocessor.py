@@ -21,6 +21,7 @@ from server.tracking.processing.config import ProcessingConfig
 from server.tracking.processing.face_frame import FaceFrame, face_frame
 from server.tracking.processing.filters import FilterEvents, PointFilter, make_filter
 from server.tracking.processing.fixation import Fixation
+from server.tracking.processing.motion import IDENTITY, box_motion, head_motion
 from server.tracking.processing.neutral import FACE_W_PER_IPD, Neutral, NeutralAccumulator, population_neutral
 from server.tracking.result import PointObs, TrackResult
 
@@ -29,6 +30,7 @@ log = logging.getLogger(__name__)
 _INDEX = {name: i for i, name in enumerate(POINT_NAMES)}
 _N = len(POINT_NAMES)
 _FILTER_OPTIONS = {"smoothing", "min_cutoff", "beta", "d_cutoff", "buffer_size", "max_gap_s"}
+_LIVE_OPTIONS = {"marker_min_cutoff", "motion_noise_sigmas"}  # read from self.config every frame
 
 
 class PostProcessor:
@@ -43,6 +45,9 @@ class PostProcessor:
         self.dropped: dict[str, int] = {"bad_results": 0, "unknown_points": 0, "bad_points": 0}
         self._calib: NeutralAccumulator | None = None
         self._filter_events = FilterEvents()
+        self._prev_obs = np.full((_N, 2), np.nan)  # last frame's usable observations (head motion)
+        self._prev_face: tuple[float, float, float, float] | None = None
+        self.motion_source = "none"  # how the last frame's head motion was estimated
         self._build()
 
     # ------------------------------------------------------------------ state
@@ -59,6 +64,8 @@ class PostProcessor:
         self._accumulate_events()
         self._filter.reset()
         self._fix.reset()
+        self._prev_obs[:] = np.nan
+        self._prev_face = None
         self.relative, self.frame, self.features = {}, None, {}
 
     def _accumulate_events(self) -> None:
@@ -99,7 +106,7 @@ class PostProcessor:
                 self._filter = make_filter(new.smoothing, _N, min_cutoff=new.min_cutoff, beta=new.beta,
                                            d_cutoff=new.d_cutoff, buffer_size=new.buffer_size,
                                            max_gap_s=new.max_gap_s)
-        elif name not in _FILTER_OPTIONS:
+        elif name not in _FILTER_OPTIONS and name not in _LIVE_OPTIONS:
             setattr(self._fix, name, getattr(new, name))
         log.info("processing option %s = %r", name, getattr(new, name))
 
@@ -165,11 +172,12 @@ class PostProcessor:
             self._fix.step(t, xy, valid, conf, None, scale)  # ages held points towards expiry
             return self._empty(raw, "face_lost", raw.message, t0)
 
-        step = self._fix.step(t, xy, valid, conf, face_c, scale)
+        motion = self._head_motion(xy, valid, conf, face)
+        step = self._fix.step(t, xy, valid, conf, face_c, scale, motion)
         restart = step.relocate | step.expired
         if restart.any():
             self._filter.reset(np.flatnonzero(restart))
-        smooth = self._filter.update(t, xy, step.accept, scale)
+        smooth = self._filter.update(t, xy, step.accept, scale, motion, self._row_cutoffs(raw))
         self._fix.store(step.accept, smooth, face_c, scale)
 
         points: dict[str, PointObs] = {}
@@ -204,6 +212,37 @@ class PostProcessor:
         return TrackResult(t=raw.t, width=raw.width, height=raw.height, face=face, points=points,
                            channels=channels, markers=list(raw.markers), state="tracking", mode=raw.mode,
                            timings=timings, rois=dict(raw.rois), message=raw.message)
+
+    def _head_motion(self, xy: np.ndarray, valid: np.ndarray, conf: np.ndarray,
+                     face: tuple[float, float, float, float] | None) -> np.ndarray:
+        """The head's motion since the last face frame: from the points seen in both, else the box."""
+        usable = np.isfinite(xy).all(axis=1) & valid & (conf >= self.config.conf_floor)
+        common = usable & np.isfinite(self._prev_obs).all(axis=1)
+        m = None
+        if common.sum() >= 3:
+            m = head_motion(self._prev_obs[common], xy[common], self.config.motion_noise_sigmas)
+        if m is not None:
+            self.motion_source = "points"
+        elif face is not None and self._prev_face is not None:
+            m, self.motion_source = box_motion(self._prev_face, face), "box"
+        else:
+            m, self.motion_source = IDENTITY, "none"
+        self._prev_obs = np.where(usable[:, None], xy, np.nan)
+        if face is not None:
+            self._prev_face = face
+        return m
+
+    def _row_cutoffs(self, raw: TrackResult) -> np.ndarray | None:
+        """Per-row One-Euro rest cut-off: marker-sourced points get ``marker_min_cutoff``."""
+        names = {m.name for m in (raw.markers or []) if getattr(m, "name", None)}
+        if not names:
+            return None
+        cut = np.full(_N, float(self.config.min_cutoff))
+        for name in names:
+            i = _INDEX.get(name)
+            if i is not None:
+                cut[i] = float(self.config.marker_min_cutoff)
+        return cut
 
     def _empty(self, raw: TrackResult, state: str, message: str = "", t0: float | None = None) -> TrackResult:
         timings = dict(raw.timings) if isinstance(raw.timings, dict) else {}
