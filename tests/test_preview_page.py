@@ -332,25 +332,26 @@ class TestMarkerMode:
         assert (hi[0] - lo[0]) % 180 <= 48 and 50 <= lo[1] <= s_ and lo[2] <= v
         assert int(page.input_value("#c0-lo0")) == lo[0]  # the sliders show the sampled range
         assert int(page.input_value("#c0-hi0")) == hi[0]
-        page.check("#preview-on")
-        # the mask view of the sampled colour: white where the lips are (at the clicked point)
+        # the mask view of the sampled colour, of the same (still frozen) image: white at the click
         page.check("#show-mask")
         assert page.is_visible("#mask")
-        mask = self._mask(page)
+        mask = self._mask(page, None)
         assert mask["on"] >= 30 and mask["in_mouth"] > 0.3 * mask["on"], mask
         near = page.evaluate("""(t) => { const m = document.getElementById('mask');
             const d = m.getContext('2d').getImageData(0, 0, m.width, m.height).data;
             const x = Math.round(t.x * m.width / t.fw), y = Math.round(t.y * m.height / t.fh); let n = 0;
             for (let dy = -1; dy <= 1; dy++) for (let dx = -1; dx <= 1; dx++) n += d[((y + dy) * m.width + x + dx) * 4] === 255;
             return n; }""", target)
-        assert near >= 5, near  # the head barely moves between two preview images
+        assert near >= 5, near
+        page.check("#preview-on")
         ARTIFACTS.mkdir(exist_ok=True)
         page.screenshot(path=str(ARTIFACTS / "preview-markers.png"), full_page=True)
 
     @staticmethod
-    def _mask(page: Any, after: int = 0) -> Any:
-        """Stats of the mask canvas for the next preview image after image number ``after``."""
-        _wait(page, """(n) => +document.getElementById('preview').dataset.count > n
+    def _mask(page: Any, after: int | None) -> Any:
+        """Stats of the mask canvas: of the next preview image after image number ``after``, or of
+        the current one (None)."""
+        _wait(page, """(n) => (n === null || +document.getElementById('preview').dataset.count > n)
             && document.getElementById('mask-info').textContent.includes('% of pixels')""", after)
         return page.evaluate("""() => { const c = document.getElementById('preview');
             const f = FRPage.frameFor(+c.dataset.seq); const m = document.getElementById('mask');
@@ -369,7 +370,7 @@ class TestMarkerMode:
         what is left visible of the small blue stickers under the preview's drawn dots."""
         page, _ = markers_live
         page.check("#show-mask")
-        lips = self._mask(page)
+        lips = self._mask(page, 0)
         page.select_option("#preset", "blue")
         _wait(page, """() => { const a = JSON.parse(document.getElementById('markers-result').dataset.acked || 'null');
             return a && a[0].name === 'blue' && a[0].lo[0] === 96; }""")
