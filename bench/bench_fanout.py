@@ -256,7 +256,7 @@ def main() -> None:
         stall_t0 = stall_q.get(timeout=30) if args.slow else None
         remaining = args.slow
         base_ws = None
-        while time.time_ns() // 1000 < t_off:
+        while time.time_ns() // 1000 < t_off - 500_000:  # sample the server before clients leave
             time.sleep(0.25)
             if args.slow and remaining > 0:
                 st = asyncio.run(get_status(ws_port))

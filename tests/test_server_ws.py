@@ -399,3 +399,19 @@ def test_http_static_and_traversal() -> None:
             assert b"404" in line
             w.close()
     run(main())
+
+
+def test_subscriber_to_other_streams_gets_state_but_no_frames() -> None:
+    async def main() -> None:
+        async with running_server(source=FakeSource(fps=60), tracker=FakeTracker(), heartbeat=0.2) as server:
+            ws, _ = await subscribed(server, streams=[3])
+            types = set()
+            deadline = time.monotonic() + 0.8
+            while time.monotonic() < deadline:
+                try:
+                    types.add(up(await asyncio.wait_for(ws.recv(), 0.5))["type"])
+                except asyncio.TimeoutError:
+                    break
+            assert types == {"state"}
+            await ws.close()
+    run(main())

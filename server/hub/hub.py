@@ -322,6 +322,8 @@ class Hub:
         if not fits_udp:
             self.stats.udp_oversize += 1
         for sub in self.subscribers.values():
+            if sub.streams is not None and 0 not in sub.streams:
+                continue
             if sub.transport == "udp" and not fits_udp:
                 sub.dropped += 1
                 continue

@@ -15,8 +15,10 @@ client that stops reading is noticed within a second or two instead of after meg
 from __future__ import annotations
 
 import asyncio
+import fcntl
 import logging
 import socket
+import sys
 import time
 from typing import TYPE_CHECKING, Any
 
@@ -39,6 +41,11 @@ log = logging.getLogger(__name__)
 
 #: frames/previews are skipped while this much is waiting in user space
 FRAME_HIGH_WATER = 16 * 1024
+#: frames are also skipped while this much sits unacknowledged in the KERNEL send queue (Linux
+#: TIOCOUTQ), so a client that stops reading is noticed after ~16 KiB instead of after the
+#: kernel buffers filled (which takes seconds at 60 fps); in-flight previews are added to it
+OUTQ_HIGH_WATER = 16 * 1024
+_TIOCOUTQ = 0x5411 if sys.platform.startswith("linux") else None
 #: beyond this even hello/state/ack/error are not queued: the client is dropped as too slow
 HARD_LIMIT = 2 * 1024 * 1024
 #: the library refuses (close 1009) messages beyond this; between 16 KiB and this we answer too_large
@@ -70,6 +77,11 @@ class WsClient(Subscriber):
         self.errors_in_a_row = 0
         self.doomed = False
         self._close_task: asyncio.Future[None] | None = None
+        self._fd: int | None = None
+        self._last_preview_size = 0
+        if _TIOCOUTQ is not None and ws.transport is not None:
+            sock = ws.transport.get_extra_info("socket")
+            self._fd = sock.fileno() if sock is not None else None
 
     # ---- writing (never awaits) --------------------------------------------------------------
     def _buffered(self) -> int:
@@ -77,6 +89,21 @@ class WsClient(Subscriber):
         if transport is None or transport.is_closing():
             return HARD_LIMIT + 1
         return transport.get_write_buffer_size()
+
+    def _kernel_queued(self) -> int:
+        if self._fd is None:
+            return 0
+        try:
+            return int.from_bytes(fcntl.ioctl(self._fd, _TIOCOUTQ, b"\0\0\0\0"), sys.byteorder)
+        except OSError:
+            self._fd = None
+            return 0
+
+    def _congested(self) -> bool:
+        """True while frames cannot go out now (the client is not taking them)."""
+        if self._buffered() > FRAME_HIGH_WATER:
+            return True
+        return self._kernel_queued() > OUTQ_HIGH_WATER + self._last_preview_size
 
     def _open(self) -> bool:
         return not self.doomed and self.ws.protocol.state is State.OPEN
@@ -87,7 +114,7 @@ class WsClient(Subscriber):
     def offer_frame(self, data: bytes) -> None:
         if not self._open():
             return
-        if self.pending is not None or self._buffered() > FRAME_HIGH_WATER:
+        if self.pending is not None or self._congested():
             if self.pending is not None:
                 self.dropped += 1
             self.pending = data
@@ -99,19 +126,22 @@ class WsClient(Subscriber):
         self.frames_sent += 1
 
     def _flush(self) -> None:
-        if self.pending is not None and self._buffered() <= FRAME_HIGH_WATER:
+        congested = self._congested()
+        if self.pending is not None and not congested:
             data, self.pending = self.pending, None
             self._write(data)
             self.frames_sent += 1
-        if self.pending is None and self._buffered() <= FRAME_HIGH_WATER:
+            congested = self._congested()
+        if self.pending is None and not congested:
             self.behind_since = None
 
     def offer_preview(self, data: bytes) -> None:
         if not self._open():
             return
-        if self._buffered() > FRAME_HIGH_WATER:
+        if self._congested():
             self.preview_dropped += 1
             return
+        self._last_preview_size = len(data)
         self._write(data)
 
     def send(self, data: bytes) -> None:
