@@ -52,6 +52,15 @@ EDGE_BAND, EDGE_REACH = 0.04, 0.05
 #: line (half way between the outer top and bottom): the corners lie on that line, while a
 #: flushed cheek or a moustache joins the lip blob above or below it
 CORNER_BAND = 0.05
+#: an edge counts as a lip boundary candidate if it is at least this fraction of the strongest
+#: one in its search range; the outermost candidate wins, since the inner edges (lip->teeth,
+#: lip->dark gap) are often stronger than the outer skin->lip one
+OUTER_FRAC = 0.5
+#: the mouth interior on the middle column (teeth, the dark gap, the line between closed
+#: lips: colour below the skin median, z < 0) is a run of rows within this distance (W,
+#: about half a lip's height) of the middle line; the outer top is searched above it and the
+#: outer bottom below it, never inside it
+INTERIOR_REACH = 0.03
 
 
 class MouthDetector:
@@ -136,7 +145,7 @@ class MouthDetector:
         if ytop is None or ybot is None:
             return {}
 
-        ytop, ybot = self._edges(lip, midx, ytop, ybot, wy0, wy1, U)
+        ytop, ybot = self._edges(lip, z, midx, ytop, ybot, wx0, wy0, wy1, U)
         near = np.abs(allp[:, 1] - 0.5 * (ytop + ybot)) < CORNER_BAND * U + 0.5 * max(0.0, ybot - ytop) * 0.5
         if near.sum() >= 6:
             band = allp[near]
@@ -158,13 +167,16 @@ class MouthDetector:
         return out
 
     @staticmethod
-    def _edges(lip: np.ndarray, midx: float, ytop: float, ybot: float, wy0: int, wy1: int, U: float
-               ) -> tuple[float, float]:
+    def _edges(lip: np.ndarray, z: np.ndarray, midx: float, ytop: float, ybot: float,
+               wx0: int, wy0: int, wy1: int, U: float) -> tuple[float, float]:
         """Outer lip edges on the vertical profile of the colour map through the mouth middle.
 
         The hull's top/bottom only bracket the lips (a pale philtrum or a flushed chin can join
-        the lip blob); the lip boundary itself is the sharpest colour edge near each: skin->lip
-        (rising) above the middle, lip->skin (falling) below it.
+        the lip blob); the lip boundary itself is a colour edge near each: skin->lip (rising)
+        above the mouth, lip->skin (falling) below it.  Teeth and the dark gap of an open mouth
+        are inside the mouth (their colour is below the skin's, ``z < 0``): the top is searched
+        above that interior run, the bottom below it, and of the strong edges the outermost
+        one wins (the lip->teeth edge is often the strongest).
         """
         w = lip.shape[1]
         half = max(1, int(round(EDGE_BAND * U)))
@@ -176,12 +188,30 @@ class MouthDetector:
         mid = 0.5 * (ytop + ybot) - wy0
         reach = EDGE_REACH * U
         ys = np.arange(prof.size, dtype=np.float64)
-        up = (ys >= ytop - wy0 - reach) & (ys <= mid)
-        dn = (ys >= mid) & (ys <= ybot - wy0 + reach)
+        top_end, bot_start = mid, mid
+        zc0, zc1 = max(0, c0 - wx0), min(z.shape[1], c1 - wx0)
+        if zc1 > zc0:
+            zp = z[:, zc0:zc1].mean(axis=1)
+            idx = np.nonzero((ys > ytop - wy0) & (ys < ybot - wy0) & (zp < 0.0))[0]
+            if idx.size:
+                brk = np.nonzero(np.diff(idx) > 1)[0]
+                starts, ends = np.r_[idx[0], idx[brk + 1]], np.r_[idx[brk], idx[-1]]
+                dist = np.maximum(0.0, np.maximum(starts - mid, mid - ends))
+                k = int(np.argmin(dist))
+                if dist[k] <= INTERIOR_REACH * U:
+                    top_end, bot_start = float(starts[k]), float(ends[k])
+        peak = np.zeros(prof.size, bool)
+        peak[1:-1] = (grad[1:-1] >= grad[:-2]) & (grad[1:-1] >= grad[2:])
+        trough = np.zeros(prof.size, bool)
+        trough[1:-1] = (grad[1:-1] <= grad[:-2]) & (grad[1:-1] <= grad[2:])
+        up = (ys >= ytop - wy0 - reach) & (ys <= top_end)
+        dn = (ys >= bot_start) & (ys <= ybot - wy0 + reach)
         if up.any():
-            ytop = wy0 + float(ys[up][np.argmax(grad[up])])
+            cand = up & peak & (grad > 0) & (grad >= OUTER_FRAC * grad[up].max())
+            ytop = wy0 + float(ys[cand][0] if cand.any() else ys[up][np.argmax(grad[up])])
         if dn.any():
-            ybot = wy0 + float(ys[dn][np.argmin(grad[dn])])
+            cand = dn & trough & (grad < 0) & (grad <= OUTER_FRAC * grad[dn].min())
+            ybot = wy0 + float(ys[cand][-1] if cand.any() else ys[dn][np.argmin(grad[dn])])
         return ytop, ybot
 
     @staticmethod
