@@ -405,3 +405,41 @@ class TestMarkerMode:
         page.set_input_files("#load-profile", str(bad))
         _wait(page, "() => document.getElementById('profile-result').dataset.kind === 'error'")
         assert "H 0-179" in page.inner_text("#profile-result")
+
+
+# ---------------------------------------------------------------------------------- token
+
+
+@pytest.fixture(scope="class")
+def token_live(browser: Any, tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Any, Server]]:
+    server = Server(tmp_path_factory.mktemp("preview-token"), "--token", "s3cret-token", "--tracker", "none")
+    page, errors = _open_page(browser, server)
+    try:
+        yield page, server
+        assert not [e for e in errors if "unauthorized" not in e], f"page errors: {errors}"
+    finally:
+        page.close()
+        server.stop()
+
+
+class TestToken:
+    """A server that requires a token for control (hello.control_token_required)."""
+
+    def test_controls_need_the_token(self, token_live: tuple[Any, Server]) -> None:
+        page, _ = token_live
+        assert page.get_attribute("#token-form", "data-required") == "yes"
+        assert "token" in page.inner_text("#token-hint")
+        page.click("#neutral")
+        _wait(page, "() => document.getElementById('neutral-result').dataset.kind === 'error'")
+        assert "unauthorized" in page.inner_text("#neutral-result")
+        page.fill("#token", "s3cret-token")
+        page.press("#token", "Enter")  # submits: reconnects with the token
+        _wait(page, "() => document.getElementById('conn').dataset.state !== 'live'")
+        page.wait_for_selector("#conn[data-state=live]")
+        page.click("#neutral")
+        _wait(page, "() => document.getElementById('neutral-result').dataset.kind !== 'busy'")
+        # --tracker none has no neutral calibration: the token passed, the operation itself is refused
+        text = page.inner_text("#neutral-result")
+        assert "unauthorized" not in text and ("failed" in text or "Neutral set" in text), text
+        _wait(page, "() => !document.getElementById('st-clients').textContent.includes('token')")
+        _wait(page, "() => /ws 1/.test(document.getElementById('st-clients').textContent)")
