@@ -311,6 +311,8 @@ def main() -> None:
           f"fds {fds0} -> {fds1} | threads {threads0} -> {threads1} | frames sent "
           f"{status1['frames'] - status0['frames']} | dropped ws {status1['dropped']['ws']} "
           f"udp {status1['dropped']['udp']} capture {status1['dropped']['capture'] - status0['dropped']['capture']}")
+    print(f"server fan-out per frame (encode + hand to every subscriber): mean {status1['fanout_ms']:.2f} ms, "
+          f"worst {status1['fanout_max_ms']:.2f} ms | source fps {status1['fps']:.1f} | track {status1['track_ms']:.2f} ms")
     if args.slow:
         print(f"stalled clients dropped: {len(drop_times)}/{args.slow}; seconds after they stopped reading: "
               + ", ".join(f"{t:.1f}" for t in drop_times) + f" (--ws-max-behind {args.max_behind:g})")

@@ -41,6 +41,13 @@ PLUGIN_MODULES = ("server.takes.integration",)
 TICK_S = 0.05
 
 
+def _result_from_frame(frame: Any) -> Any:
+    """A recorded protocol Frame back as a TrackResult (the takes engine's converter)."""
+    from server.takes.convert import result_from_frame
+
+    return result_from_frame(frame)
+
+
 class StartupError(RuntimeError):
     """The server cannot start; the message says why (exit code 2)."""
 
@@ -222,6 +229,14 @@ class Server:
             self._frame_event.clear()
             item = capture.slot.take()
             if item is None:
+                continue
+            if item.pretracked is not None:  # a replayed take: frames are tracked already
+                try:
+                    result = _result_from_frame(item.pretracked)
+                except Exception as exc:
+                    hub.on_track_error(exc)
+                    continue
+                hub.publish(result, item, conf=item.pretracked.conf)
                 continue
             try:
                 result = await engine.process(item.image, item.t)

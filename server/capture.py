@@ -19,7 +19,7 @@ import logging
 import threading
 import time
 from dataclasses import dataclass
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 
@@ -44,6 +44,8 @@ class Captured:
     t_cap: int
     #: capture counter (0, 1, ...)
     index: int
+    #: a pretracked source's recorded protocol Frame (replay): broadcast it instead of tracking
+    pretracked: Any = None
 
 
 class LatestSlot:
@@ -181,6 +183,7 @@ class CaptureThread(threading.Thread):
     def _pump(self) -> str:
         """Read frames until the source fails ('failed'), ends ('ended') or we stop ('stopped')."""
         source = self.source
+        pretracked = bool(getattr(source, "pretracked", False))
         offset = 0.0
         last_t = 0.0
         pace_wall: float | None = None
@@ -221,7 +224,8 @@ class CaptureThread(threading.Thread):
                     elif delay < -1.0:  # far behind: re-anchor instead of racing
                         pace_wall, pace_t = now, t
             last_t = t
-            item = Captured(frame.image, t, now_us(), self.captured)
+            item = Captured(frame.image, t, now_us(), self.captured,
+                            getattr(frame, "frame", None) if pretracked else None)
             self.captured += 1
             self.meter.tick(time.monotonic())
             self.slot.put(item)

@@ -245,3 +245,53 @@ def test_clients_stay_connected_through_source_loss() -> None:
             assert "source_lost" in seen and "searching" in seen
             await ws.close()
     asyncio.run(main())
+
+
+class PretrackedSource(FakeSource):
+    """A replay-like source: each read carries a recorded protocol Frame (pretracked = True)."""
+
+    pretracked = True
+
+    def read(self) -> Any:
+        from dataclasses import dataclass
+
+        from protocol.messages import Frame
+
+        base = super().read()
+        if base is None:
+            return None
+
+        @dataclass
+        class Replayed:
+            image: Any
+            t: float
+            frame: Frame
+
+        i = int(round(base.t * self.fps))
+        frame = Frame(seq=1000 + i, t_cap=1, t_send=1, t=base.t, state="tracking", size=(160, 120),
+                      face=(10.0, 20.0, 30.0, 40.0), conf=0.75, points=[(1.0 * i, 2.0, 0.5, False)] + [None] * 17,
+                      channels=[0.25] + [None] * 10)
+        return Replayed(base.image, base.t, frame)
+
+
+def test_pretracked_source_is_broadcast_without_tracking() -> None:
+    async def main() -> None:
+        tracker = FakeTracker()
+        async with running_server(source=PretrackedSource(fps=60), tracker=tracker) as server:
+            ws = await websockets.connect(f"ws://127.0.0.1:{server.ws_port}/", close_timeout=0.5)
+            await ws.recv()
+            await ws.send(msgpack.packb({"v": [1, 0], "type": "subscribe", "client": "t"}))
+            frames = []
+            while len(frames) < 5:
+                m = msgpack.unpackb(await asyncio.wait_for(ws.recv(), 5))
+                if m["type"] == "frame":
+                    frames.append(m)
+            f = frames[-1]
+            assert f["face"] == [10.0, 20.0, 30.0, 40.0] and f["conf"] == 0.75
+            assert f["points"][0][1:] == [2.0, 0.5, False] and f["points"][1] is None
+            assert f["channels"][0] == 0.25 and f["channels"][1] is None
+            assert f["seq"] < 1000 and f["t_cap"] > 1  # fresh seq / t_cap from this server
+            assert f["points"][0][0] == pytest.approx(f["t"] * 60)
+            assert tracker.frames == 0  # the tracker never ran
+            await ws.close()
+    asyncio.run(main())

@@ -122,6 +122,9 @@ class HubStats:
     track_errors: int = 0
     udp_oversize: int = 0
     previews: int = 0
+    #: time to encode one frame and hand it to every subscriber (ms, smoothed) and the worst seen
+    fanout_ms: float = 0.0
+    fanout_max_ms: float = 0.0
     dropped_gone: dict[str, int] = field(default_factory=lambda: {"ws": 0, "udp": 0})
 
 
@@ -299,14 +302,15 @@ class Hub:
         self._set_state("error", f"tracking failed: {type(exc).__name__}: {exc}")
 
     # ------------------------------------------------------------------ frames
-    def publish(self, result: TrackResult, captured: "Captured") -> bytes | None:
+    def publish(self, result: TrackResult, captured: "Captured", conf: float | None = None) -> bytes | None:
         """Broadcast one tracked frame; returns its wire bytes (None when it could not be encoded)."""
         if self.closing:
             return None
+        t0 = time.perf_counter()
         seq = (self.seq + 1) & U32
         try:
             frame = result_to_frame(result, seq=seq, t_cap=captured.t_cap, t_send=now_us(),
-                                    t=captured.t, stream=0)
+                                    t=captured.t, stream=0, conf=conf)
             data = encode(frame)
         except Exception as exc:  # a result the wire cannot carry: report, keep going
             self.stats.encode_errors += 1
@@ -328,6 +332,10 @@ class Hub:
                 sub.dropped += 1
                 continue
             sub.offer_frame(data)
+        ms = (time.perf_counter() - t0) * 1000.0
+        st = self.stats
+        st.fanout_ms = ms if st.frames == 1 else st.fanout_ms + 0.05 * (ms - st.fanout_ms)
+        st.fanout_max_ms = max(st.fanout_max_ms, ms)
         if self.recorder is not None and self.recorder.recording:
             try:
                 self.recorder.write(data, frame)
@@ -425,6 +433,8 @@ class Hub:
             "size": [self.width, self.height],
             "fps": round(capture.fps(), 2) if capture is not None else 0.0,
             "track_ms": round(self.engine.track_ms, 2),
+            "fanout_ms": round(self.stats.fanout_ms, 3),
+            "fanout_max_ms": round(self.stats.fanout_max_ms, 3),
             "seq": 0 if self.stats.frames == 0 else self.seq,
             "frames": self.stats.frames,
             "clients": {"ws": self.count("ws"), "udp": self.count("udp")},

@@ -115,12 +115,18 @@ class FakeRecorder:
 @contextlib.asynccontextmanager
 async def running_server(*, source: Any = None, tracker: Any = None, recorder: Any = None,
                          **overrides: Any) -> AsyncIterator[Any]:
-    """An in-process server on free loopback ports (settings ``overrides`` by field name)."""
+    """An in-process server on free loopback ports (settings ``overrides`` by field name).
+
+    ``source`` is a Source object or a ``--source`` spec string; ``tracker`` an object with the
+    tracker's methods (default: the settings' ``tracker``).
+    """
     from server.app import Server
     from server.config import load_settings
 
     base: dict[str, Any] = {"source": "synthetic", "ws_port": 0, "udp_port": 0, "status_interval": 0}
     base.update(overrides)
+    if isinstance(source, str):  # a --source spec rather than a Source object
+        base["source"], source = source, None
     settings = load_settings(base)
     kwargs: dict[str, Any] = {}
     if source is not None:
