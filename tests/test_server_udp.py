@@ -212,3 +212,31 @@ def test_read_token_required() -> None:
             c.send(dict(SUB, token="tok"))
             await c.until(lambda m: m["type"] == "frame")
     run(main())
+
+
+def test_hello_fits_a_datagram_even_with_a_long_source_name() -> None:
+    async def main() -> None:
+        src = FakeSource(description="video:" + "a-very-long-file-name-" * 30 + ".mp4")
+        async with running_server(source=src, tracker=FakeTracker()) as server:
+            c = await client(server)
+            c.send(SUB)
+            hello = await c.until(lambda m: m["type"] == "hello")
+            assert hello["streams"][0]["source"].startswith("video:a-very-long")
+            assert max(c.sizes) <= 1200
+    run(main())
+
+
+def test_state_fits_a_datagram_with_long_error_text() -> None:
+    class Wordy(FakeTracker):
+        def process(self, frame: Any, t: float) -> Any:
+            raise RuntimeError("é" * 2000)  # 4000 bytes of UTF-8
+
+    async def main() -> None:
+        src = FakeSource(description="camera:" + "ü" * 300)
+        async with running_server(source=src, tracker=Wordy()) as server:
+            c = await client(server)
+            c.send(SUB)
+            st = await c.until(lambda m: m["type"] == "state" and m["state"] == "error")
+            assert st["text"].startswith("tracking failed: RuntimeError: ééé")
+            assert max(c.sizes) <= 1200
+    run(main())

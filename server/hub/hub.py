@@ -20,7 +20,7 @@ import msgpack
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from protocol.codec import encode, now_us, to_wire
+from protocol.codec import ProtocolError, encode, now_us, to_wire
 from protocol.messages import Ack, Control, Error, Hello, Message, Preview, StateMsg, StreamInfo
 from protocol.names import ARKIT_MAP, CHANNEL_NAMES, MODES, POINT_NAMES
 
@@ -49,6 +49,14 @@ class BadRequest(ValueError):
 
 class OpFailed(RuntimeError):
     """A control operation failed (error ``failed``)."""
+
+
+def clip(text: str, max_bytes: int) -> str:
+    """``text`` cut to at most ``max_bytes`` of UTF-8 (on a character boundary)."""
+    data = text.encode("utf-8")
+    if len(data) <= max_bytes:
+        return text
+    return data[:max_bytes].decode("utf-8", "ignore")
 
 
 def pack(wire: dict[str, Any]) -> bytes:
@@ -196,28 +204,38 @@ class Hub:
         return live + self.stats.dropped_gone.get(transport, 0)
 
     # ------------------------------------------------------------------ hello / state
-    def stream_info(self) -> StreamInfo:
-        return StreamInfo(id=0, source=self.source_desc[:512], mode=self.mode,
+    def stream_info(self, max_source: int = 512) -> StreamInfo:
+        source = self.source_desc if len(self.source_desc) <= max_source else self.source_desc[:max_source - 3] + "..."
+        return StreamInfo(id=0, source=source, mode=self.mode,
                           width=max(0, min(65535, self.width)), height=max(0, min(65535, self.height)),
                           fps=max(0.0, min(1000.0, float(self.nominal_fps))))
 
     def hello_bytes(self) -> bytes:
         data = self._hello.get(True)
         if data is None:
-            hello = Hello(
-                server_version=__version__,
-                session=self.session,
-                streams=[self.stream_info()],
-                points=list(POINT_NAMES),
-                channels=list(CHANNEL_NAMES),
-                arkit=[(name, CHANNEL_NAMES.index(ch), gain) for name, ch, gain in ARKIT_MAP],
-                heartbeat=self.settings.heartbeat,
-                udp_ttl=self.settings.udp_ttl,
-                control_token_required=self.settings.control_token_required,
-            )
-            data = encode(hello, max_size=MAX_UDP)
+            data = self._encode_hello(512)
+            if data is None:  # a very long source description: shorten it to fit a datagram
+                data = self._encode_hello(48)
+            assert data is not None
             self._hello[True] = data
         return data
+
+    def _encode_hello(self, max_source: int) -> bytes | None:
+        hello = Hello(
+            server_version=__version__,
+            session=self.session,
+            streams=[self.stream_info(max_source)],
+            points=list(POINT_NAMES),
+            channels=list(CHANNEL_NAMES),
+            arkit=[(name, CHANNEL_NAMES.index(ch), gain) for name, ch, gain in ARKIT_MAP],
+            heartbeat=self.settings.heartbeat,
+            udp_ttl=self.settings.udp_ttl,
+            control_token_required=self.settings.control_token_required,
+        )
+        try:
+            return encode(hello, max_size=MAX_UDP)
+        except ProtocolError:
+            return None
 
     def _invalidate_hello(self) -> None:
         self._hello.clear()
@@ -239,11 +257,11 @@ class Hub:
             seq=0 if self.seq == U32 and self.stats.frames == 0 else self.seq,
             t_send=now_us(),
             state=self.state,
-            source=self.source_desc[:512],
+            source=clip(self.source_desc, 200),  # state must fit a 1200-byte datagram
             fps=max(0.0, min(1000.0, capture.fps() if capture is not None else 0.0)),
             track_ms=max(0.0, min(1e6, self.engine.track_ms)),
             recording=bool(self.recorder is not None and self.recorder.recording),
-            text=self.state_text[:512],
+            text=clip(self.state_text, 600),
         )
         return to_wire(msg)
 
