@@ -34,6 +34,15 @@ class FaceConfig(_Section):
     scale_range: float = Field(1.25, gt=1.0, le=3.0)
     #: a full-frame re-detection runs at least this often while tracking (seconds; 0 = never)
     redetect_interval_s: float = Field(3.0, ge=0.0)
+    #: the periodic check looks only for faces at least this fraction of the tracked width
+    #: (a larger face elsewhere), on a frame scaled so that size is ``detect_min_px``
+    larger_frac: float = Field(0.8, gt=0.0, le=2.0)
+    #: a miss in the tracking window is searched again in a window grown by this (face widths)
+    #: around the velocity-predicted box before any full-frame search (fast head moves)
+    lost_margin: float = Field(1.0, ge=0.05, le=3.0)
+    #: while Haar misses (within ``hold_s``), the box follows the last detected face's
+    #: appearance when its normalised cross-correlation is at least this (1 = never)
+    bridge_min_score: float = Field(0.7, ge=0.0, le=1.0)
     #: missed detections in the tracking window are bridged (box held) for this long
     hold_s: float = Field(0.25, ge=0.0)
     #: Haar neighbours required (higher = fewer false faces)
@@ -47,6 +56,10 @@ class FaceConfig(_Section):
     #: its width (position) / this relative size change (scale)
     deadband_pos: float = Field(0.01, ge=0.0, le=0.5)
     deadband_scale: float = Field(0.02, ge=0.0, le=0.5)
+    #: stabilisation: the filtered box is never further than this (face widths) behind the
+    #: detection: about 3 sigma of the Haar box jitter (~1.5 % W), so noise stays filtered
+    #: while a fast head move is followed (0 = no bound)
+    max_lag: float = Field(0.05, ge=0.0, le=1.0)
     #: equalise the histogram of the search window (robust to exposure, small cost)
     equalize: bool = True
 

@@ -60,8 +60,9 @@ class BoxStabilizer:
     """
 
     def __init__(self, min_cutoff: float, beta: float, scale_cutoff: float,
-                 deadband_pos: float, deadband_scale: float) -> None:
+                 deadband_pos: float, deadband_scale: float, max_lag: float = 0.05) -> None:
         self.min_cutoff = min_cutoff
+        self.max_lag = max_lag
         self.beta = beta
         self.scale_cutoff = scale_cutoff
         self.db_pos = deadband_pos
@@ -101,6 +102,16 @@ class BoxStabilizer:
         a_scale = self._alpha(self.scale_cutoff + self.beta * abs(self._deriv[2]), dt)
         self._filt[:2] += a_pos * (meas[:2] - self._filt[:2])
         self._filt[2] += a_scale * (meas[2] - self._filt[2])
+        # bounded lag: the One-Euro's speed estimate is itself low-passed, so at the start of a
+        # fast move it still smooths hard; a measurement further than max_lag widths away is
+        # beyond the Haar jitter (~1.5 % W, 3 sigma ~ 5 %), i.e. real motion: follow it so the
+        # filtered box is never more than max_lag behind
+        if self.max_lag > 0:
+            lag = meas[:2] - self._filt[:2]
+            dist_lag = float(np.hypot(lag[0], lag[1]))
+            bound = self.max_lag * w_ref
+            if dist_lag > bound:
+                self._filt[:2] += lag * ((dist_lag - bound) / dist_lag)
         w_out = math.exp(self._out[2])
         d = self._filt[:2] - self._out[:2]
         dist = float(np.hypot(d[0], d[1]))
@@ -137,14 +148,21 @@ class FaceTracker:
         self.cfg = config or FaceConfig()
         self._cascade = load_cascade(self.cfg.cascade)
         c = self.cfg
-        self._stab = BoxStabilizer(c.min_cutoff, c.beta, c.scale_cutoff, c.deadband_pos, c.deadband_scale)
+        self._stab = BoxStabilizer(c.min_cutoff, c.beta, c.scale_cutoff, c.deadband_pos, c.deadband_scale,
+                                   c.max_lag)
         self._raw: Box | None = None        # last Haar box (unstabilised)
         self._last_seen: float = -math.inf  # time of the last detection
         self._last_full: float = -math.inf  # time of the last full-frame search
+        self._vel: tuple[float, float] = (0.0, 0.0)  # raw box centre velocity, px/s
+        self._template: np.ndarray | None = None  # last detected face at tracking scale
+        self._bridged: Box | None = None  # template-tracked box while Haar misses
         self.full_searches = 0
 
     def reset(self) -> None:
         self._stab.reset()
+        self._vel = (0.0, 0.0)
+        self._template = None
+        self._bridged = None
         self._raw = None
         self._last_seen = -math.inf
         self._last_full = -math.inf
@@ -206,6 +224,24 @@ class FaceTracker:
                 + np.abs(np.log(found[:, 2] / bw)))
         return tuple(map(float, found[int(np.argmin(cost))]))  # type: ignore[return-value]
 
+    def detect_larger(self, gray: np.ndarray, box: Box) -> list[Box]:
+        """Faces at least ``larger_frac`` x the tracked one's width anywhere in the frame, largest first.
+
+        The periodic check only has to find a face *larger* than the tracked one, so it can run
+        on a frame scaled until the tracked face is ``detect_min_px`` wide: a few thousand
+        pixels instead of the full search's ~50k, ~1 ms instead of 17-30 ms.
+        """
+        min_w = self.cfg.larger_frac * box[2]
+        s = min(1.0, self.cfg.detect_min_px / max(min_w, 1.0))
+        img = gray if s >= 1.0 else cv2.resize(gray, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
+        px = max(20, int(round(min_w * s)))
+        if px > min(img.shape[:2]):
+            return []
+        found = self._detect(img, px, max(img.shape[:2]), 1.1) / s
+        boxes = [tuple(map(float, b)) for b in found]
+        boxes.sort(key=lambda b: -b[2] * b[3])
+        return boxes  # type: ignore[return-value]
+
     # -- tracking --------------------------------------------------------------------------
     def _acquire(self, gray: np.ndarray, t: float, current: Box | None) -> Box | None:
         """Full-frame search; a candidate is confirmed by a second, finer window search."""
@@ -214,38 +250,125 @@ class FaceTracker:
         for cand in self.detect_full(gray):
             if current is not None and _iou(cand, current) > 0.3:
                 return self.detect_near(gray, current)  # the face we track is the largest
-            confirmed = self.detect_near(gray, cand, scale_range=1.5)
-            if confirmed is not None:  # settle at the tracking scale range at once
-                confirmed = self.detect_near(gray, confirmed) or confirmed
+            confirmed = self._confirm(gray, cand)
             if confirmed is not None:
                 return confirmed
         return None
+
+    def _confirm(self, gray: np.ndarray, cand: Box) -> Box | None:
+        """A second, finer window search around a candidate, settled at the tracking scale range."""
+        confirmed = self.detect_near(gray, cand, scale_range=1.5)
+        if confirmed is not None:
+            confirmed = self.detect_near(gray, confirmed) or confirmed
+        return confirmed
+
+    def _predicted(self, t: float) -> Box | None:
+        """The last Haar box moved by the box's recent velocity to time ``t`` (at most 1 W)."""
+        if self._raw is None:
+            return None
+        x, y, w, h = self._bridged if self._bridged is not None else self._raw
+        dt = min(max(t - self._last_seen, 0.0), self.cfg.hold_s)
+        dx, dy = self._vel[0] * dt, self._vel[1] * dt
+        d = math.hypot(dx, dy)
+        if d > w:
+            dx, dy = dx * w / d, dy * w / d
+        return (x + dx, y + dy, w, h)
+
+    def _patch(self, gray: np.ndarray, box: Box, margin: float) -> tuple[np.ndarray, float, int, int] | None:
+        """``box`` grown by ``margin`` widths, cut from ``gray`` and scaled so the face is track_px wide."""
+        h, w = gray.shape[:2]
+        x, y, bw, bh = box
+        m = margin * bw
+        x0, y0 = max(0, int(x - m)), max(0, int(y - m))
+        x1, y1 = min(w, int(math.ceil(x + bw + m))), min(h, int(math.ceil(y + bh + m)))
+        if x1 - x0 < 8 or y1 - y0 < 8:
+            return None
+        s = self.cfg.track_px / bw
+        img = cv2.resize(gray[y0:y1, x0:x1], None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
+        return img, s, x0, y0
+
+    def _bridge(self, gray: np.ndarray, pred: Box) -> Box | None:
+        """Where the last detected face's appearance is now (template match near ``pred``), or None.
+
+        Haar misses a face for a few frames under motion blur, yaw or glasses glare; the face
+        still looks like it did a frame ago.  A normalised cross-correlation of the last detected
+        face (at tracking scale, ~36 px: ~0.1 ms) keeps the box on the head meanwhile, only
+        while the hold lasts, and only for a clear match (``bridge_min_score``).
+        """
+        if self._template is None:
+            return None
+        cut = self._patch(gray, pred, self.cfg.lost_margin)
+        if cut is None:
+            return None
+        img, s, x0, y0 = cut
+        tpl = self._template
+        if img.shape[0] < tpl.shape[0] or img.shape[1] < tpl.shape[1]:
+            return None
+        res = cv2.matchTemplate(img, tpl, cv2.TM_CCOEFF_NORMED)
+        _, score, _, (mx, my) = cv2.minMaxLoc(res)
+        if score < self.cfg.bridge_min_score:
+            return None
+        bw = pred[2]
+        return (x0 + mx / s, y0 + my / s, bw, bw)
+
+    def _observe(self, det: Box, t: float, gray: np.ndarray | None = None) -> None:
+        """Record a detection: update the velocity estimate (face-box px/s, lightly low-passed)."""
+        if self._raw is not None and t > self._last_seen:
+            dt = t - self._last_seen
+            v = ((det[0] + det[2] / 2 - self._raw[0] - self._raw[2] / 2) / dt,
+                 (det[1] + det[3] / 2 - self._raw[1] - self._raw[3] / 2) / dt)
+            self._vel = (0.5 * (self._vel[0] + v[0]), 0.5 * (self._vel[1] + v[1]))
+        else:
+            self._vel = (0.0, 0.0)
+        self._raw = det
+        self._last_seen = t
+        if gray is not None and self.cfg.bridge_min_score < 1.0:
+            cut = self._patch(gray, det, 0.0)
+            self._template = None if cut is None else cut[0]
 
     def update(self, gray: np.ndarray, t: float) -> FaceObs | None:
         """Track the face in a grey frame at time ``t`` (seconds)."""
         full = False
         det: Box | None = None
-        if self._raw is not None:
-            det = self.detect_near(gray, self._raw)
+        pred = self._predicted(t)
+        if pred is not None:
+            det = self.detect_near(gray, pred)
+            if det is None:
+                # a fast move can leave the window: look again in a wider one (still cheap)
+                det = self.detect_near(gray, pred, margin=self.cfg.lost_margin, scale_range=1.5)
+                if det is not None:
+                    det = self.detect_near(gray, det) or det
             interval = self.cfg.redetect_interval_s
             if det is not None and interval > 0 and t - self._last_full >= interval:
-                # periodic check for a larger face elsewhere (the tracked one wins ties)
-                full = True
-                other = self._acquire(gray, t, det)
-                if other is not None and _iou(other, det) < 0.3 and other[2] > det[2]:
-                    log.info("switching to a larger face at %s", other)
-                    self._stab.reset()
-                    det = other
+                # periodic check for a larger face elsewhere (the tracked one wins overlaps);
+                # only larger faces matter, so the search runs on a coarse frame (~1 ms)
+                self._last_full = t
+                for other in self.detect_larger(gray, det):
+                    if _iou(other, det) >= 0.3 or other[2] <= det[2]:
+                        continue
+                    confirmed = self._confirm(gray, other)
+                    if confirmed is not None and _iou(confirmed, det) < 0.3 and confirmed[2] > det[2]:
+                        log.info("switching to a larger face at %s", confirmed)
+                        self._stab.reset()
+                        self._vel = (0.0, 0.0)
+                        self._raw = None
+                        det = confirmed
+                        break
         if det is None and (self._raw is None or t - self._last_seen > self.cfg.hold_s / 2):
             full = True
             det = self._acquire(gray, t, None)
             if det is not None and self._raw is not None and _iou(det, self._raw) < 0.1:
                 self._stab.reset()  # a different place: do not glide there
+                self._raw = None
         if det is not None:
-            self._raw = det
-            self._last_seen = t
+            self._bridged = None
+            self._observe(det, t, gray)
             return FaceObs(self._stab.update(det, t), det, True, full)
         if self._raw is not None and t - self._last_seen <= self.cfg.hold_s:
+            bridged = self._bridge(gray, pred) if pred is not None else None
+            if bridged is not None:
+                self._bridged = bridged
+                return FaceObs(self._stab.update(bridged, t), None, False, full)
             return FaceObs(self._stab.box, None, False, full)
         self.reset()
         return None

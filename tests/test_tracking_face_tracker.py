@@ -1,0 +1,118 @@
+"""Face tracker on the synthetic actor's exact truth: still box at rest, bounded lag on fast moves,
+cheap periodic check for a larger face, bridging of short Haar misses.  No wall-clock assertions:
+cost is asserted through what runs (full-frame searches), speed is in bench/bench_tracking.py."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from server.sources.synthetic import SyntheticActor
+from server.tracking.config import FaceConfig
+from server.tracking.face import BoxStabilizer, FaceTracker
+
+import cv2
+
+FPS = 30.0
+
+
+@pytest.fixture(scope="module")
+def actor() -> SyntheticActor:
+    return SyntheticActor(640, 480, FPS, seed=2)
+
+
+def _gray(img: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+
+
+def _centre(b) -> np.ndarray:
+    return np.array([b[0] + b[2] / 2.0, b[1] + b[3] / 2.0])
+
+
+def test_still_head_box_is_still(actor: SyntheticActor) -> None:
+    ft = FaceTracker()
+    boxes = []
+    for i in range(40):
+        img, _ = actor.render_params({}, i)  # only the sensor noise changes
+        obs = ft.update(_gray(img), i / FPS)
+        assert obs is not None
+        boxes.append(obs.box)
+    b = np.array(boxes[5:])
+    w = b[0, 2]
+    step = np.abs(np.diff(b, axis=0)).max(axis=1)
+    assert float(step.max()) < 0.015 * w and float(np.mean(step == 0.0)) >= 0.6
+
+
+def _lag_on_move(actor: SyntheticActor, speed_px_s: float, cfg: FaceConfig | None = None) -> tuple[float, float]:
+    """(median, max) distance of the box centre behind the truth's box centre during a steady move,
+    in face widths, after the truth offset at rest is removed."""
+    ft = FaceTracker(cfg)
+    offsets, lags = [], []
+    for i in range(45):
+        hx = 220.0 + (0.0 if i < 10 else speed_px_s * (i - 10) / FPS)
+        img, truth = actor.render_params({"head_x": hx}, i)
+        obs = ft.update(_gray(img), i / FPS)
+        assert obs is not None
+        d = _centre(obs.box)[0] - _centre(truth.face_box)[0]
+        (offsets if i < 10 else lags).append(d / obs.box[2])
+    rest = float(np.median(offsets[3:]))
+    moving = np.abs(np.array(lags[5:]) - rest)
+    return float(np.median(moving)), float(moving.max())
+
+
+def test_fast_move_is_followed_with_bounded_lag(actor: SyntheticActor) -> None:
+    # ~1.3 face widths per second: a brisk head turn
+    med, worst = _lag_on_move(actor, 240.0)
+    cfg = FaceConfig()
+    assert worst < cfg.max_lag + cfg.deadband_pos + 0.03, (med, worst)
+    assert med < 0.03
+
+
+def test_stabilizer_lag_is_bounded_at_any_speed() -> None:
+    s = BoxStabilizer(1.0, 8.0, 0.5, 0.01, 0.02, max_lag=0.05)
+    for k in range(30):
+        s.update((100.0, 100.0, 200.0, 200.0), k / 30)
+    for k in range(30, 40):  # 30 px a frame (4.5 face widths per second)
+        out = s.update((100.0 + 30.0 * (k - 29), 100.0, 200.0, 200.0), k / 30)
+        assert 100.0 + 30.0 * (k - 29) - out[0] <= 200.0 * (0.05 + 0.01) + 1e-6
+
+
+def test_periodic_check_is_not_a_full_frame_search(actor: SyntheticActor) -> None:
+    ft = FaceTracker(FaceConfig(redetect_interval_s=0.5))
+    for i in range(60):  # 2 s: four periodic checks
+        img, _ = actor.render_params({}, i)
+        assert ft.update(_gray(img), i / FPS) is not None
+    assert ft.full_searches == 1  # only the acquisition
+
+
+def test_larger_face_is_found_by_the_coarse_check(actor: SyntheticActor) -> None:
+    small, _ = actor.render_params({"head_scale": 0.6, "head_x": 160.0}, 0)
+    big, _ = actor.render_params({"head_scale": 1.0, "head_x": 460.0}, 0)
+    ft = FaceTracker()
+    obs = ft.update(_gray(small), 0.0)
+    assert obs is not None
+    w_small = obs.raw[2]
+    larger = ft.detect_larger(_gray(big), obs.raw)
+    assert larger and larger[0][2] > 1.3 * w_small
+
+
+def test_short_haar_miss_is_bridged_by_appearance(actor: SyntheticActor) -> None:
+    ft = FaceTracker()
+    for i in range(10):
+        img, _ = actor.render_params({"head_x": 300.0}, i)
+        ft.update(_gray(img), i / FPS)
+    img, truth = actor.render_params({"head_x": 330.0}, 10)
+    g = _gray(img)
+    # blank the Haar search: with a detector miss the template still finds the moved head
+    ft.detect_near = lambda *a, **k: None  # type: ignore[method-assign]
+    obs = ft.update(g, 10 / FPS)
+    assert obs is not None and not obs.detected
+    moved = _centre(obs.box)[0] - 300.0
+    assert moved > 10.0  # followed the 30 px move (held boxes would stay put)
+    # and a frame with no face at all is not matched (the hold then runs out)
+    empty = np.full_like(g, 128)
+    obs = ft.update(empty, 11 / FPS)
+    assert obs is None or obs.box == pytest.approx(ft._stab.box)
+    assert math.isfinite(moved)
