@@ -154,16 +154,49 @@ def test_file_source_ends_or_loops_with_monotonic_time() -> None:
 
 
 def test_realtime_paces_file_sources() -> None:
+    """The capture thread waits each frame's due time (recorded, not slept: no wall-clock asserts)."""
     rec = Recorder()
     cap = CaptureThread(FakeSource(fps=50, n_frames=10, live=False), on_frame=rec.on_frame,
                         on_state=rec.on_state, realtime=True)
-    t0 = time.monotonic()
+    waits: list[float] = []
+    real_event = cap._stop_event
+
+    class RecordingEvent:
+        def wait(self, timeout: float | None = None) -> bool:
+            if timeout is None:  # the end of the source: idle until stopped
+                return real_event.wait()
+            waits.append(timeout)
+            return False
+
+        def is_set(self) -> bool:
+            return real_event.is_set()
+
+        def set(self) -> None:
+            real_event.set()
+
+    cap._stop_event = RecordingEvent()  # type: ignore[assignment]
     cap.start()
     rec.wait(lambda r: "source_ended" in r.names())
-    elapsed = time.monotonic() - t0
     cap.stop()
     cap.join(2)
-    assert elapsed >= 9 / 50 * 0.9  # 10 frames at 50 fps take at least ~0.18 s
+    # frame i is due i/50 s after frame 0; the thread did not advance real time while "waiting",
+    # so each recorded wait is the whole offset of that frame from the first one
+    assert len(waits) == 9
+    for i, w in enumerate(waits, start=1):
+        assert w == pytest.approx(i / 50, abs=0.01)
+
+    # --no-realtime: no waiting at all
+    waits.clear()
+    cap = CaptureThread(FakeSource(fps=50, n_frames=10, live=False), on_frame=rec.on_frame,
+                        on_state=rec.on_state, realtime=False)
+    real_event = cap._stop_event
+    cap._stop_event = RecordingEvent()  # type: ignore[assignment]
+    rec.states.clear()
+    cap.start()
+    rec.wait(lambda r: "source_ended" in r.names())
+    cap.stop()
+    cap.join(2)
+    assert waits == []
 
 
 def test_video_and_folder_sources(tmp_path: Path) -> None:

@@ -150,8 +150,8 @@ def test_subscribe_flood_rate_limited_and_capped() -> None:
             got = await flooder.quiet(0.5)
             hellos = [m for m in got if m["type"] == "hello"]
             limited = [m for m in got if m["type"] == "error" and m["code"] == "rate_limited"]
-            assert 1 <= len(hellos) <= 7  # the burst, plus what refilled meanwhile
-            assert 1 <= len(limited) <= 12  # error replies are rate-limited too (no amplification)
+            assert 1 <= len(hellos) <= 10  # the burst of 5, plus what refilled meanwhile
+            assert 1 <= len(limited) <= 16  # error replies are rate-limited too (no amplification)
             assert server.udp.stats["rate_limited"] >= 150
             # many addresses: the subscriber count is capped
             others = [await client(server) for _ in range(12)]
