@@ -153,6 +153,9 @@ class MouthDetector:
             left = band[order[:3]].astype(np.float64).mean(axis=0)
             right = band[order[-3:]].astype(np.float64).mean(axis=0)
 
+        gray = cv2.GaussianBlur(f.sum(axis=2), (3, 3), 0)
+        left, right = self._corners_on_line(gray, left, right, CORNER_BAND * U)
+
         def to_src(x: float, y: float) -> tuple[float, float]:
             return (x0 + (x + 0.5) / s - 0.5, y0 + (y + 0.5) / s - 0.5)
 
@@ -176,7 +179,8 @@ class MouthDetector:
         above the mouth, lip->skin (falling) below it.  Teeth and the dark gap of an open mouth
         are inside the mouth (their colour is below the skin's, ``z < 0``): the top is searched
         above that interior run, the bottom below it, and of the strong edges the outermost
-        one wins (the lip->teeth edge is often the strongest).
+        one wins (the lip->teeth edge is often the strongest) among those with lip colour
+        all the way between them and the interior.
         """
         w = lip.shape[1]
         half = max(1, int(round(EDGE_BAND * U)))
@@ -204,6 +208,14 @@ class MouthDetector:
         peak[1:-1] = (grad[1:-1] >= grad[:-2]) & (grad[1:-1] >= grad[2:])
         trough = np.zeros(prof.size, bool)
         trough[1:-1] = (grad[1:-1] <= grad[:-2]) & (grad[1:-1] <= grad[2:])
+        if zc1 > zc0:
+            # the outer boundary has lip (z >= 0) all the way from it to the interior: an edge
+            # with skin between it and the mouth is a philtrum / chin structure, not the lip
+            cs = np.cumsum(zp < 0.0)
+            yi = ys.astype(np.intp)
+            te, bs = int(top_end), min(int(bot_start), prof.size - 1)
+            peak &= cs[max(te - 1, 0)] - cs[np.minimum(yi + 1, prof.size - 1)] <= 0
+            trough &= cs[np.maximum(yi - 2, 0)] - cs[bs] <= 0
         up = (ys >= ytop - wy0 - reach) & (ys <= top_end)
         dn = (ys >= bot_start) & (ys <= ybot - wy0 + reach)
         if up.any():
@@ -213,6 +225,27 @@ class MouthDetector:
             cand = dn & trough & (grad < 0) & (grad <= OUTER_FRAC * grad[dn].min())
             ybot = wy0 + float(ys[cand][-1] if cand.any() else ys[dn][np.argmin(grad[dn])])
         return ytop, ybot
+
+    @staticmethod
+    def _corners_on_line(gray: np.ndarray, left: np.ndarray, right: np.ndarray, band: float
+                         ) -> tuple[np.ndarray, np.ndarray]:
+        """Corner heights from the dark mouth line (the valley between the lips).
+
+        The extreme lip pixels give the corners' x well, but their y follows whichever lip is
+        redder there; the mouth line, the darkest row of the grey image on the corner's column
+        within ``band`` of the line through the two corners (so head roll is followed), is
+        where the lips meet, open or closed.  Only a minimum inside the band counts.
+        """
+        h, w = gray.shape
+        d = np.arange(-int(band), int(band) + 1)
+        out = []
+        for p in (left, right):
+            col = int(np.clip(round(float(p[0])), 0, w - 1))
+            rows = np.clip(np.round(p[1] + d).astype(np.intp), 0, h - 1)
+            k = int(np.argmin(gray[rows, col]))
+            # a minimum at the band's end is shading, not the mouth line: keep the lip's y
+            out.append(np.array([p[0], float(rows[k]) if 0 < k < d.size - 1 else float(p[1])]))
+        return out[0], out[1]
 
     @staticmethod
     def _hull_column(hull: np.ndarray, x: float) -> tuple[float | None, float | None]:
