@@ -12,10 +12,15 @@
 4. contours; lip blobs = the blobs near the expected mouth centre, nostril-like blobs (small,
    above the mouth centre) rejected, the pieces of a split lip merged;
 5. the convex hull smooths the rugged contour; its boundary on the middle column brackets
-   the lips, and the outer top / bottom are the sharpest colour edges near it on the
-   vertical profile through the middle (skin->lip rising above, lip->skin falling below);
-   the corners are the extreme lip pixels (centroid of the three extreme ones each side)
-   within a band around the middle line between top and bottom;
+   the lips, and the outer top / bottom are colour edges near it on the vertical profile
+   through the middle (skin->lip rising above, lip->skin falling below): the mouth interior
+   (teeth, the dark gap, the line between closed lips: colour below the skin's) is excluded
+   from both searches, the outermost strong edge wins (lip->teeth is often the strongest)
+   and the lip colour must hold between the edge and the interior (no philtrum / chin
+   edges); the corners are the extreme lip pixels (centroid of the three extreme ones each
+   side) within a band around the middle line between top and bottom, their height the
+   dark mouth line (darkest grey row on the corner's column, within that band around the
+   line through both corners, so roll is followed);
 6. no inner lip points: measured on the real clips, the gap between the lip runs (teeth,
    a red tongue, a moustache) put them off by 0.1-0.35 IPD and their opening correlated
    worse with the reference than the outer top/bottom distance, so the detector reports
