@@ -20,6 +20,7 @@ import numpy as np
 
 from .brows import BrowDetector
 from .config import TrackerConfig
+from .eyes import EyeCornerModel
 from .face import FaceTracker
 from .frames import frame_problem
 from .mouth import MouthDetector
@@ -68,6 +69,7 @@ class Tracker:
         self.config = config or TrackerConfig()
         self.face = FaceTracker(self.config.face)
         self.pupils = PupilDetector(self.config.pupils)
+        self.corners = EyeCornerModel()
         self.brows = BrowDetector(self.config.brows)
         self.mouth = MouthDetector(self.config.mouth)
         self.post = _post_processor(self.config)
@@ -110,6 +112,7 @@ class Tracker:
     def reset(self) -> None:
         """Forget the tracked face and all temporal state (e.g. on a new source)."""
         self.face.reset()
+        self.corners.reset()
         if self._markers is not None:
             self._markers.reset()
         if self.post is not None:
@@ -153,9 +156,8 @@ class Tracker:
             eye = self.pupils.detect(gray, rois[f"eye_{side}"], inner_right)
             if eye.pupil is not None:
                 points[f"pupil_{side}"] = PointObs(eye.pupil[0], eye.pupil[1], eye.conf)
-            if eye.inner is not None and eye.outer is not None:
-                points[f"eye_{side}_inner"] = PointObs(eye.inner[0], eye.inner[1], eye.corner_conf)
-                points[f"eye_{side}_outer"] = PointObs(eye.outer[0], eye.outer[1], eye.corner_conf)
+        # eye corners: head-fixed (long-term eye centre in the face frame), never the pupil's
+        points.update(self.corners.update(box, points, t))
         t2 = time.perf_counter()
         timings["pupils"] = (t2 - t1) * 1000.0
         message = ""

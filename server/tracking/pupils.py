@@ -15,9 +15,9 @@ Per eye ROI (which also holds the brow and, at the top, maybe hair):
    x a soft temporal prior (last pupil, ROI-relative); the maximum, refined to sub-pixel
    by the centroid of the objective's top, is the pupil centre.
 
-Eye corners: the eye opening (iris + lash line) is the dark blob through the pupil in a
-looser CDF threshold of a band around the pupil row; its horizontal extremes (centroid
-of the three extreme points, as for the brows) are the corners.
+Eye corners are not measured here: the dark blob through the pupil moved with the pupil
+(gaze ~0).  They are head-fixed, see :mod:`server.tracking.eyes`; ``EyeObs.inner/outer``
+stay None.
 """
 
 from __future__ import annotations
@@ -98,12 +98,6 @@ class EyeObs:
     corner_conf: float = 0.0
 
 
-def _extreme_centroid(xs: np.ndarray, ys: np.ndarray, k: int, take_min: bool) -> tuple[float, float]:
-    order = np.argsort(xs)
-    sel = order[:k] if take_min else order[-k:]
-    return float(xs[sel].mean()), float(ys[sel].mean())
-
-
 class PupilDetector:
     """CDF pupil detector for one eye ROI; ``inner_right`` tells where the nose is."""
 
@@ -176,9 +170,7 @@ class PupilDetector:
         contrast = (vmax - float(np.median(vals))) / 255.0
         conf = float(min(1.0, contrast * 4.0))
         pupil = (x0 + (px + 0.5) / s - 0.5, y0 + (py + 0.5) / s - 0.5)
-        inner, outer, cconf = self._corners(dark, px, py, w, h, inner_right)
-        to_src = (lambda p: None if p is None else (x0 + (p[0] + 0.5) / s - 0.5, y0 + (p[1] + 0.5) / s - 0.5))
-        return EyeObs(pupil, conf, to_src(inner), to_src(outer), cconf)
+        return EyeObs(pupil, conf)
 
     def _refine(self, img: np.ndarray, darkf: np.ndarray, labels: np.ndarray, region: np.ndarray,
                 w: int, key: bool) -> tuple[float, float]:
@@ -223,26 +215,3 @@ class PupilDetector:
         if k is None:
             k = self._disc_cache[r] = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
         return k
-
-    def _corners(self, dark: np.ndarray, px: float, py: float, w: int, h: int, inner_right: bool
-                 ) -> tuple[tuple[float, float] | None, tuple[float, float] | None, float]:
-        """Eye corners: extremes of the dark eye-opening blob through the pupil."""
-        half = max(2, int(round(0.12 * w)))
-        y0, y1 = max(0, int(py) - half), min(h, int(py) + half + 1)
-        band = dark[y0:y1]
-        if band.size < 10:
-            return None, None, 0.0
-        level = np.quantile(band, 0.70)
-        mask = (band >= level).astype(np.uint8)
-        n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
-        ix, iy = min(w - 1, max(0, int(round(px)))), min(y1 - y0 - 1, max(0, int(round(py)) - y0))
-        lab = labels[iy, ix]
-        if lab == 0:
-            return None, None, 0.0
-        ys, xs = np.nonzero(labels == lab)
-        if xs.size < 6:
-            return None, None, 0.0
-        left = _extreme_centroid(xs.astype(np.float64), ys.astype(np.float64) + y0, 3, True)
-        right = _extreme_centroid(xs.astype(np.float64), ys.astype(np.float64) + y0, 3, False)
-        inner, outer = (right, left) if inner_right else (left, right)
-        return inner, outer, 0.5

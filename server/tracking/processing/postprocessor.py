@@ -15,7 +15,7 @@ from dataclasses import replace
 import numpy as np
 from pydantic import ValidationError
 
-from protocol.names import CHANNEL_NAMES, POINT_NAMES
+from protocol.names import CHANNEL_NAMES, EYE_CORNER_POINTS, POINT_NAMES
 from server.tracking.processing.channels import channels_from_features, measure_features
 from server.tracking.processing.config import ProcessingConfig
 from server.tracking.processing.face_frame import FaceFrame, face_frame
@@ -29,6 +29,10 @@ log = logging.getLogger(__name__)
 
 _INDEX = {name: i for i, name in enumerate(POINT_NAMES)}
 _N = len(POINT_NAMES)
+#: Points that may drive the head-motion estimate.  Eye corners are left out: the tracker
+#: models them from the long-term pupil centre in the face box (server/tracking/eyes.py),
+#: so they carry the box's lag rather than a measurement of the head.
+_MOTION_POINTS = np.array([name not in EYE_CORNER_POINTS for name in POINT_NAMES])
 _FILTER_OPTIONS = {"smoothing", "min_cutoff", "beta", "d_cutoff", "buffer_size", "max_gap_s"}
 _LIVE_OPTIONS = {"marker_min_cutoff", "motion_noise_sigmas"}  # read from self.config every frame
 
@@ -217,7 +221,7 @@ class PostProcessor:
                      face: tuple[float, float, float, float] | None) -> np.ndarray:
         """The head's motion since the last face frame: from the points seen in both, else the box."""
         usable = np.isfinite(xy).all(axis=1) & valid & (conf >= self.config.conf_floor)
-        common = usable & np.isfinite(self._prev_obs).all(axis=1)
+        common = usable & _MOTION_POINTS & np.isfinite(self._prev_obs).all(axis=1)
         m = None
         if common.sum() >= 3:
             m = head_motion(self._prev_obs[common], xy[common], self.config.motion_noise_sigmas)
