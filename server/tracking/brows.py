@@ -10,10 +10,15 @@ all frames of four faces).
   blob of "dark below bright" response (the brow's upper edge) is the *anchor*;
 - fine: Gaussian blur, Sobel; band response = min(falling edge half a brow thickness above,
   rising edge half a thickness below) (hair has no bright skin above, a glasses rim no
-  width); Otsu, the blob nearest the anchor, grown by hysteresis and horizontal gap
+  width; the crop reaches EDGE_PAD beyond the ROI so a low / raised brow's far edge counts); Otsu;
+  the candidate with the most band response, weighted by its distance from the anchor and
+  from the previous frame's brow height (temporal prior: one wrinkle / rim / hair frame
+  does not win over a brow that was there); grown by hysteresis and horizontal gap
   bridging to the brow's ends; its contour's extreme points (centroid of three each side)
   give the ends, placed on the centre line (band-weighted mean row per column); the mid
-  point is the centre line at MID_FRAC of the way from the inner to the outer end.
+  point's x is MID_FRAC of the way from the inner to the outer end, its y the sub-pixel
+  peak (parabola) of the dark-band filter averaged over a column band there (brow raise
+  is a few pixels: the mid height must not jump with single pixels of the blob).
 """
 
 from __future__ import annotations
@@ -37,6 +42,15 @@ BROW_HALF = 0.045
 MIN_SPAN = 0.3
 #: the brow's mid point (arch peak) lies ~2/3 of the way from the inner to the outer end
 MID_FRAC = 0.64
+#: the mid point's height is measured in a column band of this half width (IPD)
+MID_HALF_W = 0.06
+#: candidate choice: fall-off (IPD, Gaussian sigma) of the weight with the distance from the
+#: coarse anchor, and with the height difference from the previous frame's brow (a brow
+#: moves < ~0.05 IPD between frames; its whole raise range is ~0.1 IPD)
+ANCHOR_SIGMA, PRIOR_SIGMA = 0.15, 0.08
+#: the crop reaches this far (IPD) above and below the ROI so the edges of a low or a fully
+#: raised brow are seen (two brow half thicknesses); band centres stay inside the ROI
+EDGE_PAD = 0.09
 #: hysteresis: low threshold as a fraction of the Otsu level of the band response
 HYST_FRAC = 0.3
 #: horizontal gaps up to this many IPD (sparse hairs of the tail, a lighter head) are bridged
@@ -55,6 +69,8 @@ class BrowDetector:
     def __init__(self, config: BrowConfig | None = None) -> None:
         self.cfg = config or BrowConfig()
         self.last_rois: dict[str, Rect] = {}
+        #: per side, the last frame's mid height above the pupil (IPD): the search prior
+        self.prior: dict[str, float] = {}
 
     def brow_roi(self, side: str, pupil: tuple[float, float], ipd: float, w: int, h: int) -> Rect:
         """The brow ROI of the actor's ``side`` ("l" = image right) above ``pupil``."""
@@ -82,31 +98,44 @@ class BrowDetector:
                 continue
             roi = self.brow_roi(side, (p.x, p.y), ipd, w, h)
             self.last_rois[f"brow_{side}"] = roi
-            found = self._detect_one(gray, roi, side, ipd)
+            found = self._detect_one(gray, roi, side, ipd, p.y, self.prior.get(side))
             if found is not None:
                 inner, mid, outer, conf = found
                 out[f"brow_{side}_inner"] = PointObs(inner[0], inner[1], conf)
                 out[f"brow_{side}_mid"] = PointObs(mid[0], mid[1], conf)
                 out[f"brow_{side}_outer"] = PointObs(outer[0], outer[1], conf)
+                self.prior[side] = (p.y - mid[1]) / ipd  # mid height above the pupil, IPD
+            else:
+                self.prior.pop(side, None)
         return out
 
-    def _detect_one(self, gray: np.ndarray, roi: Rect, side: str, ipd: float):
-        x0, y0, rw, rh = roi
+    def _detect_one(self, gray: np.ndarray, roi: Rect, side: str, ipd: float, pupil_y: float,
+                    prior_up: float | None = None):
+        x0, yr, rw, rh = roi
         if rw < 8 or rh < 6:
             return None
-        crop = gray[y0:y0 + rh, x0:x0 + rw]
+        # the band filter needs the brow's far edge: a low (raised) brow's lies below (above)
+        # the ROI, so the crop reaches EDGE_PAD IPD beyond it; centres stay inside the ROI
+        pad = int(math.ceil(EDGE_PAD * ipd))
+        y0 = max(0, yr - pad)
+        crop = gray[y0:min(gray.shape[0], yr + rh + pad), x0:x0 + rw]
         # work scale: ``work_px`` pixels per IPD (the ROI is ~1 IPD wide)
         s = min(1.0, self.cfg.work_px / max(ipd, 1.0))
         img = crop if s >= 1.0 else cv2.resize(crop, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
         h, w = img.shape
         u = ipd * s  # one IPD in work pixels
+        prior = None if prior_up is None else (pupil_y - prior_up * ipd - y0 + 0.5) * s - 0.5
         if h < 6 or w < 8:
             return None
+        tin = int(math.floor((yr - y0) * s))  # rows inside the ROI: tin..hin
+        hin = min(h, int(math.ceil((yr - y0 + rh) * s)))
         # coarse: strong blur (wrinkles, lashes gone) + vertical Sobel + adaptive threshold:
         # the thickest "bright above, dark below" blob (the brow's upper edge) = anchor
         strong = cv2.GaussianBlur(img, (0, 0), max(1.0, COARSE_SIGMA * u))
         dy = cv2.Sobel(strong, cv2.CV_32F, 0, 1, ksize=3)
         top_edge = np.clip(-dy, 0, None)
+        top_edge[:tin] = 0
+        top_edge[hin:] = 0
         if float(top_edge.max()) < 1.0:
             return None
         te = cv2.normalize(top_edge, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
@@ -128,6 +157,8 @@ class BrowDetector:
         rise[:-t] = fdy[t:]       # edge below: dark -> bright going down
         band = np.minimum(fall, rise)
         band = np.clip(band, 0, None)
+        band[:tin] = 0
+        band[hin:] = 0
         if float(band.max()) < 1.0:
             return None
         bn = cv2.normalize(band, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
@@ -135,12 +166,17 @@ class BrowDetector:
         n2, lab2, st2, c2 = cv2.connectedComponentsWithStats(bmask, connectivity=8)
         if n2 <= 1:
             return None
-        # candidate nearest the anchor (big blobs favoured: a brow spans > 0.3 IPD)
-        d = np.hypot(c2[1:, 0] - ax, c2[1:, 1] - ay) - 0.5 * st2[1:, cv2.CC_STAT_WIDTH]
+        # candidate choice: band strength (a brow is the longest, darkest band), near the
+        # anchor, and near the previous frame's brow (prior) when there is one
+        strength = np.bincount(lab2.ravel(), weights=band.ravel(), minlength=n2)[1:]
+        dist = np.hypot(c2[1:, 0] - ax, c2[1:, 1] - ay) - 0.5 * st2[1:, cv2.CC_STAT_WIDTH]
+        score = strength * np.exp(-0.5 * (np.clip(dist, 0, None) / (ANCHOR_SIGMA * u)) ** 2)
+        if prior is not None:
+            score = score * np.exp(-0.5 * ((c2[1:, 1] - prior) / (PRIOR_SIGMA * u)) ** 2)
         big = st2[1:, cv2.CC_STAT_WIDTH] >= MIN_SPAN * u
         if big.any():
-            d = np.where(big, d, np.inf)
-        b = int(np.argmin(d)) + 1
+            score = np.where(big, score, 0.0)
+        b = int(np.argmax(score)) + 1
         # hysteresis: the brow's thin tail is weaker than its head; grow the chosen blob
         # into the connected pixels above a fraction of the Otsu level
         low = (bn >= HYST_FRAC * thr).astype(np.uint8)
@@ -171,7 +207,23 @@ class BrowDetector:
         mx = inner_pt[0] + MID_FRAC * (outer_pt[0] - inner_pt[0])
         inner = np.array([inner_pt[0], line(inner_pt[0])])
         outer = np.array([outer_pt[0], line(outer_pt[0])])
-        mid = np.array([mx, line(mx)])
+        # mid: sub-pixel centre of the dark band in a column band at mx (dark-band matched
+        # filter = falling edge above + rising edge below, averaged over the columns)
+        hw = max(1, int(round(MID_HALF_W * u)))
+        c0, c1 = max(0, int(round(mx)) - hw), min(w, int(round(mx)) + hw + 1)
+        prof = (np.clip(fall[:, c0:c1], 0, None) + np.clip(rise[:, c0:c1], 0, None)).mean(axis=1)
+        yc = line(mx)
+        r0, r1 = max(0, int(math.floor(yc - t))), min(h, int(math.ceil(yc + t)) + 1)
+        my = yc
+        if r1 - r0 >= 3:
+            k = r0 + int(np.argmax(prof[r0:r1]))
+            my = float(k)
+            if 0 < k < h - 1:
+                a_, b_, c_ = float(prof[k - 1]), float(prof[k]), float(prof[k + 1])
+                den = a_ - 2 * b_ + c_
+                if den < 0:
+                    my = k + 0.5 * (a_ - c_) / den
+        mid = np.array([mx, my])
         span = (right[0] - left[0]) / u
         conf = float(max(0.0, min(1.0, span * 1.5)))
         to_src = lambda p: (x0 + (p[0] + 0.5) / s - 0.5, y0 + (p[1] + 0.5) / s - 0.5)  # noqa: E731
