@@ -117,6 +117,7 @@ async def soak(args: argparse.Namespace, ws_port: int, udp_port: int, pid: int) 
                          *(udp_life(udp_port, 1.0, b, c) for b in ("unsubscribe", "garbage")))
     await asyncio.sleep(args.settle)
     status = await get_status(ws_port)
+    await asyncio.sleep(2.5)
     base = {"tasks": status["tasks"], "fds": proc_fds(pid), "threads": proc_threads(pid), "rss": proc_rss_mb(pid)}
     print(f"baseline: tasks {base['tasks']} fds {base['fds']} threads {base['threads']} RSS {base['rss']:.1f} MB",
           flush=True)
@@ -147,7 +148,11 @@ async def soak(args: argparse.Namespace, ws_port: int, udp_port: int, pid: int) 
     await asyncio.gather(*tasks, return_exceptions=True)
     await asyncio.sleep(args.settle)
     st = await get_status(ws_port)
-    end = {"tasks": st["tasks"], "fds": proc_fds(pid), "threads": proc_threads(pid), "rss": proc_rss_mb(pid)}
+    fds = []
+    for _ in range(5):  # the status connection itself may still be closing: take the least
+        await asyncio.sleep(0.5)
+        fds.append(proc_fds(pid))
+    end = {"tasks": st["tasks"], "fds": min(fds), "threads": proc_threads(pid), "rss": proc_rss_mb(pid)}
     print(f"after settling {args.settle:g}s: tasks {end['tasks']} (baseline {base['tasks']}) | ws {st['clients']['ws']} "
           f"udp {st['clients']['udp']} | fds {end['fds']} (baseline {base['fds']}) | threads {end['threads']} "
           f"(baseline {base['threads']}) | RSS {end['rss']:.1f} MB ({end['rss'] - base['rss']:+.1f} MB)")

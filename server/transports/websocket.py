@@ -22,7 +22,7 @@ import sys
 import time
 from typing import TYPE_CHECKING, Any
 
-from websockets.asyncio.server import ServerConnection, broadcast, serve
+from websockets.asyncio.server import ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
 from websockets.protocol import State
 
@@ -59,6 +59,30 @@ CLOSE_TOO_BIG = 1009
 CLOSE_GOING_AWAY = 1001
 
 
+_last_payload: bytes = b""
+_last_frame: bytes = b""
+
+
+def binary_frame(payload: bytes) -> bytes:
+    """An unmasked, final, binary WebSocket frame (RFC 6455 5.2) holding ``payload``.
+
+    Built once per message and reused for every client (a one-entry cache: fan-out hands the
+    same bytes object to every subscriber in turn).
+    """
+    global _last_payload, _last_frame
+    if payload is _last_payload:
+        return _last_frame
+    n = len(payload)
+    if n < 126:
+        header = bytes((0x82, n))
+    elif n < 65536:
+        header = bytes((0x82, 126)) + n.to_bytes(2, "big")
+    else:
+        header = bytes((0x82, 127)) + n.to_bytes(8, "big")
+    _last_payload, _last_frame = payload, header + payload
+    return _last_frame
+
+
 class WsClient(Subscriber):
     transport = "ws"
 
@@ -79,6 +103,7 @@ class WsClient(Subscriber):
         self._close_task: asyncio.Future[None] | None = None
         self._fd: int | None = None
         self._last_preview_size = 0
+        self._kernel_full = False
         if _TIOCOUTQ is not None and ws.transport is not None:
             sock = ws.transport.get_extra_info("socket")
             self._fd = sock.fileno() if sock is not None else None
@@ -99,17 +124,28 @@ class WsClient(Subscriber):
             self._fd = None
             return 0
 
-    def _congested(self) -> bool:
-        """True while frames cannot go out now (the client is not taking them)."""
-        if self._buffered() > FRAME_HIGH_WATER:
-            return True
-        return self._kernel_queued() > OUTQ_HIGH_WATER + self._last_preview_size
+    def _congested(self, recheck_kernel: bool = False) -> bool:
+        """True while frames cannot go out now (the client is not taking them).
+
+        The kernel queue is read (one ioctl) only on ``recheck_kernel`` -- the 20 Hz poll and
+        after a preview -- not per frame; between checks the last answer holds.
+        """
+        if recheck_kernel:
+            self._kernel_full = self._kernel_queued() > OUTQ_HIGH_WATER + self._last_preview_size
+        return self._kernel_full or self._buffered() > FRAME_HIGH_WATER
 
     def _open(self) -> bool:
         return not self.doomed and self.ws.protocol.state is State.OPEN
 
     def _write(self, data: bytes) -> None:
-        broadcast((self.ws,), data)
+        transport = self.ws.transport
+        if transport is None or transport.is_closing():
+            return
+        # the same pre-built binary frame for every client (server frames are unmasked and we
+        # never fragment or compress), written straight to the transport as websockets'
+        # broadcast() does via its protocol object; the library flushes its own output (pings,
+        # close) immediately, so nothing of it is pending and the order is kept
+        transport.write(binary_frame(data))
 
     def offer_frame(self, data: bytes) -> None:
         if not self._open():
@@ -126,19 +162,19 @@ class WsClient(Subscriber):
         self.frames_sent += 1
 
     def _flush(self) -> None:
-        congested = self._congested()
+        congested = self._congested(recheck_kernel=True)
         if self.pending is not None and not congested:
             data, self.pending = self.pending, None
             self._write(data)
             self.frames_sent += 1
-            congested = self._congested()
+            congested = self._congested(recheck_kernel=True)
         if self.pending is None and not congested:
             self.behind_since = None
 
     def offer_preview(self, data: bytes) -> None:
         if not self._open():
             return
-        if self._congested():
+        if self._congested(recheck_kernel=True):
             self.preview_dropped += 1
             return
         self._last_preview_size = len(data)
