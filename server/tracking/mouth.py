@@ -13,7 +13,10 @@
    above the mouth centre) rejected, the pieces of a split lip merged;
 5. the convex hull smooths the rugged contour; its boundary on the middle column brackets
    the lips, and the outer top / bottom are colour edges near it on the vertical profile
-   through the middle (skin->lip rising above, lip->skin falling below): the mouth interior
+   through the middle (skin->lip rising above, lip->skin falling below), measured in Lab
+   in skin spreads: the bottom on a* (eq. 9's division by the brightness makes the shadow
+   under a pale lower lip read as lip, a* does not), the top on a* minus lightness (the
+   upper lip is red and faces down, so it is shaded under the lit philtrum): the mouth interior
    (teeth, the dark gap, the line between closed lips: colour below the skin's) is excluded
    from both searches, the outermost strong edge wins (lip->teeth is often the strongest)
    and the lip colour must hold between the edge and the interior (no philtrum / chin
@@ -66,6 +69,11 @@ OUTER_FRAC = 0.5
 #: about half a lip's height) of the middle line; the outer top is searched above it and the
 #: outer bottom below it, never inside it
 INTERIOR_REACH = 0.03
+
+
+def _spread(a: np.ndarray) -> float:
+    """Robust spread (1.4826 MAD) of ``a``, floored so that a flat patch does not divide by 0."""
+    return 1.4826 * float(np.median(np.abs(a - np.median(a)))) + 1e-3
 
 
 class MouthDetector:
@@ -150,7 +158,15 @@ class MouthDetector:
         if ytop is None or ybot is None:
             return {}
 
-        ytop, ybot = self._edges(lip, z, midx, ytop, ybot, wx0, wy0, wy1, U)
+        # edge maps in skin spreads of the window: a* (red-green) for the lower lip's outer edge
+        # (eq. 9 divides by the brightness, so the shadow under a pale lower lip reads as lip;
+        # a* does not), a* minus lightness for the upper lip's (red and facing down, shaded)
+        lab = cv2.cvtColor(img, cv2.COLOR_BGR2LAB)
+        red = cv2.GaussianBlur(lab[:, :, 1].astype(np.float32), (3, 3), 0)
+        light = cv2.GaussianBlur(lab[:, :, 0].astype(np.float32), (3, 3), 0)
+        red /= _spread(red[wy0:wy1, wx0:wx1])
+        light /= _spread(light[wy0:wy1, wx0:wx1])
+        ytop, ybot = self._edges(red - light, red, z, midx, ytop, ybot, wx0, wy0, wy1, U)
         near = np.abs(allp[:, 1] - 0.5 * (ytop + ybot)) < CORNER_BAND * U + 0.5 * max(0.0, ybot - ytop) * 0.5
         if near.sum() >= 6:
             band = allp[near]
@@ -175,8 +191,8 @@ class MouthDetector:
         return out
 
     @staticmethod
-    def _edges(lip: np.ndarray, z: np.ndarray, midx: float, ytop: float, ybot: float,
-               wx0: int, wy0: int, wy1: int, U: float) -> tuple[float, float]:
+    def _edges(top_map: np.ndarray, bot_map: np.ndarray, z: np.ndarray, midx: float, ytop: float,
+               ybot: float, wx0: int, wy0: int, wy1: int, U: float) -> tuple[float, float]:
         """Outer lip edges on the vertical profile of the colour map through the mouth middle.
 
         The hull's top/bottom only bracket the lips (a pale philtrum or a flushed chin can join
@@ -187,13 +203,14 @@ class MouthDetector:
         one wins (the lip->teeth edge is often the strongest) among those with lip colour
         all the way between them and the interior.
         """
-        w = lip.shape[1]
+        w = top_map.shape[1]
         half = max(1, int(round(EDGE_BAND * U)))
         c0, c1 = max(0, int(round(midx)) - half), min(w, int(round(midx)) + half + 1)
-        prof = lip[wy0:wy1, c0:c1].mean(axis=1)
+        prof = top_map[wy0:wy1, c0:c1].mean(axis=1)
         if prof.size < 5:
             return ytop, ybot
         grad = np.gradient(prof)
+        grad_b = np.gradient(bot_map[wy0:wy1, c0:c1].mean(axis=1))
         mid = 0.5 * (ytop + ybot) - wy0
         reach = EDGE_REACH * U
         ys = np.arange(prof.size, dtype=np.float64)
@@ -212,7 +229,7 @@ class MouthDetector:
         peak = np.zeros(prof.size, bool)
         peak[1:-1] = (grad[1:-1] >= grad[:-2]) & (grad[1:-1] >= grad[2:])
         trough = np.zeros(prof.size, bool)
-        trough[1:-1] = (grad[1:-1] <= grad[:-2]) & (grad[1:-1] <= grad[2:])
+        trough[1:-1] = (grad_b[1:-1] <= grad_b[:-2]) & (grad_b[1:-1] <= grad_b[2:])
         if zc1 > zc0:
             # the outer boundary has lip (z >= 0) all the way from it to the interior: an edge
             # with skin between it and the mouth is a philtrum / chin structure, not the lip
@@ -227,8 +244,8 @@ class MouthDetector:
             cand = up & peak & (grad > 0) & (grad >= OUTER_FRAC * grad[up].max())
             ytop = wy0 + float(ys[cand][0] if cand.any() else ys[up][np.argmax(grad[up])])
         if dn.any():
-            cand = dn & trough & (grad < 0) & (grad <= OUTER_FRAC * grad[dn].min())
-            ybot = wy0 + float(ys[cand][-1] if cand.any() else ys[dn][np.argmin(grad[dn])])
+            cand = dn & trough & (grad_b < 0) & (grad_b <= OUTER_FRAC * grad_b[dn].min())
+            ybot = wy0 + float(ys[cand][-1] if cand.any() else ys[dn][np.argmin(grad_b[dn])])
         return ytop, ybot
 
     @staticmethod
