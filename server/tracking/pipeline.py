@@ -112,6 +112,7 @@ class Tracker:
     def reset(self) -> None:
         """Forget the tracked face and all temporal state (e.g. on a new source)."""
         self.face.reset()
+        self.pupils.reset()
         self.corners.reset()
         if self._markers is not None:
             self._markers.reset()
@@ -152,8 +153,8 @@ class Tracker:
         box = obs.box
         rois = select_rois(box, w, h)
         points: dict[str, PointObs] = {}
-        for side, inner_right in (("r", True), ("l", False)):
-            eye = self.pupils.detect(gray, rois[f"eye_{side}"], inner_right)
+        # both eyes at once: the two-eye check (IPD, pupil line) rejects a wild single eye
+        for side, eye in self.pupils.detect_pair(gray, rois, box).items():
             if eye.pupil is not None:
                 points[f"pupil_{side}"] = PointObs(eye.pupil[0], eye.pupil[1], eye.conf)
         # eye corners: head-fixed (long-term eye centre in the face frame), never the pupil's

@@ -10,10 +10,21 @@ Per eye ROI (which also holds the brow and, at the top, maybe hair):
 3. the CDF threshold keeps the darkest ``cdf_fraction`` of the disclosed pixels;
 4. maximum search: the candidates are the kept pixels above ``peak_fraction`` of the
    min..max darkness range (at least the CDF set's darkest blob), as connected blobs;
-5. best-rated candidate: the CDF blobs, dilated by an iris radius (a pale iris is wider
-   than its dark blob), are rated by the Timm & Barth (2011) gradient objective x darkness
-   x a soft temporal prior (last pupil, ROI-relative); the maximum, refined to sub-pixel
-   by the centroid of the objective's top, is the pupil centre.
+5. best-rated candidates: the CDF blobs grown by half an iris radius (a pale iris is wider
+   than its dark blob) plus a window of an iris radius around the last pupil, on a 2-px
+   lattice, are rated by the Timm & Barth (2011) gradient objective (evaluated only at
+   those pixels: displacement unit vectors x the strongest gradients, one matrix
+   expression) x darkness x a soft temporal prior x a ROI-side factor (hair or background
+   at the ROI's side is never an iris); the best few an iris diameter apart are refined on
+   the 5x5 pixels around them and to sub-pixel by a parabola;
+6. two-eye check (:meth:`PupilDetector.detect_pair`): the pair of candidates that is well
+   rated *and* consistent (inter-pupil distance near its long-term value relative to the
+   face box, pupil line near the last frame's, which also keeps the two pupils vertically
+   consistent) wins.  A still inconsistent pair lowers the weaker eye's confidence, and an
+   eye rated far below its usual rating (closed) gets a low confidence too: the
+   post-processor's fixation holds such an eye.
+
+At the 48-px work size the iris radius is ~5 px, so the whole stage costs ~0.5 ms per eye.
 
 Eye corners are not measured here: the dark blob through the pupil moved with the pupil
 (gaze ~0).  They are head-fixed, see :mod:`server.tracking.eyes`; ``EyeObs.inner/outer``
@@ -22,6 +33,7 @@ stay None.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -49,44 +61,27 @@ PRIOR_SIGMA = 0.22
 SUBPIX_FRAC = 0.8
 #: iris radius as a fraction of the eye ROI width (iris diameter ~0.19 IPD, ROI ~0.86 IPD)
 IRIS_R = 0.11
-
-
-def timm_barth(img: np.ndarray, region: np.ndarray, sigma: float, darkf: np.ndarray,
-               max_grad: int = 160, centres: np.ndarray | None = None) -> np.ndarray:
-    """Timm & Barth (2011) eye-centre objective on ``img`` for the pixels of ``region``.
-
-    For a centre c: mean over strong gradients g_i at x_i of max(0, d_i . g_i)^2, d_i the
-    unit vector c -> x_i (the iris is darker than the sclera: its edge gradients point
-    away from the centre), weighted by the darkness at c.  Vectorised: centres x gradients;
-    gradients come from ``region``, the objective is evaluated at ``centres`` (default:
-    ``region``), -1 elsewhere.
-    """
-    sm = cv2.GaussianBlur(img, (0, 0), max(0.6, 0.35 * sigma)).astype(np.float32)
-    gx = cv2.Sobel(sm, cv2.CV_32F, 1, 0, ksize=3)
-    gy = cv2.Sobel(sm, cv2.CV_32F, 0, 1, ksize=3)
-    mag = np.hypot(gx, gy)
-    grow = cv2.dilate(region.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
-    mv = mag[grow]
-    out = np.full(img.shape, -1.0, np.float32)
-    if mv.size < 8:
-        return out
-    thr = float(mv.mean() + 0.3 * mv.std())
-    gys, gxs = np.nonzero(grow & (mag > thr))
-    if gxs.size < 4:
-        return out
-    gm = mag[gys, gxs]
-    if gxs.size > max_grad:
-        keep = np.argpartition(gm, -max_grad)[-max_grad:]
-        gys, gxs, gm = gys[keep], gxs[keep], gm[keep]
-    ux, uy = gx[gys, gxs] / gm, gy[gys, gxs] / gm
-    cys, cxs = np.nonzero(region if centres is None else centres)
-    dx = gxs[None, :] - cxs[:, None].astype(np.float32)
-    dy = gys[None, :] - cys[:, None].astype(np.float32)
-    nrm = np.sqrt(dx * dx + dy * dy) + 1e-6
-    dot = np.maximum(0.0, (dx * ux[None, :] + dy * uy[None, :]) / nrm)
-    obj = (dot * dot).mean(axis=1)
-    out[cys, cxs] = obj * darkf[cys, cxs]
-    return out
+#: strongest gradients used by the objective (an iris rim at r ~5 px has ~30-60 edge pixels)
+MAX_GRAD = 120
+#: candidates kept per eye for the two-eye check
+TOP_K = 3
+#: rating falls linearly to 0 within this many iris radii of the ROI's left/right side
+BORDER_IRIS = 1.0
+#: two-eye check: population IPD / Haar box width, log-IPD sigma (box size jitter ~5-10 %),
+#: pupil-line sigma against the last frame (head roll speed; wider before the first pair)
+IPD_BOX = 0.29
+IPD_SIGMA = 0.12
+ROLL_SIGMA_DEG = 5.0
+ROLL_SIGMA0_DEG = 25.0
+PAIR_SETTLE = 10
+IPD_ALPHA = 0.05
+#: a pair this consistent (0..1) is accepted as it is
+PAIR_OK = 0.3
+#: an eye below this confidence is not used as the next frame's prior
+WILD_CONF = 0.2
+#: closed eye: the rating below this fraction of the eye's typical rating lowers the confidence
+OPEN_FRAC = 0.5
+TYP_ALPHA = 0.05
 
 
 @dataclass(slots=True)
@@ -98,31 +93,199 @@ class EyeObs:
     corner_conf: float = 0.0
 
 
+@dataclass(slots=True)
+class _Cands:
+    """The best few pupil candidates of one eye (image pixels) and their ratings."""
+
+    xy: np.ndarray        # (k, 2) image pixels, best first
+    work: np.ndarray      # (k, 2) work-image pixels
+    score: np.ndarray     # (k,) objective x darkness x priors
+    conf: float           # darkness contrast of the eye (0..1)
+    w: int                # work-image width (ROI-relative units for the prior)
+
+
+def _objective(gxs: np.ndarray, gys: np.ndarray, ux: np.ndarray, uy: np.ndarray,
+               cxs: np.ndarray, cys: np.ndarray) -> np.ndarray:
+    """Timm & Barth objective at centres (cxs, cys) for unit gradients (ux, uy) at (gxs, gys):
+    mean of max(0, d . g)^2 with d the unit displacement centre -> gradient pixel."""
+    dx = gxs[None, :] - cxs[:, None]
+    dy = gys[None, :] - cys[:, None]
+    dot = dx * ux[None, :] + dy * uy[None, :]
+    np.maximum(dot, 0.0, out=dot)
+    n2 = dx * dx + dy * dy
+    n2 += 1e-6
+    return (dot * dot / n2).mean(axis=1)
+
+
+def _gradients(img: np.ndarray, region: np.ndarray, sigma: float, max_grad: int
+               ) -> tuple[np.ndarray, ...] | None:
+    """Strong-gradient pixels of ``img`` in (a pixel around) ``region``: x, y, unit gx, gy."""
+    sm = cv2.GaussianBlur(img, (0, 0), max(0.6, 0.35 * sigma)).astype(np.float32)
+    gx = cv2.Sobel(sm, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(sm, cv2.CV_32F, 0, 1, ksize=3)
+    mag = cv2.magnitude(gx, gy)
+    grow = cv2.dilate(region.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    mv = mag[grow]
+    if mv.size < 8:
+        return None
+    thr = float(mv.mean() + 0.3 * mv.std())
+    gys, gxs = np.nonzero(grow & (mag > thr))
+    if gxs.size < 4:
+        return None
+    gm = mag[gys, gxs]
+    if gxs.size > max_grad:
+        keep = np.argpartition(gm, -max_grad)[-max_grad:]
+        gys, gxs, gm = gys[keep], gxs[keep], gm[keep]
+    ux, uy = gx[gys, gxs] / gm, gy[gys, gxs] / gm
+    return gxs.astype(np.float32), gys.astype(np.float32), ux, uy
+
+
+def timm_barth(img: np.ndarray, region: np.ndarray, sigma: float, darkf: np.ndarray,
+               max_grad: int = 160, centres: np.ndarray | None = None) -> np.ndarray:
+    """Timm & Barth (2011) eye-centre objective on ``img`` for the pixels of ``region``.
+
+    For a centre c: mean over strong gradients g_i at x_i of max(0, d_i . g_i)^2, d_i the
+    unit vector c -> x_i (the iris is darker than the sclera: its edge gradients point
+    away from the centre), weighted by the darkness at c.  Gradients come from ``region``,
+    the objective is evaluated at ``centres`` (default: ``region``), -1 elsewhere.  The
+    detector itself evaluates it only at its candidate pixels (:func:`_objective`).
+    """
+    out = np.full(img.shape, -1.0, np.float32)
+    g = _gradients(img, region, sigma, max_grad)
+    if g is None:
+        return out
+    cys, cxs = np.nonzero(region if centres is None else centres)
+    obj = _objective(*g, cxs.astype(np.float32), cys.astype(np.float32))
+    out[cys, cxs] = obj * darkf[cys, cxs]
+    return out
+
+
 class PupilDetector:
-    """CDF pupil detector for one eye ROI; ``inner_right`` tells where the nose is."""
+    """CDF pupil detector for the two eye ROIs (``detect_pair``) or one (``detect``)."""
 
     def __init__(self, config: PupilConfig | None = None) -> None:
         self.cfg = config or PupilConfig()
-        self._grid_cache: dict[tuple[int, int, bool], np.ndarray] = {}
+        self._ring_cache: dict[tuple[int, int, bool], tuple[np.ndarray, np.ndarray, np.ndarray, int]] = {}
         self._disc_cache: dict[int, np.ndarray] = {}
-        self._mgrid: dict[tuple[int, int], np.ndarray] = {}
-        #: last pupil per eye (inner_right) in ROI-width units from the ROI's top-left
+        self._mgrid: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+        #: last accepted pupil per eye (inner_right) in work-width units from the ROI's top-left
         self._prev: dict[bool, tuple[float, float]] = {}
+        #: pair state: long-term IPD in face-box widths (0 = unknown), last pupil-line angle
+        self._ipd_w = 0.0
+        self._pairs = 0
+        self._roll: float | None = None
+        #: typical (long-term) best rating per eye, for the closed-eye test
+        self._typ: dict[bool, float] = {}
 
-    def _radius(self, h: int, w: int, inner_right: bool) -> np.ndarray:
+    def reset(self) -> None:
+        self._prev.clear()
+        self._typ.clear()
+        self._ipd_w, self._pairs, self._roll = 0.0, 0, None
+
+    # -- one eye ---------------------------------------------------------------------------------
+    def detect(self, gray: np.ndarray, roi: Rect, inner_right: bool) -> EyeObs:
+        """The best candidate of one eye (temporal prior, no two-eye check)."""
+        c = self._candidates(gray, roi, inner_right)
+        if c is None:
+            return EyeObs(None, 0.0)
+        self._prev[inner_right] = (float(c.work[0, 0]) / c.w, float(c.work[0, 1]) / c.w)
+        return EyeObs((float(c.xy[0, 0]), float(c.xy[0, 1])), c.conf)
+
+    # -- both eyes -------------------------------------------------------------------------------
+    def detect_pair(self, gray: np.ndarray, rois: dict[str, Rect],
+                    box: tuple[float, float, float, float]) -> dict[str, EyeObs]:
+        """Pupils of ``eye_r`` (image left) and ``eye_l`` (image right) from their ROIs.
+
+        Each eye gives its best few candidates; the pair that is best rated *and*
+        geometrically consistent wins: inter-pupil distance near its long-term value
+        (relative to the face box width) and pupil line near the last one (head roll moves
+        slowly between frames; it also keeps the two pupils vertically consistent).  An eye
+        whose best consistent candidate is still off (or much weaker than usual: a closed
+        eye) gets a lowered confidence, so the post-processor's fixation holds it.
+        """
+        cands = {side: self._candidates(gray, rois[f"eye_{side}"], side == "r") for side in ("r", "l")}
+        out: dict[str, EyeObs] = {"r": EyeObs(None, 0.0), "l": EyeObs(None, 0.0)}
+        cr, cl = cands["r"], cands["l"]
+        bw = float(box[2])
+        if cr is None or cl is None or bw <= 1:
+            for side, c in cands.items():
+                if c is not None:
+                    self._accept(side == "r", c, 0)
+                    out[side] = EyeObs((float(c.xy[0, 0]), float(c.xy[0, 1])), c.conf * self._open(side == "r", c, 0))
+            return out
+        d = cl.xy[None, :, :] - cr.xy[:, None, :]            # (kr, kl, 2): pupil_r -> pupil_l
+        dist = np.hypot(d[..., 0], d[..., 1]) / bw
+        ang = np.arctan2(d[..., 1], d[..., 0])
+        settled = self._pairs >= PAIR_SETTLE
+        ipd_ref = self._ipd_w if self._ipd_w > 0 else IPD_BOX
+        sig_ipd = IPD_SIGMA if settled else 2.0 * IPD_SIGMA
+        roll_ref = self._roll if self._roll is not None else 0.0
+        sig_roll = math.radians(ROLL_SIGMA_DEG if self._roll is not None else ROLL_SIGMA0_DEG)
+        dr = (ang - roll_ref + math.pi) % (2.0 * math.pi) - math.pi
+        cons = np.exp(-0.5 * (np.log(np.maximum(dist, 1e-6) / ipd_ref) / sig_ipd) ** 2
+                      - 0.5 * (dr / sig_roll) ** 2)
+        rate = (cr.score / cr.score[0])[:, None] * (cl.score / cl.score[0])[None, :] * cons
+        i, j = np.unravel_index(int(np.argmax(rate)), rate.shape)
+        ok = float(cons[i, j])
+        both_open = min(self._open(True, cr, int(i)), self._open(False, cl, int(j))) >= 1.0
+        if ok >= PAIR_OK and both_open:
+            self._pairs += 1
+            a = max(1.0 / self._pairs, IPD_ALPHA)
+            self._ipd_w = float(dist[i, j]) if self._ipd_w <= 0 else self._ipd_w + a * (float(dist[i, j]) - self._ipd_w)
+            self._roll = float(ang[i, j])
+        for side, c, k in (("r", cr, int(i)), ("l", cl, int(j))):
+            opened = self._open(side == "r", c, k)
+            conf = c.conf * opened
+            if ok < PAIR_OK:
+                # one of the two is wild: the one rated lower (relative to its usual rating)
+                # loses confidence; the other one stands
+                other = cl if side == "r" else cr
+                ko = int(j) if side == "r" else int(i)
+                mine = float(c.score[k]) / max(self._typ.get(side == "r", float(c.score[k])), 1e-9)
+                theirs = float(other.score[ko]) / max(self._typ.get(side != "r", float(other.score[ko])), 1e-9)
+                if mine <= theirs:
+                    conf *= ok / PAIR_OK
+            if conf >= WILD_CONF:
+                # only an open, consistent eye is the next frame's prior
+                self._accept(side == "r", c, k)
+            out[side] = EyeObs((float(c.xy[k, 0]), float(c.xy[k, 1])), float(conf))
+        return out
+
+    def _open(self, key: bool, c: _Cands, k: int) -> float:
+        """Closed-eye factor: the rating relative to this eye's typical rating (0..1)."""
+        typ = self._typ.get(key)
+        s = float(c.score[k])
+        if typ is None:
+            return 1.0
+        return float(min(1.0, s / (OPEN_FRAC * typ)))
+
+    def _accept(self, key: bool, c: _Cands, k: int) -> None:
+        self._prev[key] = (float(c.work[k, 0]) / c.w, float(c.work[k, 1]) / c.w)
+        s = float(c.score[k])
+        typ = self._typ.get(key)
+        self._typ[key] = s if typ is None else typ + TYP_ALPHA * (s - typ)
+
+    # -- candidates ------------------------------------------------------------------------------
+    def _ring(self, h: int, w: int, inner_right: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+        """Radius grid from the lower inner corner, its sort order and the ring starts."""
         key = (h, w, inner_right)
-        r = self._grid_cache.get(key)
+        r = self._ring_cache.get(key)
         if r is None:
             yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
             cx = w - 1 if inner_right else 0
-            r = np.sqrt((xx - cx) ** 2 + (yy - (h - 1)) ** 2).astype(np.int32)
-            self._grid_cache[key] = r
+            rad = np.sqrt((xx - cx) ** 2 + (yy - (h - 1)) ** 2).astype(np.int32)
+            order = np.argsort(rad.ravel(), kind="stable")
+            srt = rad.ravel()[order]
+            starts = np.searchsorted(srt, np.arange(int(srt[-1]) + 1))
+            # every radius 0..max occurs on the integer grid (the ring of radius r holds
+            # the pixel (r, 0) or the row/column through the corner)
+            r = self._ring_cache[key] = (rad, order, starts, int(srt[-1]) + 1)
         return r
 
-    def detect(self, gray: np.ndarray, roi: Rect, inner_right: bool) -> EyeObs:
+    def _candidates(self, gray: np.ndarray, roi: Rect, inner_right: bool) -> _Cands | None:
         x0, y0, rw, rh = roi
         if rw < 8 or rh < 8:
-            return EyeObs(None, 0.0)
+            return None
         crop = gray[y0:y0 + rh, x0:x0 + rw]
         s = min(1.0, self.cfg.work_px / rw)
         img = crop if s >= 1.0 else cv2.resize(crop, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
@@ -132,20 +295,19 @@ class PupilDetector:
         sigma = IRIS_SIGMA * w
         dark = 255 - cv2.GaussianBlur(img, (0, 0), sigma)
         # 2. restrict to the eye: grow a disc from the lower inner corner
-        rad = self._radius(h, w, inner_right)
-        nr = int(rad.max()) + 1
-        ring = np.zeros(nr, np.int32)
-        np.maximum.at(ring, rad.ravel(), dark.ravel().astype(np.int32))
-        ring = cv2.GaussianBlur(ring.astype(np.float32).reshape(1, -1), (1, 5), 0).ravel()
+        rad, order, starts, nr = self._ring(h, w, inner_right)
+        ring = np.maximum.reduceat(dark.ravel()[order], starts).astype(np.float32)
+        ring = cv2.GaussianBlur(ring.reshape(1, -1), (5, 1), 0).ravel()
         lo, hi = float(ring.min()), float(ring.max())
         stop = nr - 1
         if hi - lo > 1e-3:
             level = lo + 0.5 * (hi - lo)
-            r_start = int(0.2 * w)  # the corner itself (bare skin) is not the eye
-            for r in range(max(1, r_start), nr - 1):
-                if ring[r] >= level and ring[r] >= ring[r + 1] and ring[r] >= ring[r - 1]:
-                    stop = r
-                    break
+            r_start = max(1, int(0.2 * w))  # the corner itself (bare skin) is not the eye
+            mid = ring[r_start:nr - 1]
+            peak = ((mid >= level) & (mid >= ring[r_start + 1:nr]) & (mid >= ring[r_start - 1:nr - 2]))
+            hit = np.flatnonzero(peak)
+            if hit.size:
+                stop = r_start + int(hit[0])
         reach = stop + int(round(REACH_MARGIN * w))
         region = rad <= reach
         # and below the brow line: in the average face the brows end ~0.45 of the eye ROI's
@@ -153,65 +315,106 @@ class PupilDetector:
         region[: int(EYE_TOP_FRAC * h)] = False
         vals = dark[region]
         if vals.size < 10:
-            return EyeObs(None, 0.0)
+            return None
         # 3. CDF threshold: the darkest fraction of the disclosed pixels
-        cdf_level = np.quantile(vals, 1.0 - self.cfg.cdf_fraction)
+        cdf_level = float(np.partition(vals, int((1.0 - self.cfg.cdf_fraction) * (vals.size - 1)))
+                          [int((1.0 - self.cfg.cdf_fraction) * (vals.size - 1))])
         # 4. maximum search + 95 % threshold of the min..max range
         vmin, vmax = float(vals.min()), float(vals.max())
         peak_level = vmin + self.cfg.peak_fraction * (vmax - vmin)
-        level = min(float(cdf_level), peak_level)
-        mask = ((dark >= level) & region).astype(np.uint8)
-        n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
-        if n <= 1:
-            return EyeObs(None, 0.0)
-        darkf = dark.astype(np.float32)
-        px, py = self._refine(img, darkf, labels, region, w, inner_right)
-        self._prev[inner_right] = (px / w, py / w)
-        contrast = (vmax - float(np.median(vals))) / 255.0
-        conf = float(min(1.0, contrast * 4.0))
-        pupil = (x0 + (px + 0.5) / s - 0.5, y0 + (py + 0.5) / s - 0.5)
-        return EyeObs(pupil, conf)
-
-    def _refine(self, img: np.ndarray, darkf: np.ndarray, labels: np.ndarray, region: np.ndarray,
-                w: int, key: bool) -> tuple[float, float]:
-        # 5. best-rated candidate: CDF blobs rated by the Timm & Barth objective (iris edges
-        # pointing away from the centre) x darkness, at their best pixel
-        cand = labels > 0
-        # the iris may extend an iris radius beyond the CDF blob (pale irises: the blob is
-        # the dark pupil / lash part of it)
-        r = max(1, int(round(IRIS_R * w)))
-        cand = cv2.dilate(cand.astype(np.uint8), self._disc(r)) > 0
+        level = min(cdf_level, peak_level)
+        blobs = (dark >= level) & region
+        if not blobs.any():
+            return None
+        # 5. candidates: the CDF blobs grown by half an iris radius (a pale iris is wider
+        # than its dark blob) and a window around the last pupil, on a 2-px lattice
+        ri = IRIS_R * w
+        cand = cv2.dilate(blobs.astype(np.uint8), self._disc(max(1, int(round(0.5 * ri))))) > 0
+        yy, xx = self._grid(h, w)
+        prev = self._prev.get(inner_right)
+        if prev is not None:
+            d2 = (xx - prev[0] * w) ** 2 + (yy - prev[1] * w) ** 2
+            cand |= d2 <= ri * ri
         cand &= region
-        sc = timm_barth(img, region, IRIS_SIGMA * w, darkf, centres=cand)
-        prev = self._prev.get(key)
+        lattice = cand.copy()
+        lattice[1::2, :] = False
+        lattice[:, 1::2] = False
+        if not lattice.any():
+            lattice = cand
+        cys, cxs = np.nonzero(lattice)
+        g = _gradients(img, region, sigma, MAX_GRAD)
+        if g is None:
+            return None
+        darkf = dark.astype(np.float32)
+        score = self._rate(g, cxs.astype(np.float32), cys.astype(np.float32), darkf, prev, w, h)
+        # the best few, an iris diameter apart (non-maximum suppression)
+        picks: list[int] = []
+        for idx in np.argsort(-score)[: 4 * TOP_K]:
+            if score[idx] <= 0:
+                break
+            if all((cxs[idx] - cxs[p]) ** 2 + (cys[idx] - cys[p]) ** 2 >= 4.0 * ri * ri for p in picks):
+                picks.append(int(idx))
+                if len(picks) == TOP_K:
+                    break
+        if not picks:
+            return None
+        work = np.empty((len(picks), 2), np.float32)
+        best = np.empty(len(picks), np.float32)
+        # sub-pixel: the rating on the 5x5 pixels around each lattice maximum, the best
+        # of them refined by a parabola through its neighbours
+        oy, ox = np.mgrid[-2:3, -2:3]
+        for n, idx in enumerate(picks):
+            fx = np.clip(cxs[idx] + ox.ravel(), 0, w - 1).astype(np.float32)
+            fy = np.clip(cys[idx] + oy.ravel(), 0, h - 1).astype(np.float32)
+            sc = self._rate(g, fx, fy, darkf, prev, w, h).reshape(5, 5)
+            inner = sc[1:4, 1:4]
+            iy, ix = np.unravel_index(int(np.argmax(inner)), inner.shape)
+            iy += 1
+            ix += 1
+            px = float(cxs[idx] + ix - 2) + _parabola(sc[iy, ix - 1], sc[iy, ix], sc[iy, ix + 1])
+            py = float(cys[idx] + iy - 2) + _parabola(sc[iy - 1, ix], sc[iy, ix], sc[iy + 1, ix])
+            work[n] = (px, py)
+            best[n] = sc[iy, ix]
+        order_ = np.argsort(-best)
+        work, best = work[order_], best[order_]
+        xy = np.empty_like(work)
+        xy[:, 0] = x0 + (work[:, 0] + 0.5) / s - 0.5
+        xy[:, 1] = y0 + (work[:, 1] + 0.5) / s - 0.5
+        contrast = (vmax - float(np.median(vals))) / 255.0
+        return _Cands(xy, work, best, float(min(1.0, contrast * 4.0)), w)
+
+    def _rate(self, g: tuple[np.ndarray, ...], cxs: np.ndarray, cys: np.ndarray, darkf: np.ndarray,
+              prev: tuple[float, float] | None, w: int, h: int) -> np.ndarray:
+        """Objective x darkness x temporal prior x ROI-border factor at the given centres."""
+        obj = _objective(*g, cxs, cys)
+        obj *= darkf[cys.astype(np.int32), cxs.astype(np.int32)]
         if prev is not None and PRIOR_WEIGHT > 0:
             # temporal prior: the pupil moved little since the last frame (ROI-relative)
-            yy, xx = self._grid(*sc.shape)
-            d2 = (xx - prev[0] * w) ** 2 + (yy - prev[1] * w) ** 2
-            prior = (1.0 - PRIOR_WEIGHT) + PRIOR_WEIGHT * np.exp(-d2 / (2.0 * (PRIOR_SIGMA * w) ** 2))
-            sc = np.where(sc > 0, sc * prior, sc)
-        iy, ix = np.unravel_index(int(np.argmax(sc)), sc.shape)
-        # sub-pixel: centroid of the objective's top within ~half an iris radius
-        r = max(1, int(round(0.5 * IRIS_R * w)))
-        ya, yb, xa, xb = max(0, iy - r), iy + r + 1, max(0, ix - r), ix + r + 1
-        win = sc[ya:yb, xa:xb]
-        top = float(sc[iy, ix])
-        wts = np.clip(win - SUBPIX_FRAC * top, 0, None)
-        yy, xx = np.mgrid[ya:ya + win.shape[0], xa:xa + win.shape[1]]
-        sw = float(wts.sum())
-        if sw <= 0:
-            return float(ix), float(iy)
-        cx, cy = float((xx * wts).sum() / sw), float((yy * wts).sum() / sw)
-        return cx, cy
+            d2 = (cxs - prev[0] * w) ** 2 + (cys - prev[1] * w) ** 2
+            obj *= (1.0 - PRIOR_WEIGHT) + PRIOR_WEIGHT * np.exp(-d2 / (2.0 * (PRIOR_SIGMA * w) ** 2))
+        # an iris is never cut by the ROI's side: a dark blob at the side is hair or the
+        # background (and its gradients only ever cover half a disc)
+        edge = np.minimum(cxs, (w - 1) - cxs) / (BORDER_IRIS * IRIS_R * w)
+        obj *= np.clip(edge, 0.0, 1.0)
+        return obj
 
     def _grid(self, h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
         g = self._mgrid.get((h, w))
         if g is None:
-            g = self._mgrid[(h, w)] = np.mgrid[0:h, 0:w].astype(np.float32)
-        return g[0], g[1]
+            yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+            g = self._mgrid[(h, w)] = (yy, xx)
+        return g
 
     def _disc(self, r: int) -> np.ndarray:
         k = self._disc_cache.get(r)
         if k is None:
             k = self._disc_cache[r] = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
         return k
+
+
+def _parabola(a: float, b: float, c: float) -> float:
+    """Vertex offset (-0.5..0.5) of the parabola through (-1, a), (0, b), (1, c)."""
+    den = a - 2.0 * b + c
+    if den >= -1e-12:
+        return 0.0
+    return float(min(0.5, max(-0.5, 0.5 * (a - c) / den)))

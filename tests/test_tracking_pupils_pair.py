@@ -1,0 +1,126 @@
+"""Pupil detector against exact truth on synthetic eyes: candidate-pixel objective,
+sub-pixel centre, the two-eye check (a wild single eye) and the closed-eye confidence."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from server.tracking.pupils import PupilDetector, _gradients, _objective, timm_barth
+from server.tracking.rois import select_rois
+
+BOX = (100.0, 100.0, 240.0, 240.0)
+SKIN = 170
+
+
+def _face(pupils: dict[str, tuple[float, float]], closed: tuple[str, ...] = (),
+          extra: list[tuple[tuple[int, int], int]] | None = None) -> np.ndarray:
+    """A 440 px grey frame: skin, two eyes (sclera + dark iris at sub-pixel ``pupils``)."""
+    img = np.full((440, 440), SKIN, np.uint8)
+    rois = select_rois(BOX, 440, 440)
+    for side, (px, py) in pupils.items():
+        x0, y0, rw, rh = rois[f"eye_{side}"]
+        ex, ey = int(x0 + 0.5 * rw), int(round(py))
+        cv2.line(img, (x0 + 10, y0 + int(0.3 * rh)), (x0 + rw - 10, y0 + int(0.3 * rh)), 90, 5)  # brow
+        if side in closed:
+            cv2.line(img, (ex - 28, ey), (ex + 28, ey), 120, 2)  # closed lid: a lash line
+            continue
+        cv2.ellipse(img, (ex, ey), (30, 11), 0, 0, 360, 225, -1)
+        f = 16  # sub-pixel drawing: 4 fractional bits
+        cv2.circle(img, (int(round(px * f)), int(round(py * f))), int(0.11 * rw * f), 55, -1,
+                   lineType=cv2.LINE_AA, shift=4)
+    for (x, y), r in extra or []:
+        cv2.circle(img, (x, y), r, 20, -1)
+    return cv2.GaussianBlur(img, (0, 0), 0.8)
+
+
+def _truth() -> dict[str, tuple[float, float]]:
+    rois = select_rois(BOX, 440, 440)
+    out = {}
+    for side in ("r", "l"):
+        x0, y0, rw, rh = rois[f"eye_{side}"]
+        out[side] = (x0 + 0.5 * rw, y0 + 0.68 * rh)
+    return out
+
+
+def test_candidate_objective_equals_the_full_map() -> None:
+    img = np.full((40, 48), 200, np.uint8)
+    cv2.circle(img, (22, 21), 5, 60, -1)
+    region = np.ones(img.shape, bool)
+    darkf = (255 - cv2.GaussianBlur(img, (0, 0), 1.5)).astype(np.float32)
+    full = timm_barth(img, region, 1.5, darkf, max_grad=120)
+    g = _gradients(img, region, 1.5, 120)
+    assert g is not None
+    ys, xs = np.mgrid[15:28:3, 16:29:3]
+    obj = _objective(*g, xs.ravel().astype(np.float32), ys.ravel().astype(np.float32))
+    np.testing.assert_allclose(obj * darkf[ys.ravel(), xs.ravel()], full[ys.ravel(), xs.ravel()],
+                               rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize("dx,dy", [(0.0, 0.0), (2.4, -1.3), (-3.6, 1.7), (5.2, 0.6)])
+def test_pupils_found_to_sub_pixel(dx: float, dy: float) -> None:
+    det = PupilDetector()
+    truth = {s: (x + dx, y + dy) for s, (x, y) in _truth().items()}
+    rois = select_rois(BOX, 440, 440)
+    for _ in range(3):
+        out = det.detect_pair(_face(truth), rois, BOX)
+    ipd = truth["l"][0] - truth["r"][0]
+    for side in ("r", "l"):
+        p = out[side].pupil
+        assert p is not None
+        err = np.hypot(p[0] - truth[side][0], p[1] - truth[side][1])
+        # work scale ~0.45: one work pixel is ~2.2 image px; sub-pixel means well below that
+        assert err < 0.012 * ipd, (side, err, p, truth[side])
+        assert out[side].conf > 0.5
+
+
+def test_wild_single_eye_is_rejected_by_the_two_eye_check() -> None:
+    det = PupilDetector()
+    truth = _truth()
+    rois = select_rois(BOX, 440, 440)
+    for _ in range(15):  # settle IPD, pupil line and the typical ratings
+        det.detect_pair(_face(truth), rois, BOX)
+    # a darker iris-sized blob low in the right eye's ROI: alone it out-rates the iris (the
+    # single-eye detector takes it); as a pair it breaks the pupil line and the IPD
+    x0, y0, rw, rh = rois["eye_r"]
+    blob = (int(x0 + 0.3 * rw), int(y0 + 0.93 * rh))
+    frame = _face(truth, extra=[(blob, 11)])
+    ipd = truth["l"][0] - truth["r"][0]
+    s = PupilDetector().detect(frame, rois["eye_r"], True)  # one eye alone, no history
+    assert s.pupil is not None and np.hypot(s.pupil[0] - blob[0], s.pupil[1] - blob[1]) < 0.05 * ipd
+    out = det.detect_pair(frame, rois, BOX)
+    p = out["r"].pupil
+    assert p is not None
+    near_truth = np.hypot(p[0] - truth["r"][0], p[1] - truth["r"][1]) < 0.05 * ipd
+    # either the consistent candidate wins, or the wild one comes with a low confidence
+    assert near_truth or out["r"].conf < 0.2, (p, out["r"].conf, s.pupil)
+    pl = out["l"].pupil
+    assert pl is not None and np.hypot(pl[0] - truth["l"][0], pl[1] - truth["l"][1]) < 0.05 * ipd
+
+
+def test_closed_eye_gets_a_low_confidence() -> None:
+    det = PupilDetector()
+    truth = _truth()
+    rois = select_rois(BOX, 440, 440)
+    for _ in range(15):
+        open_ = det.detect_pair(_face(truth), rois, BOX)
+    assert min(open_["r"].conf, open_["l"].conf) > 0.5
+    shut = det.detect_pair(_face(truth, closed=("r",)), rois, BOX)
+    assert shut["r"].conf < 0.2, shut["r"]
+    assert shut["l"].conf > 0.5
+    # the eye opens again: found where it was
+    again = det.detect_pair(_face(truth), rois, BOX)
+    ipd = truth["l"][0] - truth["r"][0]
+    p = again["r"].pupil
+    assert p is not None and np.hypot(p[0] - truth["r"][0], p[1] - truth["r"][1]) < 0.03 * ipd
+
+
+def test_bad_rois_give_no_pupil_not_an_error() -> None:
+    det = PupilDetector()
+    img = np.full((100, 100), 128, np.uint8)
+    out = det.detect_pair(img, {"eye_r": (0, 0, 4, 4), "eye_l": (90, 90, 0, 0)}, (0.0, 0.0, 50.0, 50.0))
+    assert out["r"].pupil is None and out["l"].pupil is None
+    flat = det.detect_pair(img, select_rois((10.0, 10.0, 80.0, 80.0), 100, 100), (10.0, 10.0, 80.0, 80.0))
+    for side in ("r", "l"):  # a flat image: maybe a guess, never a confident one
+        assert flat[side].pupil is None or flat[side].conf < 0.2
