@@ -104,6 +104,10 @@ class _Cands:
     w: int                # work-image width (ROI-relative units for the prior)
 
 
+#: the 5x5 refinement window around a lattice maximum
+_OY, _OX = (a.ravel() for a in np.mgrid[-2:3, -2:3])
+
+
 def _objective(gxs: np.ndarray, gys: np.ndarray, ux: np.ndarray, uy: np.ndarray,
                cxs: np.ndarray, cys: np.ndarray) -> np.ndarray:
     """Timm & Barth objective at centres (cxs, cys) for unit gradients (ux, uy) at (gxs, gys):
@@ -358,29 +362,29 @@ class PupilDetector:
                     break
         if not picks:
             return None
-        work = np.empty((len(picks), 2), np.float32)
-        best = np.empty(len(picks), np.float32)
-        # sub-pixel: the rating on the 5x5 pixels around each lattice maximum, the best
-        # of them refined by a parabola through its neighbours
-        oy, ox = np.mgrid[-2:3, -2:3]
-        for n, idx in enumerate(picks):
-            fx = np.clip(cxs[idx] + ox.ravel(), 0, w - 1).astype(np.float32)
-            fy = np.clip(cys[idx] + oy.ravel(), 0, h - 1).astype(np.float32)
-            sc = self._rate(g, fx, fy, darkf, prev, w, h).reshape(5, 5)
-            inner = sc[1:4, 1:4]
-            iy, ix = np.unravel_index(int(np.argmax(inner)), inner.shape)
-            iy += 1
-            ix += 1
-            px = float(cxs[idx] + ix - 2) + _parabola(sc[iy, ix - 1], sc[iy, ix], sc[iy, ix + 1])
-            py = float(cys[idx] + iy - 2) + _parabola(sc[iy - 1, ix], sc[iy, ix], sc[iy + 1, ix])
-            work[n] = (px, py)
-            best[n] = sc[iy, ix]
+        # sub-pixel: the rating on the 5x5 pixels around each lattice maximum (one
+        # evaluation for all picks), the best of them refined by a parabola through its
+        # neighbours
+        pk = np.asarray(picks)
+        fx = np.clip(cxs[pk][:, None] + _OX[None, :], 0, w - 1).astype(np.float32)
+        fy = np.clip(cys[pk][:, None] + _OY[None, :], 0, h - 1).astype(np.float32)
+        sc = self._rate(g, fx.ravel(), fy.ravel(), darkf, prev, w, h).reshape(len(picks), 5, 5)
+        inner = sc[:, 1:4, 1:4].reshape(len(picks), 9)
+        am = np.argmax(inner, axis=1)
+        iy, ix = am // 3 + 1, am % 3 + 1
+        n_ = np.arange(len(picks))
+        c0 = sc[n_, iy, ix]
+        px = cxs[pk] + ix - 2 + _parabola(sc[n_, iy, ix - 1], c0, sc[n_, iy, ix + 1])
+        py = cys[pk] + iy - 2 + _parabola(sc[n_, iy - 1, ix], c0, sc[n_, iy + 1, ix])
+        work = np.stack([px, py], axis=1).astype(np.float32)
+        best = c0.astype(np.float32)
         order_ = np.argsort(-best)
         work, best = work[order_], best[order_]
         xy = np.empty_like(work)
         xy[:, 0] = x0 + (work[:, 0] + 0.5) / s - 0.5
         xy[:, 1] = y0 + (work[:, 1] + 0.5) / s - 0.5
-        contrast = (vmax - float(np.median(vals))) / 255.0
+        med = float(np.partition(vals, vals.size // 2)[vals.size // 2])
+        contrast = (vmax - med) / 255.0
         return _Cands(xy, work, best, float(min(1.0, contrast * 4.0)), w)
 
     def _rate(self, g: tuple[np.ndarray, ...], cxs: np.ndarray, cys: np.ndarray, darkf: np.ndarray,
@@ -412,9 +416,9 @@ class PupilDetector:
         return k
 
 
-def _parabola(a: float, b: float, c: float) -> float:
-    """Vertex offset (-0.5..0.5) of the parabola through (-1, a), (0, b), (1, c)."""
+def _parabola(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Vertex offsets (-0.5..0.5) of the parabolas through (-1, a), (0, b), (1, c)."""
     den = a - 2.0 * b + c
-    if den >= -1e-12:
-        return 0.0
-    return float(min(0.5, max(-0.5, 0.5 * (a - c) / den)))
+    ok = den < -1e-12
+    off = np.where(ok, 0.5 * (a - c) / np.where(ok, den, -1.0), 0.0)
+    return np.clip(off, -0.5, 0.5)
