@@ -133,3 +133,27 @@ def test_buffer_is_the_moving_average():
 def test_make_filter_rejects_unknown_kind():
     with pytest.raises(ValueError, match="unknown smoothing"):
         make_filter("kalman", 3)
+
+
+def test_linked_rows_share_the_cutoff():
+    """Linked rows are filtered with the group's largest cut-off: a point moving only with the
+    head (a pupil on a nod) follows that motion with less lag while a linked point also makes
+    its own move (the brow), and equal inputs give equal outputs (equal lag: a common motion
+    cancels in their difference)."""
+    t = np.arange(60) / FPS
+    common = 0.05 * FACE_W * np.clip((t - 0.5) / 0.5, 0.0, 1.0)  # both rows: a half-second move
+    own = np.where(t > 0.6, 0.03 * FACE_W, 0.0)  # row 0 only: its own step
+    obs = np.zeros((len(t), 2, 2))
+    obs[:, 0, 1] = common + own
+    obs[:, 1, 1] = common
+
+    def run(groups):
+        f = OneEuroFilter(2, 0.5, 7.0, 1.0, groups=groups)
+        return np.array([f.update(ti, o, np.ones(2, bool), FACE_W) for ti, o in zip(t, obs)])
+
+    linked, unlinked = run(np.array([0, 0])), run(None)
+    lag = lambda out: float(np.abs(out[:, 1, 1] - common).max())  # noqa: E731
+    assert lag(linked) < lag(unlinked)
+    assert np.allclose(linked[t <= 0.6, 0, 1], linked[t <= 0.6, 1, 1])
+    with pytest.raises(ValueError):
+        OneEuroFilter(2, groups=np.array([0, 0, 0]))

@@ -21,8 +21,8 @@ class ProcessingConfig(BaseModel):
 
     smoothing: Smoothing = Field("one_euro", description="one_euro (default) | buffer (paper's memory buffer) | none")
     # One-Euro filter (Casiez et al. 2012), driven by the real frame timestamps.
-    min_cutoff: float = Field(0.7, gt=0.0, le=100.0, description="One-Euro cutoff at rest, Hz")
-    beta: float = Field(10.0, ge=0.0, le=1000.0,
+    min_cutoff: float = Field(0.5, gt=0.0, le=100.0, description="One-Euro cutoff at rest, Hz (with linked cut-offs 0.5 Hz + beta 7 gives the jitter 0.7 Hz + beta 10 gave unlinked)")
+    beta: float = Field(7.0, ge=0.0, le=1000.0,
                         description="One-Euro speed coefficient, Hz per (face width / s)")
     marker_min_cutoff: float = Field(
         30.0, gt=0.0, le=1000.0,
@@ -33,6 +33,12 @@ class ProcessingConfig(BaseModel):
         2.0, ge=0.0, le=10.0,
         description="head motion (fitted to the points, moves filter state and held points) is shrunk by "
                     "this many standard errors, so detector noise does not move a still head's points")
+    link_cutoffs: bool = Field(
+        True,
+        description="One-Euro: all points of the face share the frame's largest cut-off, so points that "
+                    "the expression signals subtract (brow - pupil, lip gap, roll of the pupil line) lag "
+                    "alike and their differences are not distorted by one point lagging behind another "
+                    "(measured on the clips: r brow 0.37 -> 0.41, pupils NME 0.055 -> 0.053)")
     d_cutoff: float = Field(1.0, gt=0.0, le=100.0, description="cutoff of the One-Euro speed estimate, Hz")
     # Memory buffer (paper 3.3.6): moving average of the last N samples.
     buffer_size: int = Field(5, ge=1, le=120, description="memory-buffer length in frames")

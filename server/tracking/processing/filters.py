@@ -87,6 +87,13 @@ class _Clock:
         self.t_prev[rows] = np.nan
 
 
+def _group_max(values: np.ndarray, groups: np.ndarray) -> np.ndarray:
+    """Every value replaced by the maximum over the values of its group (groups: ints, same length)."""
+    top = np.full(int(groups.max()) + 1, -np.inf)
+    np.maximum.at(top, groups, values)
+    return top[groups]
+
+
 class PointFilter:
     """Interface of a bank of 2D point filters: ``update`` the rows in ``mask``, return all rows."""
 
@@ -133,11 +140,20 @@ class OneEuroFilter(PointFilter):
     Per sample: ``dx = (x - x_raw_prev) / dt`` (the derivative of the RAW signal, as in the
     paper and MediaPipe, so it does not depend on the frame rate) low-passed at ``d_cutoff``;
     ``cutoff = min_cutoff + beta * |dx| / scale``; ``x_hat = x_prev + alpha(cutoff, dt) (x - x_prev)``.
+
+    ``groups`` (n,) ints links rows: every row of a group is filtered with the group's largest
+    cut-off of the frame.  The expression signals are differences of points (brow above pupil,
+    lip gap, pupil between corners, the pupil line's roll); rows filtered with one cut-off lag
+    alike, so a common motion's lag cancels in those differences instead of distorting them
+    (a still pupil with a low cut-off under a moving brow shifted the raise by the pupil's lag).
     """
 
     def __init__(self, n: int, min_cutoff: float = 0.7, beta: float = 10.0, d_cutoff: float = 1.0,
-                 max_gap_s: float = 1.0) -> None:
+                 max_gap_s: float = 1.0, groups: np.ndarray | None = None) -> None:
         super().__init__(n, max_gap_s)
+        self.groups = None if groups is None else np.asarray(groups, dtype=np.int64)
+        if self.groups is not None and self.groups.shape != (n,):
+            raise ValueError(f"groups must have one entry per row ({n}), got shape {self.groups.shape}")
         self.min_cutoff = float(min_cutoff)
         self.beta = float(beta)
         self.d_cutoff = float(d_cutoff)
@@ -166,7 +182,10 @@ class OneEuroFilter(PointFilter):
         dx = self.dx[rows] + a_d * (raw_dx - self.dx[rows])
         speed = np.hypot(dx[:, 0], dx[:, 1]) / s
         fc = self.min_cutoff if min_cutoff is None else np.asarray(min_cutoff, dtype=np.float64)[rows]
-        a = _alpha(fc + self.beta * speed, dt_safe[:, 0])[:, None]
+        cut = fc + self.beta * speed
+        if self.groups is not None:
+            cut = _group_max(cut, self.groups[rows])
+        a = _alpha(cut, dt_safe[:, 0])[:, None]
         x_hat = x_prev + a * (v - x_prev)
         r = restart[:, None]
         x_hat = np.where(r, v, x_hat)
@@ -232,10 +251,10 @@ class BufferFilter(PointFilter):
 
 
 def make_filter(kind: str, n: int, *, min_cutoff: float = 0.7, beta: float = 10.0, d_cutoff: float = 1.0,
-                buffer_size: int = 5, max_gap_s: float = 1.0) -> PointFilter:
-    """Build the bank for smoothing ``kind`` ("one_euro" | "buffer" | "none")."""
+                buffer_size: int = 5, max_gap_s: float = 1.0, groups: np.ndarray | None = None) -> PointFilter:
+    """Build the bank for smoothing ``kind`` ("one_euro" | "buffer" | "none"); ``groups``: One-Euro linked rows."""
     if kind == "one_euro":
-        return OneEuroFilter(n, min_cutoff, beta, d_cutoff, max_gap_s)
+        return OneEuroFilter(n, min_cutoff, beta, d_cutoff, max_gap_s, groups)
     if kind == "buffer":
         return BufferFilter(n, buffer_size, max_gap_s)
     if kind == "none":

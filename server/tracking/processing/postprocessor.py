@@ -33,7 +33,7 @@ _N = len(POINT_NAMES)
 #: models them from the long-term pupil centre in the face box (server/tracking/eyes.py),
 #: so they carry the box's lag rather than a measurement of the head.
 _MOTION_POINTS = np.array([name not in EYE_CORNER_POINTS for name in POINT_NAMES])
-_FILTER_OPTIONS = {"smoothing", "min_cutoff", "beta", "d_cutoff", "buffer_size", "max_gap_s"}
+_FILTER_OPTIONS = {"smoothing", "min_cutoff", "beta", "d_cutoff", "buffer_size", "max_gap_s", "link_cutoffs"}
 _LIVE_OPTIONS = {"marker_min_cutoff", "motion_noise_sigmas"}  # read from self.config every frame
 
 
@@ -57,9 +57,7 @@ class PostProcessor:
     # ------------------------------------------------------------------ state
     def _build(self) -> None:
         c = self.config
-        self._filter: PointFilter = make_filter(c.smoothing, _N, min_cutoff=c.min_cutoff, beta=c.beta,
-                                                d_cutoff=c.d_cutoff, buffer_size=c.buffer_size,
-                                                max_gap_s=c.max_gap_s)
+        self._filter: PointFilter = _make_filter(c)
         self._fix = Fixation(_N, hold_frames=c.hold_frames, hold_seconds=c.hold_seconds, conf_floor=c.conf_floor,
                              jump_max=c.jump_max, jump_confirm=c.jump_confirm, held_conf=c.held_conf)
 
@@ -107,9 +105,7 @@ class PostProcessor:
                 setattr(self._filter, name, float(getattr(new, name)))  # live tweak, keeps state
             else:
                 self._accumulate_events()
-                self._filter = make_filter(new.smoothing, _N, min_cutoff=new.min_cutoff, beta=new.beta,
-                                           d_cutoff=new.d_cutoff, buffer_size=new.buffer_size,
-                                           max_gap_s=new.max_gap_s)
+                self._filter = _make_filter(new)
         elif name not in _FILTER_OPTIONS and name not in _LIVE_OPTIONS:
             setattr(self._fix, name, getattr(new, name))
         log.info("processing option %s = %r", name, getattr(new, name))
@@ -257,6 +253,13 @@ class PostProcessor:
                            face=None, points={}, channels={name: None for name in CHANNEL_NAMES},
                            markers=list(raw.markers or []), state=state, mode=raw.mode, timings=timings,
                            rois={}, message=message)
+
+
+def _make_filter(c: ProcessingConfig) -> PointFilter:
+    """The point filter bank of config ``c`` (One-Euro rows linked into one group when ``link_cutoffs``)."""
+    groups = np.zeros(_N, dtype=np.int64) if c.link_cutoffs else None
+    return make_filter(c.smoothing, _N, min_cutoff=c.min_cutoff, beta=c.beta, d_cutoff=c.d_cutoff,
+                       buffer_size=c.buffer_size, max_gap_s=c.max_gap_s, groups=groups)
 
 
 def _check_face(face: object) -> tuple[float, float, float, float] | None:
