@@ -71,7 +71,6 @@ def test_brow_raise_moves_detected_brow_up() -> None:
         assert truth_up > 0 and got_up > 0.5 * truth_up, (name, truth_up, got_up)
 
 
-@pytest.mark.xfail(strict=True, reason="known weak: iris pressed into an eye corner (gaze 0.8) is lost")
 def test_extreme_gaze_pupil() -> None:
     actor = SyntheticActor(640, 480, 30.0, seed=0)
     r, truth = _run(actor, {"gaze_x_l": 0.8, "gaze_x_r": 0.8})
