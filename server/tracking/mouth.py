@@ -161,12 +161,13 @@ class MouthDetector:
         # edge maps in skin spreads of the window: a* (red-green) for the lower lip's outer edge
         # (eq. 9 divides by the brightness, so the shadow under a pale lower lip reads as lip;
         # a* does not), a* minus lightness for the upper lip's (red and facing down, shaded)
-        lab = cv2.cvtColor(img, cv2.COLOR_BGR2LAB)
-        red = cv2.GaussianBlur(lab[:, :, 1].astype(np.float32), (3, 3), 0)
-        light = cv2.GaussianBlur(lab[:, :, 0].astype(np.float32), (3, 3), 0)
-        red /= _spread(red[wy0:wy1, wx0:wx1])
-        light /= _spread(light[wy0:wy1, wx0:wx1])
-        ytop, ybot = self._edges(red - light, red, z, midx, ytop, ybot, wx0, wy0, wy1, U)
+        # (the window's rows only, with one row of context each side for the 3x3 blur)
+        r0, r1 = max(0, wy0 - 1), min(h, wy1 + 1)
+        lab = cv2.GaussianBlur(cv2.cvtColor(img[r0:r1], cv2.COLOR_BGR2LAB).astype(np.float32), (3, 3), 0)
+        red, light = lab[wy0 - r0:wy1 - r0, :, 1], lab[wy0 - r0:wy1 - r0, :, 0]
+        red = red * (1.0 / _spread(red[:, wx0:wx1]))
+        light = light * (1.0 / _spread(light[:, wx0:wx1]))
+        ytop, ybot = self._edges(red - light, red, z, midx, ytop, ybot, wx0, wy0, U)
         near = np.abs(allp[:, 1] - 0.5 * (ytop + ybot)) < CORNER_BAND * U + 0.5 * max(0.0, ybot - ytop) * 0.5
         if near.sum() >= 6:
             band = allp[near]
@@ -192,7 +193,7 @@ class MouthDetector:
 
     @staticmethod
     def _edges(top_map: np.ndarray, bot_map: np.ndarray, z: np.ndarray, midx: float, ytop: float,
-               ybot: float, wx0: int, wy0: int, wy1: int, U: float) -> tuple[float, float]:
+               ybot: float, wx0: int, wy0: int, U: float) -> tuple[float, float]:
         """Outer lip edges on the vertical profile of the colour map through the mouth middle.
 
         The hull's top/bottom only bracket the lips (a pale philtrum or a flushed chin can join
@@ -206,11 +207,11 @@ class MouthDetector:
         w = top_map.shape[1]
         half = max(1, int(round(EDGE_BAND * U)))
         c0, c1 = max(0, int(round(midx)) - half), min(w, int(round(midx)) + half + 1)
-        prof = top_map[wy0:wy1, c0:c1].mean(axis=1)
+        prof = top_map[:, c0:c1].mean(axis=1)
         if prof.size < 5:
             return ytop, ybot
         grad = np.gradient(prof)
-        grad_b = np.gradient(bot_map[wy0:wy1, c0:c1].mean(axis=1))
+        grad_b = np.gradient(bot_map[:, c0:c1].mean(axis=1))
         mid = 0.5 * (ytop + ybot) - wy0
         reach = EDGE_REACH * U
         ys = np.arange(prof.size, dtype=np.float64)
