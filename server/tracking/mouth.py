@@ -21,7 +21,9 @@
    from both searches, the outermost strong edge wins (lip->teeth is often the strongest)
    and the lip colour must hold between the edge and the interior (no philtrum / chin
    edges); the corners are the extreme lip pixels (centroid of the three extreme ones each
-   side) within a band around the middle line between top and bottom, their height the
+   side, each moved to where the colour map crosses the blob threshold towards its outward
+   neighbour: sub-pixel, not quantised) within a band around the middle line between top
+   and bottom, their height the
    dark mouth line (darkest grey row on the corner's column, within that band around the
    line through both corners, so roll is followed);
 6. no inner lip points: measured on the real clips, the gap between the lip runs (teeth,
@@ -172,8 +174,8 @@ class MouthDetector:
         if near.sum() >= 6:
             band = allp[near]
             order = np.argsort(band[:, 0])
-            left = band[order[:3]].astype(np.float64).mean(axis=0)
-            right = band[order[-3:]].astype(np.float64).mean(axis=0)
+            left = self._subpixel_x(z, zt, band[order[:3]], -1, wx0, wy0)
+            right = self._subpixel_x(z, zt, band[order[-3:]], 1, wx0, wy0)
 
         gray = cv2.GaussianBlur(f.sum(axis=2), (3, 3), 0)
         left, right = self._corners_on_line(gray, left, right, CORNER_BAND * U)
@@ -248,6 +250,24 @@ class MouthDetector:
             cand = dn & trough & (grad_b < 0) & (grad_b <= OUTER_FRAC * grad_b[dn].min())
             ybot = wy0 + float(ys[cand][-1] if cand.any() else ys[dn][np.argmin(grad_b[dn])])
         return ytop, ybot
+
+    @staticmethod
+    def _subpixel_x(z: np.ndarray, zt: float, ext: np.ndarray, step: int, wx0: int, wy0: int
+                    ) -> np.ndarray:
+        """Centroid of the extreme lip pixels ``ext`` with each x moved to the threshold crossing.
+
+        The lip's edge lies where the colour map crosses the blob threshold between the
+        outermost lip pixel and its outward neighbour (linear interpolation, at most one pixel
+        out); integer extreme pixels would quantise the mouth width to a pixel (~0.03 IPD).
+        """
+        xi = ext[:, 0].astype(np.intp) - wx0
+        yi = ext[:, 1].astype(np.intp) - wy0
+        xo = np.clip(xi + step, 0, z.shape[1] - 1)
+        a, b = z[yi, xi], z[yi, xo]
+        frac = np.clip((a - zt) / np.maximum(a - b, 1e-6), 0.0, 1.0) * (xo != xi)
+        out = ext.astype(np.float64).mean(axis=0)
+        out[0] += step * float(frac.mean())
+        return out
 
     @staticmethod
     def _corners_on_line(gray: np.ndarray, left: np.ndarray, right: np.ndarray, band: float
