@@ -78,6 +78,16 @@ def _spread(a: np.ndarray) -> float:
     return 1.4826 * float(np.median(np.abs(a - np.median(a)))) + 1e-3
 
 
+def _vertex(g: np.ndarray, i: int) -> float:
+    """Sub-pixel position of the extremum of ``g`` at index ``i`` (parabola through 3 samples)."""
+    if i <= 0 or i >= g.size - 1:
+        return float(i)
+    den = g[i - 1] - 2.0 * g[i] + g[i + 1]
+    if abs(den) < 1e-9:
+        return float(i)
+    return i + float(np.clip(0.5 * (g[i - 1] - g[i + 1]) / den, -0.5, 0.5))
+
+
 class MouthDetector:
     def __init__(self, config: MouthConfig | None = None) -> None:
         self.cfg = config or MouthConfig()
@@ -245,10 +255,10 @@ class MouthDetector:
         dn = (ys >= bot_start) & (ys <= ybot - wy0 + reach)
         if up.any():
             cand = up & peak & (grad > 0) & (grad >= OUTER_FRAC * grad[up].max())
-            ytop = wy0 + float(ys[cand][0] if cand.any() else ys[up][np.argmax(grad[up])])
+            ytop = wy0 + _vertex(grad, int(ys[cand][0] if cand.any() else ys[up][np.argmax(grad[up])]))
         if dn.any():
             cand = dn & trough & (grad_b < 0) & (grad_b <= OUTER_FRAC * grad_b[dn].min())
-            ybot = wy0 + float(ys[cand][-1] if cand.any() else ys[dn][np.argmin(grad_b[dn])])
+            ybot = wy0 + _vertex(grad_b, int(ys[cand][-1] if cand.any() else ys[dn][np.argmin(grad_b[dn])]))
         return ytop, ybot
 
     @staticmethod
