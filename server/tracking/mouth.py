@@ -297,7 +297,9 @@ class MouthDetector:
             rows = np.clip(np.round(p[1] + d).astype(np.intp), 0, h - 1)
             k = int(np.argmin(gray[rows, col]))
             # a minimum at the band's end is shading, not the mouth line: keep the lip's y
-            out.append(np.array([p[0], float(rows[k]) if 0 < k < d.size - 1 else float(p[1])]))
+            col_vals = gray[rows, col]
+            y = rows[k] + _vertex(col_vals, k) - k if 0 < k < d.size - 1 else float(p[1])
+            out.append(np.array([p[0], float(y)]))
         return out[0], out[1]
 
     @staticmethod
