@@ -157,3 +157,31 @@ def test_linked_rows_share_the_cutoff():
     assert np.allclose(linked[t <= 0.6, 0, 1], linked[t <= 0.6, 1, 1])
     with pytest.raises(ValueError):
         OneEuroFilter(2, groups=np.array([0, 0, 0]))
+
+
+def test_pupil_rows_follow_a_saccade_within_two_frames_and_stay_still_at_rest():
+    """The pupils' own speed term (fast speed estimate, larger beta, conjugate speed = the mean
+    velocity of both pupils): a 0.15 face-width saccade is followed within two frames, far
+    faster than with the shared parameters, while still noisy pupils keep well under half the
+    raw frame-to-frame jitter (more than with the shared parameters: the price of no lag)."""
+    cfg = ProcessingConfig()
+    rng = np.random.default_rng(3)
+    t = np.arange(40) / FPS
+    step = np.where(t >= 20 / FPS, 0.15 * FACE_W, 0.0)
+    noise = rng.normal(0.0, 0.004 * FACE_W, (len(t), 2, 2))
+    obs = noise.copy()
+    obs[:, :, 0] += step[:, None]
+
+    def run(pupil: bool):
+        kw = dict(row_beta=np.full(2, cfg.pupil_beta), row_d_cutoff=np.full(2, cfg.pupil_d_cutoff),
+                  conjugate=np.ones(2, bool)) if pupil else {}
+        f = OneEuroFilter(2, cfg.min_cutoff, cfg.beta, cfg.d_cutoff, **kw)
+        return np.array([f.update(ti, o, np.ones(2, bool), FACE_W) for ti, o in zip(t, obs)])
+
+    fast, slow = run(True), run(False)
+    after = lambda out, k: float(np.abs(out[20 + k, :, 0] - step[20 + k]).max())  # noqa: E731
+    assert after(fast, 0) < 0.1 * 0.15 * FACE_W < after(slow, 1)
+    still = lambda out: float(np.abs(np.diff(out[1:20], axis=0)).mean())  # noqa: E731
+    assert still(fast) < 0.4 * still(obs)
+    with pytest.raises(ValueError):
+        OneEuroFilter(2, row_beta=np.ones(3))

@@ -127,3 +127,18 @@ def test_a_lagging_face_box_does_not_make_head_motion_a_jump() -> None:
         assert all(p.valid for p in r.points.values())
         assert r.points["mouth_l"].x == pytest.approx(raw.points["mouth_l"].x)
     assert pp.stats["jumps"] == 0 and pp.motion_source == "points"
+
+
+def test_gross_glitches_in_a_third_of_the_points_do_not_drag_the_motion() -> None:
+    """A least-squares start is dragged by a 400 px glitch; the least-median start is not."""
+    rng = np.random.default_rng(7)
+    prev = rng.uniform(200, 400, (12, 2))
+    m = _similarity(1.0, 2.0, -60.0, -10.0)  # a fast head move
+    cur = apply(m, prev) + rng.normal(0, 0.5, prev.shape)
+    cur[0] += (0.0, 400.0)
+    cur[1] += (-90.0, 20.0)
+    cur[2:4] = cur[2:4][::-1]  # two points swapped
+    est = head_motion(prev, cur, noise_sigmas=0)
+    assert est is not None
+    err = np.hypot(*(apply(est, prev[4:]) - apply(m, prev[4:])).T)
+    assert err.max() < 1.5

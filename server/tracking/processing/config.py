@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 Smoothing = Literal["one_euro", "buffer", "none"]
 
@@ -18,6 +18,13 @@ class ProcessingConfig(BaseModel):
     """
 
     model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False)
+
+    @field_validator("link_cutoffs", mode="before")
+    @classmethod
+    def _link_from_bool(cls, v: object) -> object:
+        if isinstance(v, bool):  # the earlier boolean option
+            return "face" if v else "none"
+        return v
 
     smoothing: Smoothing = Field("one_euro", description="one_euro (default) | buffer (paper's memory buffer) | none")
     # One-Euro filter (Casiez et al. 2012), driven by the real frame timestamps.
@@ -33,12 +40,22 @@ class ProcessingConfig(BaseModel):
         2.0, ge=0.0, le=10.0,
         description="head motion (fitted to the points, moves filter state and held points) is shrunk by "
                     "this many standard errors, so detector noise does not move a still head's points")
-    link_cutoffs: bool = Field(
-        True,
-        description="One-Euro: all points of the face share the frame's largest cut-off, so points that "
-                    "the expression signals subtract (brow - pupil, lip gap, roll of the pupil line) lag "
-                    "alike and their differences are not distorted by one point lagging behind another "
-                    "(measured on the clips: r brow 0.37 -> 0.41, pupils NME 0.055 -> 0.053)")
+    link_cutoffs: Literal["features", "face", "none"] = Field(
+        "features",
+        description="One-Euro linked cut-offs (the rows of a group share the frame's largest cut-off, so "
+                    "points that the expression signals subtract lag alike): 'features' = pupils with "
+                    "brows (brow raise = brow - pupil), the mouth points, the eye corners; 'face' = all "
+                    "points in one group (the earlier default: a saccade or a mouth move opened every "
+                    "point); 'none' = every point alone.  true/false are read as 'face'/'none'")
+    pupil_beta: float = Field(
+        25.0, ge=0.0, le=1000.0,
+        description="One-Euro speed coefficient of the pupils, Hz per (face width / s): a saccade is a fast, "
+                    "short, large move relative to the head and must open the pupil filter at once")
+    pupil_d_cutoff: float = Field(
+        10.0, gt=0.0, le=100.0,
+        description="cut-off of the pupils' speed estimate, Hz (high: the speed responds within a frame); the "
+                    "pupils' speed is the norm of their mean head-relative velocity (conjugate eye movement), "
+                    "so independent detector noise averages down")
     d_cutoff: float = Field(1.0, gt=0.0, le=100.0, description="cutoff of the One-Euro speed estimate, Hz")
     # Memory buffer (paper 3.3.6): moving average of the last N samples.
     buffer_size: int = Field(5, ge=1, le=120, description="memory-buffer length in frames")

@@ -94,6 +94,15 @@ def _group_max(values: np.ndarray, groups: np.ndarray) -> np.ndarray:
     return top[groups]
 
 
+def _per_row(value: float | np.ndarray, n: int, name: str) -> np.ndarray:
+    """A scalar or an (n,) array of a per-row parameter, as a float array of shape (n,)."""
+    out = np.broadcast_to(np.asarray(value, dtype=np.float64), (n,)).copy() if np.ndim(value) == 0 \
+        else np.asarray(value, dtype=np.float64)
+    if out.shape != (n,):
+        raise ValueError(f"{name} must be a scalar or have one entry per row ({n}), got shape {out.shape}")
+    return out
+
+
 class PointFilter:
     """Interface of a bank of 2D point filters: ``update`` the rows in ``mask``, return all rows."""
 
@@ -146,10 +155,20 @@ class OneEuroFilter(PointFilter):
     lip gap, pupil between corners, the pupil line's roll); rows filtered with one cut-off lag
     alike, so a common motion's lag cancels in those differences instead of distorting them
     (a still pupil with a low cut-off under a moving brow shifted the raise by the pupil's lag).
+
+    Per-row parameters: ``row_beta`` and ``row_d_cutoff`` (n,) override ``beta`` / ``d_cutoff``
+    for single rows (the pupils: a saccade is a fast, short, large move, so their speed estimate
+    must respond within a frame and open the cut-off at once).  ``conjugate`` (n,) bool marks
+    rows whose speed is the norm of their *mean* velocity (the two pupils: a saccade moves both
+    eyes alike and passes whole, the two detectors' independent noise averages down by
+    sqrt(2), so still eyes stay still).  Speeds are head-relative: the state is moved by the
+    head motion before the derivative is taken.
     """
 
     def __init__(self, n: int, min_cutoff: float = 0.7, beta: float = 10.0, d_cutoff: float = 1.0,
-                 max_gap_s: float = 1.0, groups: np.ndarray | None = None) -> None:
+                 max_gap_s: float = 1.0, groups: np.ndarray | None = None,
+                 row_beta: np.ndarray | None = None, row_d_cutoff: np.ndarray | None = None,
+                 conjugate: np.ndarray | None = None) -> None:
         super().__init__(n, max_gap_s)
         self.groups = None if groups is None else np.asarray(groups, dtype=np.int64)
         if self.groups is not None and self.groups.shape != (n,):
@@ -157,6 +176,11 @@ class OneEuroFilter(PointFilter):
         self.min_cutoff = float(min_cutoff)
         self.beta = float(beta)
         self.d_cutoff = float(d_cutoff)
+        self.row_beta = None if row_beta is None else _per_row(row_beta, n, "row_beta")
+        self.row_d_cutoff = None if row_d_cutoff is None else _per_row(row_d_cutoff, n, "row_d_cutoff")
+        self.conjugate = None if conjugate is None else np.asarray(conjugate, dtype=bool)
+        if self.conjugate is not None and self.conjugate.shape != (n,):
+            raise ValueError(f"conjugate must have one entry per row ({n}), got shape {self.conjugate.shape}")
         self.x = np.zeros((n, 2))
         self.raw = np.zeros((n, 2))
         self.dx = np.zeros((n, 2))
@@ -178,18 +202,23 @@ class OneEuroFilter(PointFilter):
         x_prev = self.x[rows]
         dt_safe = np.where(restart, 1.0, dt)[:, None]
         raw_dx = (v - self.raw[rows]) / dt_safe
-        a_d = _alpha(self.d_cutoff, dt_safe)
+        d_cut = self.d_cutoff if self.row_d_cutoff is None else self.row_d_cutoff[rows][:, None]
+        a_d = _alpha(d_cut, dt_safe)
         dx = self.dx[rows] + a_d * (raw_dx - self.dx[rows])
+        dx = np.where(restart[:, None], 0.0, dx)
         speed = np.hypot(dx[:, 0], dx[:, 1]) / s
+        if self.conjugate is not None:
+            conj = self.conjugate[rows]
+            if conj.sum() >= 2:  # the mean velocity of the conjugate rows present this frame
+                speed[conj] = float(np.hypot(*dx[conj].mean(axis=0))) / s
         fc = self.min_cutoff if min_cutoff is None else np.asarray(min_cutoff, dtype=np.float64)[rows]
-        cut = fc + self.beta * speed
+        beta = self.beta if self.row_beta is None else self.row_beta[rows]
+        cut = fc + beta * speed
         if self.groups is not None:
             cut = _group_max(cut, self.groups[rows])
         a = _alpha(cut, dt_safe[:, 0])[:, None]
         x_hat = x_prev + a * (v - x_prev)
-        r = restart[:, None]
-        x_hat = np.where(r, v, x_hat)
-        dx = np.where(r, 0.0, dx)
+        x_hat = np.where(restart[:, None], v, x_hat)
         self.x[rows] = x_hat
         self.raw[rows] = v
         self.dx[rows] = dx
@@ -251,10 +280,16 @@ class BufferFilter(PointFilter):
 
 
 def make_filter(kind: str, n: int, *, min_cutoff: float = 0.7, beta: float = 10.0, d_cutoff: float = 1.0,
-                buffer_size: int = 5, max_gap_s: float = 1.0, groups: np.ndarray | None = None) -> PointFilter:
-    """Build the bank for smoothing ``kind`` ("one_euro" | "buffer" | "none"); ``groups``: One-Euro linked rows."""
+                buffer_size: int = 5, max_gap_s: float = 1.0, groups: np.ndarray | None = None,
+                row_beta: np.ndarray | None = None, row_d_cutoff: np.ndarray | None = None,
+                conjugate: np.ndarray | None = None) -> PointFilter:
+    """Build the bank for smoothing ``kind`` ("one_euro" | "buffer" | "none").
+
+    One-Euro only: ``groups`` linked rows, ``row_beta`` / ``row_d_cutoff`` per-row overrides,
+    ``conjugate`` rows whose speed is their mean velocity (see :class:`OneEuroFilter`).
+    """
     if kind == "one_euro":
-        return OneEuroFilter(n, min_cutoff, beta, d_cutoff, max_gap_s, groups)
+        return OneEuroFilter(n, min_cutoff, beta, d_cutoff, max_gap_s, groups, row_beta, row_d_cutoff, conjugate)
     if kind == "buffer":
         return BufferFilter(n, buffer_size, max_gap_s)
     if kind == "none":

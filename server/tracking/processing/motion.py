@@ -6,8 +6,9 @@ holds still inside its dead band) and it is a Haar box, not the face.  The point
 are a better one: every point observed in both frames moves with the head plus its own
 expression motion, and the expression part is small for most of them at any instant.  So the
 head's frame-to-frame motion is the least-squares similarity (scale, rotation, translation)
-between the two sets, refitted without the rows whose residual is far above the typical one
-(a detector glitch or a single moving feature does not drag the estimate).
+between the two sets, started from a least-median-of-squares fit (see :func:`_lmeds`) and
+refitted without the rows whose residual is far above the typical one (a detector glitch or a
+single moving feature does not drag the estimate).
 
 The estimate carries the detectors' noise divided by about sqrt(n).  To keep a still head's
 points still, the motion is shrunk by its own standard error (soft threshold at
@@ -56,6 +57,33 @@ def _fit(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.hstack([r, (cb - ca @ r.T)[:, None]])
 
 
+def _lmeds(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Least-median-of-squares similarity: of the exact fits to every pair of rows (and the plain
+    least-squares fit), the one whose median residual is smallest.
+
+    A least-squares start is dragged by a gross glitch (a brow detector 400 px off, two brows
+    flipped during a fast head move), and its residual median then marks good rows as outliers;
+    a pair of good rows gives the right motion whatever the others do, as long as fewer than
+    half are bad.  n is a face's points (<= ~20), so all pairs cost one small vectorised step.
+    """
+    cand = [_fit(a, b)]
+    i, j = np.triu_indices(len(a), 1)
+    da, db = a[j] - a[i], b[j] - b[i]
+    den = (da * da).sum(axis=1)
+    ok = den > 1e-6
+    if ok.any():
+        i, j, da, db, den = i[ok], j[ok], da[ok], db[ok], den[ok]
+        re = (da[:, 0] * db[:, 0] + da[:, 1] * db[:, 1]) / den
+        im = (da[:, 0] * db[:, 1] - da[:, 1] * db[:, 0]) / den
+        r = np.stack([np.stack([re, -im], axis=1), np.stack([im, re], axis=1)], axis=1)  # (k, 2, 2)
+        t = b[i] - np.einsum("kab,kb->ka", r, a[i])
+        cand.append(np.concatenate([r, t[:, :, None]], axis=2))
+    ms = np.concatenate([c.reshape(-1, 2, 3) for c in cand])
+    pred = np.einsum("kab,nb->kna", ms[:, :, :2], a) + ms[:, None, :, 2]
+    med = np.median(((pred - b[None]) ** 2).sum(axis=2), axis=1)
+    return ms[int(np.argmin(med))]
+
+
 def box_motion(prev: tuple[float, float, float, float] | None,
                cur: tuple[float, float, float, float] | None) -> np.ndarray:
     """The motion of a face box (translation of the centre + scale about it); identity if either is None."""
@@ -78,13 +106,14 @@ def head_motion(prev: np.ndarray, cur: np.ndarray, noise_sigmas: float = 2.0) ->
     n = len(prev)
     if n < MIN_POINTS:
         return None
-    m = _fit(prev, cur)
-    res = np.hypot(*(apply(m, prev) - cur).T)
-    med = float(np.median(res))
-    keep = res <= OUTLIER_FACTOR * med + 1e-9
-    if MIN_POINTS <= keep.sum() < n:
+    m = _lmeds(prev, cur)
+    for _ in range(2):  # inliers of the robust start, then of their least-squares fit
+        res = np.hypot(*(apply(m, prev) - cur).T)
+        keep = res <= OUTLIER_FACTOR * float(np.median(res)) + 1e-9
+        if keep.sum() < MIN_POINTS:
+            break
         m = _fit(prev[keep], cur[keep])
-        res = np.hypot(*(apply(m, prev[keep]) - cur[keep]).T)
+    res = np.hypot(*(apply(m, prev[keep]) - cur[keep]).T) if keep.sum() >= MIN_POINTS else res
     k = int(keep.sum()) if keep.sum() >= MIN_POINTS else n
     s = math.hypot(m[0, 0], m[1, 0])
     if abs(s - 1.0) > MAX_SCALE_STEP or abs(math.atan2(m[1, 0], m[0, 0])) > MAX_ROT_RAD:

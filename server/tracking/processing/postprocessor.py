@@ -19,7 +19,7 @@ from protocol.names import CHANNEL_NAMES, EYE_CORNER_POINTS, POINT_NAMES
 from server.tracking.processing.channels import channels_from_features, measure_features
 from server.tracking.processing.config import ProcessingConfig
 from server.tracking.processing.face_frame import FaceFrame, face_frame
-from server.tracking.processing.filters import FilterEvents, PointFilter, make_filter
+from server.tracking.processing.filters import FilterEvents, OneEuroFilter, PointFilter, make_filter
 from server.tracking.processing.fixation import Fixation
 from server.tracking.processing.motion import IDENTITY, box_motion, head_motion
 from server.tracking.processing.neutral import FACE_W_PER_IPD, Neutral, NeutralAccumulator, population_neutral
@@ -33,7 +33,15 @@ _N = len(POINT_NAMES)
 #: models them from the long-term pupil centre in the face box (server/tracking/eyes.py),
 #: so they carry the box's lag rather than a measurement of the head.
 _MOTION_POINTS = np.array([name not in EYE_CORNER_POINTS for name in POINT_NAMES])
-_FILTER_OPTIONS = {"smoothing", "min_cutoff", "beta", "d_cutoff", "buffer_size", "max_gap_s", "link_cutoffs"}
+_FILTER_OPTIONS = {"smoothing", "min_cutoff", "beta", "d_cutoff", "buffer_size", "max_gap_s", "link_cutoffs",
+                   "pupil_beta", "pupil_d_cutoff"}
+_LIVE_FILTER_OPTIONS = {"min_cutoff", "beta", "d_cutoff", "pupil_beta", "pupil_d_cutoff"}
+_PUPILS = np.array([name in ("pupil_l", "pupil_r") for name in POINT_NAMES])
+#: link groups of ``link_cutoffs="features"``: pupils with brows (the brow raise subtracts them),
+#: the mouth points, the eye corners (gaze subtracts them from the pupils, but they are modelled
+#: from the face box, so they must not be opened by a saccade)
+_FEATURE_GROUPS = np.array([0 if name.startswith(("pupil", "brow")) else 1 if name.startswith("mouth") else 2
+                            for name in POINT_NAMES], dtype=np.int64)
 _LIVE_OPTIONS = {"marker_min_cutoff", "motion_noise_sigmas"}  # read from self.config every frame
 
 
@@ -101,8 +109,8 @@ class PostProcessor:
         old = self.config
         self.config = new
         if name in _FILTER_OPTIONS and getattr(old, name) != getattr(new, name):
-            if name in ("min_cutoff", "beta", "d_cutoff") and hasattr(self._filter, name):
-                setattr(self._filter, name, float(getattr(new, name)))  # live tweak, keeps state
+            if name in _LIVE_FILTER_OPTIONS and isinstance(self._filter, OneEuroFilter):
+                _tune(self._filter, new)  # live tweak, keeps state
             else:
                 self._accumulate_events()
                 self._filter = _make_filter(new)
@@ -256,10 +264,19 @@ class PostProcessor:
 
 
 def _make_filter(c: ProcessingConfig) -> PointFilter:
-    """The point filter bank of config ``c`` (One-Euro rows linked into one group when ``link_cutoffs``)."""
-    groups = np.zeros(_N, dtype=np.int64) if c.link_cutoffs else None
+    """The point filter bank of config ``c`` (One-Euro: link groups, the pupils' own speed term)."""
+    groups = {"features": _FEATURE_GROUPS, "face": np.zeros(_N, dtype=np.int64), "none": None}[c.link_cutoffs]
     return make_filter(c.smoothing, _N, min_cutoff=c.min_cutoff, beta=c.beta, d_cutoff=c.d_cutoff,
-                       buffer_size=c.buffer_size, max_gap_s=c.max_gap_s, groups=groups)
+                       buffer_size=c.buffer_size, max_gap_s=c.max_gap_s, groups=groups,
+                       row_beta=np.where(_PUPILS, c.pupil_beta, c.beta),
+                       row_d_cutoff=np.where(_PUPILS, c.pupil_d_cutoff, c.d_cutoff), conjugate=_PUPILS)
+
+
+def _tune(f: OneEuroFilter, c: ProcessingConfig) -> None:
+    """Set a One-Euro bank's speed parameters from ``c`` without touching its state."""
+    f.min_cutoff, f.beta, f.d_cutoff = float(c.min_cutoff), float(c.beta), float(c.d_cutoff)
+    f.row_beta = np.where(_PUPILS, c.pupil_beta, c.beta)
+    f.row_d_cutoff = np.where(_PUPILS, c.pupil_d_cutoff, c.d_cutoff)
 
 
 def _check_face(face: object) -> tuple[float, float, float, float] | None:
