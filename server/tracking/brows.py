@@ -15,10 +15,18 @@ all frames of four faces).
   from the previous frame's brow height (temporal prior: one wrinkle / rim / hair frame
   does not win over a brow that was there); grown by hysteresis and horizontal gap
   bridging to the brow's ends; its contour's extreme points (centroid of three each side)
-  give the ends, placed on the centre line (band-weighted mean row per column); the mid
-  point's x is MID_FRAC of the way from the inner to the outer end, its y the sub-pixel
-  peak (parabola) of the dark-band filter averaged over a column band there (brow raise
-  is a few pixels: the mid height must not jump with single pixels of the blob).
+  are the *measured* ends;
+- placement along the eye line (the brow's x extent is anatomy, it barely changes with
+  expression): from the eye centre (the head-fixed eye model's centre averaged with the
+  pupil: the model is steady when the eye closes or looks aside, the pupil follows a fast
+  head without lag), in IPD along the eye line, each end is half-way between its measured
+  position and the population position (INNER_AT, OUTER_AT); the mid point lies MID_FRAC of
+  the way from the inner to the outer end, so it does not wander with gaze or with one
+  end's pick; with head roll a point's column follows its height above the eye centre;
+- each point's y is the sub-pixel peak (parabola) of the dark-band filter averaged over a
+  column band there, searched within half a brow thickness of the blob's centre line
+  (band-weighted mean row per column): brow raise is a few pixels, the height must not
+  jump with single pixels of the blob.
 """
 
 from __future__ import annotations
@@ -41,7 +49,16 @@ BROW_HALF = 0.045
 #: a brow spans at least this many IPD
 MIN_SPAN = 0.3
 #: the brow's mid point (arch peak) lies ~2/3 of the way from the inner to the outer end
+#: (reference: 0.63-0.65 on each of four faces)
 MID_FRAC = 0.64
+#: population brow ends along the eye line from the eye centre, in IPD (outward +): the
+#: reference inner ends lie at -0.27..-0.29 on each of four faces (all frames), the outer
+#: ends at 0.37..0.45 (frame-weighted mean 0.38); the brow's x extent is anatomy, not
+#: expression, so a measured end is only half trusted (the head is low contrast, the tail
+#: sparse: blob extremes wander by a brow head's width from frame to frame)
+INNER_AT, OUTER_AT = -0.28, 0.38
+#: weight of the measured end against the population position
+END_WEIGHT = 0.5
 #: the mid point's height is measured in a column band of this half width (IPD)
 MID_HALF_W = 0.06
 #: candidate choice: fall-off (IPD, Gaussian sigma) of the weight with the distance from the
@@ -92,13 +109,31 @@ class BrowDetector:
                 ipd = IPD_PER_FACE_W * face[2]
         else:
             ipd = IPD_PER_FACE_W * face[2]
+        # eye centres: the head-fixed eye model's (mid of its corners; stable when the eye
+        # closes or looks aside) averaged with the pupil's (follows the head without lag)
+        centre: dict[str, tuple[float, float]] = {}
+        for side in ("l", "r"):
+            a, b = points.get(f"eye_{side}_inner"), points.get(f"eye_{side}_outer")
+            p = points.get(f"pupil_{side}")
+            if a is not None and b is not None:
+                c = (0.5 * (a.x + b.x), 0.5 * (a.y + b.y))
+                centre[side] = c if p is None else (0.5 * (c[0] + p.x), 0.5 * (c[1] + p.y))
+            elif p is not None:
+                centre[side] = (p.x, p.y)
+        if "l" in centre and "r" in centre:
+            dx, dy = centre["l"][0] - centre["r"][0], centre["l"][1] - centre["r"][1]
+        else:
+            dx, dy = 1.0, 0.0
+        norm = math.hypot(dx, dy) or 1.0
+        axis = (dx / norm, dy / norm)  # image-rightward along the eye line
         for side in ("l", "r"):
             p = points.get(f"pupil_{side}")
             if p is None:
                 continue
             roi = self.brow_roi(side, (p.x, p.y), ipd, w, h)
             self.last_rois[f"brow_{side}"] = roi
-            found = self._detect_one(gray, roi, side, ipd, p.y, self.prior.get(side))
+            found = self._detect_one(gray, roi, side, ipd, p.y, self.prior.get(side),
+                                     centre.get(side, (p.x, p.y)), axis)
             if found is not None:
                 inner, mid, outer, conf = found
                 out[f"brow_{side}_inner"] = PointObs(inner[0], inner[1], conf)
@@ -110,7 +145,8 @@ class BrowDetector:
         return out
 
     def _detect_one(self, gray: np.ndarray, roi: Rect, side: str, ipd: float, pupil_y: float,
-                    prior_up: float | None = None):
+                    prior_up: float | None = None, centre: tuple[float, float] | None = None,
+                    axis: tuple[float, float] = (1.0, 0.0)):
         x0, yr, rw, rh = roi
         if rw < 8 or rh < 6:
             return None
@@ -204,26 +240,55 @@ class BrowDetector:
         cy = (wb[:, cols] * rows[:, None]).sum(axis=0) / colw[cols]
         line = lambda x: float(np.interp(x, cols, cy))  # noqa: E731
         inner_pt, outer_pt = (left, right) if side == "l" else (right, left)
-        mx = inner_pt[0] + MID_FRAC * (outer_pt[0] - inner_pt[0])
-        inner = np.array([inner_pt[0], line(inner_pt[0])])
-        outer = np.array([outer_pt[0], line(outer_pt[0])])
-        # mid: sub-pixel centre of the dark band in a column band at mx (dark-band matched
-        # filter = falling edge above + rising edge below, averaged over the columns)
         hw = max(1, int(round(MID_HALF_W * u)))
-        c0, c1 = max(0, int(round(mx)) - hw), min(w, int(round(mx)) + hw + 1)
-        prof = (np.clip(fall[:, c0:c1], 0, None) + np.clip(rise[:, c0:c1], 0, None)).mean(axis=1)
-        yc = line(mx)
-        r0, r1 = max(0, int(math.floor(yc - t))), min(h, int(math.ceil(yc + t)) + 1)
-        my = yc
-        if r1 - r0 >= 3:
-            k = r0 + int(np.argmax(prof[r0:r1]))
-            my = float(k)
+
+        def band_y(x: float) -> float:
+            """Sub-pixel centre of the dark band in a column band at ``x`` (dark-band matched
+            filter = falling edge above + rising edge below, averaged over the columns),
+            searched within half a brow thickness of the centre line."""
+            yc = line(x)
+            c0, c1 = max(0, int(round(x)) - hw), min(w, int(round(x)) + hw + 1)
+            r0, r1 = max(0, int(math.floor(yc - t))), min(h, int(math.ceil(yc + t)) + 1)
+            if c1 <= c0 or r1 - r0 < 3:
+                return yc
+            q0, q1 = max(0, r0 - 1), min(h, r1 + 1)  # the search rows and one either side
+            prof = (np.clip(fall[q0:q1, c0:c1], 0, None) + np.clip(rise[q0:q1, c0:c1], 0, None)).mean(axis=1)
+            k = r0 + int(np.argmax(prof[r0 - q0:r1 - q0]))
             if 0 < k < h - 1:
-                a_, b_, c_ = float(prof[k - 1]), float(prof[k]), float(prof[k + 1])
+                a_, b_, c_ = float(prof[k - 1 - q0]), float(prof[k - q0]), float(prof[k + 1 - q0])
                 den = a_ - 2 * b_ + c_
                 if den < 0:
-                    my = k + 0.5 * (a_ - c_) / den
-        mid = np.array([mx, my])
+                    return k + max(-1.0, min(1.0, 0.5 * (a_ - c_) / den))
+            return float(k)
+
+        # the points' positions along the eye line (IPD from the eye centre, outward +):
+        # measured ends half-way to the population ends, the mid point at MID_FRAC between
+        cx_, cy_ = ((centre[0] if centre else x0 + 0.5 * rw) - x0 + 0.5) * s - 0.5, \
+            ((centre[1] if centre else pupil_y) - y0 + 0.5) * s - 0.5
+        ax_, ay_ = axis
+        ux, uy = ay_, -ax_  # up the face
+        osg = 1.0 if side == "l" else -1.0
+
+        def along(pt: np.ndarray) -> float:
+            return osg * ((pt[0] - cx_) * ax_ + (line(pt[0]) - cy_) * ay_) / u
+
+        if (right[0] - left[0]) / u >= MIN_SPAN:
+            d_in = INNER_AT + END_WEIGHT * (along(inner_pt) - INNER_AT)
+            d_out = OUTER_AT + END_WEIGHT * (along(outer_pt) - OUTER_AT)
+        else:
+            d_in, d_out = INNER_AT, OUTER_AT
+
+        def place(d: float) -> np.ndarray:
+            """The brow point ``d`` IPD along the eye line: its column depends on its height
+            above the eye centre when the head rolls (two fixed-point steps)."""
+            px = cx_ + osg * d * ax_ * u
+            for _ in range(2):
+                up = min(0.7, max(0.0, ((px - cx_) * ux + (line(px) - cy_) * uy) / u))
+                px = min(w - 1.0, max(0.0, cx_ + (osg * d * ax_ + up * ux) * u))
+            return np.array([px, band_y(px)])
+
+        inner, outer = place(d_in), place(d_out)
+        mid = place(d_in + MID_FRAC * (d_out - d_in))
         span = (right[0] - left[0]) / u
         conf = float(max(0.0, min(1.0, span * 1.5)))
         to_src = lambda p: (x0 + (p[0] + 0.5) / s - 0.5, y0 + (p[1] + 0.5) / s - 0.5)  # noqa: E731
