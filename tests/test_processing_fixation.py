@@ -125,3 +125,20 @@ def test_reset_forgets_held_points_but_keeps_the_neutral():
     r = pp.process(make_face(t=DT, drop=("pupil_l",)))
     assert "pupil_l" not in r.points
     assert pp.neutral == neutral and neutral.source == "calibrated"
+
+
+def test_return_after_an_accepted_glitch_is_accepted_at_once():
+    """A glitch under jump_max passes; the detector's return to the right place is a 'jump'
+    from the glitch but agrees with the state before it: accepted, not held at the glitch."""
+    pp = _pp(jump_max=0.2, jump_confirm=2)
+    a = pp.process(make_face(t=0.0))
+    x0, fw = a.points["pupil_l"].x, a.face[2]
+    raw = make_face(t=DT)
+    p = raw.points["pupil_l"]
+    raw.points["pupil_l"] = PointObs(p.x + 0.15 * fw, p.y)  # under jump_max: accepted
+    assert pp.process(raw).points["pupil_l"].valid
+    raw = make_face(t=2 * DT)
+    raw.points["pupil_l"] = PointObs(p.x - 0.15 * fw, p.y)  # 0.3 W from the glitch, 0.15 W from before it
+    r = pp.process(raw)
+    assert r.points["pupil_l"].valid and r.points["pupil_l"].x == pytest.approx(x0 - 0.15 * fw)
+    assert pp.stats["returns"] == 1 and pp.stats["jumps"] == 0

@@ -6,7 +6,10 @@ floor, or an implausible jump: its distance from where its last accepted observa
 had it moved with the head exceeds ``jump_max`` face widths per elapsed frame.  The head's
 motion is given per frame by the caller (a similarity fitted to the points themselves, see
 :mod:`.motion`); without one, the face box's motion (centre shift and scale) stands in.  ``jump_confirm`` consecutive jumped observations that agree with each other are
-accepted as a real relocation (the caller then restarts that row's filter).
+accepted as a real relocation (the caller then restarts that row's filter).  A glitch small
+enough to pass (under ``jump_max``) is then followed by a "jump" back: an observation that
+fails against the last accepted one but agrees with the one before it (moved with the head)
+is that *return*, accepted at once, and the row's filter restarts so the glitch leaves no tail.
 
 A dropped-out point is *held*: its last output position is moved with the head every frame
 (the same motion), so a held point follows the head rather than freezing in the image; with
@@ -32,6 +35,7 @@ class FixationCounts:
     low_conf: int = 0  # observations rejected for conf below the floor
     jumps: int = 0  # observations rejected as implausible jumps
     relocations: int = 0  # jumps accepted after confirmation
+    returns: int = 0  # jumps back to the value before an accepted glitch (accepted, filter restarted)
     held: int = 0  # point-frames output as held
     expired: int = 0  # points dropped after the hold limit
 
@@ -70,6 +74,7 @@ class Fixation:
         n = self.n
         self.known = np.zeros(n, dtype=bool)
         self.pred = np.full((n, 2), np.nan)  # last accepted observation, moved with the head since
+        self.pred_before = np.full((n, 2), np.nan)  # the accepted observation before it, moved alike
         self.last_box: tuple[float, float, float, float] | None = None  # last frame's (cx, cy, w, w)
         self.age = np.zeros(n, dtype=np.int64)
         self.t_last = np.zeros(n)
@@ -100,6 +105,7 @@ class Fixation:
         moved = self.known
         if moved.any():
             self.pred[moved] = apply(motion, self.pred[moved])
+            self.pred_before[moved] = apply(motion, self.pred_before[moved])
             self.hold_abs[moved] = apply(motion, self.hold_abs[moved])
             pend = moved & (self.pending_count > 0)
             if pend.any():
@@ -119,6 +125,15 @@ class Fixation:
             dist = np.hypot(residual[:, 0], residual[:, 1])
             jump = check & (dist > allowed)
             accept |= check & ~jump
+            # the return after a glitch that was accepted (it stayed under jump_max): the new
+            # value agrees with the state before the glitch, so it is the point, not a jump
+            back = xy - self.pred_before
+            ret = jump & (np.hypot(back[:, 0], back[:, 1]) <= allowed)
+            if ret.any():
+                self.counts.returns += int(ret.sum())
+                relocate |= ret
+                accept |= ret
+                jump &= ~ret
             if jump.any():
                 self.counts.jumps += int(jump.sum())
                 pres = xy - self.pending
@@ -127,11 +142,15 @@ class Fixation:
                 self.pending_count[agree] += 1
                 self.pending_count[new] = 1
                 self.pending[jump] = xy[jump]
-                relocate = jump & (self.pending_count >= self.jump_confirm)
-                accept |= relocate
-                self.counts.relocations += int(relocate.sum())
+                confirmed = jump & (self.pending_count >= self.jump_confirm)
+                relocate |= confirmed
+                accept |= confirmed
+                self.counts.relocations += int(confirmed.sum())
 
         # accepted rows
+        first = accept & ~self.known
+        self.pred_before[accept] = np.where(first[accept, None] | relocate[accept, None], xy[accept],
+                                            self.pred[accept])
         self.known[accept] = True
         self.pred[accept] = xy[accept]
         self.age[accept] = 0
@@ -155,6 +174,7 @@ class Fixation:
             self.pending_count[expired] = 0
             self.hold_abs[expired] = np.nan
             self.pred[expired] = np.nan
+            self.pred_before[expired] = np.nan
 
         held_xy = np.full((self.n, 2), np.nan)
         if held.any():
