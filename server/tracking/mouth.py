@@ -20,7 +20,8 @@
    (teeth, the dark gap, the line between closed lips: colour below the skin's) is excluded
    from both searches, the outermost strong edge wins (lip->teeth is often the strongest)
    and the lip colour must hold between the edge and the interior (no philtrum / chin
-   edges); the corners are the extreme lip pixels (centroid of the three extreme ones each
+   edges; with no interior run near the middle, e.g. a red tongue filling an open mouth,
+   between the edge and the lip blob's hull); the corners are the extreme lip pixels (centroid of the three extreme ones each
    side, each moved to where the colour map crosses the blob threshold towards its outward
    neighbour: sub-pixel, not quantised) within a band around the middle line between top
    and bottom, their height the
@@ -228,6 +229,7 @@ class MouthDetector:
         reach = EDGE_REACH * U
         ys = np.arange(prof.size, dtype=np.float64)
         top_end, bot_start = mid, mid
+        found = False
         zc0, zc1 = max(0, c0 - wx0), min(z.shape[1], c1 - wx0)
         if zc1 > zc0:
             zp = z[:, zc0:zc1].mean(axis=1)
@@ -239,6 +241,7 @@ class MouthDetector:
                 k = int(np.argmin(dist))
                 if dist[k] <= INTERIOR_REACH * U:
                     top_end, bot_start = float(starts[k]), float(ends[k])
+                    found = True
         peak = np.zeros(prof.size, bool)
         peak[1:-1] = (grad[1:-1] >= grad[:-2]) & (grad[1:-1] >= grad[2:])
         trough = np.zeros(prof.size, bool)
@@ -249,6 +252,8 @@ class MouthDetector:
             cs = np.cumsum(zp < 0.0)
             yi = ys.astype(np.intp)
             te, bs = int(top_end), min(int(bot_start), prof.size - 1)
+            if not found:  # no interior: the lip blob itself (hull top / bottom) is the lip
+                te, bs = max(0, int(ytop - wy0)), min(max(0, int(ybot - wy0)), prof.size - 1)
             peak &= cs[max(te - 1, 0)] - cs[np.minimum(yi + 1, prof.size - 1)] <= 0
             trough &= cs[np.maximum(yi - 2, 0)] - cs[bs] <= 0
         up = (ys >= ytop - wy0 - reach) & (ys <= top_end)
