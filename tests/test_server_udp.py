@@ -240,3 +240,19 @@ def test_state_fits_a_datagram_with_long_error_text() -> None:
             assert st["text"].startswith("tracking failed: RuntimeError: ééé")
             assert max(c.sizes) <= 1200
     run(main())
+
+
+def test_rate_tables_forget_idle_addresses() -> None:
+    from server.transports.udp import BucketTable
+
+    table = BucketTable(rate=10.0, burst=20.0, size=100)
+    for i in range(50):
+        assert table.allow(("127.0.0.1", 1000 + i), now=0.0)
+    assert len(table) == 50
+    assert table.allow(("127.0.0.1", 5000), now=1.0)  # within the refill time: all kept
+    assert len(table) == 51
+    assert table.allow(("127.0.0.1", 6000), now=3.0)  # 2 s = burst / rate later: idle ones dropped
+    assert len(table) == 2
+    for i in range(300):  # never more than ``size``
+        table.allow(("127.0.0.2", i), now=3.0)
+    assert len(table) == 100

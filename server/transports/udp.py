@@ -62,6 +62,14 @@ class BucketTable:
         self._buckets: OrderedDict[Any, TokenBucket] = OrderedDict()
 
     def allow(self, key: Any, now: float) -> bool:
+        # forget buckets idle long enough to be full again (same as a new one): the table holds
+        # only recently active addresses; it is kept in last-use order, so this stops at once
+        refill = self.burst / self.rate
+        while self._buckets:
+            oldest_key, oldest = next(iter(self._buckets.items()))
+            if now - oldest.stamp <= refill:
+                break
+            del self._buckets[oldest_key]
         bucket = self._buckets.get(key)
         if bucket is None:
             bucket = TokenBucket(self.rate, self.burst, now)
