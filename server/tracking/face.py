@@ -18,6 +18,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
@@ -139,6 +140,7 @@ class FaceObs:
     raw: Box | None     # this frame's Haar box (None when the box is held over a miss)
     detected: bool      # a detection supports this frame
     full_search: bool   # a full-frame search ran this frame
+    supported: bool = False  # Haar missed; an external observation (colour markers) moved the box
 
 
 class FaceTracker:
@@ -157,6 +159,7 @@ class FaceTracker:
         self._template: np.ndarray | None = None  # last detected face at tracking scale
         self._bridged: Box | None = None  # template-tracked box while Haar misses
         self.full_searches = 0
+        self.supported = 0  # frames carried by the external support (marker mode)
 
     def reset(self) -> None:
         self._stab.reset()
@@ -326,8 +329,16 @@ class FaceTracker:
             cut = self._patch(gray, det, 0.0)
             self._template = None if cut is None else cut[0]
 
-    def update(self, gray: np.ndarray, t: float) -> FaceObs | None:
-        """Track the face in a grey frame at time ``t`` (seconds)."""
+    def update(self, gray: np.ndarray, t: float,
+               support: Callable[[Box], Box | None] | None = None) -> FaceObs | None:
+        """Track the face in a grey frame at time ``t`` (seconds).
+
+        ``support`` (marker mode): called with the predicted box when Haar misses a tracked face;
+        it returns where other evidence of *this* face puts the box (the colour markers' rigid
+        motion, :meth:`MarkerTracker.follow`) or None.  A supported frame counts as an observation
+        (the face is kept, no full-frame search); the appearance template stays the last Haar
+        face.  Without Haar or support the usual hold / bridge / loss rules apply.
+        """
         full = False
         det: Box | None = None
         pred = self._predicted(t)
@@ -354,6 +365,13 @@ class FaceTracker:
                         self._raw = None
                         det = confirmed
                         break
+        if det is None and pred is not None and support is not None:
+            moved = support(pred)
+            if moved is not None:
+                self._bridged = None
+                self._observe(moved, t)
+                self.supported += 1
+                return FaceObs(self._stab.update(moved, t), None, False, False, True)
         if det is None and (self._raw is None or t - self._last_seen > self.cfg.hold_s / 2):
             full = True
             det = self._acquire(gray, t, None)

@@ -61,6 +61,10 @@ class _MarkerSeam:
     def reset(self) -> None:
         self.tracker.reset()
 
+    def face_support(self, frame: np.ndarray) -> Any:
+        """For FaceTracker.update: the markers' rigid motion carries the box over Haar misses."""
+        return lambda predicted: self.tracker.follow(frame, predicted)
+
 
 class Tracker:
     """Camera-free tracking core (see module docstring).  One instance per video stream."""
@@ -144,7 +148,10 @@ class Tracker:
         timings: dict[str, float] = {}
         t0 = time.perf_counter()
         gray = cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
-        obs = self.face.update(gray, t)
+        support = None
+        if self.config.mode == "markers" and self._markers is not None:
+            support = self._markers.face_support(frame)
+        obs = self.face.update(gray, t, support)
         t1 = time.perf_counter()
         timings["face"] = (t1 - t0) * 1000.0
         if obs is None:
@@ -164,8 +171,11 @@ class Tracker:
         message = ""
         markers = []
         if self.config.mode == "markers" and self._markers is not None:
-            det = self._markers.detect(frame, box, rois,
-                                       {k: v for k, v in points.items() if k.startswith("pupil_")})
+            pupils = {k: v for k, v in points.items() if k.startswith("pupil_")}
+            det = self._markers.detect(frame, box, rois, pupils)
+            for name in pupils:  # the pupils checked against the brow markers' frame
+                del points[name]
+            points.update(det.pupils)
             points.update(det.points)
             markers = list(det.markers)
             message = det.state

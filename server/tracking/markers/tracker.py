@@ -12,6 +12,7 @@ from server.tracking.markers.blobs import Blob, BlobStats, find_blobs
 from server.tracking.markers.layout import BROW_L, BROW_R
 from server.tracking.markers.naming import BOX_EYE_X, BOX_EYE_Y, FaceFrame, MarkerNamer
 from server.tracking.markers.profile import MarkerProfile
+from server.tracking.markers.pupil_prior import PupilPrior
 from server.tracking.result import Marker, PointObs
 
 log = logging.getLogger(__name__)
@@ -27,7 +28,9 @@ class MarkerDetection:
       index in the layout (stable over time), then unassigned ones (``name`` None) by x;
     - ``points``: point name -> PointObs for the named markers found this frame (missing = absent);
     - ``state``: "ok" (every layout point found), "partial", or "no_markers" (none named);
-    - ``mask`` / ``mask_roi``: the cleaned binary mask of the face ROI and that ROI (x, y, w, h).
+    - ``mask`` / ``mask_roi``: the cleaned binary mask of the face ROI and that ROI (x, y, w, h);
+    - ``pupils``: the given pupils constrained by the brow markers (:class:`PupilPrior`); the
+      given pupils unchanged when the brows are missing; empty when no pupils were given.
     """
 
     markers: list[Marker] = field(default_factory=list)
@@ -36,6 +39,7 @@ class MarkerDetection:
     mask: np.ndarray | None = None
     mask_roi: tuple[int, int, int, int] | None = None
     dropped: dict[str, int] = field(default_factory=dict)
+    pupils: dict[str, PointObs] = field(default_factory=dict)
 
 
 class MarkerTracker:
@@ -58,6 +62,11 @@ class MarkerTracker:
         self._namer = MarkerNamer(self.layout)
         self._last_brows: dict[str, tuple[float, float]] = {}
         self._last_xy: list[tuple[float, float]] = []
+        self.pupil_prior = PupilPrior()
+        self._last_named: dict[str, tuple[float, float]] = {}
+        self._last_box: Box | None = None
+        self.follows = 0  # frames where the markers carried the face box (see follow)
+        self._prior_ran = False
         self.frames = 0
         self.dropped = {"bad_face_box": 0, "bad_frame": 0, "implausible_pupils": 0}
 
@@ -65,14 +74,26 @@ class MarkerTracker:
         self._namer.reset()
         self._last_brows = {}
         self._last_xy = []
+        self._last_named = {}
+        self._last_box = None
+        self.pupil_prior.reset()
 
     # ---- per frame ------------------------------------------------------------------------
     def detect(self, frame_bgr: np.ndarray, face_box: Box | None,
                rois: dict[str, tuple[int, int, int, int]] | None = None,
                pupils: dict[str, PointObs] | None = None) -> MarkerDetection:
         """Markers of one frame.  ``rois`` is accepted for the pipeline's convenience and unused:
-        markers are searched in the enlarged face box, which contains every marker ROI."""
+        markers are searched in the enlarged face box, which contains every marker ROI.
+        ``det.pupils`` replaces the given pupils (checked against the brow markers)."""
+        det = self._detect(frame_bgr, face_box, pupils)
+        if not self._prior_ran:
+            det.pupils = dict(pupils or {})
+        return det
+
+    def _detect(self, frame_bgr: np.ndarray, face_box: Box | None,
+                pupils: dict[str, PointObs] | None) -> MarkerDetection:
         self.frames += 1
+        self._prior_ran = False
         if not _is_bgr(frame_bgr):
             self.dropped["bad_frame"] += 1
             return MarkerDetection()
@@ -81,6 +102,7 @@ class MarkerTracker:
             if face_box is not None:
                 self.dropped["bad_face_box"] += 1
             self._last_xy = []
+            self._last_named = {}
             return MarkerDetection()
         x0, y0, w, h = roi
         stats = BlobStats()
@@ -89,17 +111,63 @@ class MarkerTracker:
         det = MarkerDetection(mask=mask, mask_roi=roi,
                               dropped={"too_small": stats.too_small, "too_large": stats.too_large,
                                        "bad_shape": stats.bad_shape})
+        if pupils:
+            det.pupils = dict(pupils)
+        self._last_box = tuple(float(v) for v in face_box)  # type: ignore[assignment]
         if not blobs:
             self._last_xy = []
+            self._last_named = {}
             return det
         frame = self._face_frame(face_box, pupils)
         xy = np.array([(b.x, b.y) for b in blobs], dtype=np.float64)
         uv = frame.to_face(xy)
         assign = self._namer.assign(xy, uv, [b.role for b in blobs], frame)
         self._fill(det, blobs, assign)
+        if pupils:
+            det.pupils = self.pupil_prior.update(pupils, det.points)
+            self._prior_ran = True
         self._last_brows = {n: (p.x, p.y) for n, p in det.points.items() if n.startswith("brow_")}
         self._last_xy = [(p.x, p.y) for p in det.points.values()]
+        self._last_named = {n: (p.x, p.y) for n, p in det.points.items()}
         return det
+
+    def follow(self, frame_bgr: np.ndarray, predicted_box: Box) -> Box | None:
+        """The face box carried by the markers' rigid motion since last frame, or None.
+
+        For frames where the face detector misses (fast move, blur) while the markers are still
+        in view: the markers are detected around ``predicted_box`` (and last frame's markers),
+        named, and a similarity transform (scale, rotation, shift; least squares) is fitted from
+        last frame's named markers to this frame's.  It is accepted only for a face-like rigid
+        motion: at least ``FOLLOW_MIN_POINTS`` common markers spread over ``FOLLOW_MIN_SPREAD``
+        face widths, scale change within ``FOLLOW_MAX_SCALE``, rotation below
+        ``FOLLOW_MAX_ROT_DEG``, and an RMS residual (expression change) below ``FOLLOW_MAX_RMS``
+        face widths.  Then last frame's face box is moved by it.  Without such markers there is
+        no box: a face is never invented from colour alone.
+        """
+        prev, prev_box = dict(self._last_named), self._last_box
+        if prev_box is None or len(prev) < FOLLOW_MIN_POINTS:
+            return None
+        det = self.detect(frame_bgr, predicted_box)
+        common = [n for n in det.points if n in prev]
+        if len(common) < FOLLOW_MIN_POINTS:
+            return None
+        src = np.array([prev[n] for n in common], dtype=np.float64)
+        dst = np.array([(det.points[n].x, det.points[n].y) for n in common], dtype=np.float64)
+        w = prev_box[2]
+        if float(np.ptp(src, axis=0).max()) < FOLLOW_MIN_SPREAD * w:
+            return None
+        fit = similarity_fit(src, dst)
+        if fit is None:
+            return None
+        scale, rot, rms = fit.scale, fit.rotation, fit.rms
+        if (abs(math.log(scale)) > math.log(FOLLOW_MAX_SCALE) or abs(rot) > math.radians(FOLLOW_MAX_ROT_DEG)
+                or rms > FOLLOW_MAX_RMS * w):
+            return None
+        cx, cy = prev_box[0] + prev_box[2] / 2, prev_box[1] + prev_box[3] / 2
+        ncx, ncy = fit.apply(np.array([[cx, cy]]))[0]
+        nw, nh = prev_box[2] * scale, prev_box[3] * scale
+        self.follows += 1
+        return (float(ncx - nw / 2), float(ncy - nh / 2), float(nw), float(nh))
 
     def _roi(self, shape: tuple[int, ...], face_box: Box | None) -> tuple[int, int, int, int] | None:
         if face_box is None:
@@ -164,6 +232,51 @@ class MarkerTracker:
             det.state = "ok"
         else:
             det.state = "partial"
+
+
+#: follow(): a face-like rigid motion of the named markers from one frame to the next
+FOLLOW_MIN_POINTS = 3       # a similarity has 4 dof: 3 points leave a residual to check
+FOLLOW_MIN_SPREAD = 0.25    # face widths: brows-to-mouth is ~0.5, one brow alone ~0.25
+FOLLOW_MAX_SCALE = 1.2      # per frame; a head does not approach the camera by 20 % in 1/25 s
+FOLLOW_MAX_ROT_DEG = 15.0   # per frame
+FOLLOW_MAX_RMS = 0.03       # face widths (~0.08 IPD): expression change within one frame
+
+
+@dataclass(frozen=True)
+class Similarity:
+    """x' = scale * R(rotation) x + shift, with the fit's RMS residual (px)."""
+
+    scale: float
+    rotation: float
+    shift: tuple[float, float]
+    rms: float
+
+    def apply(self, pts: np.ndarray) -> np.ndarray:
+        c, s = math.cos(self.rotation), math.sin(self.rotation)
+        r = self.scale * np.array([[c, -s], [s, c]])
+        return pts @ r.T + np.asarray(self.shift)
+
+
+def similarity_fit(src: np.ndarray, dst: np.ndarray) -> Similarity | None:
+    """Least-squares similarity src -> dst (Umeyama 1991), or None for degenerate input."""
+    if len(src) < 2 or src.shape != dst.shape:
+        return None
+    ms, md = src.mean(axis=0), dst.mean(axis=0)
+    a, b = src - ms, dst - md
+    var = float((a * a).sum())
+    if var < 1e-9:
+        return None
+    # complex-number form of the 2-D Procrustes problem: dst ~ z * src
+    za, zb = a[:, 0] + 1j * a[:, 1], b[:, 0] + 1j * b[:, 1]
+    z = complex((np.conj(za) * zb).sum()) / var
+    scale, rot = abs(z), math.atan2(z.imag, z.real)
+    if scale < 1e-9:
+        return None
+    fit = Similarity(scale, rot, (0.0, 0.0), 0.0)
+    shift = md - fit.apply(ms[None, :])[0]
+    fit = Similarity(scale, rot, (float(shift[0]), float(shift[1])), 0.0)
+    rms = float(np.sqrt(np.mean(np.sum((fit.apply(src) - dst) ** 2, axis=1))))
+    return Similarity(scale, rot, fit.shift, rms)
 
 
 def _plausible_eyes(f: FaceFrame, box: Box) -> bool:

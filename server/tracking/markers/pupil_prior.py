@@ -1,0 +1,167 @@
+"""Pupils constrained by the brow markers' head frame (marker mode only).
+
+The brow markers are sub-pixel ellipse centres (noise ~0.003 IPD), ten times steadier than the
+pupil detector.  Two relations between the pupils and the brow markers hold for a face, whatever
+the expression, and are learnt per stream (running medians, so no population constant):
+
+1. **Separation**: the inter-pupil distance is a fixed multiple ``k`` of the brow span (the mean
+   left-right vector of the mid and outer brow pairs; a brow raise moves them up, not apart, and
+   a frown moves only the inner pair, which is left out).  Reference clips: IPD / span varies by
+   1-4 % over a clip (yaw), the detector's IPD by ~5 % with slow, episodic errors.  The measured
+   separation is replaced by ``k`` x span, about the measured midpoint along the measured line.
+2. **Two-eye consistency**: each pupil's height above its own brow (in the brow frame, so head
+   roll cancels) changes with brow raise and vertical gaze, but the *difference* between the two
+   eyes' heights barely does (both brows raise together; the eyes look together).  When that
+   difference leaves its running median by more than ``gate`` IPD (the detector put one pupil on a
+   lid or lash line), the eye that left its own running height more is the outlier: it is put at
+   the learnt distance and angle from the other eye.
+
+3. **Place**: a pupil lies beside its own brow; across the face it moves only with gaze (about
+   0.15 IPD).  A pupil more than ``gate_across`` from its running place is off the eye: it is
+   rebuilt from the other eye, or, when both are off, both are dropped (reported missing).
+
+Only the relative geometry is constrained: the midpoint (gaze, brow raise against the pupils)
+stays the detector's.  No pupil is invented: a missing pupil stays missing, and without the brow
+markers the pupils pass through unchanged.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+
+import numpy as np
+
+from server.tracking.result import PointObs
+
+#: brow pairs (actor's left, actor's right) whose span is expression-stable (not the inner pair)
+SPAN_PAIRS = (("brow_l_mid", "brow_r_mid"), ("brow_l_outer", "brow_r_outer"))
+BROW_L_NAMES = ("brow_l_inner", "brow_l_mid", "brow_l_outer")
+BROW_R_NAMES = ("brow_r_inner", "brow_r_mid", "brow_r_outer")
+
+
+class PupilPrior:
+    """Per-stream pupil constraint from the brow-marker frame (see module docstring).
+
+    ``history``: frames of the running medians (300 = 10 s at 30 fps: follows yaw, outlasts a
+    detector's error episode); ``min_frames``: medians needed before constraining; ``gate``:
+    allowed change of the two eyes' height difference, in IPD: 4 sigma of its normal spread
+    (reference clips: the true difference varies by 0.01-0.02 IPD; the detector adds ~0.014
+    frame to frame), while a pupil on a lid or lash line is off by 0.1-0.2 IPD.  ``gate_across``:
+    allowed across-the-face offset of a pupil from its running place beside its own brow, in IPD
+    (twice the horizontal gaze range of ~0.15 IPD; an ROI beside the eye is off by 0.5-1 IPD).
+    """
+
+    def __init__(self, history: int = 300, min_frames: int = 15, gate: float = 0.08,
+                 gate_across: float = 0.3) -> None:
+        if history < 1 or min_frames < 1 or gate <= 0 or gate_across <= 0:
+            raise ValueError("history and min_frames must be >= 1, gates > 0")
+        self.history, self.min_frames, self.gate, self.gate_across = history, min_frames, gate, gate_across
+        self.reset()
+
+    def reset(self) -> None:
+        n = self.history
+        self._ratio: deque[float] = deque(maxlen=n)   # IPD / brow span
+        self._angle: deque[float] = deque(maxlen=n)   # pupil line angle - brow line angle, rad
+        self._dh: deque[float] = deque(maxlen=n)      # left minus right pupil height, spans
+        self._hl: deque[float] = deque(maxlen=n)      # left pupil height above left brows, spans
+        self._hr: deque[float] = deque(maxlen=n)
+        self._ul: deque[float] = deque(maxlen=n)      # left pupil across-offset from left brows
+        self._ur: deque[float] = deque(maxlen=n)
+        self.constrained = 0  # frames whose separation was set from the brows
+        self.outliers = 0     # frames where an eye was off its place (rebuilt or dropped)
+        self.rejected = 0     # frames where both pupils were off their place: dropped
+
+    def update(self, pupils: dict[str, PointObs], brows: dict[str, PointObs]) -> dict[str, PointObs]:
+        """The pupils of this frame, constrained when possible (a new dict; inputs untouched)."""
+        pl_o, pr_o = pupils.get("pupil_l"), pupils.get("pupil_r")
+        if pl_o is None or pr_o is None:
+            return dict(pupils)
+        frame = _brow_frame(brows)
+        if frame is None:
+            return dict(pupils)
+        span, ab, left_c, right_c = frame
+        ax = np.array([math.cos(ab), math.sin(ab)])
+        up = np.array([ax[1], -ax[0]])                  # image up, perpendicular to the brow line
+        pl, pr = np.array([pl_o.x, pl_o.y]), np.array([pr_o.x, pr_o.y])
+        d = pl - pr
+        sep = float(np.hypot(d[0], d[1]))
+        if sep < 1e-6:
+            return dict(pupils)
+        ratio = sep / span
+        angle = _wrap(math.atan2(d[1], d[0]) - ab)
+        hl = float((pl - left_c) @ up) / span
+        hr = float((pr - right_c) @ up) / span
+        ul = float((pl - left_c) @ ax) / span           # across: gaze moves it, < 0.15 IPD
+        ur = float((pr - right_c) @ ax) / span
+        if len(self._ratio) < self.min_frames:
+            self._remember(ratio, angle, hl, hr, ul, ur)
+            return dict(pupils)
+        k = float(np.median(self._ratio))
+        out = dict(pupils)
+        da = float(np.median(self._angle))
+        link = k * span * np.array([math.cos(ab + da), math.sin(ab + da)])
+        # 1. an eye far from its place beside its own brow (a dark spot off the eye: a lagging
+        #    face box put the eye ROI beside the eye): rebuilt from the other eye, or both dropped
+        off_l = abs(ul - float(np.median(self._ul))) > self.gate_across * k
+        off_r = abs(ur - float(np.median(self._ur))) > self.gate_across * k
+        if off_l or off_r:
+            self.outliers += 1
+            if off_l and off_r:
+                self.rejected += 1
+                return {n: v for n, v in pupils.items() if n not in ("pupil_l", "pupil_r")}
+            if off_l:
+                x, y = pr + link
+                out["pupil_l"] = PointObs(float(x), float(y), pl_o.conf, pl_o.valid)
+            else:
+                x, y = pl - link
+                out["pupil_r"] = PointObs(float(x), float(y), pr_o.conf, pr_o.valid)
+            return out  # an outlier frame does not update the medians
+        # 2. the two eyes' heights disagree (a pupil on a lid or lash line): rebuild the eye that
+        #    left its own running height more from the other one
+        dev = (hl - hr) - float(np.median(self._dh))
+        if abs(dev) > self.gate * k:                     # gate is in IPD = k spans
+            self.outliers += 1
+            if abs(hl - float(np.median(self._hl))) > abs(hr - float(np.median(self._hr))):
+                x, y = pr + link
+                out["pupil_l"] = PointObs(float(x), float(y), pl_o.conf, pl_o.valid)
+            else:
+                x, y = pl - link
+                out["pupil_r"] = PointObs(float(x), float(y), pr_o.conf, pr_o.valid)
+            return out
+        # 3. consistent eyes: the separation from the brows, about the measured midpoint
+        self.constrained += 1
+        half = 0.5 * k * span * d / sep
+        m = 0.5 * (pl + pr)
+        out["pupil_l"] = PointObs(float(m[0] + half[0]), float(m[1] + half[1]), pl_o.conf, pl_o.valid)
+        out["pupil_r"] = PointObs(float(m[0] - half[0]), float(m[1] - half[1]), pr_o.conf, pr_o.valid)
+        self._remember(ratio, angle, hl, hr, ul, ur)
+        return out
+
+    def _remember(self, ratio: float, angle: float, hl: float, hr: float, ul: float, ur: float) -> None:
+        self._ul.append(ul)
+        self._ur.append(ur)
+        self._ratio.append(ratio)
+        self._angle.append(angle)
+        self._dh.append(hl - hr)
+        self._hl.append(hl)
+        self._hr.append(hr)
+
+
+def _brow_frame(brows: dict[str, PointObs]) -> tuple[float, float, np.ndarray, np.ndarray] | None:
+    """(span px, brow-line angle rad, left brow centroid, right brow centroid), or None."""
+    vs = [(brows[a].x - brows[b].x, brows[a].y - brows[b].y)
+          for a, b in SPAN_PAIRS if a in brows and b in brows]
+    if not vs:
+        return None
+    v = np.mean(np.asarray(vs, dtype=np.float64), axis=0)
+    span = float(np.hypot(v[0], v[1]))
+    left = [(brows[n].x, brows[n].y) for n in BROW_L_NAMES if n in brows]
+    right = [(brows[n].x, brows[n].y) for n in BROW_R_NAMES if n in brows]
+    if span < 4.0 or v[0] <= 0 or not left or not right:  # actor's left is on the image right
+        return None
+    return span, math.atan2(v[1], v[0]), np.mean(left, axis=0), np.mean(right, axis=0)
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2 * math.pi) - math.pi

@@ -1,0 +1,127 @@
+"""PupilPrior: pupils checked against the brow markers' head frame (synthetic geometry, exact truth)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from server.tracking.markers.pupil_prior import PupilPrior
+from server.tracking.result import PointObs
+
+IPD = 90.0
+# brow markers relative to the eye-line centre, in IPD (u right = actor's left, v up)
+BROWS = {"brow_l_inner": (0.22, 0.30), "brow_l_mid": (0.65, 0.36), "brow_l_outer": (0.88, 0.23),
+         "brow_r_inner": (-0.22, 0.30), "brow_r_mid": (-0.65, 0.36), "brow_r_outer": (-0.88, 0.23)}
+
+
+def _face(cx: float, cy: float, scale: float = 1.0, roll_deg: float = 0.0,
+          raise_ipd: float = 0.0) -> tuple[dict[str, PointObs], dict[str, PointObs]]:
+    """True pupils and brow markers of a face at (cx, cy) with the given scale, roll, brow raise."""
+    a = math.radians(roll_deg)
+    ax, up = np.array([math.cos(a), math.sin(a)]), np.array([math.sin(a), -math.cos(a)])
+    ipd = IPD * scale
+
+    def at(u: float, v: float) -> PointObs:
+        p = np.array([cx, cy]) + ipd * (u * ax + v * up)
+        return PointObs(float(p[0]), float(p[1]))
+
+    brows = {n: at(u, v + raise_ipd) for n, (u, v) in BROWS.items()}
+    return {"pupil_l": at(0.5, 0.0), "pupil_r": at(-0.5, 0.0)}, brows
+
+
+def _noisy(p: dict[str, PointObs], rng: np.random.Generator, sigma: float) -> dict[str, PointObs]:
+    return {n: PointObs(o.x + rng.normal(0, sigma), o.y + rng.normal(0, sigma)) for n, o in p.items()}
+
+
+def _err(p: dict[str, PointObs], truth: dict[str, PointObs], name: str) -> float:
+    return math.hypot(p[name].x - truth[name].x, p[name].y - truth[name].y) / IPD
+
+
+def _warm(prior: PupilPrior, rng: np.random.Generator, frames: int = 40) -> None:
+    for i in range(frames):
+        truth, brows = _face(320 + 2 * i, 240, roll_deg=3.0)
+        prior.update(_noisy(truth, rng, 1.0), brows)
+
+
+def test_separation_follows_the_brow_span_through_scale_and_roll() -> None:
+    rng = np.random.default_rng(1)
+    prior = PupilPrior()
+    _warm(prior, rng)
+    seps_in, seps_out = [], []
+    for i in range(60):
+        scale = 1.0 + 0.15 * math.sin(i / 8)          # head moves towards/away from the camera
+        truth, brows = _face(300, 250, scale=scale, roll_deg=8 * math.sin(i / 10), raise_ipd=0.08 * (i % 2))
+        meas = _noisy(truth, rng, 3.0)                 # detector noise ~0.03 IPD per coordinate
+        out = prior.update(meas, brows)
+        true_sep = IPD * scale
+
+        def sep(p: dict[str, PointObs]) -> float:
+            return math.hypot(p["pupil_l"].x - p["pupil_r"].x, p["pupil_l"].y - p["pupil_r"].y)
+
+        seps_in.append(abs(sep(meas) - true_sep) / true_sep)
+        seps_out.append(abs(sep(out) - true_sep) / true_sep)
+    assert prior.constrained > 50
+    assert float(np.mean(seps_out)) < 0.3 * float(np.mean(seps_in))
+    assert float(np.mean(seps_out)) < 0.01
+
+
+def test_midpoint_is_the_detectors_so_brow_raise_and_gaze_pass() -> None:
+    rng = np.random.default_rng(2)
+    prior = PupilPrior()
+    _warm(prior, rng)
+    truth, brows = _face(360, 240, roll_deg=3.0, raise_ipd=0.1)  # brows raised: pupils stay
+    gazed = {n: PointObs(p.x + 8.0, p.y) for n, p in truth.items()}  # both eyes look right
+    out = prior.update(gazed, brows)
+    for n in ("pupil_l", "pupil_r"):
+        assert _err(out, gazed, n) < 0.02
+
+
+def test_a_pupil_on_the_lid_is_rebuilt_from_the_other_eye() -> None:
+    rng = np.random.default_rng(3)
+    prior = PupilPrior()
+    _warm(prior, rng)
+    truth, brows = _face(400, 240, roll_deg=3.0)
+    meas = dict(truth)
+    meas["pupil_r"] = PointObs(truth["pupil_r"].x, truth["pupil_r"].y + 0.18 * IPD)  # lower lid
+    out = prior.update(meas, brows)
+    assert prior.outliers == 1
+    assert _err(out, truth, "pupil_r") < 0.03
+    assert _err(out, truth, "pupil_l") < 1e-9
+
+
+def test_a_pupil_beside_the_eye_is_rebuilt_and_both_off_are_dropped() -> None:
+    rng = np.random.default_rng(4)
+    prior = PupilPrior()
+    _warm(prior, rng)
+    truth, brows = _face(400, 240, roll_deg=3.0)
+    meas = dict(truth)
+    meas["pupil_l"] = PointObs(truth["pupil_l"].x + 0.7 * IPD, truth["pupil_l"].y)
+    out = prior.update(meas, brows)
+    assert _err(out, truth, "pupil_l") < 0.03
+    shifted = {n: PointObs(p.x + 0.8 * IPD, p.y) for n, p in truth.items()}  # ROIs beside both eyes
+    out = prior.update(shifted, brows)
+    assert "pupil_l" not in out and "pupil_r" not in out
+    assert prior.rejected == 1
+
+
+def test_passes_through_without_brows_one_pupil_or_before_warm_up() -> None:
+    prior = PupilPrior(min_frames=5)
+    truth, brows = _face(300, 240)
+    off = {"pupil_l": PointObs(truth["pupil_l"].x + 30, truth["pupil_l"].y), "pupil_r": truth["pupil_r"]}
+    assert prior.update(off, brows) == off                      # warm-up: nothing learnt yet
+    for _ in range(10):
+        prior.update(truth, brows)
+    assert prior.update(off, {}) == off                         # no brow markers: no frame
+    one = {"pupil_r": truth["pupil_r"]}
+    assert prior.update(one, brows) == one                      # a missing pupil is not invented
+    no_span = {n: p for n, p in brows.items() if n.endswith("inner")}
+    assert prior.update(off, no_span) == off                    # inner pair only: span not stable
+
+
+def test_bad_arguments_raise() -> None:
+    with pytest.raises(ValueError):
+        PupilPrior(gate=0.0)
+    with pytest.raises(ValueError):
+        PupilPrior(history=0)
