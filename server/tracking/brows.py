@@ -13,7 +13,11 @@ all frames of four faces).
   width; the crop reaches EDGE_PAD beyond the ROI so a low / raised brow's far edge counts); Otsu;
   the candidate with the most band response, weighted by its distance from the anchor and
   from the previous frame's brow height (temporal prior: one wrinkle / rim / hair frame
-  does not win over a brow that was there); grown by hysteresis and horizontal gap
+  does not win over a brow that was there); the two sides are chosen as a pair, the product
+  of their scores times a symmetry prior on the difference of their heights above the eye
+  centres (SYM_SIGMA: a one-sided wrinkle / eyelid crease / rim pick loses against the band
+  that matches the other brow, a real one-sided raise of ~0.1 IPD is kept); the winner is
+  grown by hysteresis and horizontal gap
   bridging to the brow's ends; its contour's extreme points (centroid of three each side)
   are the *measured* ends;
 - placement along the eye line (the brow's x extent is anatomy, it barely changes with
@@ -72,6 +76,8 @@ EDGE_PAD = 0.09
 HYST_FRAC = 0.3
 #: horizontal gaps up to this many IPD (sparse hairs of the tail, a lighter head) are bridged
 GAP = 0.06
+#: symmetry prior: Gaussian sigma (IPD) of the left-right difference of the brows' heights
+SYM_SIGMA = 0.08
 #: population IPD as a fraction of the Haar face-box width (measured over all clip frames)
 IPD_PER_FACE_W = 0.37
 
@@ -126,14 +132,33 @@ class BrowDetector:
             dx, dy = 1.0, 0.0
         norm = math.hypot(dx, dy) or 1.0
         axis = (dx / norm, dy / norm)  # image-rightward along the eye line
+        cands = {}
         for side in ("l", "r"):
             p = points.get(f"pupil_{side}")
             if p is None:
                 continue
             roi = self.brow_roi(side, (p.x, p.y), ipd, w, h)
             self.last_rois[f"brow_{side}"] = roi
-            found = self._detect_one(gray, roi, side, ipd, p.y, self.prior.get(side),
-                                     centre.get(side, (p.x, p.y)), axis)
+            c = self._detect_one(gray, roi, side, ipd, p.y, self.prior.get(side),
+                                 centre.get(side, (p.x, p.y)), axis)
+            if c is not None:
+                cands[side] = c
+            else:
+                self.prior.pop(side, None)
+        pick = {side: int(np.argmax(c[0])) + 1 for side, c in cands.items()}
+        if len(cands) == 2:
+            # symmetry: both brows sit at similar heights above their eyes (reference
+            # left-right difference 0.01-0.05 IPD, std 0.01-0.03; a one-sided raise rarely
+            # exceeds 0.1): a soft prior on the pair, so one side's wrinkle / eyelid / rim
+            # pick loses against the brow that matches the other side
+            (sl, hl, _), (sr, hr, _) = cands["l"], cands["r"]
+            pair = sl[:, None] * sr[None, :] * np.exp(-0.5 * ((hl[:, None] - hr[None, :]) / SYM_SIGMA) ** 2)
+            if float(pair.max()) > 0:
+                i, j = np.unravel_index(int(np.argmax(pair)), pair.shape)
+                pick = {"l": int(i) + 1, "r": int(j) + 1}
+        for side, (_, _, finish) in cands.items():
+            p = points[f"pupil_{side}"]
+            found = finish(pick[side])
             if found is not None:
                 inner, mid, outer, conf = found
                 out[f"brow_{side}_inner"] = PointObs(inner[0], inner[1], conf)
@@ -212,84 +237,92 @@ class BrowDetector:
         big = st2[1:, cv2.CC_STAT_WIDTH] >= MIN_SPAN * u
         if big.any():
             score = np.where(big, score, 0.0)
-        b = int(np.argmax(score)) + 1
-        # hysteresis: the brow's thin tail is weaker than its head; grow the chosen blob
-        # into the connected pixels above a fraction of the Otsu level
-        low = (bn >= HYST_FRAC * thr).astype(np.uint8)
-        gap = max(1, int(round(GAP * u)))
-        low = cv2.morphologyEx(low, cv2.MORPH_CLOSE, np.ones((1, 2 * gap + 1), np.uint8))
-        _, lab3 = cv2.connectedComponents(low, connectivity=8)
-        ids = np.unique(lab3[lab2 == b])
-        blob = np.isin(lab3, ids[ids > 0]).astype(np.uint8)
-        contours, _ = cv2.findContours(blob, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-        if not contours:
-            return None
-        cnt = max(contours, key=cv2.contourArea).reshape(-1, 2).astype(np.float64)
-        if len(cnt) < 6:
-            return None
-        order = np.argsort(cnt[:, 0])
-        left = cnt[order[:3]].mean(axis=0)
-        right = cnt[order[-3:]].mean(axis=0)
-        # centre line: per column, band-weighted mean row of the blob
-        wb = band * blob
-        colw = wb.sum(axis=0)
-        rows = np.arange(h, dtype=np.float32)
-        cols = np.nonzero(colw > 0)[0]
-        if cols.size < 3:
-            return None
-        cy = (wb[:, cols] * rows[:, None]).sum(axis=0) / colw[cols]
-        line = lambda x: float(np.interp(x, cols, cy))  # noqa: E731
-        inner_pt, outer_pt = (left, right) if side == "l" else (right, left)
-        hw = max(1, int(round(MID_HALF_W * u)))
-
-        def band_y(x: float) -> float:
-            """Sub-pixel centre of the dark band in a column band at ``x`` (dark-band matched
-            filter = falling edge above + rising edge below, averaged over the columns),
-            searched within half a brow thickness of the centre line."""
-            yc = line(x)
-            c0, c1 = max(0, int(round(x)) - hw), min(w, int(round(x)) + hw + 1)
-            r0, r1 = max(0, int(math.floor(yc - t))), min(h, int(math.ceil(yc + t)) + 1)
-            if c1 <= c0 or r1 - r0 < 3:
-                return yc
-            q0, q1 = max(0, r0 - 1), min(h, r1 + 1)  # the search rows and one either side
-            prof = (np.clip(fall[q0:q1, c0:c1], 0, None) + np.clip(rise[q0:q1, c0:c1], 0, None)).mean(axis=1)
-            k = r0 + int(np.argmax(prof[r0 - q0:r1 - q0]))
-            if 0 < k < h - 1:
-                a_, b_, c_ = float(prof[k - 1 - q0]), float(prof[k - q0]), float(prof[k + 1 - q0])
-                den = a_ - 2 * b_ + c_
-                if den < 0:
-                    return k + max(-1.0, min(1.0, 0.5 * (a_ - c_) / den))
-            return float(k)
-
-        # the points' positions along the eye line (IPD from the eye centre, outward +):
-        # measured ends half-way to the population ends, the mid point at MID_FRAC between
-        cx_, cy_ = ((centre[0] if centre else x0 + 0.5 * rw) - x0 + 0.5) * s - 0.5, \
-            ((centre[1] if centre else pupil_y) - y0 + 0.5) * s - 0.5
+        score = np.asarray(score, dtype=np.float64)
+        # the eye centre in work pixels and the face's axes (along the eye line, up the face)
+        cx_ = ((centre[0] if centre else x0 + 0.5 * rw) - x0 + 0.5) * s - 0.5
+        cy_ = ((centre[1] if centre else pupil_y) - y0 + 0.5) * s - 0.5
         ax_, ay_ = axis
-        ux, uy = ay_, -ax_  # up the face
-        osg = 1.0 if side == "l" else -1.0
+        ux, uy = ay_, -ax_
+        # candidates' heights above the eye centre (IPD), for the two-brow choice
+        heights = ((c2[1:, 0] - cx_) * ux + (c2[1:, 1] - cy_) * uy) / u
 
-        def along(pt: np.ndarray) -> float:
-            return osg * ((pt[0] - cx_) * ax_ + (line(pt[0]) - cy_) * ay_) / u
+        def finish(b: int):
+            """The chosen candidate ``b`` (1-based label) -> inner, mid, outer, conf."""
+            # hysteresis: the brow's thin tail is weaker than its head; grow the chosen blob
+            # into the connected pixels above a fraction of the Otsu level
+            low = (bn >= HYST_FRAC * thr).astype(np.uint8)
+            gap = max(1, int(round(GAP * u)))
+            low = cv2.morphologyEx(low, cv2.MORPH_CLOSE, np.ones((1, 2 * gap + 1), np.uint8))
+            _, lab3 = cv2.connectedComponents(low, connectivity=8)
+            ids = np.unique(lab3[lab2 == b])
+            blob = np.isin(lab3, ids[ids > 0]).astype(np.uint8)
+            contours, _ = cv2.findContours(blob, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+            if not contours:
+                return None
+            cnt = max(contours, key=cv2.contourArea).reshape(-1, 2).astype(np.float64)
+            if len(cnt) < 6:
+                return None
+            order = np.argsort(cnt[:, 0])
+            left = cnt[order[:3]].mean(axis=0)
+            right = cnt[order[-3:]].mean(axis=0)
+            # centre line: per column, band-weighted mean row of the blob
+            wb = band * blob
+            colw = wb.sum(axis=0)
+            rows = np.arange(h, dtype=np.float32)
+            cols = np.nonzero(colw > 0)[0]
+            if cols.size < 3:
+                return None
+            cy = (wb[:, cols] * rows[:, None]).sum(axis=0) / colw[cols]
+            line = lambda x: float(np.interp(x, cols, cy))  # noqa: E731
+            inner_pt, outer_pt = (left, right) if side == "l" else (right, left)
+            hw = max(1, int(round(MID_HALF_W * u)))
 
-        if (right[0] - left[0]) / u >= MIN_SPAN:
-            d_in = INNER_AT + END_WEIGHT * (along(inner_pt) - INNER_AT)
-            d_out = OUTER_AT + END_WEIGHT * (along(outer_pt) - OUTER_AT)
-        else:
-            d_in, d_out = INNER_AT, OUTER_AT
+            def band_y(x: float) -> float:
+                """Sub-pixel centre of the dark band in a column band at ``x`` (dark-band matched
+                filter = falling edge above + rising edge below, averaged over the columns),
+                searched within half a brow thickness of the centre line."""
+                yc = line(x)
+                c0, c1 = max(0, int(round(x)) - hw), min(w, int(round(x)) + hw + 1)
+                r0, r1 = max(0, int(math.floor(yc - t))), min(h, int(math.ceil(yc + t)) + 1)
+                if c1 <= c0 or r1 - r0 < 3:
+                    return yc
+                q0, q1 = max(0, r0 - 1), min(h, r1 + 1)  # the search rows and one either side
+                prof = (np.clip(fall[q0:q1, c0:c1], 0, None) + np.clip(rise[q0:q1, c0:c1], 0, None)).mean(axis=1)
+                k = r0 + int(np.argmax(prof[r0 - q0:r1 - q0]))
+                if 0 < k < h - 1:
+                    a_, b_, c_ = float(prof[k - 1 - q0]), float(prof[k - q0]), float(prof[k + 1 - q0])
+                    den = a_ - 2 * b_ + c_
+                    if den < 0:
+                        return k + max(-1.0, min(1.0, 0.5 * (a_ - c_) / den))
+                return float(k)
 
-        def place(d: float) -> np.ndarray:
-            """The brow point ``d`` IPD along the eye line: its column depends on its height
-            above the eye centre when the head rolls (two fixed-point steps)."""
-            px = cx_ + osg * d * ax_ * u
-            for _ in range(2):
-                up = min(0.7, max(0.0, ((px - cx_) * ux + (line(px) - cy_) * uy) / u))
-                px = min(w - 1.0, max(0.0, cx_ + (osg * d * ax_ + up * ux) * u))
-            return np.array([px, band_y(px)])
+            # the points' positions along the eye line (IPD from the eye centre, outward +):
+            # measured ends half-way to the population ends, the mid point at MID_FRAC between
+            osg = 1.0 if side == "l" else -1.0
 
-        inner, outer = place(d_in), place(d_out)
-        mid = place(d_in + MID_FRAC * (d_out - d_in))
-        span = (right[0] - left[0]) / u
-        conf = float(max(0.0, min(1.0, span * 1.5)))
-        to_src = lambda p: (x0 + (p[0] + 0.5) / s - 0.5, y0 + (p[1] + 0.5) / s - 0.5)  # noqa: E731
-        return to_src(inner), to_src(mid), to_src(outer), conf
+            def along(pt: np.ndarray) -> float:
+                return osg * ((pt[0] - cx_) * ax_ + (line(pt[0]) - cy_) * ay_) / u
+
+            if (right[0] - left[0]) / u >= MIN_SPAN:
+                d_in = INNER_AT + END_WEIGHT * (along(inner_pt) - INNER_AT)
+                d_out = OUTER_AT + END_WEIGHT * (along(outer_pt) - OUTER_AT)
+            else:
+                d_in, d_out = INNER_AT, OUTER_AT
+
+            def place(d: float) -> np.ndarray:
+                """The brow point ``d`` IPD along the eye line: its column depends on its height
+                above the eye centre when the head rolls (two fixed-point steps)."""
+                px = cx_ + osg * d * ax_ * u
+                for _ in range(2):
+                    up = min(0.7, max(0.0, ((px - cx_) * ux + (line(px) - cy_) * uy) / u))
+                    px = min(w - 1.0, max(0.0, cx_ + (osg * d * ax_ + up * ux) * u))
+                return np.array([px, band_y(px)])
+
+            inner, outer = place(d_in), place(d_out)
+            mid = place(d_in + MID_FRAC * (d_out - d_in))
+            span = (right[0] - left[0]) / u
+            conf = float(max(0.0, min(1.0, span * 1.5)))
+            to_src = lambda p: (x0 + (p[0] + 0.5) / s - 0.5, y0 + (p[1] + 0.5) / s - 0.5)  # noqa: E731
+            return to_src(inner), to_src(mid), to_src(outer), conf
+
+        return score, heights, finish
