@@ -178,8 +178,9 @@ class MouthDetector:
         r0, r1 = max(0, wy0 - 1), min(h, wy1 + 1)
         lab = cv2.GaussianBlur(cv2.cvtColor(img[r0:r1], cv2.COLOR_BGR2LAB).astype(np.float32), (3, 3), 0)
         red, light = lab[wy0 - r0:wy1 - r0, :, 1], lab[wy0 - r0:wy1 - r0, :, 0]
-        red = red * (1.0 / _spread(red[:, wx0:wx1]))
-        light = light * (1.0 / _spread(light[:, wx0:wx1]))
+        # (spreads from every other row and column of the window: a quarter of the work)
+        red = red * (1.0 / _spread(red[::2, wx0:wx1:2]))
+        light = light * (1.0 / _spread(light[::2, wx0:wx1:2]))
         ytop, ybot = self._edges(red - light, red, z, midx, ytop, ybot, wx0, wy0, U)
         near = np.abs(allp[:, 1] - 0.5 * (ytop + ybot)) < CORNER_BAND * U + 0.5 * max(0.0, ybot - ytop) * 0.5
         if near.sum() >= 6:
@@ -275,13 +276,16 @@ class MouthDetector:
         outermost lip pixel and its outward neighbour (linear interpolation, at most one pixel
         out); integer extreme pixels would quantise the mouth width to a pixel (~0.03 IPD).
         """
-        xi = ext[:, 0].astype(np.intp) - wx0
-        yi = ext[:, 1].astype(np.intp) - wy0
-        xo = np.clip(xi + step, 0, z.shape[1] - 1)
-        a, b = z[yi, xi], z[yi, xo]
-        frac = np.clip((a - zt) / np.maximum(a - b, 1e-6), 0.0, 1.0) * (xo != xi)
+        zw = z.shape[1]
+        shift = 0.0
+        for x, y in ext.tolist():  # three pixels: scalar arithmetic beats numpy here
+            xi, yi = int(x) - wx0, int(y) - wy0
+            xo = min(max(xi + step, 0), zw - 1)
+            if xo != xi:
+                a, b = float(z[yi, xi]), float(z[yi, xo])
+                shift += min(1.0, max(0.0, (a - zt) / max(a - b, 1e-6)))
         out = ext.astype(np.float64).mean(axis=0)
-        out[0] += step * float(frac.mean())
+        out[0] += step * shift / len(ext)
         return out
 
     @staticmethod
