@@ -1,5 +1,6 @@
 """Brow point placement along the eye line: the mid point does not wander with one end's
-pick or with gaze, the ends are pulled toward the population positions, roll is followed."""
+pick or with gaze, the ends are pulled toward the population positions, roll is followed;
+the outer point lies on the band's lower edge (0.05 IPD below the centre of a 0.1 IPD band)."""
 
 from __future__ import annotations
 
@@ -62,8 +63,8 @@ def test_ends_are_pulled_half_way_to_the_population_positions() -> None:
         assert abs(d_in - 0.5 * (-0.18 + INNER_AT)) < 0.04, (side, d_in)
         assert abs(d_out - 0.5 * (0.48 + OUTER_AT)) < 0.04, (side, d_out)
         assert d_in < _along(out, f"brow_{side}_mid", cx) < d_out
-        for k in ("inner", "mid", "outer"):  # on the band's centre line
-            assert abs((EYE_Y - out[f"brow_{side}_{k}"].y) / IPD - 0.30) < 0.03, out
+        for k, up in (("inner", 0.30), ("mid", 0.30), ("outer", 0.25)):  # centre line; tail's lower edge
+            assert abs((EYE_Y - out[f"brow_{side}_{k}"].y) / IPD - up) < 0.03, (k, out)
 
 
 def test_mid_moves_less_than_a_shortened_tail() -> None:
@@ -94,10 +95,10 @@ def test_roll_follows_the_eye_line() -> None:
     out = BrowDetector().detect(img, {}, pts, FACE)
     inv = cv2.invertAffineTransform(m)
     for side, cx in (("l", 260.0), ("r", 140.0)):
-        for k in ("inner", "mid", "outer"):
+        for k, up in (("inner", 0.30), ("mid", 0.30), ("outer", 0.25)):
             p = out[f"brow_{side}_{k}"]
             x, y = inv @ np.array([p.x, p.y, 1.0])
-            assert abs((EYE_Y - y) / IPD - 0.30) < 0.04, (side, k, y)
+            assert abs((EYE_Y - y) / IPD - up) < 0.04, (side, k, y)
         # the mid's upright x as without roll (not shifted by height x sin(roll) ~ 0.06 IPD)
         x, _ = inv @ np.array([out[f"brow_{side}_mid"].x, out[f"brow_{side}_mid"].y, 1.0])
         d_mid = (1.0 if side == "l" else -1.0) * (x - cx) / IPD

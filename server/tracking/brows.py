@@ -30,7 +30,8 @@ all frames of four faces).
 - each point's y is the sub-pixel peak (parabola) of the dark-band filter averaged over a
   column band there, searched within half a brow thickness of the blob's centre line
   (band-weighted mean row per column): brow raise is a few pixels, the height must not
-  jump with single pixels of the blob.
+  jump with single pixels of the blob; the outer point's y is the band's lower edge there
+  (the rising edge alone: the tail thins and droops into its end).
 """
 
 from __future__ import annotations
@@ -277,24 +278,28 @@ class BrowDetector:
             inner_pt, outer_pt = (left, right) if side == "l" else (right, left)
             hw = max(1, int(round(MID_HALF_W * u)))
 
-            def band_y(x: float) -> float:
+            def band_y(x: float, edge: int = 0) -> float:
                 """Sub-pixel centre of the dark band in a column band at ``x`` (dark-band matched
                 filter = falling edge above + rising edge below, averaged over the columns),
-                searched within half a brow thickness of the centre line."""
+                searched within half a brow thickness of the centre line; ``edge=1``: the
+                band's lower edge there instead (the rising edge alone)."""
                 yc = line(x)
                 c0, c1 = max(0, int(round(x)) - hw), min(w, int(round(x)) + hw + 1)
                 r0, r1 = max(0, int(math.floor(yc - t))), min(h, int(math.ceil(yc + t)) + 1)
                 if c1 <= c0 or r1 - r0 < 3:
                     return yc
                 q0, q1 = max(0, r0 - 1), min(h, r1 + 1)  # the search rows and one either side
-                prof = (np.clip(fall[q0:q1, c0:c1], 0, None) + np.clip(rise[q0:q1, c0:c1], 0, None)).mean(axis=1)
+                if edge:
+                    prof = np.clip(rise[q0:q1, c0:c1], 0, None).mean(axis=1)
+                else:
+                    prof = (np.clip(fall[q0:q1, c0:c1], 0, None) + np.clip(rise[q0:q1, c0:c1], 0, None)).mean(axis=1)
                 k = r0 + int(np.argmax(prof[r0 - q0:r1 - q0]))
                 if 0 < k < h - 1:
                     a_, b_, c_ = float(prof[k - 1 - q0]), float(prof[k - q0]), float(prof[k + 1 - q0])
                     den = a_ - 2 * b_ + c_
                     if den < 0:
-                        return k + max(-1.0, min(1.0, 0.5 * (a_ - c_) / den))
-                return float(k)
+                        return k + max(-1.0, min(1.0, 0.5 * (a_ - c_) / den)) + edge * t
+                return float(k) + edge * t
 
             # the points' positions along the eye line (IPD from the eye centre, outward +):
             # measured ends half-way to the population ends, the mid point at MID_FRAC between
@@ -309,16 +314,19 @@ class BrowDetector:
             else:
                 d_in, d_out = INNER_AT, OUTER_AT
 
-            def place(d: float) -> np.ndarray:
+            def place(d: float, edge: int = 0) -> np.ndarray:
                 """The brow point ``d`` IPD along the eye line: its column depends on its height
                 above the eye centre when the head rolls (two fixed-point steps)."""
                 px = cx_ + osg * d * ax_ * u
                 for _ in range(2):
                     up = min(0.7, max(0.0, ((px - cx_) * ux + (line(px) - cy_) * uy) / u))
                     px = min(w - 1.0, max(0.0, cx_ + (osg * d * ax_ + up * ux) * u))
-                return np.array([px, band_y(px)])
+                return np.array([px, band_y(px, edge)])
 
-            inner, outer = place(d_in), place(d_out)
+            # the outer point on the tail's lower edge: the tail thins and droops into its
+            # end, the reference's outer point lies 0.03-0.08 IPD below the band centre there
+            # on three of four faces (on the lower edge within 0.00-0.06)
+            inner, outer = place(d_in), place(d_out, edge=1)
             mid = place(d_in + MID_FRAC * (d_out - d_in))
             span = (right[0] - left[0]) / u
             conf = float(max(0.0, min(1.0, span * 1.5)))
