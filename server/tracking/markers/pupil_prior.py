@@ -8,7 +8,8 @@ the expression, and are learnt per stream (running medians, so no population con
    left-right vector of the mid and outer brow pairs; a brow raise moves them up, not apart, and
    a frown moves only the inner pair, which is left out).  Reference clips: IPD / span varies by
    1-4 % over a clip (yaw), the detector's IPD by ~5 % with slow, episodic errors.  The measured
-   separation is replaced by ``k`` x span, about the measured midpoint along the measured line.
+   separation is pulled to ``k`` x span (inverse-variance weight, ``separation_weight``), about
+   the measured midpoint along the measured line.
 2. **Two-eye consistency**: each pupil's height above its own brow (in the brow frame, so head
    roll cancels) changes with brow raise and vertical gaze, but the *difference* between the two
    eyes' heights barely does (both brows raise together; the eyes look together).  When that
@@ -50,13 +51,17 @@ class PupilPrior:
     frame to frame), while a pupil on a lid or lash line is off by 0.1-0.2 IPD.  ``gate_across``:
     allowed across-the-face offset of a pupil from its running place beside its own brow, in IPD
     (twice the horizontal gaze range of ~0.15 IPD; an ROI beside the eye is off by 0.5-1 IPD).
+    ``separation_weight``: weight of the brow-span separation against the measured one, by
+    inverse variance: the detector's IPD scatters by ~5 %, the ratio's true change (yaw) by
+    ~2.5 % (1-4 % on the reference clips), so 5^2 / (5^2 + 2.5^2) = 0.8.
     """
 
     def __init__(self, history: int = 300, min_frames: int = 15, gate: float = 0.08,
-                 gate_across: float = 0.3) -> None:
-        if history < 1 or min_frames < 1 or gate <= 0 or gate_across <= 0:
-            raise ValueError("history and min_frames must be >= 1, gates > 0")
+                 gate_across: float = 0.3, separation_weight: float = 0.8) -> None:
+        if history < 1 or min_frames < 1 or gate <= 0 or gate_across <= 0 or not 0 <= separation_weight <= 1:
+            raise ValueError("history and min_frames must be >= 1, gates > 0, separation_weight in [0, 1]")
         self.history, self.min_frames, self.gate, self.gate_across = history, min_frames, gate, gate_across
+        self.separation_weight = separation_weight
         self.reset()
 
     def reset(self) -> None:
@@ -131,7 +136,8 @@ class PupilPrior:
             return out
         # 3. consistent eyes: the separation from the brows, about the measured midpoint
         self.constrained += 1
-        half = 0.5 * k * span * d / sep
+        wsep = self.separation_weight
+        half = 0.5 * (wsep * k * span + (1.0 - wsep) * sep) * d / sep
         m = 0.5 * (pl + pr)
         out["pupil_l"] = PointObs(float(m[0] + half[0]), float(m[1] + half[1]), pl_o.conf, pl_o.valid)
         out["pupil_r"] = PointObs(float(m[0] - half[0]), float(m[1] - half[1]), pr_o.conf, pr_o.valid)
