@@ -274,9 +274,17 @@ class BrowDetector:
             if cols.size < 3:
                 return None
             cy = (wb[:, cols] * rows[:, None]).sum(axis=0) / colw[cols]
-            line = lambda x: float(np.interp(x, cols, cy))  # noqa: E731
+            cline = np.interp(np.arange(w + 1, dtype=np.float64), cols, cy).tolist()  # per column
+
+            def line(x: float) -> float:
+                """Centre-line row at column ``x`` (linear between columns, flat beyond the blob)."""
+                x = min(float(w), max(0.0, x))
+                i = int(x)
+                return cline[i] + (x - i) * (cline[min(i + 1, w)] - cline[i])
             inner_pt, outer_pt = (left, right) if side == "l" else (right, left)
             hw = max(1, int(round(MID_HALF_W * u)))
+            rise_p = np.clip(rise, 0, None)
+            dark = np.clip(fall, 0, None) + rise_p  # dark-band matched filter
 
             def band_y(x: float, edge: int = 0) -> float:
                 """Sub-pixel centre of the dark band in a column band at ``x`` (dark-band matched
@@ -289,10 +297,7 @@ class BrowDetector:
                 if c1 <= c0 or r1 - r0 < 3:
                     return yc
                 q0, q1 = max(0, r0 - 1), min(h, r1 + 1)  # the search rows and one either side
-                if edge:
-                    prof = np.clip(rise[q0:q1, c0:c1], 0, None).mean(axis=1)
-                else:
-                    prof = (np.clip(fall[q0:q1, c0:c1], 0, None) + np.clip(rise[q0:q1, c0:c1], 0, None)).mean(axis=1)
+                prof = (rise_p if edge else dark)[q0:q1, c0:c1].sum(axis=1)
                 k = r0 + int(np.argmax(prof[r0 - q0:r1 - q0]))
                 if 0 < k < h - 1:
                     a_, b_, c_ = float(prof[k - 1 - q0]), float(prof[k - q0]), float(prof[k + 1 - q0])
