@@ -79,3 +79,30 @@ def test_bad_rois_give_nothing(actor: SyntheticActor) -> None:
     assert det.detect(flat, (20, 100, 160, 100), (20.0, 30.0, 160.0, 160.0)) == {}
     # a face box far from the ROI: the window is empty, not an exception
     assert det.detect(img, (0, 0, 40, 40), (600.0, 400.0, 300.0, 300.0)) == {}
+
+
+@pytest.mark.parametrize("mouth_open", [0.6, 1.0])
+def test_teeth_and_tongue_are_mouth_interior(actor: SyntheticActor, mouth_open: float) -> None:
+    """A wide-open mouth with upper teeth under the upper lip and a red tongue filling the middle.
+
+    The teeth (bright, low chroma) split the upper lip off the lip blob and lie far from the
+    middle line; the top must still be the upper lip's outer edge, not the teeth or the
+    teeth->tongue edge (0.2 IPD too low before the teeth counted as interior).
+    """
+    img, truth = actor.render_params({"mouth_open": mouth_open}, 0)
+    p = truth.points
+    ipd = _ipd(truth)
+    it, ib = p["mouth_inner_top"], p["mouth_inner_bottom"]
+    cx = 0.5 * (p["mouth_l"][0] + p["mouth_r"][0])
+    hw = 0.3 * (p["mouth_l"][0] - p["mouth_r"][0])
+    gap = ib[1] - it[1]
+
+    def teeth_and_tongue(frame: np.ndarray, face: tuple) -> None:
+        cv2.ellipse(frame, (int(cx), int(0.5 * (it[1] + ib[1]))), (int(hw), int(0.45 * gap)), 0, 0, 360,
+                    (95, 90, 200), -1)
+        cv2.rectangle(frame, (int(cx - hw), int(it[1])), (int(cx + hw), int(it[1] + 0.25 * gap)),
+                      (225, 232, 235), -1)
+
+    pts, _ = _detect(img.copy(), teeth_and_tongue)
+    for name in ("mouth_top", "mouth_bottom"):
+        assert abs(pts[name].y - p[name][1]) / ipd < 0.08, name

@@ -18,7 +18,9 @@
    under a pale lower lip read as lip, a* does not), the top on a* minus lightness (the
    upper lip is red and faces down, so it is shaded under the lit philtrum): the mouth interior
    (teeth, the dark gap, the line between closed lips: colour below the skin's) is excluded
-   from both searches, the outermost strong edge wins (lip->teeth is often the strongest)
+   from both searches (besides the run at the middle line, every row clearly below the
+   skin's colour within reach of the hull: teeth and the dark gap around a tongue that fills
+   the middle), the outermost strong edge wins (lip->teeth is often the strongest)
    and the lip colour must hold between the edge and the interior (no philtrum / chin
    edges; with no interior run near the middle, e.g. a red tongue filling an open mouth,
    between the edge and the lip blob's hull); the corners are the extreme lip pixels (centroid of the three extreme ones each
@@ -243,6 +245,16 @@ class MouthDetector:
                 if dist[k] <= INTERIOR_REACH * U:
                     top_end, bot_start = float(starts[k]), float(ends[k])
                     found = True
+            # teeth (bright, low chroma) and the dark gap of a wide-open mouth are far from the
+            # middle line when a tongue fills the middle, and the upper teeth often split the
+            # upper lip off the blob: every row clearly below the skin's colour (z < -Z_LOW,
+            # the lip threshold's bound mirrored) within the lips' reach of the hull is interior
+            # too, the interior spans them all and the lip edges are searched beyond them
+            deep = np.nonzero((ys > ytop - wy0 - reach) & (ys < ybot - wy0 + reach) & (zp < -Z_LOW))[0]
+            if deep.size:
+                top_end, bot_start = min(top_end, float(deep[0])), max(bot_start, float(deep[-1]))
+                ytop, ybot = min(ytop, wy0 + float(deep[0])), max(ybot, wy0 + float(deep[-1]))
+                found = True
         peak = np.zeros(prof.size, bool)
         peak[1:-1] = (grad[1:-1] >= grad[:-2]) & (grad[1:-1] >= grad[2:])
         trough = np.zeros(prof.size, bool)
