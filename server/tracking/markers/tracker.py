@@ -111,8 +111,6 @@ class MarkerTracker:
         det = MarkerDetection(mask=mask, mask_roi=roi,
                               dropped={"too_small": stats.too_small, "too_large": stats.too_large,
                                        "bad_shape": stats.bad_shape})
-        if pupils:
-            det.pupils = dict(pupils)
         self._last_box = tuple(float(v) for v in face_box)  # type: ignore[assignment]
         if not blobs:
             self._last_xy = []
