@@ -25,8 +25,8 @@ all frames of four faces).
   pupil: the model is steady when the eye closes or looks aside, the pupil follows a fast
   head without lag), in IPD along the eye line, each end is half-way between its measured
   position and the population position (INNER_AT, OUTER_AT); the mid point lies MID_FRAC of
-  the way from the inner to the outer end, so it does not wander with gaze or with one
-  end's pick; with head roll a point's column follows its height above the eye centre;
+  the way between ends that are MID_END_WEIGHT measured, so it does not wander with gaze
+  or with one end's pick; with head roll a point's column follows its height above the eye centre;
 - each point's y is the sub-pixel peak (parabola) of the dark-band filter averaged over a
   column band there, searched within half a brow thickness of the blob's centre line
   (band-weighted mean row per column): brow raise is a few pixels, the height must not
@@ -64,6 +64,10 @@ MID_FRAC = 0.64
 INNER_AT, OUTER_AT = -0.28, 0.38
 #: weight of the measured end against the population position
 END_WEIGHT = 0.5
+#: the same for the ends that place the mid point: the brow's own span counts more there
+#: (the mid lies between both ends, one end's pick error moves it by only a third; the
+#: eye centre it would otherwise hang on lags or follows gaze on the first frames)
+MID_END_WEIGHT = 0.75
 #: the mid point's height is measured in a column band of this half width (IPD)
 MID_HALF_W = 0.06
 #: candidate choice: fall-off (IPD, Gaussian sigma) of the weight with the distance from the
@@ -314,10 +318,13 @@ class BrowDetector:
                 return osg * ((pt[0] - cx_) * ax_ + (line(pt[0]) - cy_) * ay_) / u
 
             if (right[0] - left[0]) / u >= MIN_SPAN:
-                d_in = INNER_AT + END_WEIGHT * (along(inner_pt) - INNER_AT)
-                d_out = OUTER_AT + END_WEIGHT * (along(outer_pt) - OUTER_AT)
+                mi, mo = along(inner_pt), along(outer_pt)
+                d_in = INNER_AT + END_WEIGHT * (mi - INNER_AT)
+                d_out = OUTER_AT + END_WEIGHT * (mo - OUTER_AT)
+                m_in = INNER_AT + MID_END_WEIGHT * (mi - INNER_AT)
+                m_out = OUTER_AT + MID_END_WEIGHT * (mo - OUTER_AT)
             else:
-                d_in, d_out = INNER_AT, OUTER_AT
+                d_in, d_out = m_in, m_out = INNER_AT, OUTER_AT
 
             def place(d: float, edge: int = 0) -> np.ndarray:
                 """The brow point ``d`` IPD along the eye line: its column depends on its height
@@ -332,7 +339,7 @@ class BrowDetector:
             # end, the reference's outer point lies 0.03-0.08 IPD below the band centre there
             # on three of four faces (on the lower edge within 0.00-0.06)
             inner, outer = place(d_in), place(d_out, edge=1)
-            mid = place(d_in + MID_FRAC * (d_out - d_in))
+            mid = place(m_in + MID_FRAC * (m_out - m_in))
             span = (right[0] - left[0]) / u
             conf = float(max(0.0, min(1.0, span * 1.5)))
             to_src = lambda p: (x0 + (p[0] + 0.5) / s - 0.5, y0 + (p[1] + 0.5) / s - 0.5)  # noqa: E731
