@@ -156,7 +156,10 @@ class FaceTracker:
         self._last_seen: float = -math.inf  # time of the last detection
         self._last_full: float = -math.inf  # time of the last full-frame search
         self._vel: tuple[float, float] = (0.0, 0.0)  # raw box centre velocity, px/s
-        self._template: np.ndarray | None = None  # last detected face at tracking scale
+        # last detected face at tracking scale (``_template``): the crop is kept per detection
+        # and only resized when a miss needs it (~0.15 ms a frame saved)
+        self._tpl: np.ndarray | None = None
+        self._tpl_src: tuple[np.ndarray, float] | None = None
         self._bridged: Box | None = None  # template-tracked box while Haar misses
         self.full_searches = 0
         self.supported = 0  # frames carried by the external support (marker mode)
@@ -164,7 +167,8 @@ class FaceTracker:
     def reset(self) -> None:
         self._stab.reset()
         self._vel = (0.0, 0.0)
-        self._template = None
+        self._tpl = None
+        self._tpl_src = None
         self._bridged = None
         self._raw = None
         self._last_seen = -math.inf
@@ -277,8 +281,9 @@ class FaceTracker:
             dx, dy = dx * w / d, dy * w / d
         return (x + dx, y + dy, w, h)
 
-    def _patch(self, gray: np.ndarray, box: Box, margin: float) -> tuple[np.ndarray, float, int, int] | None:
-        """``box`` grown by ``margin`` widths, cut from ``gray`` and scaled so the face is track_px wide."""
+    def _crop(self, gray: np.ndarray, box: Box, margin: float) -> tuple[np.ndarray, float, int, int] | None:
+        """``box`` grown by ``margin`` widths, cut from ``gray`` (a view), with the scale that makes
+        the face track_px wide."""
         h, w = gray.shape[:2]
         x, y, bw, bh = box
         m = margin * bw
@@ -286,9 +291,24 @@ class FaceTracker:
         x1, y1 = min(w, int(math.ceil(x + bw + m))), min(h, int(math.ceil(y + bh + m)))
         if x1 - x0 < 8 or y1 - y0 < 8:
             return None
-        s = self.cfg.track_px / bw
-        img = cv2.resize(gray[y0:y1, x0:x1], None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
-        return img, s, x0, y0
+        return gray[y0:y1, x0:x1], self.cfg.track_px / bw, x0, y0
+
+    def _patch(self, gray: np.ndarray, box: Box, margin: float) -> tuple[np.ndarray, float, int, int] | None:
+        """``box`` grown by ``margin`` widths, cut from ``gray`` and scaled so the face is track_px wide."""
+        cut = self._crop(gray, box, margin)
+        if cut is None:
+            return None
+        crop, s, x0, y0 = cut
+        return cv2.resize(crop, None, fx=s, fy=s, interpolation=cv2.INTER_AREA), s, x0, y0
+
+    @property
+    def _template(self) -> np.ndarray | None:
+        """The last detected face at tracking scale, resized on first use (only a Haar miss needs it)."""
+        if self._tpl is None and self._tpl_src is not None:
+            crop, s = self._tpl_src
+            self._tpl = cv2.resize(crop, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
+            self._tpl_src = None
+        return self._tpl
 
     def _bridge(self, gray: np.ndarray, pred: Box) -> Box | None:
         """Where the last detected face's appearance is now (template match near ``pred``), or None.
@@ -326,8 +346,9 @@ class FaceTracker:
         self._raw = det
         self._last_seen = t
         if gray is not None and self.cfg.bridge_min_score < 1.0:
-            cut = self._patch(gray, det, 0.0)
-            self._template = None if cut is None else cut[0]
+            cut = self._crop(gray, det, 0.0)
+            self._tpl = None
+            self._tpl_src = None if cut is None else (cut[0].copy(), cut[1])
 
     def update(self, gray: np.ndarray, t: float,
                support: Callable[[Box], Box | None] | None = None) -> FaceObs | None:
