@@ -106,7 +106,8 @@ class MouthDetector:
         img = crop if s >= 1.0 else cv2.resize(crop, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
         h, w = img.shape[:2]
         f = img.astype(np.float32)
-        lip = (2.0 * f[:, :, 2] - 2.0 * f[:, :, 1] + 0.5 * f[:, :, 0]) / (4.0 * (f.sum(axis=2) + 30.0))
+        fsum = f.sum(axis=2)  # brightness: eq. 9's divisor and the grey image of the mouth line
+        lip = (2.0 * f[:, :, 2] - 2.0 * f[:, :, 1] + 0.5 * f[:, :, 0]) / (4.0 * (fsum + 30.0))
         lip = cv2.GaussianBlur(lip, (3, 3), 0)
         # geometry in work pixels
         fx, fy, fw, _ = face
@@ -131,7 +132,7 @@ class MouthDetector:
         if n <= 1:
             return {}
         seeds = np.zeros(n, bool)
-        seeds[np.unique(labels[z > Z_SEED])] = True
+        seeds[labels[z > Z_SEED]] = True
         self.debug = {"z": z, "mask": mask, "win": np.array([wx0, wy0, wx1, wy1])}
         wh = (wy1 - wy0) * (wx1 - wx0)
         lex, ley = ex - wx0, ey - wy0
@@ -159,7 +160,9 @@ class MouthDetector:
             above_nose = cy + ch < by and cents[k][1] < ley - NOSTRIL_UP * U and cw < NOSTRIL_W * U
             if overlap > 0.4 * min(bw, cw) and gap < 0.08 * U and not above_nose:
                 keep.append(k)
-        sel = np.isin(labels, keep)
+        lut = np.zeros(n, bool)  # label -> kept (a table lookup, not np.isin's sort)
+        lut[keep] = True
+        sel = lut[labels]
         ys, xs = np.nonzero(sel)
         allp = np.stack([xs + wx0, ys + wy0], axis=1).astype(np.float32)
         hull = cv2.convexHull(allp).reshape(-1, 2).astype(np.float64)
@@ -191,7 +194,7 @@ class MouthDetector:
             left = self._subpixel_x(z, zt, band[order[:3]], -1, wx0, wy0)
             right = self._subpixel_x(z, zt, band[order[-3:]], 1, wx0, wy0)
 
-        gray = cv2.GaussianBlur(f.sum(axis=2), (3, 3), 0)
+        gray = cv2.GaussianBlur(fsum, (3, 3), 0)
         left, right = self._corners_on_line(gray, left, right, CORNER_BAND * U)
 
         def to_src(x: float, y: float) -> tuple[float, float]:
