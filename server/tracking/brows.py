@@ -258,9 +258,11 @@ class BrowDetector:
             low = (bn >= HYST_FRAC * thr).astype(np.uint8)
             gap = max(1, int(round(GAP * u)))
             low = cv2.morphologyEx(low, cv2.MORPH_CLOSE, np.ones((1, 2 * gap + 1), np.uint8))
-            _, lab3 = cv2.connectedComponents(low, connectivity=8)
-            ids = np.unique(lab3[lab2 == b])
-            blob = np.isin(lab3, ids[ids > 0]).astype(np.uint8)
+            n3, lab3 = cv2.connectedComponents(low, connectivity=8)
+            lut = np.zeros(n3, np.uint8)  # label -> part of the grown blob (a table lookup)
+            lut[lab3[lab2 == b]] = 1
+            lut[0] = 0
+            blob = lut[lab3]
             contours, _ = cv2.findContours(blob, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
             if not contours:
                 return None
