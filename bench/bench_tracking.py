@@ -2,8 +2,10 @@
 
     python bench/bench_tracking.py [CLIPS...]      (default: ../shared/data/clips/*.mp4)
 
-Prints fps overall, ms per frame per stage, and the 50th/99th-percentile frame time
-(decode + tracking; re-detection spikes count).  Not a test: it only prints numbers.
+Prints fps overall (wall and CPU time), ms per frame per stage, and the 50th/99th-percentile
+frame time (decode + tracking; re-detection spikes count).  The machine is shared: the CPU
+time (``time.process_time``, this process only) is the number to compare between runs; the
+wall-clock one includes waiting for the other processes.  Not a test: it only prints numbers.
 """
 
 from __future__ import annotations
@@ -30,21 +32,30 @@ def main(argv: list[str]) -> int:
     frame_ms: list[float] = []
     stages: dict[str, float] = {}
     decode_ms = 0.0
+    cpu_decode = cpu_track = 0.0
+    frame_cpu: list[float] = []
     for clip in clips:
-        cap = cv2.VideoCapture(str(clip))
+        # one decoder thread too (FFmpeg's own frame threads are not cv2.setNumThreads')
+        cap = cv2.VideoCapture(str(clip), cv2.CAP_FFMPEG, [cv2.CAP_PROP_N_THREADS, 1])
+        if not cap.isOpened():
+            print(f"{clip}: cannot open", file=sys.stderr)
+            continue
         fps = cap.get(cv2.CAP_PROP_FPS) or 30.0
         tracker = Tracker()
         i = 0
         while True:
-            t0 = time.perf_counter()
+            c0, t0 = time.process_time(), time.perf_counter()
             ok, frame = cap.read()
-            t1 = time.perf_counter()
+            c1, t1 = time.process_time(), time.perf_counter()
             if not ok:
                 break
             r = tracker.process(frame, i / fps)
-            t2 = time.perf_counter()
+            c2, t2 = time.process_time(), time.perf_counter()
             decode_ms += (t1 - t0) * 1000
             frame_ms.append((t2 - t0) * 1000)
+            frame_cpu.append((c2 - c0) * 1000)
+            cpu_decode += (c1 - c0) * 1000
+            cpu_track += (c2 - c1) * 1000
             for k, v in r.timings.items():
                 stages[k] = stages.get(k, 0.0) + v
             i += 1
@@ -53,10 +64,14 @@ def main(argv: list[str]) -> int:
     total = sum(frame_ms)
     print(f"{n} frames from {len(clips)} clips, single thread, decode included")
     print(f"overall: {1000 * n / total:.0f} fps ({total / n:.2f} ms/frame)")
+    cpu = cpu_decode + cpu_track
+    print(f"CPU time: {1000 * n / cpu:.0f} fps ({cpu / n:.2f} ms/frame: decode {cpu_decode / n:.2f}, "
+          f"tracking {cpu_track / n:.2f})  [target: >= 250 fps = <= 4.00 ms/frame]")
     print(f"frame time p50 {np.percentile(frame_ms, 50):.2f} ms, p99 {np.percentile(frame_ms, 99):.2f} ms, "
-          f"max {max(frame_ms):.2f} ms")
+          f"max {max(frame_ms):.2f} ms (wall); CPU p50 {np.percentile(frame_cpu, 50):.2f} ms, "
+          f"p99 {np.percentile(frame_cpu, 99):.2f} ms")
     split = {"decode": decode_ms, **stages}
-    print("per stage (ms/frame): " + ", ".join(f"{k} {v / n:.3f}" for k, v in split.items()))
+    print("per stage (wall ms/frame): " + ", ".join(f"{k} {v / n:.3f}" for k, v in split.items()))
     other = total - sum(split.values())
     print(f"  (other: grey conversion, ROI selection, result assembly: {other / n:.3f})")
     return 0
