@@ -36,6 +36,17 @@ MAX_SCALE_STEP = 0.25
 MAX_ROT_RAD = math.radians(20.0)
 
 
+_PAIRS: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """``np.triu_indices(n, 1)``, cached per n (n is a face's point count: a handful of sizes)."""
+    p = _PAIRS.get(n)
+    if p is None:
+        p = _PAIRS[n] = np.triu_indices(n, 1)
+    return p
+
+
 def apply(m: np.ndarray, xy: np.ndarray) -> np.ndarray:
     """Transform (n, 2) points by the 2x3 similarity ``m``."""
     return xy @ m[:, :2].T + m[:, 2]
@@ -67,7 +78,7 @@ def _lmeds(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     half are bad.  n is a face's points (<= ~20), so all pairs cost one small vectorised step.
     """
     cand = [_fit(a, b)]
-    i, j = np.triu_indices(len(a), 1)
+    i, j = _pairs(len(a))
     da, db = a[j] - a[i], b[j] - b[i]
     den = (da * da).sum(axis=1)
     ok = den > 1e-6
