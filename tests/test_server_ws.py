@@ -415,3 +415,20 @@ def test_subscriber_to_other_streams_gets_state_but_no_frames() -> None:
             assert types == {"state"}
             await ws.close()
     run(main())
+
+
+def test_set_option_with_the_real_tracker() -> None:
+    async def main() -> None:
+        async with running_server(source="synthetic", width=320, height=240) as server:  # settings tracker "auto"
+            ws, _ = await subscribed(server)
+
+            async def ctl(i: int, op: str, **args: Any) -> dict[str, Any]:
+                await ws.send(pk({"v": V, "type": "control", "id": i, "op": op, "args": args}))
+                return await recv_until(ws, lambda m: m["type"] in ("ack", "error") and m.get("id") == i, 20.0)
+
+            a = await ctl(1, "set_option", name="min_cutoff", value=1.25)
+            assert a["type"] == "ack" and a["result"] == {"name": "min_cutoff", "value": 1.25}
+            e = await ctl(2, "set_option", name="no_such_option", value=1)
+            assert e["type"] == "error" and e["code"] == "bad_request" and "valid options" in e["message"]
+            await ws.close()
+    run(main())

@@ -140,3 +140,16 @@ def test_reset_mode_and_postprocessing(actor: SyntheticActor) -> None:
     tracker.reset()
     assert tracker.process(img, 2 / 30).face is not None
     tracker.calibrate_neutral(2)
+
+
+def test_set_option_reaches_the_post_processor_and_validates() -> None:
+    from server.tracking.pipeline import Tracker
+
+    tracker = Tracker()
+    assert tracker.set_option("smoothing", "buffer") == "buffer"
+    assert tracker.post is not None and tracker.post.config.smoothing == "buffer"
+    assert tracker.set_option("min_cutoff", 1.5) == 1.5
+    with pytest.raises(ValueError, match="unknown processing option"):
+        tracker.set_option("warp", 1)
+    with pytest.raises(ValueError, match="invalid value"):
+        tracker.set_option("smoothing", "sideways")

@@ -107,6 +107,17 @@ class Tracker:
         self._markers.set_profile(profile)
         self.config.mode = "markers"
 
+    def set_option(self, name: str, value: object) -> object:
+        """Change one post-processing option live (``smoothing``, ``min_cutoff``, ``beta``, ...).
+
+        Validated by :class:`ProcessingConfig`; an unknown name or a bad value raises ValueError
+        with the list of valid options.  Returns the value as applied.
+        """
+        if self.post is None:
+            raise ValueError("options need the post-processor (postprocess=True)")
+        self.post.set_option(name, value)
+        return getattr(self.post.config, name)
+
     def calibrate_neutral(self, frames: int = 15) -> None:
         """The next ``frames`` face frames define the neutral face (channels 0 there)."""
         if self.post is None:
