@@ -79,7 +79,6 @@ class BrowConfig(_Section):
 
 class MouthConfig(_Section):
     work_px: int = Field(64, ge=16, le=256)
-    inner: bool = Field(True, description="also detect the inner lip points (the gap between the lips)")
 
 
 class TrackerConfig(_Section):

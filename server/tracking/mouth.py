@@ -32,7 +32,7 @@
 6. no inner lip points: measured on the real clips, the gap between the lip runs (teeth,
    a red tongue, a moustache) put them off by 0.1-0.35 IPD and their opening correlated
    worse with the reference than the outer top/bottom distance, so the detector reports
-   the outer points only (``MouthConfig.inner`` is currently not used).
+   the outer points only.
 
 Geometry (fractions of the face box width W, the Haar box's unit; the average face):
 the mouth centre lies ~0.78 W below the box top (1.0-1.3 inter-pupil distances below the

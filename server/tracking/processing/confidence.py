@@ -6,7 +6,8 @@ with its age to 0 at the hold limit (computed in ``fixation.py``).
 
 Overall (:func:`overall_confidence`): 0 without a face; otherwise the mean confidence of the
 CORE points (pupils, brow mids, the four outer mouth points), an absent core point counting 0.
-Eye corners and inner lips are optional detector outputs and do not lower it.
+Eye corners (modelled, not measured) and the inner lip points (not produced by the
+marker-less mouth detector) are optional outputs and do not lower it.
 """
 
 from __future__ import annotations
