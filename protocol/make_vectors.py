@@ -72,11 +72,18 @@ def valid_messages() -> dict[str, m.Message]:
         "control_set_markers": m.Control(id=9, op="set_markers", args={"colors": [
             {"name": "blue", "lo": [100, 120, 60], "hi": [130, 255, 255], "role": "all"}]}),
         "control_record_start": m.Control(id=10, op="record_start", args={"name": "take-1"}),
+        "control_sample_marker": m.Control(id=11, op="sample_marker",
+                                           args={"x": 321.5, "y": 250.0, "name": "blue", "role": "all"}),
+        "ack_sample_marker": m.Ack(id=11, op="sample_marker", result={"color": {
+            "name": "blue", "lo": [104, 90, 40], "hi": [124, 255, 255], "role": "all"}}),
         "ack_calibrate": m.Ack(id=7, op="calibrate_neutral", result={"frames": 15}),
         "error_version": m.Error(code="version_mismatch", message="peer speaks protocol 2.0, this side speaks 1.x",
                                  fatal=True),
         "error_unauthorized": m.Error(code="unauthorized", message="control requires a token", id=8),
         "preview": m.Preview(seq=3, t_cap=T0, width=4, height=2, jpeg=b"\xff\xd8\xff\xe0fake-jpeg\xff\xd9"),
+        "preview_mask": m.Preview(seq=4, t_cap=T0 + 33333, width=4, height=2,
+                                  jpeg=b"\xff\xd8\xff\xe0fake-jpeg\xff\xd9",
+                                  mask=b"\x89PNG\r\n\x1a\nfake-png", mask_roi=(180, 90, 280, 300)),
     }
 
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal, Union
 
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, SerializerFunctionWrapHandler, model_serializer
 
 from .names import PROTOCOL_MAJOR, PROTOCOL_MINOR
 
@@ -28,6 +28,7 @@ def _first(n: int) -> BeforeValidator:
 
 U32 = Annotated[int, Field(ge=0, le=0xFFFFFFFF)]
 U64 = Annotated[int, Field(ge=0, le=0xFFFFFFFFFFFFFFFF)]
+U16 = Annotated[int, Field(ge=0, le=65535)]
 StreamId = Annotated[int, Field(ge=0, le=255)]
 ShortStr = Annotated[str, Field(max_length=64)]
 Text = Annotated[str, Field(max_length=512)]
@@ -149,6 +150,7 @@ CONTROL_OPS: tuple[str, ...] = (
     "set_mode",
     "get_status",
     "preview",
+    "sample_marker",
 )
 
 
@@ -207,6 +209,19 @@ class Preview(Message):
     width: Annotated[int, Field(ge=0, le=65535)]
     height: Annotated[int, Field(ge=0, le=65535)]
     jpeg: Annotated[bytes, Field(max_length=1 << 20)]
+    #: optional (the subscriber asked with ``preview {mask: true}``, marker mode only): the
+    #: tracker's cleaned marker mask as a PNG of exactly ``width`` x ``height`` (white = marker),
+    #: and the source-pixel ROI [x, y, w, h] it was computed on.  Absent keys when not sent.
+    mask: Annotated[bytes, Field(max_length=1 << 20)] | None = None
+    mask_roi: Annotated[tuple[U16, U16, U16, U16], _first(4)] | None = None
+
+    @model_serializer(mode="wrap")
+    def _omit_absent(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
+        out: dict[str, Any] = handler(self)
+        for key in ("mask", "mask_roi"):
+            if out.get(key) is None:
+                out.pop(key, None)
+        return out
 
 
 MESSAGE_TYPES: dict[str, type[Message]] = {
