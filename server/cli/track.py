@@ -237,7 +237,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, type=Path,
                         help="output folder (OUT/<stem>.jsonl per input), or a .jsonl file for one input")
     parser.add_argument("--annotate", action="store_true", help="also write an annotated video beside each jsonl")
-    parser.add_argument("--mode", choices=("markerless", "markers"), default="markerless")
+    parser.add_argument("--mode", choices=("markerless", "markers"), default="markerless",
+                        help="marker-less detectors, or colour stickers on brows and mouth (with --markers/--sample)")
     parser.add_argument("--markers", default=None, metavar="PROFILE",
                         help="marker profile: preset (blue/green/magenta/yellow) or a profile file")
     parser.add_argument("--sample", type=_xy, default=None, metavar="X,Y",
