@@ -14,7 +14,7 @@ import logging
 import secrets
 import time
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, Awaitable, Callable
+from typing import TYPE_CHECKING, Any, Awaitable, Callable, Literal
 
 import msgpack
 import numpy as np
@@ -99,6 +99,15 @@ class _PreviewArgs(BaseModel):
     on: bool = True
     fps: float | None = Field(None, gt=0.0, le=30.0)
     width: int | None = Field(None, ge=64, le=1920)
+    mask: bool | None = None
+
+
+class _SampleMarker(BaseModel):
+    model_config = ConfigDict(extra="ignore")
+    x: float = Field(allow_inf_nan=False)
+    y: float = Field(allow_inf_nan=False)
+    name: str = Field("sample", min_length=1, max_length=64)
+    role: Literal["all", "brows", "mouth"] = "all"
 
 
 class _MarkerColorArgs(BaseModel):
@@ -168,6 +177,11 @@ class Hub:
         self.closing = False
         self._hello: dict[bool, bytes] = {}
         self._last_preview = 0.0
+        #: the newest full-size source image (a reference, not a copy) for ``sample_marker``
+        self._last_image: np.ndarray | None = None
+        #: the active marker profile as far as the hub knows (``--markers``, then ``set_markers``);
+        #: loaded lazily, None until then or when it cannot be loaded
+        self._marker_profile: Any = None
         self._tasks: set[asyncio.Task[Any]] = set()
         self._listeners: list[Callable[[str], None]] = []
         self._ops: dict[str, Callable[[dict[str, Any], Peer], Awaitable[dict[str, Any]]]] = {
@@ -179,6 +193,7 @@ class Hub:
             "set_mode": self._op_set_mode,
             "get_status": self._op_get_status,
             "preview": self._op_preview,
+            "sample_marker": self._op_sample_marker,
         }
 
     # ------------------------------------------------------------------ subscribers
@@ -337,6 +352,10 @@ class Hub:
             return None
         self.seq = seq
         self.stats.frames += 1
+        self._last_image = captured.image
+        if frame.mode != self.mode:  # the tracker switched itself (e.g. set_markers -> markers)
+            self.mode = frame.mode
+            self._invalidate_hello()
         if frame.size != (self.width, self.height) and frame.size[0] > 0:
             self.width, self.height = frame.size
             self._invalidate_hello()
@@ -384,25 +403,33 @@ class Hub:
             return
         self._last_preview = now
         width = max(w.preview_width for w in watchers)
-        self._spawn(self._preview(image, result, seq, t_cap, width))
+        with_mask = (result is not None and result.mask is not None and result.mask_roi is not None
+                     and any(w.preview_mask for w in watchers))
+        self._spawn(self._preview(image, result, seq, t_cap, width, with_mask))
 
-    async def _preview(self, image: np.ndarray, result: TrackResult | None, seq: int, t_cap: int, width: int) -> None:
+    async def _preview(self, image: np.ndarray, result: TrackResult | None, seq: int, t_cap: int, width: int,
+                       with_mask: bool = False) -> None:
         assert self.preview is not None
         try:
-            out = await self.preview.submit(image, result, width)
+            out = await self.preview.submit(image, result, width, with_mask)
         except Exception:
             log.warning("preview encoding failed", exc_info=True)
             return
         if out is None or self.closing:
             return
-        jpeg, w, h = out
+        jpeg, w, h, mask_png = out
         data = encode(Preview(stream=0, seq=seq, t_cap=t_cap, width=w, height=h, jpeg=jpeg))
+        data_mask = data
+        if mask_png is not None and result is not None and result.mask_roi is not None:
+            roi = tuple(max(0, min(65535, int(v))) for v in result.mask_roi)
+            data_mask = encode(Preview(stream=0, seq=seq, t_cap=t_cap, width=w, height=h, jpeg=jpeg,
+                                       mask=mask_png, mask_roi=roi))
         self.stats.previews += 1
         now = time.monotonic()
         for sub in self.preview_watchers():
             if now - sub.last_preview >= 0.9 / sub.preview_fps:
                 sub.last_preview = now
-                sub.offer_preview(data)
+                sub.offer_preview(data_mask if sub.preview_mask else data)
 
     def _spawn(self, coro: Awaitable[Any]) -> None:
         task = asyncio.ensure_future(coro)
@@ -464,7 +491,29 @@ class Hub:
             "errors": self.stats.track_errors + self.stats.encode_errors,
             "tasks": len(asyncio.all_tasks()),
             "recording": bool(self.recorder is not None and self.recorder.recording),
+            "markers": self._markers_status(),
         }
+
+    def _current_profile(self) -> Any:
+        """The active marker profile (loaded from ``--markers`` on first use); None if unavailable."""
+        if self._marker_profile is None:
+            try:
+                from server.tracking.markers.profile import load_profile
+
+                self._marker_profile = load_profile(self.settings.markers)
+            except Exception as exc:  # ImportError, ProfileError: status just lacks the colours
+                log.debug("marker profile %r not loaded: %s", self.settings.markers, exc)
+                return None
+        return self._marker_profile
+
+    def _markers_status(self) -> dict[str, Any] | None:
+        prof = self._current_profile()
+        if prof is None:
+            return None
+        layout = prof.layout if isinstance(prof.layout, str) else list(prof.layout)
+        return {"name": prof.name[:64],
+                "colors": [{"name": c.name, "lo": list(c.lo), "hi": list(c.hi), "role": c.role} for c in prof.colors],
+                "layout": layout[:512] if isinstance(layout, str) else layout[:64]}
 
     # ------------------------------------------------------------------ control
     def token_ok(self, token: str | None) -> bool:
@@ -530,14 +579,44 @@ class Hub:
             from server.tracking.markers.profile import MarkerColor, MarkerProfile
         except ImportError as exc:
             raise OpFailed(f"marker profiles are not available: {exc}") from None
+        current = self._current_profile()
         try:
-            profile = MarkerProfile(name="custom", colors=[MarkerColor(**c) for c in colors])
+            marker_colors = [MarkerColor(**c) for c in colors]
+            if current is not None:  # new colours; the layout and blob limits stay
+                profile = MarkerProfile.model_validate({**current.model_dump(), "name": "custom",
+                                                        "colors": [c.model_dump() for c in marker_colors]})
+            else:
+                profile = MarkerProfile(name="custom", colors=marker_colors)
         except ValidationError as exc:
             first = exc.errors()[0]
             where = ".".join(str(p) for p in first.get("loc", ())) or "colors"
             raise BadRequest(f"{where}: {first.get('msg', 'invalid')}") from None
         await self.engine.call("set_marker_profile", profile)
+        self._marker_profile = profile
+        if self.mode != "markers":  # the tracker switches itself to marker mode
+            self.mode = "markers"
+            self._invalidate_hello()
         return {"colors": len(colors)}
+
+    async def _op_sample_marker(self, args: dict[str, Any], peer: Peer) -> dict[str, Any]:
+        a = _args(_SampleMarker, args)
+        image = self._last_image
+        if image is None:
+            raise OpFailed("no frame yet to sample from")
+        h, w = image.shape[:2]
+        x, y = int(round(a.x)), int(round(a.y))
+        if not (0 <= x < w and 0 <= y < h):
+            raise BadRequest(f"({a.x:.1f}, {a.y:.1f}) is outside the {w}x{h} frame")
+        try:
+            from server.tracking.markers.profile import ProfileError, profile_from_sample
+        except ImportError as exc:
+            raise OpFailed(f"marker profiles are not available: {exc}") from None
+        try:
+            prof = await self.engine.run_in_worker(lambda: profile_from_sample(image, x, y, a.name))
+        except ProfileError as exc:
+            raise OpFailed(str(exc)) from None
+        c = prof.colors[0]
+        return {"color": {"name": c.name, "lo": list(c.lo), "hi": list(c.hi), "role": a.role}}
 
     async def _op_get_status(self, args: dict[str, Any], peer: Peer) -> dict[str, Any]:
         return self.status()
@@ -572,4 +651,6 @@ class Hub:
             sub.preview_fps = a.fps
         if a.width is not None:
             sub.preview_width = a.width
-        return {"on": sub.preview_on, "fps": sub.preview_fps, "width": sub.preview_width}
+        if a.mask is not None:
+            sub.preview_mask = a.mask
+        return {"on": sub.preview_on, "fps": sub.preview_fps, "width": sub.preview_width, "mask": sub.preview_mask}

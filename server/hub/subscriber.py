@@ -30,6 +30,8 @@ class Subscriber:
         self.preview_fps = 10.0
         self.preview_width = 480
         self.last_preview = 0.0
+        #: also send the tracker's marker mask with preview images (control ``preview {mask: true}``)
+        self.preview_mask = False
 
     def wants(self, stream: int) -> bool:
         return self.streams is None or stream in self.streams

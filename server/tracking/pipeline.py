@@ -181,6 +181,8 @@ class Tracker:
         timings["pupils"] = (t2 - t1) * 1000.0
         message = ""
         markers = []
+        mask: np.ndarray | None = None
+        mask_roi: tuple[int, int, int, int] | None = None
         if self.config.mode == "markers" and self._markers is not None:
             pupils = {k: v for k, v in points.items() if k.startswith("pupil_")}
             det = self._markers.detect(frame, box, rois, pupils)
@@ -189,6 +191,7 @@ class Tracker:
             points.update(det.pupils)
             points.update(det.points)
             markers = list(det.markers)
+            mask, mask_roi = det.mask, det.mask_roi
             message = det.state
             timings["markers"] = (time.perf_counter() - t2) * 1000.0
         else:
@@ -203,10 +206,15 @@ class Tracker:
         raw = TrackResult(t=t, width=w, height=h, face=box, points=points, markers=markers,
                           state="tracking", mode=self.config.mode, timings=timings, rois=rois,
                           message=message)
+        if mask is not None:
+            raw.mask, raw.mask_roi = mask, mask_roi
         if self.post is None:
             return raw
         try:
-            return self.post.process(raw)
+            out = self.post.process(raw)
         except Exception:  # noqa: BLE001 - a processing bug must not stop tracking
             log.exception("post-processing failed; returning the raw result")
             return raw
+        if mask is not None:  # the post-processor builds a new result: carry the marker mask over
+            out.mask, out.mask_roi = mask, mask_roi
+        return out

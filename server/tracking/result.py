@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numpy as np
+
 
 @dataclass(slots=True)
 class PointObs:
@@ -38,7 +40,9 @@ class TrackResult:
     - ``points``: protocol point name -> PointObs (absent = never seen / unknown);
     - ``channels``: protocol channel name -> value (None = not computable this frame);
     - ``state``: one of protocol.names.STATES ("tracking" or "face_lost" from a tracker);
-    - ``timings``: stage name -> milliseconds, for benchmarks and the status line.
+    - ``timings``: stage name -> milliseconds, for benchmarks and the status line;
+    - ``mask`` / ``mask_roi``: marker mode only, the colour-marker tracker's cleaned binary mask
+      of the face ROI and that ROI (x, y, w, h) in source pixels (for the preview), else None.
     """
 
     t: float
@@ -53,6 +57,8 @@ class TrackResult:
     timings: dict[str, float] = field(default_factory=dict)
     rois: dict[str, tuple[int, int, int, int]] = field(default_factory=dict)
     message: str = ""
+    mask: np.ndarray | None = None
+    mask_roi: tuple[int, int, int, int] | None = None
 
     @property
     def has_face(self) -> bool:
