@@ -268,6 +268,13 @@ class TestMarkerMode:
 
     def test_hsv_slider_reaches_the_server(self, markers_live: tuple[Any, Server]) -> None:
         page, _ = markers_live
+        # the sliders start from the server's active profile (get_status "markers")
+        page.wait_for_selector("#markers-group[data-source=server]")
+        blue = page.evaluate("() => FRPage.state.colors")
+        from server.tracking.markers.profile import PRESETS
+
+        assert [(c["name"], c["lo"], c["hi"]) for c in blue] == [
+            (c.name, list(c.lo), list(c.hi)) for c in PRESETS["blue"].colors]
         s_min, s_max = "#c0-lo1", "#c0-hi1"  # colour 0, saturation min / max
         start = int(page.input_value(s_min))
         page.focus(s_min)
@@ -322,6 +329,7 @@ class TestMarkerMode:
         page.mouse.click(shot["cx"], shot["cy"])
         _wait(page, "() => /^(Sampled|Could not)/.test(document.getElementById('sample-help').textContent)")
         assert page.inner_text("#sample-help").startswith("Sampled"), page.inner_text("#sample-help")
+        assert "by the server" in page.inner_text("#sample-help")  # control sample_marker, full-size frame
         _wait(page, "() => document.getElementById('markers-result').dataset.kind === 'ok'")
         lo, hi = _acked(page)[0]["lo"], _acked(page)[0]["hi"]
         r, g, b = shot["rgb"]
@@ -366,18 +374,33 @@ class TestMarkerMode:
             return { on, in_mouth: inMouth, count: +c.dataset.count, w: m.width, h: m.height, pw: c.width }; }""")
 
     def test_mask_follows_the_colours(self, markers_live: tuple[Any, Server]) -> None:
-        """Back to the stickers' preset: the mask (computed in the page) shrinks from the lips to
-        what is left visible of the small blue stickers under the preview's drawn dots."""
+        """Back to the stickers' preset: with "Show mask" the page asks the server for the
+        tracker's cleaned marker mask (preview {mask: true}) and shows it: preview-sized, white on
+        the tracked stickers, and far smaller than the page's own mask of the lips' colour."""
         page, _ = markers_live
         page.check("#show-mask")
-        lips = self._mask(page, 0)
         page.select_option("#preset", "blue")
         _wait(page, """() => { const a = JSON.parse(document.getElementById('markers-result').dataset.acked || 'null');
             return a && a[0].name === 'blue' && a[0].lo[0] === 96; }""")
-        blue = self._mask(page, lips["count"])
-        assert (blue["w"], blue["h"]) == (lips["pw"], 360)  # the mask is the preview's size
-        assert blue["on"] < 0.5 * lips["on"], (lips, blue)
         assert "Server applied 1 colour" in page.inner_text("#markers-result")
+        start = int(page.get_attribute("#preview", "data-count") or 0)
+        _wait(page, """(n) => +document.getElementById('preview').dataset.count > n + 2
+            && document.getElementById('mask-info').textContent === 'mask from the server'""", start)
+        stats = page.evaluate("""() => { const c = document.getElementById('preview');
+            const f = FRPage.frameFor(+c.dataset.seq); const m = document.getElementById('mask');
+            const d = m.getContext('2d').getImageData(0, 0, m.width, m.height).data;
+            let on = 0; for (let i = 0; i < d.length; i += 4) on += d[i] === 255;
+            const s = m.width / f.size[0]; let near = 0;
+            for (const [, x, y] of f.markers) {
+              const px = Math.round(x * s), py = Math.round(y * s); let hit = false;
+              for (let dy = -2; dy <= 2; dy++) for (let dx = -2; dx <= 2; dx++)
+                hit = hit || d[((py + dy) * m.width + px + dx) * 4] === 255;
+              near += hit; }
+            return { on, near, markers: f.markers.length, w: m.width, h: m.height, pw: c.width, ph: c.height }; }""")
+        assert (stats["w"], stats["h"]) == (stats["pw"], stats["ph"])  # the mask is the preview's size
+        assert stats["markers"] >= 4 and stats["near"] >= stats["markers"] // 2, stats
+        assert 0 < stats["on"] < 0.05 * stats["w"] * stats["h"], stats
+        page.uncheck("#show-mask")
 
     def test_profile_save_and_load_round_trip(self, markers_live: tuple[Any, Server], tmp_path: Path) -> None:
         page, _ = markers_live

@@ -128,8 +128,15 @@ def test_marker_mode_status_sample_and_mask() -> None:
             assert "mask" not in plain and "mask_roi" not in plain
             r = await p.ctl("preview", mask=True, width=320)
             assert r["type"] == "ack" and r["result"]["mask"] is True and r["result"]["width"] == 320
-            pv = await recv_until(p.ws, lambda m: m.get("type") == "preview" and "mask" in m
-                                  and m["width"] == 320)
+            frames: dict[int, dict[str, Any]] = {}
+
+            def mask_preview(m: dict[str, Any]) -> bool:
+                if m.get("type") == "frame":
+                    frames[m["seq"]] = m
+                return (m.get("type") == "preview" and "mask" in m and m["width"] == 320
+                        and len(frames.get(m["seq"], {}).get("markers") or []) >= 3)
+
+            pv = await recv_until(p.ws, mask_preview)
             mask = cv2.imdecode(np.frombuffer(pv["mask"], np.uint8), cv2.IMREAD_UNCHANGED)
             assert mask is not None and mask.shape == (pv["height"], pv["width"])
             assert set(np.unique(mask)) <= {0, 255} and (mask == 255).sum() > 0
@@ -139,13 +146,19 @@ def test_marker_mode_status_sample_and_mask() -> None:
             ys, xs = np.nonzero(mask)
             assert xs.min() >= int(rx * scale) - 1 and xs.max() <= int((rx + rw) * scale) + 1
             assert ys.min() >= int(ry * scale) - 1 and ys.max() <= int((ry + rh) * scale) + 1
-            # the mask is white on the frame's markers (within a pixel of their centres)
-            fr = await marker_frame(p)
+            # the mask is white on its frame's markers (within two pixels of their centres)
+            fr = frames[pv["seq"]]
             near = 0
             for _, x, y in fr["markers"]:
                 px, py = int(round(x * scale)), int(round(y * scale))
                 near += int(mask[max(0, py - 2):py + 3, max(0, px - 2):px + 3].max() == 255)
             assert near >= len(fr["markers"]) // 2, (near, len(fr["markers"]))
+            # sample_marker {seq}: the frame of a recent preview image, else the newest frame
+            _, mx, my = frames[pv["seq"]]["markers"][0]  # a sticker of the preview's own frame
+            ack = await p.ctl("sample_marker", x=mx, y=my, seq=pv["seq"])
+            assert ack["type"] == "ack" and ack["result"]["seq"] == pv["seq"], ack
+            err = await p.ctl("sample_marker", x=-1, y=my, seq=0xFFFFFFF0)  # unknown seq: the newest frame
+            assert err["type"] == "error" and err["code"] == "bad_request", err
             # switched off again: no mask
             r = await p.ctl("preview", mask=False)
             assert r["result"]["mask"] is False

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import hmac
+from collections import OrderedDict
 import logging
 import secrets
 import time
@@ -41,6 +42,8 @@ log = logging.getLogger(__name__)
 
 U32 = 0xFFFFFFFF
 MAX_UDP = 1200
+#: source images kept for ``sample_marker {seq}`` (the last frames sent as previews)
+PREVIEW_IMAGES_KEPT = 8
 
 
 class BadRequest(ValueError):
@@ -108,6 +111,7 @@ class _SampleMarker(BaseModel):
     y: float = Field(allow_inf_nan=False)
     name: str = Field("sample", min_length=1, max_length=64)
     role: Literal["all", "brows", "mouth"] = "all"
+    seq: int | None = Field(None, ge=0, le=U32)
 
 
 class _MarkerColorArgs(BaseModel):
@@ -179,6 +183,9 @@ class Hub:
         self._last_preview = 0.0
         #: the newest full-size source image (a reference, not a copy) for ``sample_marker``
         self._last_image: np.ndarray | None = None
+        #: seq -> source image of the last few frames sent as preview images (references), so that
+        #: ``sample_marker {seq}`` samples the very frame a client clicked on
+        self._preview_images: OrderedDict[int, np.ndarray] = OrderedDict()
         #: the active marker profile as far as the hub knows (``--markers``, then ``set_markers``);
         #: loaded lazily, None until then or when it cannot be loaded
         self._marker_profile: Any = None
@@ -405,6 +412,9 @@ class Hub:
         width = max(w.preview_width for w in watchers)
         with_mask = (result is not None and result.mask is not None and result.mask_roi is not None
                      and any(w.preview_mask for w in watchers))
+        self._preview_images[seq] = image
+        while len(self._preview_images) > PREVIEW_IMAGES_KEPT:
+            self._preview_images.popitem(last=False)
         self._spawn(self._preview(image, result, seq, t_cap, width, with_mask))
 
     async def _preview(self, image: np.ndarray, result: TrackResult | None, seq: int, t_cap: int, width: int,
@@ -600,7 +610,9 @@ class Hub:
 
     async def _op_sample_marker(self, args: dict[str, Any], peer: Peer) -> dict[str, Any]:
         a = _args(_SampleMarker, args)
-        image = self._last_image
+        image, seq = self._last_image, self.seq
+        if a.seq is not None and a.seq in self._preview_images:  # the preview image's own frame
+            image, seq = self._preview_images[a.seq], a.seq
         if image is None:
             raise OpFailed("no frame yet to sample from")
         h, w = image.shape[:2]
@@ -616,7 +628,7 @@ class Hub:
         except ProfileError as exc:
             raise OpFailed(str(exc)) from None
         c = prof.colors[0]
-        return {"color": {"name": c.name, "lo": list(c.lo), "hi": list(c.hi), "role": a.role}}
+        return {"color": {"name": c.name, "lo": list(c.lo), "hi": list(c.hi), "role": a.role}, "seq": seq}
 
     async def _op_get_status(self, args: dict[str, Any], peer: Peer) -> dict[str, Any]:
         return self.status()

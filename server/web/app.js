@@ -78,6 +78,7 @@
     layout: "3+3+4",
     markersTimer: null,
     colorsDirty: false,
+    colorsFromServer: false,
     modePending: false,
     sampling: -1,
     cursor: null,
@@ -222,6 +223,7 @@
   function onHello(msg) {
     S.hello = msg;
     S.connected = true;
+    S.colorsFromServer = false;
     var st = (msg.streams && msg.streams[0]) || {};
     setConn("live", "Connected to " + (msg.server || "server") + " " + (msg.server_version || ""));
     $("st-server").textContent = (msg.server || "?") + " " + (msg.server_version || "") + " · session " + (msg.session || "?");
@@ -246,7 +248,8 @@
   }
 
   function previewArgs(on) {
-    return { on: !!on, fps: +$("preview-fps").value, width: +$("preview-width").value };
+    // mask: the server adds the tracker's marker mask to its previews (marker mode only)
+    return { on: !!on, fps: +$("preview-fps").value, width: +$("preview-width").value, mask: $("show-mask").checked };
   }
 
   function setPreview() {
@@ -390,9 +393,31 @@
     control("get_status", {}).then(function (st) {
       S.status = st;
       renderStatus(st);
+      adoptServerColors(st.markers);
     }, function (e) {
       if (e.code === "unauthorized") $("st-clients").textContent = "(needs the control token)";
     });
+  }
+
+  /** Once per connection, start the sliders from the server's active marker profile (get_status
+   *  "markers"), unless colours edited in the page are waiting to be sent. */
+  function adoptServerColors(m) {
+    if (S.colorsFromServer || !m || !Array.isArray(m.colors) || !m.colors.length) return;
+    S.colorsFromServer = true;
+    if (S.colorsDirty || S.markersTimer || S.sampling >= 0) return;
+    var colors;
+    try {
+      colors = validProfile({ colors: m.colors });
+    } catch (err) {
+      log("the server's marker colours were not understood: " + err.message, "warn");
+      return;
+    }
+    S.colors = colors;
+    if (typeof m.name === "string") S.profileName = m.name;
+    if (typeof m.layout === "string" || Array.isArray(m.layout)) S.layout = m.layout;
+    renderColors();
+    if (!$("mask-figure").hidden) drawMask(null);
+    $("markers-group").dataset.source = "server";
   }
 
   function renderDrops() {
@@ -593,10 +618,12 @@
     var fw = frame && frame.size ? frame.size[0] : (S.lastFrame && S.lastFrame.size ? S.lastFrame.size[0] : img.width);
     var fh = frame && frame.size ? frame.size[1] : (S.lastFrame && S.lastFrame.size ? S.lastFrame.size[1] : img.height);
     var where = " at (" + Math.round(x) + ", " + Math.round(y) + ")";
-    // 1. the server samples its full-size, unannotated frame when it offers "sample_marker"
-    //    (not in protocol v1.0: see docs/preview.md); 2. otherwise the preview pixels are used
+    // 1. the server samples its full-size, unannotated frame (the one this image shows, by seq)
+    //    with control "sample_marker"; 2. a server without that op (unknown_op): the preview pixels
     $("sample-help").textContent = "Sampling" + where + "…";
-    control("sample_marker", { x: x * fw / img.width, y: y * fh / img.height, name: col.name, role: col.role || "all" })
+    var args = { x: x * fw / img.width, y: y * fh / img.height, name: col.name, role: col.role || "all" };
+    if (S.bitmapInfo && typeof S.bitmapInfo.seq === "number") args.seq = S.bitmapInfo.seq; // the frame shown
+    control("sample_marker", args)
       .then(function (r) {
         var c = r && r.color;
         if (!c || !Array.isArray(c.lo) || !Array.isArray(c.hi)) throw { code: "bad_answer", message: "no color in the answer" };
@@ -894,6 +921,7 @@
     $("show-mask").addEventListener("change", function () {
       $("mask-figure").hidden = !$("show-mask").checked;
       if ($("show-mask").checked) drawMask(null);
+      setPreview(); // asks the server for (or stops) its marker mask
     });
     $("save-profile").addEventListener("click", saveProfile);
     $("load-profile").addEventListener("change", function () {
