@@ -665,4 +665,7 @@ class Hub:
             sub.preview_width = a.width
         if a.mask is not None:
             sub.preview_mask = a.mask
-        return {"on": sub.preview_on, "fps": sub.preview_fps, "width": sub.preview_width, "mask": sub.preview_mask}
+        out: dict[str, Any] = {"on": sub.preview_on, "fps": sub.preview_fps, "width": sub.preview_width}
+        if a.mask is not None or sub.preview_mask:  # "mask" only for clients that know about it
+            out["mask"] = sub.preview_mask
+        return out
