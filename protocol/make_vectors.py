@@ -72,8 +72,8 @@ def valid_messages() -> dict[str, m.Message]:
         "control_set_markers": m.Control(id=9, op="set_markers", args={"colors": [
             {"name": "blue", "lo": [100, 120, 60], "hi": [130, 255, 255], "role": "all"}]}),
         "control_record_start": m.Control(id=10, op="record_start", args={"name": "take-1"}),
-        # "control_sample_marker" (Control id=11, op="sample_marker", args x/y/name/role) waits for the
-        # C4D core's own CONTROL_OPS copy to list "sample_marker" (its decoder rejects unknown ops)
+        "control_sample_marker": m.Control(id=11, op="sample_marker",
+                                           args={"x": 321.5, "y": 250.0, "name": "blue", "role": "all"}),
         "ack_sample_marker": m.Ack(id=11, op="sample_marker", result={"color": {
             "name": "blue", "lo": [104, 90, 40], "hi": [124, 255, 255], "role": "all"}}),
         "ack_calibrate": m.Ack(id=7, op="calibrate_neutral", result={"frames": 15}),

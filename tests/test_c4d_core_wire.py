@@ -226,3 +226,10 @@ def test_longer_arrays_are_accepted():
     frame["size"] = frame["size"] + [3]
     msg = M.parse_message(msgpack.packb(frame, use_single_float=True))
     assert msg.points[0][:2] == (200.25, 180.5) and msg.size == (640, 480)
+
+
+def test_control_ops_match_the_protocol() -> None:
+    """The plugin cannot import protocol/ (Cinema 4D ships no third-party packages), so its copy is checked here."""
+    from protocol.messages import CONTROL_OPS
+
+    assert tuple(M.CONTROL_OPS) == tuple(CONTROL_OPS)

@@ -26,8 +26,9 @@ MAX_TEXT = 512
 MAX_ENTRIES = 64
 
 #: Control operations this client knows (v1.0); others are answered ``unknown_op`` by the server.
+#: Must equal protocol.messages.CONTROL_OPS (tests/test_c4d_core_wire.py checks it).
 CONTROL_OPS = ("set_option", "calibrate_neutral", "record_start", "record_stop", "set_markers", "set_mode",
-               "get_status", "preview")
+               "get_status", "preview", "sample_marker")
 
 
 class IncompatibleVersion(DecodeError):
