@@ -55,3 +55,21 @@ class Source(Protocol):
 
     def rewind(self) -> bool:
         """Go back to the start (for --loop); False when the source cannot."""
+
+
+class SourceBase:
+    """The ``fps`` and ``size`` properties of a :class:`Source`, read from ``_fps`` and ``_size``.
+
+    The built-in sources inherit it and keep those two attributes up to date themselves.
+    """
+
+    _fps: float
+    _size: tuple[int, int]
+
+    @property
+    def fps(self) -> float:
+        return self._fps
+
+    @property
+    def size(self) -> tuple[int, int]:
+        return self._size

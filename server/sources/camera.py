@@ -7,12 +7,12 @@ import time
 
 import cv2
 
-from .base import SourceError, SourceFrame
+from .base import SourceBase, SourceError, SourceFrame
 
 log = logging.getLogger(__name__)
 
 
-class CameraSource:
+class CameraSource(SourceBase):
     """A live camera.  ``read`` blocks until the camera delivers (it paces itself)."""
 
     live = True
@@ -58,14 +58,6 @@ class CameraSource:
         if self._cap is not None:
             self._cap.release()
             self._cap = None
-
-    @property
-    def fps(self) -> float:
-        return self._fps
-
-    @property
-    def size(self) -> tuple[int, int]:
-        return self._size
 
     def rewind(self) -> bool:
         return False

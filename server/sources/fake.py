@@ -14,10 +14,10 @@ import time
 
 import numpy as np
 
-from .base import SourceError, SourceFrame
+from .base import SourceBase, SourceError, SourceFrame
 
 
-class FakeSource:
+class FakeSource(SourceBase):
     def __init__(self, width: int = 160, height: int = 120, fps: float = 30.0, *, n_frames: int | None = None,
                  live: bool = True, raise_on: set[int] | frozenset[int] = frozenset(),
                  description: str = "fake") -> None:
@@ -73,11 +73,3 @@ class FakeSource:
     def rewind(self) -> bool:
         self._index = 0
         return True
-
-    @property
-    def fps(self) -> float:
-        return self._fps
-
-    @property
-    def size(self) -> tuple[int, int]:
-        return self._size

@@ -7,14 +7,14 @@ from pathlib import Path
 
 import cv2
 
-from .base import SourceError, SourceFrame
+from .base import SourceBase, SourceError, SourceFrame
 
 log = logging.getLogger(__name__)
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".pgm", ".ppm"}
 
 
-class FolderSource:
+class FolderSource(SourceBase):
     live = False
     self_paced = False
 
@@ -56,11 +56,3 @@ class FolderSource:
     def rewind(self) -> bool:
         self._index = 0
         return True
-
-    @property
-    def fps(self) -> float:
-        return self._fps
-
-    @property
-    def size(self) -> tuple[int, int]:
-        return self._size

@@ -8,10 +8,10 @@ from __future__ import annotations
 
 import time
 
-from .base import SourceError, SourceFrame
+from .base import SourceBase, SourceError, SourceFrame
 
 
-class SyntheticSource:
+class SyntheticSource(SourceBase):
     live = False
     self_paced = True
 
@@ -60,11 +60,3 @@ class SyntheticSource:
 
     def rewind(self) -> bool:
         return False
-
-    @property
-    def fps(self) -> float:
-        return self._fps
-
-    @property
-    def size(self) -> tuple[int, int]:
-        return self._size

@@ -6,10 +6,10 @@ from pathlib import Path
 
 import cv2
 
-from .base import SourceError, SourceFrame
+from .base import SourceBase, SourceError, SourceFrame
 
 
-class VideoSource:
+class VideoSource(SourceBase):
     live = False
     self_paced = False
 
@@ -56,11 +56,3 @@ class VideoSource:
             self.open()  # some backends cannot seek: re-open instead
         self._index = 0
         return True
-
-    @property
-    def fps(self) -> float:
-        return self._fps
-
-    @property
-    def size(self) -> tuple[int, int]:
-        return self._size
