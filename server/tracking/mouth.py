@@ -20,7 +20,8 @@
    (teeth, the dark gap, the line between closed lips: colour below the skin's) is excluded
    from both searches (besides the run at the middle line, every row clearly below the
    skin's colour within reach of the hull: teeth and the dark gap around a tongue that fills
-   the middle), the outermost strong edge wins (lip->teeth is often the strongest)
+   the middle), the outermost strong edge wins (lip->teeth is often the strongest; an edge
+   weaker than ``EDGE_MIN`` skin spreads per row is noise and never a candidate)
    and the lip colour must hold between the edge and the interior (no philtrum / chin
    edges; with no interior run near the middle, e.g. a red tongue filling an open mouth,
    between the edge and the lip blob's hull); the corners are the extreme lip pixels (centroid of the three extreme ones each
@@ -74,6 +75,11 @@ OUTER_FRAC = 0.5
 #: about half a lip's height) of the middle line; the outer top is searched above it and the
 #: outer bottom below it, never inside it
 INTERIOR_REACH = 0.03
+#: an edge is a lip boundary candidate only if its colour changes by at least this many skin
+#: spreads per work row: weaker steps are skin texture / noise, and with the outermost rule a
+#: noise step at the end of the search (the chin shadow under a pale lower lip, whose a*
+#: barely differs from the skin's) would win; flat over 0.3-0.8 on all clips
+EDGE_MIN = 0.5
 
 
 def _spread(a: np.ndarray) -> float:
@@ -275,10 +281,10 @@ class MouthDetector:
         up = (ys >= ytop - wy0 - reach) & (ys <= top_end)
         dn = (ys >= bot_start) & (ys <= ybot - wy0 + reach)
         if up.any():
-            cand = up & peak & (grad > 0) & (grad >= OUTER_FRAC * grad[up].max())
+            cand = up & peak & (grad >= EDGE_MIN) & (grad >= OUTER_FRAC * grad[up].max())
             ytop = wy0 + _vertex(grad, int(ys[cand][0] if cand.any() else ys[up][np.argmax(grad[up])]))
         if dn.any():
-            cand = dn & trough & (grad_b < 0) & (grad_b <= OUTER_FRAC * grad_b[dn].min())
+            cand = dn & trough & (grad_b <= -EDGE_MIN) & (grad_b <= OUTER_FRAC * grad_b[dn].min())
             ybot = wy0 + _vertex(grad_b, int(ys[cand][-1] if cand.any() else ys[dn][np.argmin(grad_b[dn])]))
         return ytop, ybot
 
