@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import time
 from collections.abc import Callable
 from typing import Any, ContextManager
 
@@ -13,13 +14,22 @@ from .connection import (
     ClientConnection, ConnectionState, ControlAnswered, Event, Fatal, FrameReceived, HelloReceived, Stale,
     StateReceived, Stats, ServerErrorReceived,
 )
-from .errors import FaceRelayError
+from .errors import ConnectionLost, FaceRelayError
 from .frame import Frame, Layout, ServerState
 from .url import ServerURL, parse_url
 
 log = logging.getLogger("facerelay")
 
 StateCallback = Callable[[ConnectionState], Any]
+
+#: longest wait in the receive loop (keeps timers and close responsive)
+POLL = 0.1
+#: a connection that lasted this long after its hello resets the back-off
+STABLE_AFTER = 1.0
+
+
+def _stable(hello_at: float | None) -> bool:
+    return hello_at is not None and time.monotonic() - hello_at >= STABLE_AFTER
 
 
 class ClientBase:
@@ -43,6 +53,10 @@ class ClientBase:
         self._connected_once = False
         #: the error that stopped the client (VersionMismatch, ServerError, ConnectionLost), if any
         self.error: FaceRelayError | None = None
+        #: futures (asyncio or concurrent.futures) of the control requests waiting for an answer, by id
+        self._waiters: dict[int, Any] = {}
+        #: why the last connection ended ("" before any)
+        self._last_error = ""
 
     # ---- public read-only state ------------------------------------------------------------------
 
@@ -77,7 +91,8 @@ class ClientBase:
 
     # ---- hooks -----------------------------------------------------------------------------------
 
-    def _resolve(self, answer: ControlAnswered) -> None:
+    def _stop(self, exc: FaceRelayError) -> None:
+        """Give up: record ``exc`` as ``self.error``, fail the waiters, wake readers, state CLOSED."""
         raise NotImplementedError
 
     def _frame_pushed(self, frame: Frame) -> None:
@@ -87,6 +102,37 @@ class ClientBase:
         """Called after a (re)connection's hello."""
 
     # ---- shared logic ----------------------------------------------------------------------------
+
+    def _resolve(self, answer: ControlAnswered) -> None:
+        fut = self._waiters.pop(answer.request_id, None)
+        if fut is None or fut.done():
+            return
+        if answer.error is not None:
+            fut.set_exception(answer.error)
+        else:
+            fut.set_result(answer.result or {})
+
+    def _fail_waiters(self, exc: FaceRelayError) -> None:
+        for fut in self._waiters.values():
+            if not fut.done():
+                fut.set_exception(exc)
+        self._waiters.clear()
+
+    def _connection_ended(self, reason: str, was_connected: bool, failures: int) -> int | None:
+        """A connection ended (not by close): the new failure count for the back-off delay, or None
+        when the client gave up (reconnect disabled, back-off exhausted; ``_stop`` was called)."""
+        self._last_error = reason
+        log.warning("facerelay %s: connection lost: %s", self.url.url, reason)
+        # a connection that got its hello and lasted resets the back-off; a flapping one does not
+        failures = 0 if was_connected else failures + 1
+        if not self.config.reconnect:
+            self._stop(ConnectionLost(f"connection to {self.url.url} lost: {reason} (reconnect disabled)"))
+            return None
+        if self.config.backoff.gives_up(failures):
+            self._stop(ConnectionLost(f"gave up on {self.url.url} after {failures} attempts: {reason}"))
+            return None
+        self._set_state(ConnectionState.RECONNECTING if self._connected_once else ConnectionState.CONNECTING)
+        return failures
 
     def _set_state(self, state: ConnectionState) -> None:
         if state == self._state:

@@ -9,24 +9,14 @@ from collections.abc import AsyncIterator, Generator
 from types import TracebackType
 from typing import Any
 
-from .._base import ClientBase, StateCallback
+from .._base import POLL, ClientBase, StateCallback, _stable
 from .. import _control
-from ..connection import ConnectionState, ControlAnswered
+from ..connection import ConnectionState
 from ..errors import ClientClosed, ConnectionLost, FaceRelayError
 from ..frame import Frame
 from .transport import open_transport
 
 log = logging.getLogger("facerelay")
-
-#: longest wait in the receive loop (keeps timers and close responsive)
-POLL = 0.1
-#: a connection that lasted this long after its hello resets the back-off
-STABLE_AFTER = 1.0
-
-
-def _stable(hello_at: float | None) -> bool:
-    return hello_at is not None and time.monotonic() - hello_at >= STABLE_AFTER
-
 
 class AsyncClient(ClientBase):
     """A FaceRelay client on an asyncio event loop, with automatic reconnection.
@@ -41,7 +31,6 @@ class AsyncClient(ClientBase):
         self._task: asyncio.Task[None] | None = None
         self._ready: asyncio.Future[None] | None = None
         self._frame_event: asyncio.Event | None = None
-        self._waiters: dict[int, asyncio.Future[dict[str, Any]]] = {}
         self._transport: Any = None
         self._closing = False
 
@@ -70,8 +59,6 @@ class AsyncClient(ClientBase):
             await self.close()
             raise
         return self
-
-    _last_error: str = ""
 
     async def close(self) -> None:
         """Stop: unsubscribe (UDP), close the socket, end the background task, wake every waiter."""
@@ -206,15 +193,6 @@ class AsyncClient(ClientBase):
 
     # ---- internals -------------------------------------------------------------------------------
 
-    def _resolve(self, answer: ControlAnswered) -> None:
-        fut = self._waiters.pop(answer.request_id, None)
-        if fut is None or fut.done():
-            return
-        if answer.error is not None:
-            fut.set_exception(answer.error)
-        else:
-            fut.set_result(answer.result or {})
-
     def _frame_pushed(self, frame: Frame) -> None:
         if self._frame_event is not None:
             self._frame_event.set()
@@ -222,12 +200,6 @@ class AsyncClient(ClientBase):
     def _connected(self) -> None:
         if self._ready is not None and not self._ready.done():
             self._ready.set_result(None)
-
-    def _fail_waiters(self, exc: FaceRelayError) -> None:
-        for fut in self._waiters.values():
-            if not fut.done():
-                fut.set_exception(exc)
-        self._waiters.clear()
 
     def _stop(self, exc: FaceRelayError) -> None:
         self.error = exc
@@ -271,17 +243,10 @@ class AsyncClient(ClientBase):
                             log.debug("error closing the transport", exc_info=True)
                 if self._closing:
                     return
-                self._last_error = reason
-                log.warning("facerelay %s: connection lost: %s", self.url.url, reason)
-                # a connection that got its hello and lasted resets the back-off; a flapping one does not
-                failures = 0 if was_connected else failures + 1
-                if not self.config.reconnect:
-                    self._stop(ConnectionLost(f"connection to {self.url.url} lost: {reason} (reconnect disabled)"))
+                next_failures = self._connection_ended(reason, was_connected, failures)
+                if next_failures is None:
                     return
-                if backoff.gives_up(failures):
-                    self._stop(ConnectionLost(f"gave up on {self.url.url} after {failures} attempts: {reason}"))
-                    return
-                self._set_state(ConnectionState.RECONNECTING if self._connected_once else ConnectionState.CONNECTING)
+                failures = next_failures
                 await asyncio.sleep(backoff.delay(failures))
         except asyncio.CancelledError:
             pass

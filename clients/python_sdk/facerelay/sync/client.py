@@ -11,21 +11,14 @@ from types import TracebackType
 from typing import Any
 
 from .. import _control
-from .._base import ClientBase, StateCallback
-from ..connection import ConnectionState, ControlAnswered
+from .._base import POLL, ClientBase, StateCallback, _stable
+from ..connection import ConnectionState
 from ..errors import ClientClosed, ConnectionLost, FaceRelayError
 from ..frame import Frame
 from .transport import open_transport
 
 log = logging.getLogger("facerelay")
 
-POLL = 0.1
-#: a connection that lasted this long after its hello resets the back-off
-STABLE_AFTER = 1.0
-
-
-def _stable(hello_at: float | None) -> bool:
-    return hello_at is not None and time.monotonic() - hello_at >= STABLE_AFTER
 FrameCallback = Callable[[Frame], Any]
 
 
@@ -48,9 +41,7 @@ class Client(ClientBase):
         self._thread: threading.Thread | None = None
         self._stop_flag = threading.Event()
         self._ready = threading.Event()
-        self._waiters: dict[int, Future[dict[str, Any]]] = {}
         self._transport: Any = None
-        self._last_error = ""
 
     # ---- life ------------------------------------------------------------------------------------
 
@@ -187,26 +178,11 @@ class Client(ClientBase):
 
     # ---- internals -------------------------------------------------------------------------------
 
-    def _resolve(self, answer: ControlAnswered) -> None:
-        fut = self._waiters.pop(answer.request_id, None)
-        if fut is None or fut.done():
-            return
-        if answer.error is not None:
-            fut.set_exception(answer.error)
-        else:
-            fut.set_result(answer.result or {})
-
     def _frame_pushed(self, frame: Frame) -> None:
         self._cond.notify_all()
 
     def _connected(self) -> None:
         self._ready.set()
-
-    def _fail_waiters(self, exc: FaceRelayError) -> None:
-        for fut in self._waiters.values():
-            if not fut.done():
-                fut.set_exception(exc)
-        self._waiters.clear()
 
     def _stop(self, exc: FaceRelayError) -> None:
         with self._cond:
@@ -260,17 +236,10 @@ class Client(ClientBase):
                             log.debug("error closing the transport", exc_info=True)
                 if self._stop_flag.is_set():
                     return
-                self._last_error = reason
-                log.warning("facerelay %s: connection lost: %s", self.url.url, reason)
-                # a connection that got its hello and lasted resets the back-off; a flapping one does not
-                failures = 0 if was_connected else failures + 1
-                if not self.config.reconnect:
-                    self._stop(ConnectionLost(f"connection to {self.url.url} lost: {reason} (reconnect disabled)"))
+                next_failures = self._connection_ended(reason, was_connected, failures)
+                if next_failures is None:
                     return
-                if backoff.gives_up(failures):
-                    self._stop(ConnectionLost(f"gave up on {self.url.url} after {failures} attempts: {reason}"))
-                    return
-                self._set_state(ConnectionState.RECONNECTING if self._connected_once else ConnectionState.CONNECTING)
+                failures = next_failures
                 if self._stop_flag.wait(backoff.delay(failures)):
                     return
         except FaceRelayError as exc:  # Fatal: version mismatch, unauthorized
