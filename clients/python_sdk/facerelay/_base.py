@@ -14,7 +14,7 @@ from .connection import (
     ClientConnection, ConnectionState, ControlAnswered, Event, Fatal, FrameReceived, HelloReceived, Stale,
     StateReceived, Stats, ServerErrorReceived,
 )
-from .errors import ConnectionLost, FaceRelayError
+from .errors import ClientClosed, ConnectionLost, FaceRelayError
 from .frame import Frame, Layout, ServerState
 from .url import ServerURL, parse_url
 
@@ -117,6 +117,18 @@ class ClientBase:
             if not fut.done():
                 fut.set_exception(exc)
         self._waiters.clear()
+
+    def _next_buffered(self, closed: Callable[[], bool]) -> Frame | None:
+        """The next buffered frame; else raise the stopping error, or ClientClosed when ``closed()``;
+        else None (the caller waits)."""
+        frame = self._buffer.pop()
+        if frame is not None:
+            return frame
+        if self.error is not None:
+            raise self.error
+        if closed():
+            raise ClientClosed("the client was closed")
+        return None
 
     def _connection_ended(self, reason: str, was_connected: bool, failures: int) -> int | None:
         """A connection ended (not by close): the new failure count for the back-off delay, or None

@@ -112,13 +112,9 @@ class AsyncClient(ClientBase):
         if event is None:
             raise RuntimeError("client not started: use 'async with facerelay.connect(url)' or await start()")
         while True:
-            frame = self._buffer.pop()
+            frame = self._next_buffered(lambda: self._closing)
             if frame is not None:
                 return frame
-            if self.error is not None:
-                raise self.error
-            if self._closing:
-                raise ClientClosed("the client was closed")
             event.clear()
             if timeout is None:
                 await event.wait()

@@ -106,13 +106,9 @@ class Client(ClientBase):
         end = None if timeout is None else time.monotonic() + timeout
         with self._cond:
             while True:
-                frame = self._buffer.pop()
+                frame = self._next_buffered(self._stop_flag.is_set)
                 if frame is not None:
                     return frame
-                if self.error is not None:
-                    raise self.error
-                if self._stop_flag.is_set():
-                    raise ClientClosed("the client was closed")
                 left = None if end is None else end - time.monotonic()
                 if left is not None and left <= 0:
                     raise TimeoutError(f"no frame within {timeout:g} s")
