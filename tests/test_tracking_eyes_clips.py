@@ -7,41 +7,28 @@ so that regressions fail; they are not the targets.
 
 from __future__ import annotations
 
-import json
-import sys
-
-import cv2
 import numpy as np
 import pytest
 
+from _scoring import score_clips
 from server.tracking.config import TrackerConfig
 from server.tracking.pipeline import Tracker
+from server.tracking.result import TrackResult
 
 N_FRAMES = 100  # per clip, consecutive (the pupil prior is temporal)
 
 
-def _measure(shared_data, shared_eval) -> tuple[dict[str, float], dict[str, float]]:
-    sys.path.insert(0, str(shared_eval))
-    import score  # type: ignore[import-not-found]
+def _eye_region(i: int, r: TrackResult) -> dict:
+    """Unrounded eye-region points only (pupils, brows, eye corners)."""
+    pts = {k: [p.x, p.y] for k, p in r.points.items() if k.startswith(("pupil_", "brow_", "eye_"))}
+    return {"face": list(r.face) if r.face else None, "points": pts}
 
+
+def _measure(shared_data, shared_eval) -> tuple[dict[str, float], dict[str, float]]:
     errs: dict[str, list[float]] = {"pupils": [], "brows": [], "eyes": []}
     rs: dict[str, list[float]] = {"brow": [], "gaze": [], "roll": []}
-    for ref_path in sorted((shared_data / "reference").glob("*.json")):
-        ref = json.loads(ref_path.read_text())
-        ref["frames"] = ref["frames"][:N_FRAMES]
-        cap = cv2.VideoCapture(str(shared_data / "clips" / f"{ref_path.stem}.mp4"))
-        tracker = Tracker(TrackerConfig(postprocess=False))
-        pred = {}
-        for i in range(N_FRAMES):
-            ok, frame = cap.read()
-            if not ok:
-                break
-            r = tracker.process(frame, i / ref["fps"])
-            pts = {k: [p.x, p.y] for k, p in r.points.items()
-                   if k.startswith(("pupil_", "brow_", "eye_"))}
-            pred[i] = {"face": list(r.face) if r.face else None, "points": pts}
-        cap.release()
-        c = score.score_clip(ref, pred)
+    for c in score_clips(shared_data, shared_eval, N_FRAMES, lambda: Tracker(TrackerConfig(postprocess=False)),
+                         _eye_region):
         for g in errs:
             errs[g] += c["errs"][g]
         for k in rs:

@@ -7,14 +7,10 @@ r mouth_open 0.75, r mouth_wide 0.68 (targets 0.05 / 0.95 / 0.85 not met yet).
 
 from __future__ import annotations
 
-import json
-import sys
-
-import cv2
 import numpy as np
 import pytest
 
-from server.cli.track import result_row
+from _scoring import score_clips
 from server.tracking.config import TrackerConfig
 from server.tracking.pipeline import Tracker
 
@@ -23,26 +19,10 @@ N_FRAMES = 150  # per clip
 
 @pytest.mark.data
 def test_mouth_accuracy_floors_on_real_clips(shared_data, shared_eval) -> None:
-    sys.path.insert(0, str(shared_eval))
-    import score  # type: ignore[import-not-found]
-
     errs: list[float] = []
     r_open: list[float] = []
     r_wide: list[float] = []
-    for ref_path in sorted((shared_data / "reference").glob("*.json")):
-        ref = json.loads(ref_path.read_text())
-        ref["frames"] = ref["frames"][:N_FRAMES]
-        cap = cv2.VideoCapture(str(shared_data / "clips" / f"{ref_path.stem}.mp4"))
-        tracker = Tracker(TrackerConfig(postprocess=False))
-        pred = {}
-        for i in range(N_FRAMES):
-            ok, frame = cap.read()
-            if not ok:
-                break
-            row = result_row(i, tracker.process(frame, i / ref["fps"]))
-            pred[i] = {"face": row["face"], "points": {k: v for k, v in row["points"].items() if v is not None}}
-        cap.release()
-        c = score.score_clip(ref, pred)
+    for c in score_clips(shared_data, shared_eval, N_FRAMES, lambda: Tracker(TrackerConfig(postprocess=False))):
         errs += c["errs"]["mouth"]
         # a clip whose reference barely moves gives r = None (not averaged, as in score.py)
         if c["r"]["mouth_open"] is not None:

@@ -1,0 +1,49 @@
+"""Clip-floor helper: run a tracker over the first frames of every real clip, score with ../shared/eval.
+
+Used by the accuracy-floor tests (test_tracking_clips.py, test_tracking_eyes_clips.py,
+test_tracking_mouth_clips.py); each decides which tracker to run and what to predict.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import cv2
+
+from server.cli.track import result_row
+from server.tracking.pipeline import Tracker
+from server.tracking.result import TrackResult
+
+#: (frame index, tracker result) -> the scorer's prediction for that frame ({"face", "points"})
+Predict = Callable[[int, TrackResult], dict[str, Any]]
+
+
+def row_prediction(index: int, result: TrackResult) -> dict[str, Any]:
+    """The prediction as ``server track`` writes it (rounded), points the tracker did not find left out."""
+    row = result_row(index, result)
+    return {"face": row["face"], "points": {k: v for k, v in row["points"].items() if v is not None}}
+
+
+def score_clips(shared_data: Path, shared_eval: Path, n_frames: int, make_tracker: Callable[[], Tracker],
+                predict: Predict = row_prediction) -> Iterator[dict[str, Any]]:
+    """``score.score_clip`` of each clip (name order) on its first ``n_frames`` frames, a fresh tracker each."""
+    sys.path.insert(0, str(shared_eval))
+    import score  # type: ignore[import-not-found]
+
+    for ref_path in sorted((shared_data / "reference").glob("*.json")):
+        ref = json.loads(ref_path.read_text())
+        ref["frames"] = ref["frames"][:n_frames]
+        cap = cv2.VideoCapture(str(shared_data / "clips" / f"{ref_path.stem}.mp4"))
+        tracker = make_tracker()
+        pred = {}
+        for i in range(n_frames):
+            ok, frame = cap.read()
+            if not ok:
+                break
+            pred[i] = predict(i, tracker.process(frame, i / ref["fps"]))
+        cap.release()
+        yield score.score_clip(ref, pred)
