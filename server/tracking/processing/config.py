@@ -56,6 +56,13 @@ class ProcessingConfig(BaseModel):
         description="cut-off of the pupils' speed estimate, Hz (high: the speed responds within a frame); the "
                     "pupils' speed is the norm of their mean head-relative velocity (conjugate eye movement), "
                     "so independent detector noise averages down")
+    ipd_tau_s: float = Field(
+        0.0, ge=0.0, le=60.0,
+        description="time constant (s) with which the modelled inter-pupil distance relaxes to the detected one; "
+                    "frame to frame it follows the face scale (the brows' horizontal spans), so the pupil "
+                    "detectors' noise does not enter the signals divided by the IPD (server/tracking/"
+                    "pupil_model.py); 0 (default: it costs r brow on lp_d3 and ~0.01 r gaze; 0.5 gains r mouth_wide "
+                    "+0.03) or smoothing 'none' = the detected IPD as it is")
     d_cutoff: float = Field(1.0, gt=0.0, le=100.0, description="cutoff of the One-Euro speed estimate, Hz")
     # Memory buffer (paper 3.3.6): moving average of the last N samples.
     buffer_size: int = Field(5, ge=1, le=120, description="memory-buffer length in frames")

@@ -23,6 +23,7 @@ from server.tracking.processing.filters import FilterEvents, OneEuroFilter, Poin
 from server.tracking.processing.fixation import Fixation
 from server.tracking.processing.motion import IDENTITY, box_motion, head_motion
 from server.tracking.processing.neutral import FACE_W_PER_IPD, Neutral, NeutralAccumulator, population_neutral
+from server.tracking.pupil_model import PupilModel
 from server.tracking.result import PointObs, TrackResult
 
 log = logging.getLogger(__name__)
@@ -42,7 +43,7 @@ _PUPILS = np.array([name in ("pupil_l", "pupil_r") for name in POINT_NAMES])
 #: from the face box, so they must not be opened by a saccade)
 _FEATURE_GROUPS = np.array([0 if name.startswith(("pupil", "brow")) else 1 if name.startswith("mouth") else 2
                             for name in POINT_NAMES], dtype=np.int64)
-_LIVE_OPTIONS = {"marker_min_cutoff", "motion_noise_sigmas"}  # read from self.config every frame
+_LIVE_OPTIONS = {"marker_min_cutoff", "motion_noise_sigmas", "ipd_tau_s"}  # read from self.config every frame
 
 
 class PostProcessor:
@@ -60,6 +61,7 @@ class PostProcessor:
         self._prev_obs = np.full((_N, 2), np.nan)  # last frame's usable observations (head motion)
         self._prev_face: tuple[float, float, float, float] | None = None
         self.motion_source = "none"  # how the last frame's head motion was estimated
+        self._ipd = PupilModel()  # opt-in (ipd_tau_s > 0): IPD following the face scale (server/tracking/pupil_model.py)
         self._build()
 
     # ------------------------------------------------------------------ state
@@ -76,6 +78,7 @@ class PostProcessor:
         self._fix.reset()
         self._prev_obs[:] = np.nan
         self._prev_face = None
+        self._ipd.reset()
         self.relative, self.frame, self.features = {}, None, {}
 
     def _accumulate_events(self) -> None:
@@ -189,7 +192,6 @@ class PostProcessor:
         self._fix.store(step.accept, smooth, face_c, scale)
 
         points: dict[str, PointObs] = {}
-        pix: dict[str, tuple[float, float]] = {}
         for i in np.flatnonzero(step.accept | step.held):
             name = POINT_NAMES[i]
             if step.accept[i]:
@@ -199,7 +201,10 @@ class PostProcessor:
             if not (math.isfinite(x) and math.isfinite(y)):
                 continue
             points[name] = PointObs(float(x), float(y), float(c), ok)
-            pix[name] = (float(x), float(y))
+        if self.config.ipd_tau_s > 0 and self.config.smoothing != "none":  # "none": the detector's points
+            self._ipd.tau_s = float(self.config.ipd_tau_s)
+            points = self._ipd.update(points, t)
+        pix = {name: (p.x, p.y) for name, p in points.items()}
 
         self.frame = face_frame(points)
         self.relative = {} if self.frame is None else {n: self.frame.to_face(*p) for n, p in pix.items()}
