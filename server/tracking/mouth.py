@@ -20,7 +20,9 @@
    (teeth, the dark gap, the line between closed lips: colour below the skin's) is excluded
    from both searches (besides the run at the middle line, every row clearly below the
    skin's colour within reach of the hull: teeth and the dark gap around a tongue that fills
-   the middle), the outermost strong edge wins (lip->teeth is often the strongest; an edge
+   the middle; and teeth, middle-column rows much brighter than the lips with chroma below
+   the skin's, median over 5 columns: the upper lip's outer edge lies above the band, the
+   lower lip's below it, a red tongue between is interior), the outermost strong edge wins (lip->teeth is often the strongest; an edge
    weaker than ``EDGE_MIN`` skin spreads per row is noise and never a candidate)
    and the lip colour must hold between the edge and the interior (no philtrum / chin
    edges; with no interior run near the middle, e.g. a red tongue filling an open mouth,
@@ -80,6 +82,9 @@ INTERIOR_REACH = 0.03
 #: noise step at the end of the search (the chin shadow under a pale lower lip, whose a*
 #: barely differs from the skin's) would win; flat over 0.3-0.8 on all clips
 EDGE_MIN = 0.5
+#: teeth: middle-column rows (median over 2 TEETH_COLS + 1 columns) brighter than the lips'
+#: median by TEETH_L lightness spreads and below the skin's chroma by TEETH_C chroma spreads
+TEETH_COLS, TEETH_L, TEETH_C = 2, 1.5, 1.5
 
 
 def _spread(a: np.ndarray) -> float:
@@ -192,7 +197,8 @@ class MouthDetector:
         # (spreads from every other row and column of the window: a quarter of the work)
         red = red * (1.0 / _spread(red[::2, wx0:wx1:2]))
         light = light * (1.0 / _spread(light[::2, wx0:wx1:2]))
-        ytop, ybot = self._edges(red - light, red, z, midx, ytop, ybot, wx0, wy0, U)
+        teeth = self._teeth_rows(lab[wy0 - r0:wy1 - r0], sel, midx, wx0, wx1)
+        ytop, ybot = self._edges(red - light, red, z, midx, ytop, ybot, wx0, wy0, U, teeth)
         near = np.abs(allp[:, 1] - 0.5 * (ytop + ybot)) < CORNER_BAND * U + 0.5 * max(0.0, ybot - ytop) * 0.5
         if near.sum() >= 6:
             band = allp[near]
@@ -218,7 +224,8 @@ class MouthDetector:
 
     @staticmethod
     def _edges(top_map: np.ndarray, bot_map: np.ndarray, z: np.ndarray, midx: float, ytop: float,
-               ybot: float, wx0: int, wy0: int, U: float) -> tuple[float, float]:
+               ybot: float, wx0: int, wy0: int, U: float, teeth: np.ndarray | None = None
+               ) -> tuple[float, float]:
         """Outer lip edges on the vertical profile of the colour map through the mouth middle.
 
         The hull's top/bottom only bracket the lips (a pale philtrum or a flushed chin can join
@@ -264,6 +271,14 @@ class MouthDetector:
                 top_end, bot_start = min(top_end, float(deep[0])), max(bot_start, float(deep[-1]))
                 ytop, ybot = min(ytop, wy0 + float(deep[0])), max(ybot, wy0 + float(deep[-1]))
                 found = True
+        if teeth is not None:
+            # teeth (bright, low chroma) are interior: the upper lip's outer edge lies above
+            # the band, the lower lip's below it (a red tongue between is interior too)
+            tt = np.nonzero(teeth & (ys > ytop - wy0 - reach) & (ys < ybot - wy0 + reach))[0]
+            if tt.size:
+                top_end, bot_start = min(top_end, float(tt[0])), max(bot_start, float(tt[-1]))
+                ytop, ybot = min(ytop, wy0 + float(tt[0])), max(ybot, wy0 + float(tt[-1]))
+                found = True
         peak = np.zeros(prof.size, bool)
         peak[1:-1] = (grad[1:-1] >= grad[:-2]) & (grad[1:-1] >= grad[2:])
         trough = np.zeros(prof.size, bool)
@@ -287,6 +302,25 @@ class MouthDetector:
             cand = dn & trough & (grad_b <= -EDGE_MIN) & (grad_b <= OUTER_FRAC * grad_b[dn].min())
             ybot = wy0 + _vertex(grad_b, int(ys[cand][-1] if cand.any() else ys[dn][np.argmin(grad_b[dn])]))
         return ytop, ybot
+
+    @staticmethod
+    def _teeth_rows(lab: np.ndarray, sel: np.ndarray, midx: float, wx0: int, wx1: int) -> np.ndarray:
+        """Rows of the window whose middle columns show teeth: much brighter than the lips, chroma below the skin's.
+
+        ``lab`` is the window's rows (all columns), ``sel`` the lip blob mask of the window.
+        The median over the middle columns (TEETH_COLS each side) is robust to one dark gap.
+        """
+        win = lab[:, wx0:wx1]
+        sub = win[::2, ::2]  # skin statistics from a quarter of the window
+        s_l = _spread(sub[:, :, 0])
+        chroma_sub = np.hypot(sub[:, :, 1] - 128.0, sub[:, :, 2] - 128.0)
+        c_skin, s_c = float(np.median(chroma_sub)), _spread(chroma_sub)
+        l_lip = float(np.median(win[:, :, 0][sel])) if sel.any() else float(np.median(sub[:, :, 0]))
+        c = int(round(midx)) - wx0
+        mc = win[:, max(0, c - TEETH_COLS):min(win.shape[1], c + TEETH_COLS + 1)]
+        lp = np.median(mc[:, :, 0], axis=1)
+        cp = np.median(np.hypot(mc[:, :, 1] - 128.0, mc[:, :, 2] - 128.0), axis=1)
+        return (lp > l_lip + TEETH_L * s_l) & (cp < c_skin - TEETH_C * s_c)
 
     @staticmethod
     def _subpixel_x(z: np.ndarray, zt: float, ext: np.ndarray, step: int, wx0: int, wy0: int
