@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from server.tracking.brows import BrowDetector
+from server.tracking.brows import BROW_HALF, MID_LIFT, BrowDetector
 from server.tracking.result import PointObs
 
 W = H = 400
@@ -36,7 +36,9 @@ def _face(brow_up: float, thick: float = 0.10, extra_up: float | None = None,
 
 
 def _mid_up(out: dict[str, PointObs], side: str) -> float:
-    return (PUPILS[f"pupil_{side}"].y - out[f"brow_{side}_mid"].y) / IPD
+    """The dark band's centre height above the pupil (IPD) under the mid point: the mid
+    point itself lies MID_LIFT half thicknesses above it (the landmark definition)."""
+    return (PUPILS[f"pupil_{side}"].y - out[f"brow_{side}_mid"].y) / IPD - MID_LIFT * BROW_HALF
 
 
 def test_mid_height_follows_sub_pixel_shifts() -> None:

@@ -9,7 +9,7 @@ import math
 import cv2
 import numpy as np
 
-from server.tracking.brows import INNER_AT, OUTER_AT, BrowDetector
+from server.tracking.brows import BROW_HALF, INNER_AT, MID_LIFT, OUTER_AT, BrowDetector
 from server.tracking.result import PointObs
 
 W = H = 400
@@ -63,7 +63,8 @@ def test_ends_are_pulled_half_way_to_the_population_positions() -> None:
         assert abs(d_in - 0.5 * (-0.18 + INNER_AT)) < 0.04, (side, d_in)
         assert abs(d_out - 0.5 * (0.48 + OUTER_AT)) < 0.04, (side, d_out)
         assert d_in < _along(out, f"brow_{side}_mid", cx) < d_out
-        for k, up in (("inner", 0.30), ("mid", 0.30), ("outer", 0.25)):  # centre line; tail's lower edge
+        # centre line; mid lifted MID_LIFT half thicknesses above it; tail's lower edge
+        for k, up in (("inner", 0.30), ("mid", 0.30 + MID_LIFT * BROW_HALF), ("outer", 0.25)):
             assert abs((EYE_Y - out[f"brow_{side}_{k}"].y) / IPD - up) < 0.03, (k, out)
 
 

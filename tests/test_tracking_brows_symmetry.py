@@ -6,7 +6,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from server.tracking.brows import BrowDetector
+from server.tracking.brows import BROW_HALF, MID_LIFT, BrowDetector
 from server.tracking.result import PointObs
 
 W = H = 400
@@ -29,7 +29,9 @@ def _face(bands: dict[float, list[tuple[float, int]]]) -> np.ndarray:
 
 
 def _up(out: dict[str, PointObs], side: str) -> float:
-    return (EYE_Y - out[f"brow_{side}_mid"].y) / IPD
+    """The band centre's height above the eye (IPD) under the mid point (which lies
+    MID_LIFT half thicknesses above it)."""
+    return (EYE_Y - out[f"brow_{side}_mid"].y) / IPD - MID_LIFT * BROW_HALF
 
 
 def test_one_sided_distractor_loses_to_the_symmetric_brow() -> None:

@@ -31,7 +31,9 @@ all frames of four faces).
   column band there, searched within half a brow thickness of the blob's centre line
   (band-weighted mean row per column): brow raise is a few pixels, the height must not
   jump with single pixels of the blob; the outer point's y is the band's lower edge there
-  (the rising edge alone: the tail thins and droops into its end).
+  (the rising edge alone: the tail thins and droops into its end); the mid point is then
+  lifted MID_LIFT half brow thicknesses up the face (the reference's arch point lies above
+  the band centre on every face; the temporal prior keeps the unlifted band centre).
 """
 
 from __future__ import annotations
@@ -68,6 +70,10 @@ END_WEIGHT = 0.5
 #: (the mid lies between both ends, one end's pick error moves it by only a third; the
 #: eye centre it would otherwise hang on lags or follows gaze on the first frames)
 MID_END_WEIGHT = 0.75
+#: the reference mid point lies above the dark band's centre by this fraction of the brow's
+#: half thickness (its y bias without the lift: +0.01..+0.06 IPD on each side of each of four
+#: faces, mean +0.034 = 0.75 half thicknesses): a landmark-definition offset, not a fit
+MID_LIFT = 0.7
 #: the mid point's height is measured in a column band of this half width (IPD)
 MID_HALF_W = 0.06
 #: candidate choice: fall-off (IPD, Gaussian sigma) of the weight with the distance from the
@@ -115,11 +121,11 @@ class BrowDetector:
         self.last_rois = {}
         pl, pr = points.get("pupil_l"), points.get("pupil_r")
         if pl is not None and pr is not None:
-            ipd = math.hypot(pl.x - pr.x, pl.y - pr.y)
+            ipd = pdist = math.hypot(pl.x - pr.x, pl.y - pr.y)
             if not (0.25 * face[2] < ipd < 0.55 * face[2]):
                 ipd = IPD_PER_FACE_W * face[2]
         else:
-            ipd = IPD_PER_FACE_W * face[2]
+            ipd, pdist = IPD_PER_FACE_W * face[2], 0.0
         # eye centres: the head-fixed eye model's (mid of its corners; stable when the eye
         # closes or looks aside) averaged with the pupil's (follows the head without lag)
         centre: dict[str, tuple[float, float]] = {}
@@ -167,7 +173,12 @@ class BrowDetector:
             if found is not None:
                 inner, mid, outer, conf = found
                 out[f"brow_{side}_inner"] = PointObs(inner[0], inner[1], conf)
-                out[f"brow_{side}_mid"] = PointObs(mid[0], mid[1], conf)
+                # landmark definition: the reference mid point lies MID_LIFT half thicknesses
+                # above the dark band's centre (up the face); the prior keeps the band centre.
+                # Scale: the pupil distance even when implausible, so the raise signal (mid
+                # above the pupil / pupil distance) gets a constant offset on every frame
+                lift = MID_LIFT * BROW_HALF * (pdist or ipd)
+                out[f"brow_{side}_mid"] = PointObs(mid[0] + lift * axis[1], mid[1] - lift * axis[0], conf)
                 out[f"brow_{side}_outer"] = PointObs(outer[0], outer[1], conf)
                 self.prior[side] = (p.y - mid[1]) / ipd  # mid height above the pupil, IPD
             else:
