@@ -53,5 +53,6 @@ def test_eye_region_floors_on_real_clips(shared_data, shared_eval) -> None:
 #: measured on these frames: pupils 0.059, brows 0.105, eyes 0.117; r brow 0.53, gaze 0.14,
 #: roll 0.52 (before the Timm & Barth pupils / band brows: pupils ~0.09, brows ~0.19);
 #: pupils 0.041 with the candidate-pixel objective and the two-eye check (r roll 0.70);
-#: brows 0.068, r brow 0.69 with the eye-line placement, symmetry prior, tail lower edge
-FLOORS = {"pupils": 0.05, "brows": 0.08, "eyes": 0.13, "r_brow": 0.60, "r_gaze": 0.05, "r_roll": 0.45}
+#: brows 0.068, r brow 0.69 with the eye-line placement, symmetry prior, tail lower edge;
+#: brows 0.064, r brow 0.69 with the mid point's lift above the band centre
+FLOORS = {"pupils": 0.05, "brows": 0.075, "eyes": 0.13, "r_brow": 0.60, "r_gaze": 0.05, "r_roll": 0.45}
