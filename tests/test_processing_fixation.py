@@ -38,10 +38,36 @@ def test_dropout_holds_then_expires():
 
 
 def test_hold_seconds_limit_uses_timestamps():
-    pp = _pp(hold_frames=100, hold_seconds=0.2)
+    pp = _pp(hold_frames=100, hold_seconds=0.2, mouth_hold_seconds=None)  # the mouth held like the rest
     pp.process(make_face(t=0.0))
     assert "mouth_l" in pp.process(make_face(t=0.1, drop=("mouth_l",))).points
     assert "mouth_l" not in pp.process(make_face(t=0.25, drop=("mouth_l",))).points
+
+
+def test_mouth_is_not_held_by_default_but_the_brows_are():
+    """The mouth changes shape within frames and drops out on particular shapes: no stale hold."""
+    pp = _pp()
+    pp.process(make_face(t=0.0))
+    r = pp.process(make_face(t=DT, drop=("mouth_l", "mouth_r", "brow_l_mid")))
+    assert "mouth_l" not in r.points and "mouth_r" not in r.points
+    assert not r.points["brow_l_mid"].valid  # held
+    assert r.points["mouth_top"].valid  # the points the detector gave are kept
+    assert pp.stats["expired"] == 2 and pp.stats["held"] == 1
+    r = pp.process(make_face(t=2 * DT))
+    assert r.points["mouth_l"].valid  # back at once
+
+
+def test_mouth_hold_seconds_shortens_only_the_mouth_hold():
+    pp = _pp(hold_frames=100, hold_seconds=1.0, mouth_hold_seconds=0.1)
+    pp.process(make_face(t=0.0))
+    r = pp.process(make_face(t=0.05, drop=("mouth_l", "pupil_l")))
+    assert not r.points["mouth_l"].valid and not r.points["pupil_l"].valid
+    r = pp.process(make_face(t=0.15, drop=("mouth_l", "pupil_l")))
+    assert "mouth_l" not in r.points and not r.points["pupil_l"].valid
+    pp.set_option("mouth_hold_seconds", None)  # the common limit again
+    pp.process(make_face(t=0.2))
+    r = pp.process(make_face(t=0.5, drop=("mouth_l",)))
+    assert not r.points["mouth_l"].valid
 
 
 def test_held_point_follows_the_face_box():
@@ -53,7 +79,7 @@ def test_held_point_follows_the_face_box():
 
 
 def test_low_confidence_counts_as_dropout():
-    pp = _pp(conf_floor=0.3)
+    pp = _pp(conf_floor=0.3, mouth_hold_seconds=None)
     pp.process(make_face(t=0.0))
     raw = make_face(t=DT, mouth_open=0.2)
     raw.points["mouth_bottom"] = PointObs(raw.points["mouth_bottom"].x, raw.points["mouth_bottom"].y, 0.1, True)
@@ -62,7 +88,7 @@ def test_low_confidence_counts_as_dropout():
 
 
 def test_invalid_and_nan_points_are_dropouts_not_crashes():
-    pp = _pp()
+    pp = _pp(mouth_hold_seconds=None)
     pp.process(make_face(t=0.0))
     raw = make_face(t=DT)
     raw.points["mouth_top"] = PointObs(math.nan, 5.0)
@@ -75,7 +101,7 @@ def test_invalid_and_nan_points_are_dropouts_not_crashes():
 
 
 def test_single_frame_jump_is_rejected_and_a_lasting_move_is_accepted():
-    pp = _pp(jump_max=0.2, jump_confirm=2)
+    pp = _pp(jump_max=0.2, jump_confirm=2, mouth_hold_seconds=None)
     a = pp.process(make_face(t=0.0))
     x0 = a.points["mouth_l"].x
     fw = a.face[2]

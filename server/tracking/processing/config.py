@@ -64,11 +64,32 @@ class ProcessingConfig(BaseModel):
                     "pupil_model.py); 0 (default: it costs r brow on lp_d3 and ~0.01 r gaze; 0.5 gains r mouth_wide "
                     "+0.03) or smoothing 'none' = the detected IPD as it is")
     d_cutoff: float = Field(1.0, gt=0.0, le=100.0, description="cutoff of the One-Euro speed estimate, Hz")
+    # The mouth group's own One-Euro parameters.  Measured on the four reference clips: the mouth
+    # detector's frame-to-frame noise on still-mouth frames is white with sigma ~0.018 (x) / 0.026 (y)
+    # IPD per frame, while the reference mouth's own (head-removed) speed is 0.29 IPD/s median, 1.0 p90
+    # (speech / jaw: several Hz).  At 0.5 Hz the rest lag is 1/(2 pi fc) = 0.32 s; filtering the
+    # reference + that noise puts the error minimum at 3-6 Hz.  The detector's noise speed (after the
+    # 1 Hz speed low-pass) is as large as the median signal speed, so beta opens the cut-off on noise
+    # about as often as on motion: it added jitter and no accuracy, hence a constant 3 Hz low-pass.
+    mouth_min_cutoff: float | None = Field(
+        3.0, gt=0.0, le=100.0,
+        description="One-Euro cut-off at rest of the mouth points, Hz (None = min_cutoff).  3 Hz: the "
+                    "mouth moves at several Hz; its rest lag 53 ms instead of 0.32 s at 0.5 Hz")
+    mouth_beta: float | None = Field(
+        0.0, ge=0.0, le=1000.0,
+        description="One-Euro speed coefficient of the mouth points, Hz per (face width / s) (None = beta). "
+                    "0: the mouth detector's speed estimate is noise-dominated, so beta only added jitter")
     # Memory buffer (paper 3.3.6): moving average of the last N samples.
     buffer_size: int = Field(5, ge=1, le=120, description="memory-buffer length in frames")
     # Fixation.
     hold_frames: int = Field(8, ge=0, le=1000, description="frames a dropped-out point is held before it is dropped")
     hold_seconds: float = Field(0.5, ge=0.0, le=60.0, description="seconds a dropped-out point is held at most")
+    mouth_hold_seconds: float | None = Field(
+        0.0, ge=0.0, le=60.0,
+        description="seconds a dropped-out mouth point is held at most (None = hold_seconds; the shorter "
+                    "of the two applies).  0 (default): the mouth is not held - it changes shape within "
+                    "a few frames and its detector drops out on particular shapes (pale smiles), so the "
+                    "last shape is a biased guess (a 1-frame hold already cost NME on lp_d12)")
     conf_floor: float = Field(0.2, ge=0.0, le=1.0, description="detector conf below this counts as a dropout")
     jump_max: float = Field(0.2, gt=0.0, le=10.0,
                             description="largest plausible single-frame move of a point relative to the face "

@@ -15,7 +15,8 @@ A dropped-out point is *held*: its last output position is moved with the head e
 (the same motion), so a held point follows the head rather than freezing in the image; with
 no motion and no face box it is held in image pixels.  Its confidence decays linearly from
 ``held_conf * last_conf`` to 0 at the hold limit (``hold_frames`` frames or ``hold_seconds``,
-whichever comes first); past the limit it is dropped (*expired*).
+whichever comes first; ``row_hold_seconds`` shortens it per row); past the limit it is
+dropped (*expired*).
 """
 
 from __future__ import annotations
@@ -59,10 +60,14 @@ class Fixation:
     """Dropout hold, expiry and jump rejection for ``n`` points."""
 
     def __init__(self, n: int, *, hold_frames: int = 8, hold_seconds: float = 0.5, conf_floor: float = 0.2,
-                 jump_max: float = 0.2, jump_confirm: int = 2, held_conf: float = 0.5) -> None:
+                 jump_max: float = 0.2, jump_confirm: int = 2, held_conf: float = 0.5,
+                 row_hold_seconds: np.ndarray | None = None) -> None:
         self.n = n
         self.hold_frames = hold_frames
         self.hold_seconds = hold_seconds
+        #: (n,) per-row hold limit in seconds overriding ``hold_seconds`` (NaN = use it), e.g. the
+        #: mouth, whose shape changes within a few frames, so a stale shape is soon wrong
+        self.row_hold_seconds = row_hold_seconds
         self.conf_floor = conf_floor
         self.jump_max = jump_max
         self.jump_confirm = jump_confirm
@@ -163,7 +168,12 @@ class Fixation:
         self.counts.dropouts += int(drop.sum())
         self.age[drop] += 1
         frac_f = self.age / (self.hold_frames + 1.0)
-        frac_t = (t - self.t_last) / self.hold_seconds if self.hold_seconds > 0 else np.full(self.n, np.inf)
+        hold_s = np.full(self.n, float(self.hold_seconds))
+        if self.row_hold_seconds is not None:
+            rows = np.asarray(self.row_hold_seconds, dtype=np.float64)
+            hold_s = np.where(np.isnan(rows), hold_s, np.minimum(rows, hold_s))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            frac_t = np.where(hold_s > 0, (t - self.t_last) / np.where(hold_s > 0, hold_s, 1.0), np.inf)
         frac = np.maximum(frac_f, frac_t)
         expired = drop & ((self.age > self.hold_frames) | (frac >= 1.0))
         held = drop & ~expired

@@ -35,15 +35,17 @@ _N = len(POINT_NAMES)
 #: so they carry the box's lag rather than a measurement of the head.
 _MOTION_POINTS = np.array([name not in EYE_CORNER_POINTS for name in POINT_NAMES])
 _FILTER_OPTIONS = {"smoothing", "min_cutoff", "beta", "d_cutoff", "buffer_size", "max_gap_s", "link_cutoffs",
-                   "pupil_beta", "pupil_d_cutoff"}
-_LIVE_FILTER_OPTIONS = {"min_cutoff", "beta", "d_cutoff", "pupil_beta", "pupil_d_cutoff"}
+                   "pupil_beta", "pupil_d_cutoff", "mouth_beta"}
+_LIVE_FILTER_OPTIONS = {"min_cutoff", "beta", "d_cutoff", "pupil_beta", "pupil_d_cutoff", "mouth_beta"}
 _PUPILS = np.array([name in ("pupil_l", "pupil_r") for name in POINT_NAMES])
+_MOUTH = np.array([name.startswith("mouth") for name in POINT_NAMES])
 #: link groups of ``link_cutoffs="features"``: pupils with brows (the brow raise subtracts them),
 #: the mouth points, the eye corners (gaze subtracts them from the pupils, but they are modelled
 #: from the face box, so they must not be opened by a saccade)
 _FEATURE_GROUPS = np.array([0 if name.startswith(("pupil", "brow")) else 1 if name.startswith("mouth") else 2
                             for name in POINT_NAMES], dtype=np.int64)
-_LIVE_OPTIONS = {"marker_min_cutoff", "motion_noise_sigmas", "ipd_tau_s"}  # read from self.config every frame
+_LIVE_OPTIONS = {"marker_min_cutoff", "motion_noise_sigmas", "ipd_tau_s",  # read from self.config every frame
+                 "mouth_min_cutoff"}
 
 
 class PostProcessor:
@@ -69,7 +71,8 @@ class PostProcessor:
         c = self.config
         self._filter: PointFilter = _make_filter(c)
         self._fix = Fixation(_N, hold_frames=c.hold_frames, hold_seconds=c.hold_seconds, conf_floor=c.conf_floor,
-                             jump_max=c.jump_max, jump_confirm=c.jump_confirm, held_conf=c.held_conf)
+                             jump_max=c.jump_max, jump_confirm=c.jump_confirm, held_conf=c.held_conf,
+                             row_hold_seconds=_row_hold_seconds(c))
 
     def reset(self) -> None:
         """Forget filters and held points (keeps the neutral and any running calibration)."""
@@ -117,6 +120,8 @@ class PostProcessor:
             else:
                 self._accumulate_events()
                 self._filter = _make_filter(new)
+        elif name == "mouth_hold_seconds":
+            self._fix.row_hold_seconds = _row_hold_seconds(new)
         elif name not in _FILTER_OPTIONS and name not in _LIVE_OPTIONS:
             setattr(self._fix, name, getattr(new, name))
         log.info("processing option %s = %r", name, getattr(new, name))
@@ -246,11 +251,15 @@ class PostProcessor:
         return m
 
     def _row_cutoffs(self, raw: TrackResult) -> np.ndarray | None:
-        """Per-row One-Euro rest cut-off: marker-sourced points get ``marker_min_cutoff``."""
+        """Per-row One-Euro rest cut-off: the mouth gets ``mouth_min_cutoff``, marker-sourced points
+        ``marker_min_cutoff``; None when every row uses ``min_cutoff``."""
         names = {m.name for m in (raw.markers or []) if getattr(m, "name", None)}
-        if not names:
+        mouth = self.config.mouth_min_cutoff
+        if not names and mouth is None:
             return None
         cut = np.full(_N, float(self.config.min_cutoff))
+        if mouth is not None:
+            cut[_MOUTH] = float(mouth)
         for name in names:
             i = _INDEX.get(name)
             if i is not None:
@@ -273,14 +282,27 @@ def _make_filter(c: ProcessingConfig) -> PointFilter:
     groups = {"features": _FEATURE_GROUPS, "face": np.zeros(_N, dtype=np.int64), "none": None}[c.link_cutoffs]
     return make_filter(c.smoothing, _N, min_cutoff=c.min_cutoff, beta=c.beta, d_cutoff=c.d_cutoff,
                        buffer_size=c.buffer_size, max_gap_s=c.max_gap_s, groups=groups,
-                       row_beta=np.where(_PUPILS, c.pupil_beta, c.beta),
+                       row_beta=_row_beta(c),
                        row_d_cutoff=np.where(_PUPILS, c.pupil_d_cutoff, c.d_cutoff), conjugate=_PUPILS)
+
+
+def _row_beta(c: ProcessingConfig) -> np.ndarray:
+    """Per-row One-Euro beta: the pupils' own, the mouth's own (when set), else ``beta``."""
+    mouth = c.beta if c.mouth_beta is None else c.mouth_beta
+    return np.where(_PUPILS, c.pupil_beta, np.where(_MOUTH, mouth, c.beta))
+
+
+def _row_hold_seconds(c: ProcessingConfig) -> np.ndarray | None:
+    """Per-row hold limit (s) for the fixation: the mouth's own when set (NaN = the common one)."""
+    if c.mouth_hold_seconds is None:
+        return None
+    return np.where(_MOUTH, float(c.mouth_hold_seconds), np.nan)
 
 
 def _tune(f: OneEuroFilter, c: ProcessingConfig) -> None:
     """Set a One-Euro bank's speed parameters from ``c`` without touching its state."""
     f.min_cutoff, f.beta, f.d_cutoff = float(c.min_cutoff), float(c.beta), float(c.d_cutoff)
-    f.row_beta = np.where(_PUPILS, c.pupil_beta, c.beta)
+    f.row_beta = _row_beta(c)
     f.row_d_cutoff = np.where(_PUPILS, c.pupil_d_cutoff, c.d_cutoff)
 
 
