@@ -44,17 +44,29 @@ def test_hold_seconds_limit_uses_timestamps():
     assert "mouth_l" not in pp.process(make_face(t=0.25, drop=("mouth_l",))).points
 
 
-def test_mouth_is_not_held_by_default_but_the_brows_are():
-    """The mouth changes shape within frames and drops out on particular shapes: no stale hold."""
+def test_mouth_is_held_briefly_by_default_then_dropped():
+    """Fixation bridges a brief mouth dropout (marked not valid); the mouth's hold is short (0.1 s)."""
     pp = _pp()
     pp.process(make_face(t=0.0))
     r = pp.process(make_face(t=DT, drop=("mouth_l", "mouth_r", "brow_l_mid")))
-    assert "mouth_l" not in r.points and "mouth_r" not in r.points
+    assert not r.points["mouth_l"].valid and not r.points["mouth_r"].valid  # held, not valid
     assert not r.points["brow_l_mid"].valid  # held
     assert r.points["mouth_top"].valid  # the points the detector gave are kept
-    assert pp.stats["expired"] == 2 and pp.stats["held"] == 1
-    r = pp.process(make_face(t=2 * DT))
+    t = DT
+    while t < 0.1 + DT:  # still missing past the mouth's hold limit: dropped, brows still held
+        t += DT
+        r = pp.process(make_face(t=t, drop=("mouth_l", "mouth_r", "brow_l_mid")))
+    assert "mouth_l" not in r.points and "mouth_r" not in r.points
+    assert not r.points["brow_l_mid"].valid
+    r = pp.process(make_face(t=t + DT))
     assert r.points["mouth_l"].valid  # back at once
+
+
+def test_mouth_hold_zero_never_holds_the_mouth():
+    pp = _pp(mouth_hold_seconds=0.0)
+    pp.process(make_face(t=0.0))
+    r = pp.process(make_face(t=DT, drop=("mouth_l", "brow_l_mid")))
+    assert "mouth_l" not in r.points and not r.points["brow_l_mid"].valid
 
 
 def test_mouth_hold_seconds_shortens_only_the_mouth_hold():

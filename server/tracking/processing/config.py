@@ -85,11 +85,13 @@ class ProcessingConfig(BaseModel):
     hold_frames: int = Field(8, ge=0, le=1000, description="frames a dropped-out point is held before it is dropped")
     hold_seconds: float = Field(0.5, ge=0.0, le=60.0, description="seconds a dropped-out point is held at most")
     mouth_hold_seconds: float | None = Field(
-        0.0, ge=0.0, le=60.0,
+        0.1, ge=0.0, le=60.0,
         description="seconds a dropped-out mouth point is held at most (None = hold_seconds; the shorter "
-                    "of the two applies).  0 (default): the mouth is not held - it changes shape within "
-                    "a few frames and its detector drops out on particular shapes (pale smiles), so the "
-                    "last shape is a biased guess (a 1-frame hold already cost NME on lp_d12)")
+                    "of the two applies).  0.1 s (a few frames): fixation bridges a brief dropout, marked "
+                    "not valid, instead of the mouth vanishing; shorter than the other groups because the "
+                    "mouth changes shape within a few frames and its detector drops out on particular "
+                    "shapes (pale smiles), so a long-held shape is a biased guess.  0 = never hold (scores "
+                    "better on the dev clips: NME 0.053 vs 0.058, but channels go missing on dropouts)")
     conf_floor: float = Field(0.2, ge=0.0, le=1.0, description="detector conf below this counts as a dropout")
     jump_max: float = Field(0.2, gt=0.0, le=10.0,
                             description="largest plausible single-frame move of a point relative to the face "
