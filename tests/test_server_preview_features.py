@@ -8,11 +8,9 @@ tracking pipeline; ``--mode markers`` makes the synthetic source draw blue stick
 from __future__ import annotations
 
 import asyncio
-import time
 from typing import Any
 
 import cv2
-import msgpack
 import numpy as np
 import pytest
 import websockets
@@ -25,27 +23,14 @@ from server.hub.preview import mask_image
 from server.hub.testing import FakeTracker, running_server
 from server.tracking.markers.profile import PRESETS
 
-V = [1, 0]
+from _wire import V, pk, up
+from _wire import recv_until as _recv_until
+
 pytestmark = pytest.mark.timeout(90)
 
 
-def pk(obj: dict[str, Any]) -> bytes:
-    return msgpack.packb(obj, use_bin_type=True)
-
-
-def up(data: bytes) -> dict[str, Any]:
-    return msgpack.unpackb(data, raw=False)
-
-
 async def recv_until(ws: Any, pred: Any, timeout: float = 15.0) -> dict[str, Any]:
-    deadline = time.monotonic() + timeout
-    while True:
-        left = deadline - time.monotonic()
-        if left <= 0:
-            raise AssertionError("expected message did not arrive")
-        msg = up(await asyncio.wait_for(ws.recv(), left))
-        if pred(msg):
-            return msg
+    return await _recv_until(ws, pred, timeout)
 
 
 class Client:

@@ -9,7 +9,6 @@ import urllib.request
 from typing import Any
 
 import cv2
-import msgpack
 import numpy as np
 import pytest
 import websockets
@@ -20,33 +19,13 @@ from protocol.names import CHANNEL_NAMES, POINT_NAMES
 from server.hub.testing import FakeRecorder, FakeTracker, running_server
 from server.sources.fake import FakeSource
 
+from _wire import V, pk, recv_until, up
+
 pytestmark = pytest.mark.timeout(60)
-
-V = [1, 0]
-
-
-def pk(obj: dict[str, Any]) -> bytes:
-    return msgpack.packb(obj, use_bin_type=True)
-
-
-def up(data: bytes) -> dict[str, Any]:
-    return msgpack.unpackb(data, raw=False)
 
 
 def url(server: Any) -> str:
     return f"ws://127.0.0.1:{server.ws_port}/"
-
-
-async def recv_until(ws: Any, pred: Any, timeout: float = 5.0) -> dict[str, Any]:
-    """The first message for which pred(msg) is true (others are skipped)."""
-    deadline = time.monotonic() + timeout
-    while True:
-        left = deadline - time.monotonic()
-        if left <= 0:
-            raise AssertionError("expected message did not arrive")
-        msg = up(await asyncio.wait_for(ws.recv(), left))
-        if pred(msg):
-            return msg
 
 
 async def subscribed(server: Any, **sub: Any) -> tuple[Any, dict[str, Any]]:
