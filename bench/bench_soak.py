@@ -22,7 +22,6 @@ import argparse
 import asyncio
 import random
 import signal
-import socket
 import subprocess
 import time
 from typing import Any
@@ -67,7 +66,7 @@ async def ws_life(port: int, life: float, behaviour: str, c: Counters) -> None:
                 await asyncio.sleep(end - time.monotonic())  # never read again
                 break
             try:
-                data = await asyncio.wait_for(ws.recv(), max(0.01, end - time.monotonic()))
+                await asyncio.wait_for(ws.recv(), max(0.01, end - time.monotonic()))
             except asyncio.TimeoutError:
                 break
             n += 1
