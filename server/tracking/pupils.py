@@ -79,6 +79,16 @@ IPD_ALPHA = 0.05
 PAIR_OK = 0.3
 #: an eye below this confidence is not used as the next frame's prior
 WILD_CONF = 0.2
+#: hair / brow: a candidate whose dark blob (at the CDF level, whole ROI) touches the ROI's
+#: top border, or reaches more than HAIR_UP iris diameters above it (the iris' own blob
+#: plus the upper lid's lashes: ~1.5 diameters), is not an iris (an iris lies inside the
+#: eye opening, lid skin above it; hair and brows run upward and off the ROI).  Its rating
+#: is scaled by HAIR_FACTOR, so any iris-like candidate wins and a lone hair candidate is
+#: rated far below the eye's usual rating (low confidence: fixation holds).  The ROI's
+#: *sides* are not a test: on a turned head the iris sits near the nose-side edge and its
+#: blob (with the lid shadow or a glasses rim) touches it (BORDER_IRIS handles the sides)
+HAIR_UP = 1.5
+HAIR_FACTOR = 0.05
 #: closed eye: the rating below this fraction of the eye's typical rating lowers the confidence
 OPEN_FRAC = 0.5
 TYP_ALPHA = 0.05
@@ -350,7 +360,8 @@ class PupilDetector:
         if g is None:
             return None
         darkf = dark.astype(np.float32)
-        score = self._rate(g, cxs.astype(np.float32), cys.astype(np.float32), darkf, prev, w, h)
+        hair = _hair_labels(dark >= level, ri, w, h)
+        score = self._rate(g, cxs.astype(np.float32), cys.astype(np.float32), darkf, prev, w, h, hair)
         # the best few, an iris diameter apart (non-maximum suppression)
         picks: list[int] = []
         for idx in np.argsort(-score)[: 4 * TOP_K]:
@@ -368,7 +379,7 @@ class PupilDetector:
         pk = np.asarray(picks)
         fx = np.clip(cxs[pk][:, None] + _OX[None, :], 0, w - 1).astype(np.float32)
         fy = np.clip(cys[pk][:, None] + _OY[None, :], 0, h - 1).astype(np.float32)
-        sc = self._rate(g, fx.ravel(), fy.ravel(), darkf, prev, w, h).reshape(len(picks), 5, 5)
+        sc = self._rate(g, fx.ravel(), fy.ravel(), darkf, prev, w, h, hair).reshape(len(picks), 5, 5)
         inner = sc[:, 1:4, 1:4].reshape(len(picks), 9)
         am = np.argmax(inner, axis=1)
         iy, ix = am // 3 + 1, am % 3 + 1
@@ -388,8 +399,9 @@ class PupilDetector:
         return _Cands(xy, work, best, float(min(1.0, contrast * 4.0)), w)
 
     def _rate(self, g: tuple[np.ndarray, ...], cxs: np.ndarray, cys: np.ndarray, darkf: np.ndarray,
-              prev: tuple[float, float] | None, w: int, h: int) -> np.ndarray:
-        """Objective x darkness x temporal prior x ROI-border factor at the given centres."""
+              prev: tuple[float, float] | None, w: int, h: int,
+              hair: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+        """Objective x darkness x temporal prior x ROI-border x hair factor at the given centres."""
         obj = _objective(*g, cxs, cys)
         obj *= darkf[cys.astype(np.int32), cxs.astype(np.int32)]
         if prev is not None and PRIOR_WEIGHT > 0:
@@ -400,6 +412,13 @@ class PupilDetector:
         # background (and its gradients only ever cover half a disc)
         edge = np.minimum(cxs, (w - 1) - cxs) / (BORDER_IRIS * IRIS_R * w)
         obj *= np.clip(edge, 0.0, 1.0)
+        if hair is not None:
+            lab, top = hair
+            iy, ix = cys.astype(np.int32), cxs.astype(np.int32)
+            # hair when the blob under the centre touches the ROI's border or runs upward
+            # more than HAIR_UP iris diameters above the centre
+            bad = cys - top[lab[iy, ix]] > HAIR_UP * 2.0 * IRIS_R * w
+            obj[bad] *= HAIR_FACTOR
         return obj
 
     def _grid(self, h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
@@ -414,6 +433,23 @@ class PupilDetector:
         if k is None:
             k = self._disc_cache[r] = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
         return k
+
+
+def _hair_labels(mask: np.ndarray, ri: float, w: int, h: int) -> tuple[np.ndarray, np.ndarray]:
+    """Dark blobs of ``mask`` (whole ROI) for the hair test: a label map (grown by half an
+    iris radius, as the candidates are grown from the blobs) and each label's top row; a
+    blob touching the ROI's top or side border gets top = -inf (hair whatever the centre).
+    Label 0 (no blob) has top = +inf (never hair)."""
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    top = stats[:, cv2.CC_STAT_TOP].astype(np.float32)
+    border = top <= 0
+    top[border] = -np.inf
+    top[0] = np.inf
+    r = max(1, int(round(0.5 * ri)))
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+    grown = cv2.dilate(lab.astype(np.float32), k).astype(np.int32)
+    lab = np.where(lab > 0, lab, grown)
+    return lab, top
 
 
 def _parabola(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
