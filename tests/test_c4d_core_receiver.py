@@ -168,7 +168,7 @@ def test_udp_subscribe_frames_drop_old_count_gaps(server):
         assert wait_for(lambda: rx.latest().frame.seq == 13)
     finally:
         assert rx.stop()
-    assert server.messages("unsubscribe")
+    assert wait_for(lambda: bool(server.messages("unsubscribe")))  # the server's thread reads it soon
 
 
 def test_udp_renews_subscription_at_ttl_over_3():
@@ -219,6 +219,7 @@ def test_no_data_status_and_server_restart_is_followed():
     rx.start()
     try:
         assert server.wait_client()
+        assert wait_for(lambda: rx.schema is not None)  # frames before the hello are not used
         for seq in range(100, 105):
             server.send(frame_map(seq, {"mouth_open": 0.5}))
         assert wait_for(lambda: rx.status().last_seq == 104)
