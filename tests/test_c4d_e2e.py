@@ -162,7 +162,8 @@ def test_real_server_synthetic(plugin):
             return _mean(v[name] for t, v in samples if t0 <= t <= t1)
 
         # both brows up (1.0-2.0 s), left only (2.2-3.2), right only (3.4-4.4), both down (4.6-5.4)
-        assert window("browOuterUpLeft", 1.3, 1.8) > 0.15 and window("browOuterUpRight", 1.3, 1.8) > 0.15
+        for name in ("browOuterUpLeft", "browOuterUpRight"):  # raised well above the rest before 1.0 s
+            assert window(name, 1.3, 1.8) > window(name, 0.5, 0.9) + 0.1, name
         assert window("browOuterUpLeft", 2.5, 3.0) > window("browOuterUpRight", 2.5, 3.0) + 0.1
         assert window("browOuterUpRight", 3.7, 4.2) > window("browOuterUpLeft", 3.7, 4.2) + 0.1
         assert window("browDownLeft", 4.9, 5.2) > 0.15
