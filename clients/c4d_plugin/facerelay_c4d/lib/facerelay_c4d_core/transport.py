@@ -28,6 +28,17 @@ class TransportError(Exception):
         self.fatal = fatal
 
 
+def _readable(sock: Optional[socket.socket], timeout: float) -> bool:
+    """Wait up to ``timeout`` s for ``sock`` to be readable; TransportError if it is closed or broken."""
+    if sock is None:
+        raise TransportError("closed")
+    try:
+        ready, _, _ = select.select([sock], [], [], max(0.0, timeout))
+    except (OSError, ValueError) as exc:
+        raise TransportError("select failed: %s" % exc) from None
+    return bool(ready)
+
+
 def _resolve(host: str, port: int, kind: int) -> Tuple[int, Tuple]:
     try:
         infos = socket.getaddrinfo(host, port, 0, kind)
@@ -69,13 +80,7 @@ class UdpConnection:
             raise TransportError("UDP send failed: %s" % exc, fatal=False) from None
 
     def poll(self, timeout: float) -> List[bytes]:
-        if self.sock is None:
-            raise TransportError("closed")
-        try:
-            ready, _, _ = select.select([self.sock], [], [], max(0.0, timeout))
-        except (OSError, ValueError) as exc:
-            raise TransportError("select failed: %s" % exc) from None
-        if not ready:
+        if not _readable(self.sock, timeout):
             return []
         out: List[bytes] = []
         for _ in range(_MAX_BATCH):
@@ -195,13 +200,7 @@ class WsConnection:
         if self._pending:
             out, self._pending = self._pending, []
             return out
-        if self.sock is None:
-            raise TransportError("closed")
-        try:
-            ready, _, _ = select.select([self.sock], [], [], max(0.0, timeout))
-        except (OSError, ValueError) as exc:
-            raise TransportError("select failed: %s" % exc) from None
-        if not ready:
+        if not _readable(self.sock, timeout):
             return []
         try:
             chunk = self.sock.recv(65536)
