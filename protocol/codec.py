@@ -106,13 +106,8 @@ def unpack(data: bytes | bytearray | memoryview, *, max_size: int = MAX_CLIENT_M
     return obj
 
 
-def decode(data: bytes | bytearray | memoryview, *, max_size: int = MAX_CLIENT_MESSAGE) -> Message:
-    """msgpack bytes -> a validated message model; raises ProtocolError only.
-
-    ``max_size`` defaults to the client -> server WebSocket limit; a client decoding server
-    messages passes ``MAX_SERVER_MESSAGE`` (WebSocket) or ``MAX_DATAGRAM`` (UDP).
-    """
-    obj = unpack(data, max_size=max_size)
+def from_map(obj: dict[str, Any]) -> Message:
+    """A map from :func:`unpack` -> a validated message model; raises ProtocolError only."""
     kind = obj["type"]
     model = MESSAGE_TYPES.get(kind)
     if model is None:
@@ -128,6 +123,15 @@ def decode(data: bytes | bytearray | memoryview, *, max_size: int = MAX_CLIENT_M
     if isinstance(msg, Control) and msg.op not in CONTROL_OPS:
         raise ProtocolError("unknown_op", f"unknown control operation {msg.op[:32]!r}", request_id=msg.id)
     return msg
+
+
+def decode(data: bytes | bytearray | memoryview, *, max_size: int = MAX_CLIENT_MESSAGE) -> Message:
+    """msgpack bytes -> a validated message model; raises ProtocolError only.
+
+    ``max_size`` defaults to the client -> server WebSocket limit; a client decoding server
+    messages passes ``MAX_SERVER_MESSAGE`` (WebSocket) or ``MAX_DATAGRAM`` (UDP).
+    """
+    return from_map(unpack(data, max_size=max_size))
 
 
 def to_wire(msg: Message) -> dict[str, Any]:
