@@ -160,3 +160,28 @@ def test_dark_extend_pulls_a_corner_back_to_the_line_end() -> None:
     near = np.array([45.0 + DARK_REACH * U - 2.0, 20.0])
     _, r3 = MouthDetector._dark_extend(gray, z, np.array([12.0, 20.0]), near, 17.0, 23.0, 0, 0, 60, U)
     assert r3[0] == near[0]
+
+
+def _broken_line_scene(gap: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """_line_scene's line from x = 10 to 50 with the columns ``gap`` (start, stop) skin."""
+    gray = np.full((40, 60), 300.0, np.float32)
+    gray[20, 10:51] = 200.0
+    gray[20, gap[0]:gap[1]] = 300.0
+    gray = cv2.GaussianBlur(gray, (3, 3), 0)
+    z = np.zeros((40, 60), np.float32)
+    z[18:23, 10:51] = 3.0
+    return gray, z
+
+
+def test_dark_extend_follows_the_line_across_a_one_pixel_gap() -> None:
+    """A tooth's edge or noise breaks the thin line (here two skin columns, after the blur one
+    valley column each side of the join is missing): the line's parts are still one line, and
+    the corner moves out past the gap; a wider gap ends the line."""
+    U = 100.0  # reach = DARK_REACH * U = 6 work px
+    left, right = np.array([16.0, 20.0]), np.array([30.0, 20.0])
+    gray, z = _broken_line_scene((33, 35))
+    _, r2 = MouthDetector._dark_extend(gray, z, left, right, 17.0, 23.0, 0, 0, 60, U)
+    assert r2[0] > 33.5, r2
+    gray, z = _broken_line_scene((33, 37))
+    _, r3 = MouthDetector._dark_extend(gray, z, left, right, 17.0, 23.0, 0, 0, 60, U)
+    assert r3[0] < 33.0, r3

@@ -47,9 +47,11 @@
    past the lip colour: pale lip ends, the dark corners of a teeth smile whose pale upper lip
    left the blob): pixels darker than both neighbours ``DARK_K`` rows away, with lip colour on
    or beside them (a skin crease continuing the line has skin on both sides), in components
-   reaching between the colour corners, move each corner out by at most ``DARK_REACH``
-   (and back in to the end of a long line, when no teeth / cavity are in the mouth, from a
-   colour corner more than ``DARK_REACH`` beyond it: a cheek patch joined to the lips);
+   reaching between the colour corners (joined across one-pixel gaps: a tooth's edge or noise
+   breaks the thin line, and the dark corners of a teeth smile continue the cavity past such
+   a gap), move each corner out by at most ``DARK_REACH`` (and back in to the end of a long
+   line from a colour corner more than ``DARK_REACH`` beyond it: a cheek patch joined to the
+   lips);
    the dark cavity of an open mouth (middle-column rows darker than ``CAVITY_DARK`` of the
    lips) is mouth interior for the top / bottom search like the teeth, and so is the thin
    dark line between closed lips for the top (searched above its upper wall); teeth rows
@@ -165,6 +167,7 @@ BLACK_STEP = 8
 #: rows of cv2.transform over BGR: eq. 9's numerator (2R - 2G + 0.5B, i.e. negated) and B + G + R
 _EQ9_AND_SUM = np.array([[0.5, -2.0, 2.0], [1.0, 1.0, 1.0]], np.float32)
 _OPEN_2X2 = np.ones((2, 2), np.uint8)
+_DIL_3X3 = np.ones((3, 3), np.uint8)
 
 
 def _gradient(p: np.ndarray) -> np.ndarray:
@@ -366,7 +369,7 @@ class MouthDetector:
             # pale lips around teeth (a teeth smile): no clearly-lip pixel, but teeth with lip
             # blobs right above and below them are a mouth
             seeds = self._teeth_seeds(img[wy0:wy1, wx0:wx1], labels, n, U)
-        self.debug = {"z": z, "mask": mask, "win": np.array([wx0, wy0, wx1, wy1]), "img": img,
+        self.debug = {"z": z, "zt": zt, "mask": mask, "win": np.array([wx0, wy0, wx1, wy1]), "img": img,
                       "gray": fsum, "origin": (x0, y0), "s": s}
         wh = (wy1 - wy0) * (wx1 - wx0)
         lex, ley = ex - wx0, ey - wy0
@@ -446,10 +449,7 @@ class MouthDetector:
             right = self._subpixel_x(z, zt, band[hi], 1, wx0, wy0)
 
         gray = cv2.GaussianBlur(fsum, (3, 3), 0)
-        # (no pulling in with teeth or a dark cavity in the mouth: their dark edges are no
-        # valley all the way to the corners, a teeth smile's true corners lie beyond them)
-        left, right = self._dark_extend(gray, z, left, right, ytop, ybot, wx0, wy0, wx1, U,
-                                        pull=not bool(teeth.any()))
+        left, right = self._dark_extend(gray, z, left, right, ytop, ybot, wx0, wy0, wx1, U)
         left, right = self._corners_on_line(gray, left, right, CORNER_BAND * U)
 
         def to_src(x: float, y: float) -> tuple[float, float]:
@@ -728,12 +728,16 @@ class MouthDetector:
 
     @staticmethod
     def _dark_extend(gray: np.ndarray, z: np.ndarray, left: np.ndarray, right: np.ndarray, ytop: float,
-                     ybot: float, wx0: int, wy0: int, wx1: int, U: float, pull: bool = True
+                     ybot: float, wx0: int, wy0: int, wx1: int, U: float
                      ) -> tuple[np.ndarray, np.ndarray]:
         """Corners moved to the ends of the dark mouth line / cavity (where the lips meet).
 
         Out by at most DARK_REACH; in (to the line's end) only when the line spans DARK_SPAN
         of the corners' distance and the colour corner lies more than DARK_REACH beyond it.
+        The dark pixels' components are joined across one-pixel gaps (labels of the 3 x 3
+        dilated map, kept on the dark pixels only).  Teeth or a dark cavity in the mouth do not
+        stop the pull: the broken line they leave ended inside the corners (the pull then
+        shrank teeth smiles), but joined across its gaps it reaches them.
         """
         h = gray.shape[0]
         k = DARK_K
@@ -750,7 +754,11 @@ class MouthDetector:
             zn = np.maximum(np.maximum(zr[:-2 * k], zr[2 * k:]), zr[k:-k])
             dark &= zn > DARK_Z
         dark = dark.astype(np.uint8)
-        n, lab, st, _ = cv2.connectedComponentsWithStats(dark, connectivity=8)
+        # components joined across one-pixel gaps (the line breaks at a tooth's edge or in
+        # noise, and a teeth smile's dark corners continue the cavity past such a gap); the
+        # corners are still taken from the dark pixels themselves
+        n, lab, st, _ = cv2.connectedComponentsWithStats(cv2.dilate(dark, _DIL_3X3), connectivity=8)
+        lab *= dark
         if n <= 1:
             return left, right
         lx, rx = float(left[0]) - wx0, float(right[0]) - wx0
@@ -764,7 +772,7 @@ class MouthDetector:
         # a mouth line spanning DARK_SPAN of the colour corners' distance also bounds them: a
         # colour corner more than the reach beyond its end is a joined cheek / skin patch, and
         # goes back to the line's end
-        span_ok = pull and xs.size >= 3 and (xs.max() - xs.min()) >= DARK_SPAN * (rx - lx)
+        span_ok = xs.size >= 3 and (xs.max() - xs.min()) >= DARK_SPAN * (rx - lx)
         for p, sel, sgn in ((left, (xs < lx) & (xs >= lx - reach), -1), (right, (xs > rx) & (xs <= rx + reach), 1)):
             if sel.any():
                 px, py = xs[sel], ys[sel]
