@@ -26,6 +26,13 @@ A head-fixed *vertical* pupil model was tried and rejected: neither the face box
 motion fitted to the brow and mouth points is a usable vertical head reference (the box's
 vertical error relative to the true pupils is ~0.07 IPD, twice the detector's; the point fit
 follows the brow raise and cancels it), so the pupils' vertical position stays the detector's.
+Nor would a better head reference (e.g. a tracked nasion or canthus patch) help: with an ideal
+one, the reference's own eye corners, "pupil height = corners + the detector's offset from them,
+low-passed" gives marker-mode r brow 0.77-0.80 for time constants 0.5-4 s (constant offset:
+0.80) against the detector's own 0.824.  The detector's vertical error is slow, so it survives
+the low-pass, while the reference pupil does move against the corners on expression time scales
+(the reference's own offset low-passed at 0.5 s: 0.855 instead of 0.956).  The vertical
+precision has to come from the detector (:func:`server.tracking.pupils.refine_pupil`).
 """
 
 from __future__ import annotations

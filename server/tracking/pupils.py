@@ -27,7 +27,10 @@ Per eye ROI (which also holds the brow and, at the top, maybe hair):
    the face box moved further since that eye's last confident pupil than the pair misses by:
    a hold would then be further off than the detection), and an
    eye rated far below its usual rating (closed) gets a low confidence too: the
-   post-processor's fixation holds such an eye.
+   post-processor's fixation holds such an eye;
+7. vertical refinement (:func:`refine_pupil`): the output pupil's y is re-rated on the source
+   resampled to ``REFINE_PX`` per ROI width (the work image's ~0.02 IPD pixels limited the
+   brow raise); x, the pair check and the next frame's prior stay the work image's.
 
 At the 48-px work size the iris radius is ~5 px, so the whole stage costs ~0.5 ms per eye.
 
@@ -115,6 +118,16 @@ BROW_FACTOR = 0.2
 #: least one side; an iris has the bright sclera on both, so a dark glasses rim below an
 #: iris does not make the iris a brow)
 BAND_SIDE = 1.0
+#: vertical refinement (:func:`refine_pupil`): the rating is re-evaluated around the chosen
+#: pupil on the source resampled to REFINE_PX columns per eye-ROI width (2x the work image:
+#: ~0.01 IPD pixels; the dev clips' ROIs are 77-118 source px wide), on the
+#: (2 REFINE_GRID + 1)^2 whole pixels around it (+-1.5 work pixels), from the gradients
+#: within REFINE_WIN iris radii (the iris rim and the lids next to it), with the darkness
+#: (blurred at the same physical IRIS_SIGMA) raised to REFINE_DARK_POW
+REFINE_PX = 96
+REFINE_GRID = 3
+REFINE_WIN = 2.0
+REFINE_DARK_POW = 2.0
 
 
 @dataclass(slots=True)
@@ -240,6 +253,114 @@ def timm_barth(img: np.ndarray, region: np.ndarray, sigma: float, darkf: np.ndar
     return out
 
 
+def refine_pupil(gray: np.ndarray, roi: Rect, xy: tuple[float, float]) -> tuple[float, float]:
+    """The pupil ``xy`` (image pixels) re-rated at a finer resolution than the work image.
+
+    The detector chooses its candidates on a work image of ``work_px`` (48) columns, where one
+    pixel is ~0.02 IPD and the parabola through the lattice maximum's neighbours is all the
+    sub-pixel information: the brow raise moves the pupil-to-brow distance by a few
+    hundredths of an IPD.  So the same rating (Timm & Barth objective x darkness) is
+    evaluated once more around the chosen pupil, on the source resampled to ``REFINE_PX``
+    columns per eye-ROI width (a fixed scale, so every kernel and mask is the same each
+    frame): the gradients within ``REFINE_WIN`` iris radii (the iris rim and the lid edges
+    next to it; the strongest, as many per iris as on the work image), the darkness blurred
+    at the same physical scale (a quarter iris diameter), on the whole pixels within
+    ``REFINE_GRID`` of the pupil, then the parabola through the best pixel's column.  The
+    darkness enters squared: the objective alone is flat over the iris when the lids cut its
+    rim (a long lid edge points the same way for every centre below it), the darkness peaks
+    where the iris is.  Only y is replaced (the refined x cost marker-less r gaze on the dev
+    clips); candidate choice, two-eye check and temporal prior stay on the work image.  Near
+    the image border or without gradients: ``xy`` unchanged.
+    """
+    rw = float(roi[2])
+    if rw < 8:
+        return xy
+    rf = _refiner()
+    n, h, g = rf.n, rf.h, REFINE_GRID
+    src = max(4, int(round(n * rw / REFINE_PX)))     # source pixels resampled to n
+    xa, ya = int(round(xy[0])) - src // 2, int(round(xy[1])) - src // 2
+    if xa < 0 or ya < 0 or xa + src > gray.shape[1] or ya + src > gray.shape[0]:
+        return xy
+    k = n / src
+    crop = cv2.resize(gray[ya:ya + src, xa:xa + src], (n, n), interpolation=cv2.INTER_LINEAR)
+    # strong gradients in the window (as :func:`_gradients`, on the fixed disc)
+    sm = gauss_u8(crop, rf.grad_sigma).astype(np.float32)
+    gx = cv2.Sobel(sm, cv2.CV_32F, 1, 0, ksize=3).ravel()[rf.disc]
+    gy = cv2.Sobel(sm, cv2.CV_32F, 0, 1, ksize=3).ravel()[rf.disc]
+    mag = gx * gx
+    mag += gy * gy
+    np.sqrt(mag, out=mag)
+    mean, std = cv2.meanStdDev(mag)
+    thr = float(mean[0, 0] + 0.3 * std[0, 0])
+    sel = np.flatnonzero(mag > thr)
+    if sel.size < 4:
+        return xy
+    if sel.size > rf.max_grad:
+        sel = sel[np.argpartition(mag[sel], -rf.max_grad)[-rf.max_grad:]]
+    gm = mag[sel]
+    # the grid around the pupil's position in the crop
+    u0, v0 = (xy[0] - xa + 0.5) * k - 0.5, (xy[1] - ya + 0.5) * k - 0.5
+    r = rf.reach
+    iu = min(max(int(round(u0)), g + r), n - 1 - g - r)
+    iv = min(max(int(round(v0)), g + r), n - 1 - g - r)
+    obj = _objective(rf.dx[sel], rf.dy[sel], gx[sel] / gm, gy[sel] / gm,
+                     rf.ox + np.float32(iu), rf.oy + np.float32(iv))
+    # darkness at the grid only: the separable Gaussian as two small matrix products
+    win = crop[iv - g - r: iv + g + r + 1, iu - g - r: iu + g + r + 1].astype(np.float32)
+    dark = 255.0 - (rf.band @ win @ rf.band.T).ravel()
+    sc = obj * np.power(dark, REFINE_DARK_POW)
+    j = int(np.argmax(sc))
+    m = 2 * g + 1
+    jy, jx = min(max(j // m, 1), m - 2), j % m
+    dv = _parabola1(float(sc[(jy - 1) * m + jx]), float(sc[jy * m + jx]), float(sc[(jy + 1) * m + jx]))
+    return (xy[0], ya + (iv + jy - g + dv + 0.5) / k - 0.5)
+
+
+@dataclass(frozen=True, slots=True)
+class _Refiner:
+    """The refinement's fixed geometry at REFINE_PX (see :func:`refine_pupil`)."""
+
+    n: int                # crop size (pixels at the refinement scale)
+    h: int                # crop half size
+    reach: int            # darkness blur reach (3 sigma)
+    grad_sigma: float
+    max_grad: int
+    disc: np.ndarray      # flat indices of the gradient window (REFINE_WIN iris radii)
+    dx: np.ndarray        # their columns, rows (float32)
+    dy: np.ndarray
+    ox: np.ndarray        # grid offsets (row-major)
+    oy: np.ndarray
+    band: np.ndarray      # (2 g + 1, 2 g + 1 + 2 reach): the Gaussian rows for the grid's pixels
+
+
+@functools.lru_cache(maxsize=1)
+def _refiner() -> _Refiner:
+    g = REFINE_GRID
+    ri = IRIS_R * REFINE_PX
+    sigma = IRIS_SIGMA * REFINE_PX
+    reach = int(math.ceil(3.0 * sigma))
+    # the crop holds the gradient window (+1: the Sobel) and the darkness blur's reach around
+    # the grid (+1: the grid may sit a pixel off the crop's centre)
+    h = int(math.ceil(max(REFINE_WIN * ri + 1.0, g + reach + 1.0)))
+    n = 2 * h + 1
+    yy, xx = np.mgrid[0:n, 0:n]
+    inside = ((xx - h) ** 2 + (yy - h) ** 2).ravel() <= (REFINE_WIN * ri) ** 2
+    disc = np.flatnonzero(inside)
+    oy, ox = (a.ravel().astype(np.float32) for a in np.mgrid[-g:g + 1, -g:g + 1])
+    kern = cv2.getGaussianKernel(2 * reach + 1, sigma, cv2.CV_32F).ravel()
+    band = np.zeros((2 * g + 1, 2 * g + 1 + 2 * reach), np.float32)
+    for i in range(2 * g + 1):
+        band[i, i:i + 2 * reach + 1] = kern
+    return _Refiner(n, h, reach, max(0.6, 0.35 * sigma), int(round(MAX_GRAD * REFINE_PX / 48.0)), disc,
+                    xx.ravel()[disc].astype(np.float32), yy.ravel()[disc].astype(np.float32), ox, oy, band)
+
+
+def _parabola1(a: float, b: float, c: float) -> float:
+    """:func:`_parabola` for one triple of plain floats."""
+    den = a - 2.0 * b + c
+    return min(max(0.5 * (a - c) / den, -0.5), 0.5) if den < -1e-12 else 0.0
+
+
 class PupilDetector:
     """CDF pupil detector for the two eye ROIs (``detect_pair``) or one (``detect``)."""
 
@@ -277,7 +398,7 @@ class PupilDetector:
         if c is None:
             return EyeObs(None, 0.0)
         self._prev[inner_right] = (float(c.work[0, 0]) / c.w, float(c.work[0, 1]) / c.w)
-        return EyeObs((float(c.xy[0, 0]), float(c.xy[0, 1])), c.conf)
+        return EyeObs(self._refine(gray, roi, c, 0), c.conf)
 
     # -- both eyes -------------------------------------------------------------------------------
     def detect_pair(self, gray: np.ndarray, rois: dict[str, Rect],
@@ -299,7 +420,8 @@ class PupilDetector:
             for side, c in cands.items():
                 if c is not None:
                     self._accept(side == "r", c, 0)
-                    out[side] = EyeObs((float(c.xy[0, 0]), float(c.xy[0, 1])), c.conf * self._open(side == "r", c, 0))
+                    out[side] = EyeObs(self._refine(gray, rois[f"eye_{side}"], c, 0),
+                                       c.conf * self._open(side == "r", c, 0))
                     if out[side].conf >= WILD_CONF and bw > 1:
                         self._held_at[side == "r"] = (float(box[0]) + 0.5 * bw, float(box[1]) + 0.5 * float(box[3]))
             return out
@@ -351,7 +473,7 @@ class PupilDetector:
                 self._accept(side == "r", c, k)
             if conf >= WILD_CONF:
                 self._held_at[side == "r"] = (float(box[0]) + 0.5 * bw, float(box[1]) + 0.5 * float(box[3]))
-            out[side] = EyeObs((float(c.xy[k, 0]), float(c.xy[k, 1])), float(conf))
+            out[side] = EyeObs(self._refine(gray, rois[f"eye_{side}"], c, k), float(conf))
         return out
 
     def _hold_better(self, key: bool, d: np.ndarray, ipd_px: float, roll: float,
@@ -366,6 +488,11 @@ class PupilDetector:
         miss = math.hypot(float(d[0]) - ipd_px * math.cos(roll), float(d[1]) - ipd_px * math.sin(roll))
         moved = math.hypot(float(box[0]) + 0.5 * float(box[2]) - at[0], float(box[1]) + 0.5 * float(box[3]) - at[1])
         return moved < miss
+
+    def _refine(self, gray: np.ndarray, roi: Rect, c: _Cands, k: int) -> tuple[float, float]:
+        """Candidate ``k``'s output position: refined on the source pixels (:func:`refine_pupil`).
+        The work-image position stays the next frame's prior and the pair check's input."""
+        return refine_pupil(gray, roi, (float(c.xy[k, 0]), float(c.xy[k, 1])))
 
     def _open(self, key: bool, c: _Cands, k: int) -> float:
         """Closed-eye factor: the rating relative to this eye's typical rating (0..1)."""
