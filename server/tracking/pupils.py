@@ -121,11 +121,13 @@ BAND_SIDE = 1.0
 #: vertical refinement (:func:`refine_pupil`): the rating is re-evaluated around the chosen
 #: pupil on the source resampled to REFINE_PX columns per eye-ROI width (2x the work image:
 #: ~0.01 IPD pixels; the dev clips' ROIs are 77-118 source px wide), on the
-#: (2 REFINE_GRID + 1)^2 whole pixels around it (+-1.5 work pixels), from the gradients
+#: 2 REFINE_GRID + 1 rows (+-1.5 work pixels) x REFINE_COLS columns of whole pixels around
+#: it (only y is refined; 7 columns scored the same and cost 1/3 more), from the gradients
 #: within REFINE_WIN iris radii (the iris rim and the lids next to it), with the darkness
 #: (blurred at the same physical IRIS_SIGMA) raised to REFINE_DARK_POW
 REFINE_PX = 96
 REFINE_GRID = 3
+REFINE_COLS = 3
 REFINE_WIN = 2.0
 REFINE_DARK_POW = 2.0
 
@@ -265,7 +267,8 @@ def refine_pupil(gray: np.ndarray, roi: Rect, xy: tuple[float, float]) -> tuple[
     frame): the gradients within ``REFINE_WIN`` iris radii (the iris rim and the lid edges
     next to it; the strongest, as many per iris as on the work image), the darkness blurred
     at the same physical scale (a quarter iris diameter), on the whole pixels within
-    ``REFINE_GRID`` of the pupil, then the parabola through the best pixel's column.  The
+    ``REFINE_GRID`` rows and ``REFINE_COLS // 2`` columns of the pupil, then the parabola
+    through the best pixel's column.  The
     darkness enters squared: the objective alone is flat over the iris when the lids cut its
     rim (a long lid edge points the same way for every centre below it), the darkness peaks
     where the iris is.  Only y is replaced (the refined x cost marker-less r gaze on the dev
@@ -283,10 +286,10 @@ def refine_pupil(gray: np.ndarray, roi: Rect, xy: tuple[float, float]) -> tuple[
         return xy
     k = n / src
     crop = cv2.resize(gray[ya:ya + src, xa:xa + src], (n, n), interpolation=cv2.INTER_LINEAR)
-    # strong gradients in the window (as :func:`_gradients`, on the fixed disc)
-    sm = gauss_u8(crop, rf.grad_sigma).astype(np.float32)
-    gx = cv2.Sobel(sm, cv2.CV_32F, 1, 0, ksize=3).ravel()[rf.disc]
-    gy = cv2.Sobel(sm, cv2.CV_32F, 0, 1, ksize=3).ravel()[rf.disc]
+    # strong gradients in the window (as :func:`_gradients`, on the fixed disc): the blur and
+    # the Sobel in one separable filter per axis
+    gx = cv2.sepFilter2D(crop, cv2.CV_32F, rf.k_diff, rf.k_smooth).ravel()[rf.disc]
+    gy = cv2.sepFilter2D(crop, cv2.CV_32F, rf.k_smooth, rf.k_diff).ravel()[rf.disc]
     mag = gx * gx
     mag += gy * gy
     np.sqrt(mag, out=mag)
@@ -306,12 +309,13 @@ def refine_pupil(gray: np.ndarray, roi: Rect, xy: tuple[float, float]) -> tuple[
     obj = _objective(rf.dx[sel], rf.dy[sel], gx[sel] / gm, gy[sel] / gm,
                      rf.ox + np.float32(iu), rf.oy + np.float32(iv))
     # darkness at the grid only: the separable Gaussian as two small matrix products
-    win = crop[iv - g - r: iv + g + r + 1, iu - g - r: iu + g + r + 1].astype(np.float32)
-    dark = 255.0 - (rf.band @ win @ rf.band.T).ravel()
+    c = REFINE_COLS // 2
+    win = crop[iv - g - r: iv + g + r + 1, iu - c - r: iu + c + r + 1].astype(np.float32)
+    dark = 255.0 - (rf.band @ win @ rf.band[g - c: g + c + 1, g - c: g + c + 2 * r + 1].T).ravel()
     sc = obj * np.power(dark, REFINE_DARK_POW)
     j = int(np.argmax(sc))
-    m = 2 * g + 1
-    jy, jx = min(max(j // m, 1), m - 2), j % m
+    m = 2 * c + 1
+    jy, jx = min(max(j // m, 1), 2 * g - 1), j % m
     dv = _parabola1(float(sc[(jy - 1) * m + jx]), float(sc[jy * m + jx]), float(sc[(jy + 1) * m + jx]))
     return (xy[0], ya + (iv + jy - g + dv + 0.5) / k - 0.5)
 
@@ -323,7 +327,8 @@ class _Refiner:
     n: int                # crop size (pixels at the refinement scale)
     h: int                # crop half size
     reach: int            # darkness blur reach (3 sigma)
-    grad_sigma: float
+    k_smooth: np.ndarray  # the gradients' blur convolved with Sobel's [1 2 1] ...
+    k_diff: np.ndarray    # ... and with its [-1 0 1]
     max_grad: int
     disc: np.ndarray      # flat indices of the gradient window (REFINE_WIN iris radii)
     dx: np.ndarray        # their columns, rows (float32)
@@ -346,12 +351,17 @@ def _refiner() -> _Refiner:
     yy, xx = np.mgrid[0:n, 0:n]
     inside = ((xx - h) ** 2 + (yy - h) ** 2).ravel() <= (REFINE_WIN * ri) ** 2
     disc = np.flatnonzero(inside)
-    oy, ox = (a.ravel().astype(np.float32) for a in np.mgrid[-g:g + 1, -g:g + 1])
+    c = REFINE_COLS // 2
+    oy, ox = (a.ravel().astype(np.float32) for a in np.mgrid[-g:g + 1, -c:c + 1])
     kern = cv2.getGaussianKernel(2 * reach + 1, sigma, cv2.CV_32F).ravel()
     band = np.zeros((2 * g + 1, 2 * g + 1 + 2 * reach), np.float32)
     for i in range(2 * g + 1):
         band[i, i:i + 2 * reach + 1] = kern
-    return _Refiner(n, h, reach, max(0.6, 0.35 * sigma), int(round(MAX_GRAD * REFINE_PX / 48.0)), disc,
+    gs = max(0.6, 0.35 * sigma)
+    gk = cv2.getGaussianKernel(int(round(gs * 6 + 1)) | 1, gs, cv2.CV_64F).ravel()
+    k_smooth = np.convolve(gk, [1.0, 2.0, 1.0]).astype(np.float32)
+    k_diff = np.convolve(gk, [-1.0, 0.0, 1.0]).astype(np.float32)  # (filters correlate: right minus left)
+    return _Refiner(n, h, reach, k_smooth, k_diff, int(round(MAX_GRAD * REFINE_PX / 48.0)), disc,
                     xx.ravel()[disc].astype(np.float32), yy.ravel()[disc].astype(np.float32), ox, oy, band)
 
 
