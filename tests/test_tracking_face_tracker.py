@@ -207,6 +207,86 @@ def test_area_resize_equals_opencv_inter_area() -> None:
             assert diff.max() <= 1 and float(np.mean(diff > 0)) < 0.001
 
 
+def test_area_resize_reused_integral_buffer_gives_the_same_result_at_any_size() -> None:
+    """The integral image is written into a per-thread buffer that grows: results equal a fresh
+    computation whatever the order of sizes, and in another thread."""
+    import threading
+
+    rng = np.random.default_rng(2)
+    img = cv2.GaussianBlur((rng.random((500, 520)) * 255).astype(np.uint8), (0, 0), 1.5)
+    sizes = [(350, 360), (460, 500), (320, 300), (480, 519), (400, 400)]
+    ref = [area_resize(img[:h, :w].copy(), 36 / (w / 1.7)) for h, w in sizes]
+    for (h, w), r in zip(sizes[::-1], ref[::-1]):
+        assert np.array_equal(area_resize(img[:h, :w], 36 / (w / 1.7)), r)
+    got: list[np.ndarray] = []
+    th = threading.Thread(target=lambda: got.extend(area_resize(img[:h, :w], 36 / (w / 1.7)) for h, w in sizes))
+    th.start()
+    th.join()
+    assert all(np.array_equal(a, b) for a, b in zip(got, ref))
+
+
+def _stabilizer_numpy_reference(stab: BoxStabilizer, boxes, ts):  # type: ignore[no-untyped-def]
+    """The stabiliser as it was written with numpy 3-vectors (the plain-float one must match it bit
+    for bit: the box feeds every ROI)."""
+    import math
+
+    filt = out = None
+    deriv = np.zeros(3)
+    t_last = 0.0
+    res = []
+    for (x, y, w, h), t in zip(boxes, ts):
+        meas = np.array([x + w / 2.0, y + h / 2.0, math.log(max(w, 1.0))])
+        if filt is None:
+            filt, out, t_last = meas.copy(), meas.copy(), t
+        else:
+            dt = t - t_last
+            if dt <= 0:
+                dt = 1.0 / 30.0
+            t_last = t
+            w_ref = math.exp(filt[2])
+            raw_d = (meas - filt) / dt
+            raw_d[:2] /= w_ref
+            deriv += stab._alpha(1.0, dt) * (raw_d - deriv)
+            speed = float(np.hypot(deriv[0], deriv[1]))
+            a_pos = stab._alpha(stab.min_cutoff + stab.beta * speed, dt)
+            a_scale = stab._alpha(stab.scale_cutoff + stab.beta * abs(deriv[2]), dt)
+            filt[:2] += a_pos * (meas[:2] - filt[:2])
+            filt[2] += a_scale * (meas[2] - filt[2])
+            lag = meas[:2] - filt[:2]
+            dist_lag = float(np.hypot(lag[0], lag[1]))
+            bound = stab.max_lag * w_ref
+            if dist_lag > bound:
+                filt[:2] += lag * ((dist_lag - bound) / dist_lag)
+            w_out = math.exp(out[2])
+            d = filt[:2] - out[:2]
+            dist = float(np.hypot(d[0], d[1]))
+            band = stab.db_pos * w_out
+            if dist > band:
+                out[:2] += d * ((dist - band) / dist)
+            ds = float(filt[2] - out[2])
+            if abs(ds) > stab.db_scale:
+                out[2] += ds - math.copysign(stab.db_scale, ds)
+        cx, cy, lw = out
+        ww = math.exp(lw)
+        res.append((float(cx - ww / 2.0), float(cy - ww / 2.0), float(ww), float(ww)))
+    return res
+
+
+def test_box_stabilizer_matches_its_numpy_formulation_bit_for_bit() -> None:
+    rng = np.random.default_rng(3)
+    n = 400
+    walk = np.cumsum(rng.normal(0, 3, (n, 2)), axis=0) + 200
+    jumps = (np.arange(n) % 97 == 50)[:, None] * 40.0  # fast moves too
+    xy = walk + np.cumsum(jumps * rng.choice([-1, 1], (n, 1)), axis=0)
+    w = 150 + np.cumsum(rng.normal(0, 1.5, n))
+    boxes = [(float(a), float(b), float(c), float(c)) for (a, b), c in zip(xy, w)]
+    ts = [i / 30.0 for i in range(n)]
+    ts[100] = ts[99]  # a repeated timestamp
+    stab = BoxStabilizer(1.0, 8.0, 0.5, 0.01, 0.02, 0.03)
+    got = [stab.update(b, t) for b, t in zip(boxes, ts)]
+    assert got == _stabilizer_numpy_reference(stab, boxes, ts)
+
+
 def test_a_face_that_left_the_search_windows_is_found_again_in_the_same_frame(actor: SyntheticActor) -> None:
     """Haar, the wide window and the appearance all miss after a jump: the lost face is searched for
     at its own size at once instead of holding the box where the face was."""

@@ -25,6 +25,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -86,6 +87,22 @@ _FLOW_NOISE_PX = 0.1
 _LOOK_PX = 48
 
 
+#: per-thread integral-image buffer for :func:`area_resize`: a fresh (h+1) x (w+1) int32 array per
+#: call (~0.7 MB for a 425 px face window) is new memory each frame, and its page faults cost
+#: about 3x the integral itself (measured 55 vs 240 us per call, min of 9 on a shared machine)
+_INTEG = threading.local()
+
+
+def _integral(img: np.ndarray) -> np.ndarray:
+    """``cv2.integral(img)`` (int32) written into a reused per-thread buffer (a view of it)."""
+    h, w = img.shape[:2]
+    buf: np.ndarray | None = getattr(_INTEG, "buf", None)
+    if buf is None or buf.shape[0] <= h or buf.shape[1] <= w:
+        rows, cols = (h + 1, w + 1) if buf is None else (max(h + 1, buf.shape[0]), max(w + 1, buf.shape[1]))
+        buf = _INTEG.buf = np.empty((rows + 32, cols + 32), np.int32)  # room for a slightly larger face
+    return cv2.integral(img, sum=buf[:h + 1, :w + 1])
+
+
 def area_resize(img: np.ndarray, s: float) -> np.ndarray:
     """``cv2.resize(img, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)`` for one-channel uint8.
 
@@ -101,7 +118,7 @@ def area_resize(img: np.ndarray, s: float) -> np.ndarray:
     if (h * w <= _AREA_CV2_MAX_PX or img.ndim != 2 or s >= 1.0 or dw < 1 or dh < 1
             or abs(inv - round(inv)) < 1e-9):  # OpenCV's integer-factor path is fast (and rounds up)
         return cv2.resize(img, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
-    integ = cv2.integral(img)  # int32, (h + 1, w + 1)
+    integ = _integral(img)  # int32, (h + 1, w + 1), valid until the next call in this thread
     ux = np.arange(dw + 1) * inv
     np.minimum(ux, w, out=ux)
     uy = np.arange(dh + 1) * inv
@@ -155,9 +172,9 @@ class BoxStabilizer:
         self.reset()
 
     def reset(self) -> None:
-        self._filt: np.ndarray | None = None  # cx, cy, log(w)
-        self._deriv = np.zeros(3)
-        self._out: np.ndarray | None = None
+        self._filt: list[float] | None = None  # cx, cy, log(w)
+        self._deriv = [0.0, 0.0, 0.0]
+        self._out: list[float] | None = None
         self._t = 0.0
 
     @staticmethod
@@ -166,46 +183,57 @@ class BoxStabilizer:
         return 1.0 / (1.0 + tau / dt)
 
     def update(self, box: Box, t: float) -> Box:
+        # plain floats (three numbers: numpy's per-call cost was most of the time); the same
+        # IEEE operations in the same order, and np.hypot (math.hypot rounds differently in
+        # ~0.2 % of cases)
         x, y, w, h = box
-        meas = np.array([x + w / 2.0, y + h / 2.0, math.log(max(w, 1.0))])
-        if self._filt is None or self._out is None:
-            self._filt = meas.copy()
-            self._out = meas.copy()
+        meas = [x + w / 2.0, y + h / 2.0, math.log(max(w, 1.0))]
+        filt, out, deriv = self._filt, self._out, self._deriv
+        if filt is None or out is None:
+            self._filt = list(meas)
+            self._out = list(meas)
             self._t = t
             return self.box
         dt = t - self._t
         if dt <= 0:
             dt = 1.0 / 30.0  # repeated / unordered timestamps: assume a nominal frame step
         self._t = t
-        w_ref = math.exp(self._filt[2])
-        raw_d = (meas - self._filt) / dt
-        raw_d[:2] /= w_ref                      # face widths per second
+        w_ref = math.exp(filt[2])
+        raw_d = [(m - f) / dt for m, f in zip(meas, filt)]
+        raw_d[0] /= w_ref                       # face widths per second
+        raw_d[1] /= w_ref
         a_d = self._alpha(1.0, dt)
-        self._deriv += a_d * (raw_d - self._deriv)
-        speed = float(np.hypot(self._deriv[0], self._deriv[1]))
+        for i in range(3):
+            deriv[i] += a_d * (raw_d[i] - deriv[i])
+        speed = float(np.hypot(deriv[0], deriv[1]))
         a_pos = self._alpha(self.min_cutoff + self.beta * speed, dt)
-        a_scale = self._alpha(self.scale_cutoff + self.beta * abs(self._deriv[2]), dt)
-        self._filt[:2] += a_pos * (meas[:2] - self._filt[:2])
-        self._filt[2] += a_scale * (meas[2] - self._filt[2])
+        a_scale = self._alpha(self.scale_cutoff + self.beta * abs(deriv[2]), dt)
+        filt[0] += a_pos * (meas[0] - filt[0])
+        filt[1] += a_pos * (meas[1] - filt[1])
+        filt[2] += a_scale * (meas[2] - filt[2])
         # bounded lag: the One-Euro's speed estimate is itself low-passed, so at the start of a
         # fast move it still smooths hard; a measurement further than max_lag widths away is
         # beyond the Haar jitter (~1.5 % W, 3 sigma ~ 5 %), i.e. real motion: follow it so the
         # filtered box is never more than max_lag behind
         if self.max_lag > 0:
-            lag = meas[:2] - self._filt[:2]
-            dist_lag = float(np.hypot(lag[0], lag[1]))
+            lx, ly = meas[0] - filt[0], meas[1] - filt[1]
+            dist_lag = float(np.hypot(lx, ly))
             bound = self.max_lag * w_ref
             if dist_lag > bound:
-                self._filt[:2] += lag * ((dist_lag - bound) / dist_lag)
-        w_out = math.exp(self._out[2])
-        d = self._filt[:2] - self._out[:2]
-        dist = float(np.hypot(d[0], d[1]))
+                k = (dist_lag - bound) / dist_lag
+                filt[0] += lx * k
+                filt[1] += ly * k
+        w_out = math.exp(out[2])
+        dx, dy = filt[0] - out[0], filt[1] - out[1]
+        dist = float(np.hypot(dx, dy))
         band = self.db_pos * w_out
         if dist > band:
-            self._out[:2] += d * ((dist - band) / dist)
-        ds = float(self._filt[2] - self._out[2])
+            k = (dist - band) / dist
+            out[0] += dx * k
+            out[1] += dy * k
+        ds = filt[2] - out[2]
         if abs(ds) > self.db_scale:
-            self._out[2] += ds - math.copysign(self.db_scale, ds)
+            out[2] += ds - math.copysign(self.db_scale, ds)
         return self.box
 
     @property
@@ -608,7 +636,10 @@ class FaceTracker:
                          moved[2] + g * (det[2] - moved[2]), moved[3] + g * (det[3] - moved[3]))
             self._observe(det, t, gray)
             self._haar_ok = True
-            self._flow_begin(gray, fused)
+            if self.haar_every > 1:  # (the shift reference is only read between Haar frames)
+                self._flow_begin(gray, fused)
+            else:
+                self._flow_ref = None
             return FaceObs(self._stab.update(fused, t), det, True, full)
         self._haar_ok = False
         if moved is not None and self._raw is not None and t - self._last_seen <= self.cfg.hold_s:
