@@ -1,6 +1,9 @@
 """Tracking speed benchmark: single thread, decode included, on the development clips.
 
-    python bench/bench_tracking.py [CLIPS...]      (default: ../shared/data/clips/*.mp4)
+    python bench/bench_tracking.py [--config JSON] [CLIPS...]   (default: ../shared/data/clips/*.mp4)
+
+``--config`` takes extra TrackerConfig fields, e.g. ``'{"face": {"haar_every": 2}}'``, to time a
+configuration without a code change.
 
 Prints fps overall (wall and CPU time), ms per frame per stage, and the 50th/99th-percentile
 frame time (decode + tracking; re-detection spikes count).  The machine is shared: the CPU
@@ -13,6 +16,7 @@ selection, result assembly).  Not a test: it only prints numbers.
 
 from __future__ import annotations
 
+import json
 import sys
 import time
 from pathlib import Path
@@ -23,6 +27,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from server.tracking.config import TrackerConfig  # noqa: E402
 from server.tracking.pipeline import Tracker  # noqa: E402
 
 STAGES = {"face": ("face", "update"), "pupils": ("pupils", "detect_pair"), "corners": ("corners", "update"),
@@ -51,6 +56,12 @@ def _timed(tracker: Tracker, cpu: dict[str, float]) -> None:
 
 def main(argv: list[str]) -> int:
     cv2.setNumThreads(1)
+    config: dict = {}
+    if argv[:1] == ["--config"]:
+        if len(argv) < 2:
+            print("--config needs a JSON object", file=sys.stderr)
+            return 2
+        config, argv = json.loads(argv[1]), argv[2:]
     clips = [Path(a) for a in argv] or sorted((ROOT.parent / "shared" / "data" / "clips").glob("*.mp4"))
     if not clips:
         print("no clips found", file=sys.stderr)
@@ -68,7 +79,7 @@ def main(argv: list[str]) -> int:
             print(f"{clip}: cannot open", file=sys.stderr)
             continue
         fps = cap.get(cv2.CAP_PROP_FPS) or 30.0
-        tracker = Tracker()
+        tracker = Tracker(TrackerConfig(**config))
         _timed(tracker, stage_cpu)
         i = 0
         while True:
