@@ -41,6 +41,29 @@ def test_top_is_the_pale_upper_lip_edge_above_the_dark_line() -> None:
     assert ytop0 > 18.0
 
 
+def test_the_dark_line_is_interior_for_the_lip_colour_check() -> None:
+    """A closed mouth whose lip blob also took the nose base's shade (rows 3-6, a* 4: its hull
+    spans rows 3-27, so the hull's middle is at the dark line, rows 16-17, and far from the skin
+    rows 7-11 between the shade and the lip): the upper lip (rows 12-15) ends at 11.5, not at the
+    shade's stronger, outer edge (2.5), because skin lies between that edge and the line."""
+    h, w = 40, 20
+    red = np.zeros((h, w), np.float32)
+    red[3:7] = 4.0
+    red[12:16] = 3.0
+    red[18:28] = 4.0
+    light = np.zeros((h, w), np.float32)
+    light[16:18] = -10.0
+    gray = np.full((h, w), 300.0, np.float32)
+    gray[16:18] = 180.0
+    red, light, gray = (cv2.GaussianBlur(a, (3, 3), 0) for a in (red, light, gray))
+    rows = np.arange(h)
+    lip = ((rows >= 3) & (rows < 7)) | ((rows >= 12) & (rows < 28))
+    z = (np.where(lip, 3.0, -0.5)[:, None] * np.ones((1, w))).astype(np.float32)
+    ytop, ybot = MouthDetector._edges((red, 1.0, light, 1.0), z, 10.0, 3.0, 27.0, 0, 0, U, None, gray)
+    assert ytop == pytest.approx(11.5, abs=0.6)
+    assert ybot == pytest.approx(27.5, abs=0.6)
+
+
 def test_line_start_finds_the_thin_valley_nearest_the_middle() -> None:
     gp = np.full(40, 300.0)
     gp[20:22] = 180.0

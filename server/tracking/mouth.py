@@ -574,6 +574,11 @@ class MouthDetector:
                                              INTERIOR_REACH * U)
             if line is not None:
                 top_end = min(top_end, line - DARK_K)
+                # ... and it is the mouth interior for the lip colour check too: with no other
+                # interior (a closed mouth whose hull also took the nose base's shade, so the
+                # hull's middle is far from any row below the skin's colour), an edge with
+                # skin between it and the line is a philtrum / nose structure
+                found = True
         peak = np.zeros(prof.size, bool)
         peak[1:-1] = (grad[1:-1] >= grad[:-2]) & (grad[1:-1] >= grad[2:])
         trough = np.zeros(prof.size, bool)
