@@ -323,8 +323,8 @@ class TestMarkerMode:
         assert target is not None
         shot = page.evaluate("""(t) => { const c = document.getElementById('preview'); const r = c.getBoundingClientRect();
             const x = t.x * c.width / t.fw, y = t.y * c.height / t.fh;
-            const d = c.getContext('2d').getImageData(Math.round(x), Math.round(y), 1, 1).data;
-            return { cx: r.left + x * r.width / c.width, cy: r.top + y * r.height / c.height, rgb: [d[0], d[1], d[2]] }; }""",
+            const d = c.getContext('2d').getImageData(Math.round(x) - 2, Math.round(y) - 2, 5, 5).data;
+            return { cx: r.left + x * r.width / c.width, cy: r.top + y * r.height / c.height, rgba: Array.from(d) }; }""",
                              target)
         page.mouse.click(shot["cx"], shot["cy"])
         _wait(page, "() => /^(Sampled|Could not)/.test(document.getElementById('sample-help').textContent)")
@@ -332,8 +332,13 @@ class TestMarkerMode:
         assert "by the server" in page.inner_text("#sample-help")  # control sample_marker, full-size frame
         _wait(page, "() => document.getElementById('markers-result').dataset.kind === 'ok'")
         lo, hi = _acked(page)[0]["lo"], _acked(page)[0]["hi"]
-        r, g, b = shot["rgb"]
-        h, s_, v = (int(x) for x in cv2.cvtColor(np.array([[[b, g, r]]], np.uint8), cv2.COLOR_BGR2HSV)[0, 0])
+        # The clicked colour is read as the median over the 5x5 canvas patch round the click: the canvas is
+        # the JPEG preview with the overlay drawn in (the mouth ROI's 1-px blue outline can cross the
+        # click and turn one pixel's red into magenta, hue ~165), while the server samples the raw frame.
+        rgb = np.array(shot["rgba"], np.uint8).reshape(-1, 4)[:, 2::-1].reshape(1, -1, 3)  # RGBA -> BGR
+        hsv = cv2.cvtColor(rgb, cv2.COLOR_BGR2HSV)[0].astype(int)
+        hue = np.where(hsv[:, 0] >= 90, hsv[:, 0] - 180, hsv[:, 0])  # red wraps round 0: unwrap about it
+        h, s_, v = int(np.median(hue)) % 180, int(np.median(hsv[:, 1])), int(np.median(hsv[:, 2]))
         inside = lo[0] <= h <= hi[0] if lo[0] <= hi[0] else (h >= lo[0] or h <= hi[0])
         assert inside, (lo, hi, h)  # the sampled hue range holds the clicked pixel's hue
         # the sampling rule's widest hue range is +-24; S/V minimums at or below the pixel's
