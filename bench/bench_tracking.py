@@ -61,7 +61,12 @@ def main(argv: list[str]) -> int:
         if len(argv) < 2:
             print("--config needs a JSON object", file=sys.stderr)
             return 2
-        config, argv = json.loads(argv[1]), argv[2:]
+        try:
+            config, argv = json.loads(argv[1]), argv[2:]
+            TrackerConfig(**config)
+        except (ValueError, TypeError) as exc:  # bad JSON, not an object, or unknown/invalid fields
+            print(f"--config: not a valid TrackerConfig JSON object: {exc}", file=sys.stderr)
+            return 2
     clips = [Path(a) for a in argv] or sorted((ROOT.parent / "shared" / "data" / "clips").glob("*.mp4"))
     if not clips:
         print("no clips found", file=sys.stderr)

@@ -369,7 +369,7 @@ class MouthDetector:
             # pale lips around teeth (a teeth smile): no clearly-lip pixel, but teeth with lip
             # blobs right above and below them are a mouth
             seeds = self._teeth_seeds(img[wy0:wy1, wx0:wx1], labels, n, U)
-        self.debug = {"z": z, "zt": zt, "mask": mask, "win": np.array([wx0, wy0, wx1, wy1]), "img": img,
+        self.debug = {"z": z, "mask": mask, "win": np.array([wx0, wy0, wx1, wy1]), "img": img,
                       "gray": fsum, "origin": (x0, y0), "s": s}
         wh = (wy1 - wy0) * (wx1 - wx0)
         lex, ley = ex - wx0, ey - wy0

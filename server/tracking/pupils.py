@@ -279,7 +279,7 @@ def refine_pupil(gray: np.ndarray, roi: Rect, xy: tuple[float, float]) -> tuple[
     if rw < 8:
         return xy
     rf = _refiner()
-    n, h, g = rf.n, rf.h, REFINE_GRID
+    n, g = rf.n, REFINE_GRID
     src = max(4, int(round(n * rw / REFINE_PX)))     # source pixels resampled to n
     xa, ya = int(round(xy[0])) - src // 2, int(round(xy[1])) - src // 2
     if xa < 0 or ya < 0 or xa + src > gray.shape[1] or ya + src > gray.shape[0]:
@@ -325,7 +325,6 @@ class _Refiner:
     """The refinement's fixed geometry at REFINE_PX (see :func:`refine_pupil`)."""
 
     n: int                # crop size (pixels at the refinement scale)
-    h: int                # crop half size
     reach: int            # darkness blur reach (3 sigma)
     k_smooth: np.ndarray  # the gradients' blur convolved with Sobel's [1 2 1] ...
     k_diff: np.ndarray    # ... and with its [-1 0 1]
@@ -361,7 +360,7 @@ def _refiner() -> _Refiner:
     gk = cv2.getGaussianKernel(int(round(gs * 6 + 1)) | 1, gs, cv2.CV_64F).ravel()
     k_smooth = np.convolve(gk, [1.0, 2.0, 1.0]).astype(np.float32)
     k_diff = np.convolve(gk, [-1.0, 0.0, 1.0]).astype(np.float32)  # (filters correlate: right minus left)
-    return _Refiner(n, h, reach, k_smooth, k_diff, int(round(MAX_GRAD * REFINE_PX / 48.0)), disc,
+    return _Refiner(n, reach, k_smooth, k_diff, int(round(MAX_GRAD * REFINE_PX / 48.0)), disc,
                     xx.ravel()[disc].astype(np.float32), yy.ravel()[disc].astype(np.float32), ox, oy, band)
 
 
