@@ -11,20 +11,29 @@ from server.tracking.mouth import MouthDetector
 U = 100.0  # face width in work px: EDGE_REACH * U = 5 rows, INTERIOR_REACH * U = 3 rows
 
 
+def _profiles(red_rows: dict[tuple[int, int], float], line: tuple[int, int], h: int = 40, w: int = 20
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Blurred a* (``red_rows``: (start, stop) -> value), lightness and grey maps of an h x w
+    window: skin (0 / grey 300) with the dark line between the lips at rows ``line``
+    (lightness 10 below, grey 180)."""
+    red = np.zeros((h, w), np.float32)
+    for (a, b), v in red_rows.items():
+        red[a:b] = v
+    light = np.zeros((h, w), np.float32)
+    light[line[0]:line[1]] = -10.0
+    gray = np.full((h, w), 300.0, np.float32)
+    gray[line[0]:line[1]] = 180.0
+    red, light, gray = (cv2.GaussianBlur(a, (3, 3), 0) for a in (red, light, gray))
+    return red, light, gray
+
+
 def _closed_pale_mouth() -> tuple[tuple, np.ndarray, np.ndarray]:
     """40 x 20 window of a closed mouth, in skin spreads: a pale upper lip (rows 15-19, a* 2 above
     the skin: its outer edge between rows 14 and 15), the dark line between the lips (rows 20-21,
     lightness 10 below), a red lower lip (rows 22-27, a* 6), skin from row 28; grey brightness 300
     with the line at 180."""
     h, w = 40, 20
-    red = np.zeros((h, w), np.float32)
-    red[15:20] = 2.0
-    red[22:28] = 6.0
-    light = np.zeros((h, w), np.float32)
-    light[20:22] = -10.0
-    gray = np.full((h, w), 300.0, np.float32)
-    gray[20:22] = 180.0
-    red, light, gray = (cv2.GaussianBlur(a, (3, 3), 0) for a in (red, light, gray))
+    red, light, gray = _profiles({(15, 20): 2.0, (22, 28): 6.0}, (20, 22), h, w)
     z = np.where((np.arange(h) >= 15) & (np.arange(h) < 28), 3.0, -0.5)[:, None] * np.ones((1, w))
     return (red, 1.0, light, 1.0), z.astype(np.float32), gray
 
@@ -47,15 +56,7 @@ def test_the_dark_line_is_interior_for_the_lip_colour_check() -> None:
     rows 7-11 between the shade and the lip): the upper lip (rows 12-15) ends at 11.5, not at the
     shade's stronger, outer edge (2.5), because skin lies between that edge and the line."""
     h, w = 40, 20
-    red = np.zeros((h, w), np.float32)
-    red[3:7] = 4.0
-    red[12:16] = 3.0
-    red[18:28] = 4.0
-    light = np.zeros((h, w), np.float32)
-    light[16:18] = -10.0
-    gray = np.full((h, w), 300.0, np.float32)
-    gray[16:18] = 180.0
-    red, light, gray = (cv2.GaussianBlur(a, (3, 3), 0) for a in (red, light, gray))
+    red, light, gray = _profiles({(3, 7): 4.0, (12, 16): 3.0, (18, 28): 4.0}, (16, 18), h, w)
     rows = np.arange(h)
     lip = ((rows >= 3) & (rows < 7)) | ((rows >= 12) & (rows < 28))
     z = (np.where(lip, 3.0, -0.5)[:, None] * np.ones((1, w))).astype(np.float32)
