@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
+#: the black level is measured on every BLACK_STEP-th pixel of every BLACK_STEP-th row
+BLACK_STEP = 8
+
 
 def frame_problem(frame: object, min_px: int) -> str | None:
     """None when ``frame`` is a usable BGR image, else a short reason it is not."""
@@ -19,3 +22,13 @@ def frame_problem(frame: object, min_px: int) -> str | None:
     if h < min_px or w < min_px:
         return f"frame {w}x{h} smaller than {min_px} px"
     return None
+
+
+def black_level(frame: np.ndarray) -> int:
+    """The frame's black level: its darkest channel value, on every ``BLACK_STEP``-th pixel and
+    row (~1/64 of the pixels).  A normal frame has black somewhere (hair, pupils, nostrils,
+    shadows), so this is ~0-10; a camera's flare or low contrast lifts it, and colour measured
+    above it (saturation, colour ratios) is then the scene's again: halving the contrast about
+    mid-grey adds 64 to every channel, which halves a sticker's HSV saturation but not the
+    saturation of the frame minus its black level."""
+    return int(frame[::BLACK_STEP, ::BLACK_STEP].min())

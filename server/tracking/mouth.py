@@ -83,6 +83,7 @@ import cv2
 import numpy as np
 
 from .config import MouthConfig
+from .frames import black_level
 from .result import PointObs
 from .rois import Rect
 
@@ -158,10 +159,6 @@ TEETH_COLS, TEETH_L, TEETH_C = 2, 1.5, 1.5
 #: darker exposure / gamma turns into a larger share of the skin's brightness, flattening the
 #: lip colour (0.08 = 30 at the clips' median window brightness, ~385)
 EPS_FRAC = 0.08
-#: the black level: the darkest channel value of the frame, every BLACK_STEP-th pixel and row
-#: (a camera's flare / low contrast lifts it; a normal frame has black somewhere: hair, pupils,
-#: shadows)
-BLACK_STEP = 8
 
 
 #: rows of cv2.transform over BGR: eq. 9's numerator (2R - 2G + 0.5B, i.e. negated) and B + G + R
@@ -342,7 +339,7 @@ class MouthDetector:
         # no lip colour and no lighter shading): eq. 9's numerator loses 0.5 b (its weights
         # sum to 0.5), the sum 3 b; the grey image is then the light above black, so the
         # dark line's / cavity's ratios to it are contrasts, not offsets
-        blk = float(frame[::BLACK_STEP, ::BLACK_STEP].min())
+        blk = float(black_level(frame))
         if blk > 0.0:
             num -= 0.5 * blk
             fsum -= 3.0 * blk

@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from server.tracking.frames import black_level
 from server.tracking.markers.layout import Layout, LayoutError, resolve_layout
 
 log = logging.getLogger(__name__)
@@ -182,7 +183,10 @@ def profile_from_sample(frame_bgr: np.ndarray, x: int, y: int, name: str = "samp
     patch's circular median hue and that are saturated (so a click near a sticker's edge
     does not pull skin into the range), and sets bounds from robust percentiles with margins:
     hue +-max(8, 2*spread), saturation down to 60% and value down to 35% of their 10th
-    percentiles (shadows and dimmer light keep the hue and saturation but lose value), up to 255.  Raises ProfileError when the pixel is outside the frame or not a saturated colour.
+    percentiles (shadows and dimmer light keep the hue and saturation but lose value), up to 255.
+    Colours are measured above the frame's lifted black level, as the detection measures them
+    (:func:`server.tracking.markers.blobs.roi_hsv`).  Raises ProfileError when the pixel is
+    outside the frame or not a saturated colour.
     """
     if not isinstance(frame_bgr, np.ndarray) or frame_bgr.ndim != 3 or frame_bgr.shape[2] != 3 \
             or frame_bgr.dtype != np.uint8:
@@ -192,7 +196,9 @@ def profile_from_sample(frame_bgr: np.ndarray, x: int, y: int, name: str = "samp
     if not (0 <= x < w and 0 <= y < h):
         raise ProfileError(f"sample pixel ({x}, {y}) is outside the {w}x{h} frame")
     patch = frame_bgr[max(0, y - radius): y + radius + 1, max(0, x - radius): x + radius + 1]
-    hsv = cv2.cvtColor(patch, cv2.COLOR_BGR2HSV).reshape(-1, 3).astype(np.float64)
+    # measured above the frame's lifted black level, as the detection measures it
+    from server.tracking.markers.blobs import roi_hsv  # (blobs imports this module)
+    hsv = roi_hsv(patch, black_level(frame_bgr)).reshape(-1, 3).astype(np.float64)
     ang = hsv[:, 0] * (np.pi / 90.0)
     weights = hsv[:, 1]  # saturated pixels define the hue
     centre = float(np.arctan2((np.sin(ang) * weights).sum(), (np.cos(ang) * weights).sum()) * 90.0 / np.pi) % 180.0

@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from server.tracking.frames import black_level
 from server.tracking.markers.blobs import Blob, BlobStats, find_blobs
 from server.tracking.markers.layout import BROW_L, BROW_R
 from server.tracking.markers.naming import BOX_EYE_X, BOX_EYE_Y, FaceFrame, MarkerNamer
@@ -107,7 +108,7 @@ class MarkerTracker:
         x0, y0, w, h = roi
         stats = BlobStats()
         blobs, mask = find_blobs(frame_bgr[y0:y0 + h, x0:x0 + w], (x0, y0), float(face_box[2]),
-                                 self.profile, stats)
+                                 self.profile, stats, black_level(frame_bgr))
         det = MarkerDetection(mask=mask, mask_roi=roi,
                               dropped={"too_small": stats.too_small, "too_large": stats.too_large,
                                        "bad_shape": stats.bad_shape})
