@@ -11,8 +11,8 @@ import pytest
 from server.sources.synthetic import SyntheticActor
 from server.tracking.frames import black_level
 from server.tracking.markers import MarkerTracker, load_profile, profile_from_sample
-from server.tracking.markers import blobs
-from server.tracking.markers.blobs import NOMINAL_BLACK, lifted_black, roi_hsv
+from server.tracking.markers import colour
+from server.tracking.markers.colour import NOMINAL_BLACK, lifted_black, roi_hsv
 
 
 def _low_contrast(frame: np.ndarray, k: float = 0.5) -> np.ndarray:
@@ -73,7 +73,7 @@ def test_preset_finds_every_marker_at_low_contrast(actor: SyntheticActor) -> Non
 def test_without_the_correction_low_contrast_loses_markers(actor: SyntheticActor,
                                                             monkeypatch: pytest.MonkeyPatch) -> None:
     """The case above does not pass by accident: with the black left in, the preset loses stickers."""
-    monkeypatch.setattr(blobs, "lifted_black", lambda black: 0)
+    monkeypatch.setattr(colour, "lifted_black", lambda black: 0)
     tracker = MarkerTracker(load_profile("blue"))
     frame, truth = actor.render(0)
     det = tracker.detect(_low_contrast(frame, SYNTH_K), truth.face_box)

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from server.tracking.markers.colour import roi_hsv
 from server.tracking.markers.profile import MarkerColor, MarkerProfile
 
 _KERNEL3 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
@@ -48,32 +49,6 @@ def color_mask(hsv: np.ndarray, color: MarkerColor, out: np.ndarray | None = Non
     lo2, hi2 = (0, color.lo[1], color.lo[2]), color.hi
     m = cv2.inRange(hsv, lo1, hi1, dst=out)
     return cv2.bitwise_or(m, cv2.inRange(hsv, lo2, hi2), dst=m)
-
-
-#: a black level up to this is a normal camera's (full-range black ~0-10, limited-range video 16;
-#: the presets were read off clips whose black sits at 0-18): only a lift beyond it (flare, low
-#: contrast) is taken off before the HSV thresholds
-NOMINAL_BLACK = 16
-
-
-def lifted_black(black: int) -> int:
-    """The part of a frame's black level (:func:`server.tracking.frames.black_level`) above
-    ``NOMINAL_BLACK``: what :func:`roi_hsv` takes off."""
-    return max(0, int(black) - NOMINAL_BLACK)
-
-
-def roi_hsv(roi_bgr: np.ndarray, black: int = 0) -> np.ndarray:
-    """HSV of ``roi_bgr`` measured above the frame's lifted black level (:func:`lifted_black` of
-    ``black``).  A lifted black (low contrast, flare) adds the same offset to every channel,
-    which lowers every colour's saturation, (max - min) / max, but not the saturation of the
-    colour minus the offset: halving the contrast about mid-grey halves a sticker's saturation
-    and loses it to the preset's bounds, but leaves it alone above the black.  Thresholds
-    (presets and samples) are set and applied on this HSV; on a normal frame it is plain
-    ``cv2.cvtColor``."""
-    lift = lifted_black(black)
-    if lift > 0:
-        roi_bgr = cv2.subtract(roi_bgr, (lift, lift, lift, 0))
-    return cv2.cvtColor(roi_bgr, cv2.COLOR_BGR2HSV)
 
 
 def find_blobs(roi_bgr: np.ndarray, offset: tuple[int, int], face_width: float, profile: MarkerProfile,

@@ -12,11 +12,11 @@ import tomllib
 from pathlib import Path
 from typing import Literal
 
-import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from server.tracking.frames import black_level
+from server.tracking.markers.colour import roi_hsv
 from server.tracking.markers.layout import Layout, LayoutError, resolve_layout
 
 log = logging.getLogger(__name__)
@@ -185,7 +185,7 @@ def profile_from_sample(frame_bgr: np.ndarray, x: int, y: int, name: str = "samp
     hue +-max(8, 2*spread), saturation down to 60% and value down to 35% of their 10th
     percentiles (shadows and dimmer light keep the hue and saturation but lose value), up to 255.
     Colours are measured above the frame's lifted black level, as the detection measures them
-    (:func:`server.tracking.markers.blobs.roi_hsv`).  Raises ProfileError when the pixel is
+    (:func:`server.tracking.markers.colour.roi_hsv`).  Raises ProfileError when the pixel is
     outside the frame or not a saturated colour.
     """
     if not isinstance(frame_bgr, np.ndarray) or frame_bgr.ndim != 3 or frame_bgr.shape[2] != 3 \
@@ -197,7 +197,6 @@ def profile_from_sample(frame_bgr: np.ndarray, x: int, y: int, name: str = "samp
         raise ProfileError(f"sample pixel ({x}, {y}) is outside the {w}x{h} frame")
     patch = frame_bgr[max(0, y - radius): y + radius + 1, max(0, x - radius): x + radius + 1]
     # measured above the frame's lifted black level, as the detection measures it
-    from server.tracking.markers.blobs import roi_hsv  # (blobs imports this module)
     hsv = roi_hsv(patch, black_level(frame_bgr)).reshape(-1, 3).astype(np.float64)
     ang = hsv[:, 0] * (np.pi / 90.0)
     weights = hsv[:, 1]  # saturated pixels define the hue
