@@ -265,7 +265,8 @@ def refine_pupil(gray: np.ndarray, roi: Rect, xy: tuple[float, float]) -> tuple[
     evaluated once more around the chosen pupil, on the source resampled to ``REFINE_PX``
     columns per eye-ROI width (a fixed scale, so every kernel and mask is the same each
     frame): the gradients within ``REFINE_WIN`` iris radii (the iris rim and the lid edges
-    next to it; the strongest, as many per iris as on the work image), the darkness blurred
+    next to it; every one above the threshold, 300-600 of them, not only the strongest few
+    as on the work image), the darkness blurred
     at the same physical scale (a quarter iris diameter), on the whole pixels within
     ``REFINE_GRID`` rows and ``REFINE_COLS // 2`` columns of the pupil, then the parabola
     through the best pixel's column.  The
@@ -286,8 +287,10 @@ def refine_pupil(gray: np.ndarray, roi: Rect, xy: tuple[float, float]) -> tuple[
         return xy
     k = n / src
     crop = cv2.resize(gray[ya:ya + src, xa:xa + src], (n, n), interpolation=cv2.INTER_LINEAR)
-    # strong gradients in the window (as :func:`_gradients`, on the fixed disc): the blur and
-    # the Sobel in one separable filter per axis
+    # strong gradients in the window (as :func:`_gradients`, on the fixed disc, but all of them
+    # above the threshold, not only the strongest few: the strongest are the lash line's and a
+    # glint's, the iris rim's weaker ones then decide less): the blur and the Sobel in one
+    # separable filter per axis
     gx = cv2.sepFilter2D(crop, cv2.CV_32F, rf.k_diff, rf.k_smooth).ravel()[rf.disc]
     gy = cv2.sepFilter2D(crop, cv2.CV_32F, rf.k_smooth, rf.k_diff).ravel()[rf.disc]
     mag = gx * gx
@@ -298,8 +301,6 @@ def refine_pupil(gray: np.ndarray, roi: Rect, xy: tuple[float, float]) -> tuple[
     sel = np.flatnonzero(mag > thr)
     if sel.size < 4:
         return xy
-    if sel.size > rf.max_grad:
-        sel = sel[np.argpartition(mag[sel], -rf.max_grad)[-rf.max_grad:]]
     gm = mag[sel]
     # the grid around the pupil's position in the crop
     u0, v0 = (xy[0] - xa + 0.5) * k - 0.5, (xy[1] - ya + 0.5) * k - 0.5
@@ -328,7 +329,6 @@ class _Refiner:
     reach: int            # darkness blur reach (3 sigma)
     k_smooth: np.ndarray  # the gradients' blur convolved with Sobel's [1 2 1] ...
     k_diff: np.ndarray    # ... and with its [-1 0 1]
-    max_grad: int
     disc: np.ndarray      # flat indices of the gradient window (REFINE_WIN iris radii)
     dx: np.ndarray        # their columns, rows (float32)
     dy: np.ndarray
@@ -360,7 +360,7 @@ def _refiner() -> _Refiner:
     gk = cv2.getGaussianKernel(int(round(gs * 6 + 1)) | 1, gs, cv2.CV_64F).ravel()
     k_smooth = np.convolve(gk, [1.0, 2.0, 1.0]).astype(np.float32)
     k_diff = np.convolve(gk, [-1.0, 0.0, 1.0]).astype(np.float32)  # (filters correlate: right minus left)
-    return _Refiner(n, reach, k_smooth, k_diff, int(round(MAX_GRAD * REFINE_PX / 48.0)), disc,
+    return _Refiner(n, reach, k_smooth, k_diff, disc,
                     xx.ravel()[disc].astype(np.float32), yy.ravel()[disc].astype(np.float32), ox, oy, band)
 
 
