@@ -123,12 +123,15 @@ BAND_SIDE = 1.0
 #: ~0.01 IPD pixels; the dev clips' ROIs are 77-118 source px wide), on the
 #: 2 REFINE_GRID + 1 rows (+-1.5 work pixels) x REFINE_COLS columns of whole pixels around
 #: it (only y is refined; 7 columns scored the same and cost 1/3 more), from the gradients
-#: within REFINE_WIN iris radii (the iris rim and the lids next to it), with the darkness
-#: (blurred at the same physical IRIS_SIGMA) raised to REFINE_DARK_POW
+#: within REFINE_WIN iris radii (the iris rim and the lids around it: where the lids cut the
+#: rim, their arcs constrain the centre too; 2.5 against 2.0 over the 20 robustness rows:
+#: NME pupils 0.0358 -> 0.0350 / 0.0346 -> 0.0335 marker-less / markers, 20 of 20 rows better,
+#: r brow +0.010 / +0.007, markers r roll -0.004; 3.0 scored as 2.5 on the dev clips), with
+#: the darkness (blurred at the same physical IRIS_SIGMA) raised to REFINE_DARK_POW
 REFINE_PX = 96
 REFINE_GRID = 3
 REFINE_COLS = 3
-REFINE_WIN = 2.0
+REFINE_WIN = 2.5
 REFINE_DARK_POW = 2.0
 
 
