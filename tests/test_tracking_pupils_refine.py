@@ -72,12 +72,15 @@ def test_refined_pupil_follows_sub_pixel_motion_better_than_the_work_image(
         refined.append(r["r"][1] - truth["r"][1])
     work_a, ref_a = np.asarray(work), np.asarray(refined)
     assert ref_a.std() < 0.8 * work_a.std()
-    # px; IPD here ~70 px.  With the lid over 20 % of the iris the refinement follows the lid's
-    # edge down by ~0.9 px (0.013 IPD; measured 0.91 mean, 1.03 max, scatter 0.10 against the
-    # work image's 0.20): it rates every gradient above the threshold, the lid line's too (with
-    # only the strongest 240 it was 0.38 mean, 0.57 max, scatter 0.15; all of them won on the
-    # real clips: NME pupils 0.0374 -> 0.0358 over the robustness rows).  Without a lid: < 0.05
-    assert np.abs(ref_a).max() < (0.05 if lid == 0 else 1.2)
+    # px; IPD here ~70 px.  Without a lid the refined centre is within 0.05 px.  With the lid
+    # over 20 % of the iris the refinement follows the lid's edge down (a documented limitation,
+    # docs/tracking.md, pupils step 7): it rates every gradient above the threshold, the lid
+    # line's too, with a darkness peak tighter than the work image's.  Measured: 1.38 px mean,
+    # 1.47 max (0.02 IPD), scatter 0.07 against the work image's 0.20.  (The strongest 240
+    # gradients at the work image's blur: 0.38 mean, 0.57 max, scatter 0.15; the present
+    # settings won on the real clips: NME pupils 0.0374 -> 0.0346 over the robustness rows.)
+    # The bound guards against the lid pulling further than that.
+    assert np.abs(ref_a).max() < (0.05 if lid == 0 else 1.6)
 
 
 def test_refinement_moves_only_the_vertical(monkeypatch: pytest.MonkeyPatch) -> None:

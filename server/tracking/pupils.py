@@ -127,12 +127,19 @@ BAND_SIDE = 1.0
 #: rim, their arcs constrain the centre too; 2.5 against 2.0 over the 20 robustness rows:
 #: NME pupils 0.0358 -> 0.0350 / 0.0346 -> 0.0335 marker-less / markers, 20 of 20 rows better,
 #: r brow +0.010 / +0.007, markers r roll -0.004; 3.0 scored as 2.5 on the dev clips), with
-#: the darkness (blurred at the same physical IRIS_SIGMA) raised to REFINE_DARK_POW
+#: the darkness (blurred at REFINE_SIGMA, below) raised to REFINE_DARK_POW
 REFINE_PX = 96
 REFINE_GRID = 3
 REFINE_COLS = 3
 REFINE_WIN = 2.5
 REFINE_DARK_POW = 2.0
+#: ... with the darkness blurred at REFINE_SIGMA = 0.0245 ROI widths (~1/9 of the iris diameter; the
+#: gradients at 0.35 of it, as on the work image), not the work image's IRIS_SIGMA (0.035): at
+#: twice the resolution a tighter darkness peak places the iris better against the lids (over the 20 robustness rows, against 0.035:
+#: NME pupils 0.0350 -> 0.0346 / 0.0335 -> 0.0328 marker-less / markers, 20 of 20 rows better
+#: in both, markers r brow +0.006 (18/20), r mouth_wide +0.002; 0.0175 gained r brow once more
+#: but cost r roll on 18 of 20 rows)
+REFINE_SIGMA = 0.7 * IRIS_SIGMA
 
 
 @dataclass(slots=True)
@@ -269,8 +276,8 @@ def refine_pupil(gray: np.ndarray, roi: Rect, xy: tuple[float, float]) -> tuple[
     columns per eye-ROI width (a fixed scale, so every kernel and mask is the same each
     frame): the gradients within ``REFINE_WIN`` iris radii (the iris rim and the lid edges
     next to it; every one above the threshold, 300-600 of them, not only the strongest few
-    as on the work image), the darkness blurred
-    at the same physical scale (a quarter iris diameter), on the whole pixels within
+    as on the work image), the darkness blurred at ``REFINE_SIGMA`` (tighter than the
+    work image's), on the whole pixels within
     ``REFINE_GRID`` rows and ``REFINE_COLS // 2`` columns of the pupil, then the parabola
     through the best pixel's column.  The
     darkness enters squared: the objective alone is flat over the iris when the lids cut its
@@ -344,7 +351,7 @@ class _Refiner:
 def _refiner() -> _Refiner:
     g = REFINE_GRID
     ri = IRIS_R * REFINE_PX
-    sigma = IRIS_SIGMA * REFINE_PX
+    sigma = REFINE_SIGMA * REFINE_PX
     reach = int(math.ceil(3.0 * sigma))
     # the crop holds the gradient window (+1: the Sobel) and the darkness blur's reach around
     # the grid (+1: the grid may sit a pixel off the crop's centre)
