@@ -133,12 +133,12 @@ REFINE_GRID = 3
 REFINE_COLS = 3
 REFINE_WIN = 2.5
 REFINE_DARK_POW = 2.0
-#: ... with the darkness blurred at REFINE_SIGMA = 0.0245 ROI widths (~1/9 of the iris diameter; the
-#: gradients at 0.35 of it, as on the work image), not the work image's IRIS_SIGMA (0.035): at
-#: twice the resolution a tighter darkness peak places the iris better against the lids (over the 20 robustness rows, against 0.035:
-#: NME pupils 0.0350 -> 0.0346 / 0.0335 -> 0.0328 marker-less / markers, 20 of 20 rows better
-#: in both, markers r brow +0.006 (18/20), r mouth_wide +0.002; 0.0175 gained r brow once more
-#: but cost r roll on 18 of 20 rows)
+#: ... with the darkness blurred at REFINE_SIGMA = 0.0245 ROI widths (~1/9 of the iris
+#: diameter; the gradients at 0.35 of it, as on the work image), not the work image's
+#: IRIS_SIGMA (0.035): at twice the resolution a tighter darkness peak places the iris better
+#: against the lids (over the 20 robustness rows, against 0.035: NME pupils 0.0350 -> 0.0346 /
+#: 0.0335 -> 0.0328 marker-less / markers, 20 of 20 rows better in both, markers r brow +0.006
+#: (18/20), r mouth_wide +0.002; 0.0175 gained r brow once more but cost r roll on 18 of 20 rows)
 REFINE_SIGMA = 0.7 * IRIS_SIGMA
 
 
@@ -276,10 +276,9 @@ def refine_pupil(gray: np.ndarray, roi: Rect, xy: tuple[float, float]) -> tuple[
     columns per eye-ROI width (a fixed scale, so every kernel and mask is the same each
     frame): the gradients within ``REFINE_WIN`` iris radii (the iris rim and the lid edges
     next to it; every one above the threshold, 300-600 of them, not only the strongest few
-    as on the work image), the darkness blurred at ``REFINE_SIGMA`` (tighter than the
-    work image's), on the whole pixels within
-    ``REFINE_GRID`` rows and ``REFINE_COLS // 2`` columns of the pupil, then the parabola
-    through the best pixel's column.  The
+    as on the work image), the darkness blurred at ``REFINE_SIGMA`` (tighter than the work
+    image's), on the whole pixels within ``REFINE_GRID`` rows and ``REFINE_COLS // 2``
+    columns of the pupil, then the parabola through the best pixel's column.  The
     darkness enters squared: the objective alone is flat over the iris when the lids cut its
     rim (a long lid edge points the same way for every centre below it), the darkness peaks
     where the iris is.  Only y is replaced (the refined x cost marker-less r gaze on the dev
