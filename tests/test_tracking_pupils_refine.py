@@ -61,7 +61,8 @@ def _detect(img: np.ndarray, monkeypatch: pytest.MonkeyPatch,
 def test_refined_pupil_follows_sub_pixel_motion_better_than_the_work_image(
         lid: float, monkeypatch: pytest.MonkeyPatch) -> None:
     """The iris moved down in quarter-pixel steps over 3 px: the refined vertical error scatters
-    less than the 48-px work image's (whose lattice + parabola locks to its ~1.6 px pixels)."""
+    at most half as much as the 48-px work image's (whose lattice + parabola locks to its ~1.6 px
+    pixels), with a lid over the iris too."""
     work, refined = [], []
     for dy in np.arange(0.0, 3.0, 0.25):
         truth = _centres(float(dy))
@@ -71,7 +72,9 @@ def test_refined_pupil_follows_sub_pixel_motion_better_than_the_work_image(
         work.append(w["r"][1] - truth["r"][1])
         refined.append(r["r"][1] - truth["r"][1])
     work_a, ref_a = np.asarray(work), np.asarray(refined)
-    assert ref_a.std() < 0.8 * work_a.std()
+    # measured: 0.39x the work image's scatter without a lid, 0.34x with it (0.44x / 0.75x with
+    # only the strongest gradients at the work image's blur, before the fourth session)
+    assert ref_a.std() < 0.5 * work_a.std()
     # px; IPD here ~70 px.  Without a lid the refined centre is within 0.05 px.  With the lid
     # over 20 % of the iris the refinement follows the lid's edge down (a documented limitation,
     # docs/tracking.md, pupils step 7): it rates every gradient above the threshold, the lid
