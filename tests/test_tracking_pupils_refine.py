@@ -4,6 +4,7 @@ exact truth: finer sub-pixel tracking than the 48-px work image, x untouched, sa
 from __future__ import annotations
 
 from collections.abc import Callable
+from types import SimpleNamespace
 
 import cv2
 import numpy as np
@@ -107,3 +108,19 @@ def test_refinement_on_a_flat_image_keeps_the_pupil() -> None:
     """No gradients (a uniform patch): nothing to rate, the detector's pupil stands."""
     img = np.full((200, 200), 128, np.uint8)
     assert refine_pupil(img, (50, 50, 80, 60), (100.0, 90.0)) == (100.0, 90.0)
+
+
+@pytest.mark.parametrize("off", [-4.0, 3.0])
+def test_refinement_repeats_when_its_best_row_is_at_the_grid_edge(off: float) -> None:
+    """The work image's pupil can be further off than the refinement's grid reaches (+-1.5 work
+    pixels): one refinement then stops at the grid's edge, and the detector repeats it from
+    there (up to REFINE_STEPS times), which reaches the iris centre."""
+    truth = _centres(0.3)
+    img = _face(truth)
+    roi = select_rois(BOX, 440, 440)["eye_r"]
+    start = (truth["r"][0], truth["r"][1] + off * roi[2] / 48.0)  # off work pixels vertically
+    once = refine_pupil(img, roi, start)
+    repeated = PupilDetector()._refine(img, roi, SimpleNamespace(xy=np.array([start])), 0)
+    assert abs(once[1] - truth["r"][1]) > 1.5          # px: stopped near its grid's edge (2.7-4.3)
+    assert abs(repeated[1] - truth["r"][1]) < 0.5      # px; measured 0.01-0.3
+    assert repeated[0] == start[0]                     # only y is refined

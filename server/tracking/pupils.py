@@ -140,6 +140,17 @@ REFINE_DARK_POW = 2.0
 #: 0.0335 -> 0.0328 marker-less / markers, 20 of 20 rows better in both, markers r brow +0.006
 #: (18/20), r mouth_wide +0.002; 0.0175 gained r brow once more but cost r roll on 18 of 20 rows)
 REFINE_SIGMA = 0.7 * IRIS_SIGMA
+#: a refinement that moved the pupil by REFINE_EDGE of the grid's half height or more (its
+#: best row at the grid's edge) is repeated from its result, at most REFINE_STEPS times: the
+#: work image's lattice can be further off than the grid reaches (on lp_d3's wide-open eyes
+#: the lash line above the iris rated best, 0.05-0.1 IPD high).  Over the 20 robustness
+#: rows, against no repeat: markers r brow 0.8332 -> 0.8547 (17/20 rows better, worst row
+#: 0.781 -> 0.806), pupil misses 0.0132 -> 0.0086, but r mouth_wide 0.9437 -> 0.9397 (17/20
+#: worse); marker-less NME pupils 0.0346 -> 0.0341 (20/20), r brow +0.004, r roll +0.003,
+#: r mouth_wide +0.002.  (A taller grid instead, REFINE_GRID 5, cost r mouth_wide more and
+#: gained less r brow.)
+REFINE_EDGE = 0.8
+REFINE_STEPS = 2
 
 
 @dataclass(slots=True)
@@ -509,8 +520,18 @@ class PupilDetector:
 
     def _refine(self, gray: np.ndarray, roi: Rect, c: _Cands, k: int) -> tuple[float, float]:
         """Candidate ``k``'s output position: refined on the source pixels (:func:`refine_pupil`).
-        The work-image position stays the next frame's prior and the pair check's input."""
-        return refine_pupil(gray, roi, (float(c.xy[k, 0]), float(c.xy[k, 1])))
+        A refinement that lands near its grid's top or bottom row (within REFINE_EDGE of the
+        grid's half height) is repeated from there, up to REFINE_STEPS times: the best row lay
+        at or beyond the grid's edge.  The work-image position stays the next frame's prior and
+        the pair check's input."""
+        prev = (float(c.xy[k, 0]), float(c.xy[k, 1]))
+        xy = refine_pupil(gray, roi, prev)
+        reach = REFINE_EDGE * REFINE_GRID * float(roi[2]) / REFINE_PX  # source px
+        for _ in range(REFINE_STEPS):
+            if abs(xy[1] - prev[1]) < reach:
+                break
+            prev, xy = xy, refine_pupil(gray, roi, xy)
+        return xy
 
     def _open(self, key: bool, c: _Cands, k: int) -> float:
         """Closed-eye factor: the rating relative to this eye's typical rating (0..1)."""
