@@ -30,7 +30,9 @@ Per eye ROI (which also holds the brow and, at the top, maybe hair):
    post-processor's fixation holds such an eye;
 7. vertical refinement (:func:`refine_pupil`): the output pupil's y is re-rated on the source
    resampled to ``REFINE_PX`` per ROI width (the work image's ~0.02 IPD pixels limited the
-   brow raise); x, the pair check and the next frame's prior stay the work image's.
+   brow raise), and re-rated again from its result when it landed at its grid's edge
+   (:meth:`PupilDetector._refine`); x, the pair check and the next frame's prior stay the
+   work image's.
 
 At the 48-px work size the iris radius is ~5 px, so the whole stage costs ~0.5 ms per eye.
 
@@ -526,9 +528,9 @@ class PupilDetector:
         the pair check's input."""
         prev = (float(c.xy[k, 0]), float(c.xy[k, 1]))
         xy = refine_pupil(gray, roi, prev)
-        reach = REFINE_EDGE * REFINE_GRID * float(roi[2]) / REFINE_PX  # source px
+        edge = REFINE_EDGE * REFINE_GRID * float(roi[2]) / REFINE_PX  # source px
         for _ in range(REFINE_STEPS):
-            if abs(xy[1] - prev[1]) < reach:
+            if abs(xy[1] - prev[1]) < edge:
                 break
             prev, xy = xy, refine_pupil(gray, roi, xy)
         return xy
