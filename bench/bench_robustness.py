@@ -2,11 +2,12 @@
 
     python bench/bench_robustness.py [--mode markerless|markers|both] [--transforms a,b,...]
         [--clips lp_d0,lp_d3] [--max-frames N] [--jobs N] [--json OUT] [--keep DIR]
-        [--ref-pupils] [--per-clip]
+        [--ref-pupils] [--per-clip] [--single-pass]
 
 The accuracy targets are judged on faces we do not have; tuning on the four dev clips can
 overfit them.  This re-runs the tracker (as ``python -m server track`` does: a fresh
-``Tracker(TrackerConfig(mode=..., markers=...))`` per clip, timestamps ``i / fps``) on each
+``Tracker(TrackerConfig(mode=..., markers=...))`` per clip, timestamps ``i / fps``; in marker
+mode after a first pass that learns the marker pupil prior, unless ``--single-pass``) on each
 clip changed by a transform whose effect on the reference is known exactly (mirror, scale,
 rotation) or nil (light, colour, noise, compression, blur, frame rate), moves the reference
 points the same way, and scores with the shared scorer's own functions.  Frames are
@@ -92,14 +93,26 @@ def clip_video(shared: Path, clip: str, mode: str) -> Path:
     return shared / "data" / "clips" / f"{clip}.mp4"
 
 
+def _fed_frames(src, t, max_frames: int | None):
+    """(t seconds, transformed frame) of the frames a transform keeps (for the learning pass)."""
+    for i, ts, frame in src.frames:
+        if max_frames is not None and i >= max_frames:
+            break
+        if t.keeps(i):
+            yield ts, (t.apply(frame, i) if frame is not None else None)
+
+
 def run_task(shared: Path, mode: str, markers: str, tname: str, clip: str,
              max_frames: int | None, keep: Path | None, offset: float = REF_PIXEL_OFFSET,
-             config: dict | None = None) -> dict:
+             config: dict | None = None, single_pass: bool = False) -> dict:
     """Track one transformed clip and score it: the scorer's per-clip result plus counts.
 
-    ``config``: extra TrackerConfig fields (e.g. ``{"face": {"haar_every": 3}}``)."""
+    ``config``: extra TrackerConfig fields (e.g. ``{"face": {"haar_every": 3}}``).  Marker mode
+    runs as ``track`` does: a first pass learns the marker pupil prior over the whole (transformed)
+    clip, unless ``single_pass`` (the live server's causal tracking)."""
     from server.cli.track import open_input, result_row
     from server.tracking.config import TrackerConfig
+    from server.tracking.offline import learn_marker_prior
     from server.tracking.pipeline import Tracker
 
     cv2.setNumThreads(1)
@@ -107,13 +120,19 @@ def run_task(shared: Path, mode: str, markers: str, tname: str, clip: str,
     t = TRANSFORMS[tname]
     ref0 = common.load_reference(str(shared / "data" / "reference" / f"{clip}.json"))
     ref, stats = transform_reference(ref0, t, common.signals, offset=offset, max_frames=max_frames)
+    cfg = TrackerConfig(**{**(config or {}), "mode": mode, "markers": markers})
+    c_start = time.process_time()
+    state = None
+    if mode == "markers" and not single_pass:
+        state = learn_marker_prior(_fed_frames(open_input(clip_video(shared, clip, mode)), t, max_frames), cfg)
     src = open_input(clip_video(shared, clip, mode))
-    tracker = Tracker(TrackerConfig(**{**(config or {}), "mode": mode, "markers": markers}))
+    tracker = Tracker(cfg)
+    if state is not None:
+        tracker.marker_prior.fix(state)
     pred: dict[int, dict] = {}
     rows: list[dict] = []
     fed = 0
     cpu_transform = cpu_track = 0.0
-    c_start = time.process_time()
     for i, ts, frame in src.frames:
         if max_frames is not None and i >= max_frames:
             break
@@ -267,6 +286,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="also print r with the reference pupils put in the predictions (diagnostic)")
     ap.add_argument("--per-clip", action="store_true", help="also print every clip's row")
     ap.add_argument("--shared", type=Path, default=SHARED, help="the shared folder (data/, eval/)")
+    ap.add_argument("--single-pass", action="store_true",
+                    help="marker mode: track causally in one pass, as the live server does (default: as "
+                         "'track' does, a first pass learns the marker pupil prior over the whole clip)")
     ap.add_argument("--config", type=json.loads, default=None, metavar="JSON",
                     help='extra tracker configuration, e.g. \'{"face": {"haar_every": 3}}\' '
                          "(TrackerConfig fields; see docs/tracking.md)")
@@ -298,7 +320,7 @@ def main(argv: list[str] | None = None) -> int:
         except (TypeError, ValueError) as exc:
             print(f"error: --config: {exc}", file=sys.stderr)
             return 2
-    tasks = [(a.shared, m, a.markers, t, c, a.max_frames, a.keep, a.ref_pixel_offset, a.config)
+    tasks = [(a.shared, m, a.markers, t, c, a.max_frames, a.keep, a.ref_pixel_offset, a.config, a.single_pass)
              for m in modes for t in names for c in clips]
     print(f"{len(tasks)} runs: modes {modes}, {len(names)} transforms x {len(clips)} clips"
           + (f", first {a.max_frames} frames each" if a.max_frames else ""), file=sys.stderr)

@@ -16,6 +16,7 @@ selection, result assembly).  Not a test: it only prints numbers.
 
 from __future__ import annotations
 
+import argparse
 import json
 import sys
 import time
@@ -55,21 +56,21 @@ def _timed(tracker: Tracker, cpu: dict[str, float]) -> None:
 
 
 def main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--config", metavar="JSON", default="{}",
+                    help="extra TrackerConfig fields as a JSON object, e.g. '{\"face\": {\"haar_every\": 2}}'")
+    ap.add_argument("clips", nargs="*", type=Path, help="video files (default: ../shared/data/clips/*.mp4)")
+    args = ap.parse_args(argv)
     cv2.setNumThreads(1)
-    config: dict = {}
-    if argv[:1] == ["--config"]:
-        if len(argv) < 2:
-            print("--config needs a JSON object", file=sys.stderr)
-            return 2
-        try:
-            config, argv = json.loads(argv[1]), argv[2:]
-            TrackerConfig(**config)
-        except (ValueError, TypeError) as exc:  # bad JSON, not an object, or unknown/invalid fields
-            print(f"--config: not a valid TrackerConfig JSON object: {exc}", file=sys.stderr)
-            return 2
-    clips = [Path(a) for a in argv] or sorted((ROOT.parent / "shared" / "data" / "clips").glob("*.mp4"))
+    try:
+        config = json.loads(args.config)
+        TrackerConfig(**config)
+    except (ValueError, TypeError) as exc:  # bad JSON, not an object, or unknown/invalid fields
+        print(f"--config: not a valid TrackerConfig JSON object: {exc}", file=sys.stderr)
+        return 2
+    clips = args.clips or sorted((ROOT.parent / "shared" / "data" / "clips").glob("*.mp4"))
     if not clips:
-        print("no clips found", file=sys.stderr)
+        print("no clips found (pass video files, or keep ../shared/data/clips next to the repo)", file=sys.stderr)
         return 1
     frame_ms: list[float] = []
     stages: dict[str, float] = {}
@@ -105,6 +106,9 @@ def main(argv: list[str]) -> int:
             i += 1
         cap.release()
     n = len(frame_ms)
+    if not n:
+        print("no frame could be decoded", file=sys.stderr)
+        return 1
     total = sum(frame_ms)
     print(f"{n} frames from {len(clips)} clips, single thread, decode included")
     print(f"overall: {1000 * n / total:.0f} fps ({total / n:.2f} ms/frame)")

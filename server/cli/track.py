@@ -111,6 +111,8 @@ class Summary:
     bad_frames: int = 0
     seconds: float = 0.0
     stage_ms: dict[str, float] = field(default_factory=dict)
+    #: 2 when a first pass learnt the marker pupil relations (seconds include it, stage_ms do not)
+    passes: int = 1
 
     def add(self, result: TrackResult) -> None:
         self.frames += 1
@@ -122,8 +124,9 @@ class Summary:
         n = max(self.frames, 1)
         stages = ", ".join(f"{k} {v / n:.2f}" for k, v in self.stage_ms.items())
         fps = self.frames / self.seconds if self.seconds > 0 else 0.0
+        passes = " (2 passes)" if self.passes > 1 else ""
         return (f"{name}: {self.frames} frames, face in {self.faces} ({self.faces / n:.1%}), "
-                f"{self.bad_frames} unreadable, {fps:.0f} fps; ms/frame: {stages}")
+                f"{self.bad_frames} unreadable, {fps:.0f} fps{passes}; ms/frame: {stages}")
 
 
 class Progress:
@@ -168,15 +171,19 @@ def _positive_int(text: str) -> int:
     return n
 
 
-def make_tracker(args: argparse.Namespace):
-    from server.tracking.pipeline import Tracker
-
-    cfg = TrackerConfig(mode=args.mode, markers=args.markers or "blue")
-    tracker = Tracker(cfg)
+def tracker_config(args: argparse.Namespace, postprocess: bool = True) -> TrackerConfig:
+    """The TrackerConfig the command line asks for (both passes use it)."""
+    cfg = TrackerConfig(mode=args.mode, markers=args.markers or "blue", postprocess=postprocess)
     haar_every = getattr(args, "haar_every", None)
     if haar_every is not None:
-        tracker.face.haar_every = haar_every
-    return tracker
+        cfg.face.haar_every = haar_every
+    return cfg
+
+
+def make_tracker(args: argparse.Namespace, postprocess: bool = True):
+    from server.tracking.pipeline import Tracker
+
+    return Tracker(tracker_config(args, postprocess))
 
 
 def _sample_profile(args: argparse.Namespace, first: np.ndarray):
@@ -186,16 +193,60 @@ def _sample_profile(args: argparse.Namespace, first: np.ndarray):
     return profile_from_sample(first, x, y)
 
 
+def two_passes(args: argparse.Namespace) -> bool:
+    """Whether ``track`` learns the marker pupil relations over the whole input first (marker
+    mode, unless ``--single-pass``)."""
+    return args.mode == "markers" and not getattr(args, "single_pass", False)
+
+
+def learn_marker_prior(inp: Path, args: argparse.Namespace, progress: bool):
+    """Pass 1 of marker-mode tracking (:func:`server.tracking.offline.learn_marker_prior`): the
+    pupils' relations to the brow markers learnt over every frame of the input.  None when too few
+    frames had both pupils and the brow markers (then one pass)."""
+    from server.tracking.offline import learn_marker_prior as learn
+
+    src = open_input(inp)
+    bar = Progress(f"{inp.name} (pass 1/2)", src.count, progress)
+    done = 0
+
+    def frames() -> Iterator[tuple[float, np.ndarray | None]]:
+        nonlocal done
+        for i, t, frame in src.frames:
+            done = i + 1
+            bar.update(done)
+            yield t, frame
+
+    first = next(src.frames, None)
+    if first is None:
+        return None
+    profile = _sample_profile(args, first[2]) if args.sample is not None and first[2] is not None else None
+
+    def with_first() -> Iterator[tuple[float, np.ndarray | None]]:
+        yield first[1], first[2]
+        yield from frames()
+
+    state = learn(with_first(), tracker_config(args), profile)
+    bar.update(max(done, 1), final=True)
+    if state is None:
+        log.warning("%s: too few frames with both pupils and the brow markers to learn their relations; "
+                    "tracking in one pass", inp)
+    return state
+
+
 def track_one(inp: Path, dest: Path, args: argparse.Namespace, progress: bool) -> Summary:
+    t0 = time.perf_counter()
+    state = learn_marker_prior(inp, args, progress) if two_passes(args) else None
     src = open_input(inp)
     tracker = make_tracker(args)
+    if state is not None:
+        tracker.marker_prior.fix(state)
     draw = None
     writer = None
     annotated = dest.with_name(dest.stem + ".annotated.mp4")
     if args.annotate:
         from server.tracking.draw import draw_annotations as draw
-    summary = Summary()
-    bar = Progress(inp.name, src.count, progress)
+    summary = Summary(passes=2 if state is not None else 1)
+    bar = Progress(f"{inp.name} (pass 2/2)" if state is not None else inp.name, src.count, progress)
     dest.parent.mkdir(parents=True, exist_ok=True)
     take = None
     if args.take:
@@ -203,7 +254,6 @@ def track_one(inp: Path, dest: Path, args: argparse.Namespace, progress: bool) -
 
         take = ResultTakeWriter(dest.with_suffix(SUFFIX), fps=src.fps, source=str(inp),
                                 mode=args.mode, overwrite=True)
-    t0 = time.perf_counter()
     with open(dest, "w", encoding="utf-8") as fh:
         for i, t, frame in src.frames:
             if frame is None:
@@ -261,6 +311,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="also write the tracked frames as a take (<stem>.frtake beside the jsonl), "
                              "replayable with 'python -m server --source replay:TAKE'")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--single-pass", action="store_true",
+                        help="marker mode: track causally in one pass, exactly as the live server does "
+                             "(default: a first pass learns the pupils' relations to the brow markers over "
+                             "the whole input, used from the first frame on; about twice the time)")
     parser.add_argument("--haar-every", type=_positive_int, default=None, metavar="N",
                         help="face tracker: Haar on every N-th frame, the box carried by the face's "
                              "measured shift in between (default 1: Haar on every frame)")
@@ -296,6 +350,7 @@ def run(args: argparse.Namespace) -> int:
         total.faces += s.faces
         total.bad_frames += s.bad_frames
         total.seconds += s.seconds
+        total.passes = max(total.passes, s.passes)
         for k, v in s.stage_ms.items():
             total.stage_ms[k] = total.stage_ms.get(k, 0.0) + v
         print(f"wrote {dest}", file=sys.stderr)

@@ -118,6 +118,20 @@ class Tracker:
         self.post.set_option(name, value)
         return getattr(self.post.config, name)
 
+    @property
+    def marker_prior(self) -> Any | None:
+        """Marker mode's :class:`~server.tracking.markers.pupil_prior.PupilPrior` (the pupils checked
+        against the brow markers), or None in marker-less mode."""
+        return None if self._markers is None else self._markers.tracker.pupil_prior
+
+    def set_marker_prior(self, prior: Any) -> None:
+        """Use ``prior`` (a ``PupilPrior``, e.g. one with ``history=None`` for a learning pass over a
+        whole input, or one given a learnt state with ``fix``); switches to marker mode."""
+        if self._markers is None:
+            self._markers = _MarkerSeam(self.config.markers)
+        self._markers.tracker.pupil_prior = prior
+        self.config.mode = "markers"
+
     def calibrate_neutral(self, frames: int = 15) -> None:
         """The next ``frames`` face frames define the neutral face (channels 0 there)."""
         if self.post is None:

@@ -1,0 +1,150 @@
+"""Offline marker tracking in two passes: the marker pupil prior learnt over the whole input first.
+
+``python -m server track --mode markers`` runs a first pass that learns the pupils' relations to
+the brow markers over every frame (``server.tracking.offline.learn_marker_prior``) and tracks with
+them fixed from the first frame; ``--single-pass`` tracks causally, exactly as the live server does.
+Synthetic actor with stickers (an image folder, lossless) for the wiring; lp_d3's painted-marker
+clip for what it is for (its detector pupils are ~10 % too wide for the first 70 frames, which a
+live prior's running median learns and then unlearns).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from server.__main__ import main
+from server.cli.track import result_row
+from server.sources.synthetic import SyntheticActor
+from server.tracking.config import TrackerConfig
+from server.tracking.offline import learn_marker_prior
+from server.tracking.pipeline import Tracker
+
+FRAMES = 36
+
+
+@pytest.fixture(scope="module")
+def marker_folder(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[np.ndarray]]:
+    folder = tmp_path_factory.mktemp("markers") / "actor"
+    folder.mkdir()
+    actor = SyntheticActor(markers="blue", seed=11)
+    frames = []
+    for i in range(FRAMES):
+        img = actor.render(i)[0]
+        cv2.imwrite(str(folder / f"{i:04d}.png"), img)
+        frames.append(img)
+    return folder, frames
+
+
+def _rows(path: Path) -> list[dict]:
+    return [json.loads(line) for line in path.read_text().splitlines()]
+
+
+def _live(frames: list[np.ndarray], state=None) -> list[dict]:
+    """What the library gives frame by frame (a folder's timestamps are i / 30)."""
+    tracker = Tracker(TrackerConfig(mode="markers", markers="blue"))
+    if state is not None:
+        tracker.marker_prior.fix(state)
+    return [json.loads(json.dumps(result_row(i, tracker.process(f, i / 30.0)), separators=(",", ":")))
+            for i, f in enumerate(frames)]
+
+
+def test_single_pass_is_the_live_trackers_output(marker_folder, tmp_path: Path, capsys) -> None:
+    folder, frames = marker_folder
+    dest = tmp_path / "one.jsonl"
+    assert main(["track", str(folder), "--out", str(dest), "--mode", "markers", "--markers", "blue",
+                 "--single-pass", "--quiet"]) == 0
+    assert "2 passes" not in capsys.readouterr().err
+    assert _rows(dest) == _live(frames)
+
+
+def test_two_passes_track_with_the_state_learnt_over_the_input(marker_folder, tmp_path: Path, capsys) -> None:
+    folder, frames = marker_folder
+    dest = tmp_path / "two.jsonl"
+    assert main(["track", str(folder), "--out", str(dest), "--mode", "markers", "--markers", "blue",
+                 "--quiet"]) == 0
+    assert "(2 passes)" in capsys.readouterr().err
+    cfg = TrackerConfig(mode="markers", markers="blue")
+    state = learn_marker_prior(((i / 30.0, f) for i, f in enumerate(frames)), cfg)
+    assert state is not None and state.frames >= FRAMES - 2   # (every frame: history=None)
+    rows = _rows(dest)
+    assert rows == _live(frames, state)
+    # the live prior waits for 15 consistent frames; the fixed one constrains the first frame
+    assert rows[0]["points"]["pupil_l"] != _live(frames[:1])[0]["points"]["pupil_l"]
+    assert all(r["points"]["brow_l_mid"] is not None for r in rows)
+
+
+def test_marker_less_tracking_is_one_pass(marker_folder, tmp_path: Path, capsys) -> None:
+    folder, frames = marker_folder
+    dest = tmp_path / "ml.jsonl"
+    assert main(["track", str(folder), "--out", str(dest), "--quiet"]) == 0
+    assert "2 passes" not in capsys.readouterr().err
+    tracker = Tracker(TrackerConfig())
+    live = [json.loads(json.dumps(result_row(i, tracker.process(f, i / 30.0)))) for i, f in enumerate(frames[:5])]
+    assert _rows(dest)[:5] == live
+
+
+def test_sampled_colour_is_used_by_both_passes(marker_folder, tmp_path: Path, capsys) -> None:
+    folder, frames = marker_folder
+    # a brow marker's pixel: the first frame's detected brow_l_mid, from a blue-preset run
+    x, y = (int(round(v)) for v in _live(frames[:1])[0]["points"]["brow_l_mid"])
+    dest = tmp_path / "sampled.jsonl"
+    assert main(["track", str(folder), "--out", str(dest), "--sample", f"{x},{y}", "--quiet"]) == 0
+    assert "(2 passes)" in capsys.readouterr().err
+    rows = _rows(dest)
+    assert sum(r["points"]["brow_l_mid"] is not None for r in rows) >= FRAMES - 2
+
+
+def test_too_few_frames_to_learn_falls_back_to_one_pass(marker_folder, tmp_path: Path, capsys, caplog) -> None:
+    folder, frames = marker_folder
+    short = tmp_path / "short"
+    short.mkdir()
+    for i in range(5):                                       # fewer than the prior's 15 frames
+        cv2.imwrite(str(short / f"{i:04d}.png"), frames[i])
+    dest = tmp_path / "short.jsonl"
+    assert main(["track", str(short), "--out", str(dest), "--mode", "markers", "--markers", "blue"]) == 0
+    assert "too few frames" in caplog.text and "(2 passes)" not in capsys.readouterr().err
+    assert _rows(dest) == _live(frames[:5])
+
+
+@pytest.mark.data
+def test_lp_d3_mouth_wide_gains_from_the_learnt_prior(shared_data: Path, shared_eval: Path) -> None:
+    """lp_d3's first 240 frames: the live prior's ratio drifts 0.78 -> 0.69 (r mouth_wide 0.795 when
+    measured); learnt over the input it is fixed at 0.69 (0.911)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("shared_eval_common_tp", shared_eval / "common.py")
+    assert spec is not None and spec.loader is not None
+    common = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(common)
+    ref = json.loads((shared_data / "reference" / "lp_d3.json").read_text())
+    cap = cv2.VideoCapture(str(shared_data / "clips_markers" / "lp_d3_markers.mp4"))
+    frames = []
+    for _ in range(240):
+        ok, f = cap.read()
+        assert ok
+        frames.append(f)
+    cfg = TrackerConfig(mode="markers", markers="blue")
+    state = learn_marker_prior(((i / 30.0, f) for i, f in enumerate(frames)), cfg)
+    assert state is not None
+
+    def r_wide(fixed) -> float:
+        tracker = Tracker(cfg)
+        if fixed is not None:
+            tracker.marker_prior.fix(fixed)
+        ours, theirs = [], []
+        for i, f in enumerate(frames):
+            pts = {k: [p.x, p.y] for k, p in tracker.process(f, i / 30.0).points.items()}
+            sp, sr = common.signals(pts, "outer"), common.signals(ref["frames"][i]["points"], "outer")
+            if sp["mouth_wide"] is not None and sr["mouth_wide"] is not None:
+                ours.append(sp["mouth_wide"])
+                theirs.append(sr["mouth_wide"])
+        assert len(ours) >= 230
+        return float(np.corrcoef(ours, theirs)[0, 1])
+
+    one, two = r_wide(None), r_wide(state)
+    assert two >= 0.88 and two >= one + 0.08, (one, two)
