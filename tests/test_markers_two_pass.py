@@ -148,3 +148,32 @@ def test_lp_d3_mouth_wide_gains_from_the_learnt_prior(shared_data: Path, shared_
 
     one, two = r_wide(None), r_wide(state)
     assert two >= 0.88 and two >= one + 0.08, (one, two)
+
+
+def test_marker_mode_eye_corners_centre_on_the_checked_pupils(marker_folder) -> None:
+    """The corners' long-term eye centres come from the pupils the prior returned: with a learnt
+    separation 15 % narrower, the pupils move inwards and the corners with them, so each eye's
+    centre-to-pupil offset (the gaze) is what it was with the learnt one.  From the detector's
+    pupils the corners would stay put: offsets +0.07 / -0.065 IPD further (measured)."""
+    import dataclasses
+
+    _folder, frames = marker_folder
+    cfg = TrackerConfig(mode="markers", markers="blue")
+    state = learn_marker_prior(((i / 30.0, f) for i, f in enumerate(frames)), cfg)
+    assert state is not None
+
+    def offsets(st) -> dict[str, float]:
+        tracker = Tracker(cfg)
+        tracker.marker_prior.fix(st)
+        offs: dict[str, list[float]] = {"l": [], "r": []}
+        for i, f in enumerate(frames):
+            p = tracker.process(f, i / 30.0).points
+            ipd = abs(p["pupil_l"].x - p["pupil_r"].x)
+            for side in ("l", "r"):
+                centre = 0.5 * (p[f"eye_{side}_inner"].x + p[f"eye_{side}_outer"].x)
+                offs[side].append((centre - p[f"pupil_{side}"].x) / ipd)
+        return {side: float(np.mean(v[10:])) for side, v in offs.items()}
+
+    learnt, narrow = offsets(state), offsets(dataclasses.replace(state, ratio=0.85 * state.ratio))
+    for side in ("l", "r"):
+        assert abs(narrow[side] - learnt[side]) < 0.01, (side, learnt, narrow)

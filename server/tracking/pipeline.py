@@ -193,7 +193,8 @@ class Tracker:
             if eye.pupil is not None:
                 points[f"pupil_{side}"] = PointObs(eye.pupil[0], eye.pupil[1], eye.conf)
         # eye corners: head-fixed (long-term eye centre in the face frame), never the pupil's
-        points.update(self.corners.update(box, points, t))
+        if not (self.config.mode == "markers" and self._markers is not None):
+            points.update(self.corners.update(box, points, t))
         t2 = time.perf_counter()
         timings["pupils"] = (t2 - t1) * 1000.0
         message = ""
@@ -206,6 +207,9 @@ class Tracker:
             for name in pupils:  # the pupils checked against the brow markers' frame
                 del points[name]
             points.update(det.pupils)
+            # the corners' eye centres from the pupils the prior checked (their separation is the
+            # brow markers' then; the detector's would put the corners wider or narrower)
+            points.update(self.corners.update(box, points, t))
             points.update(det.points)
             markers = list(det.markers)
             mask, mask_roi = det.mask, det.mask_roi
