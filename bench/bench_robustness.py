@@ -7,7 +7,7 @@
 The accuracy targets are judged on faces we do not have; tuning on the four dev clips can
 overfit them.  This re-runs the tracker (as ``python -m server track`` does: a fresh
 ``Tracker(TrackerConfig(mode=..., markers=...))`` per clip, timestamps ``i / fps``; in marker
-mode after a first pass that learns the marker pupil prior, unless ``--single-pass``) on each
+mode after a first pass that primes the marker pupil prior, unless ``--single-pass``) on each
 clip changed by a transform whose effect on the reference is known exactly (mirror, scale,
 rotation) or nil (light, colour, noise, compression, blur, frame rate), moves the reference
 points the same way, and scores with the shared scorer's own functions.  Frames are
@@ -94,7 +94,7 @@ def clip_video(shared: Path, clip: str, mode: str) -> Path:
 
 
 def _fed_frames(src, t, max_frames: int | None):
-    """(t seconds, transformed frame) of the frames a transform keeps (for the learning pass)."""
+    """(t seconds, transformed frame) of the frames a transform keeps (for the priming pass)."""
     for i, ts, frame in src.frames:
         if max_frames is not None and i >= max_frames:
             break
@@ -108,11 +108,11 @@ def run_task(shared: Path, mode: str, markers: str, tname: str, clip: str,
     """Track one transformed clip and score it: the scorer's per-clip result plus counts.
 
     ``config``: extra TrackerConfig fields (e.g. ``{"face": {"haar_every": 3}}``).  Marker mode
-    runs as ``track`` does: a first pass learns the marker pupil prior over the whole (transformed)
-    clip, unless ``single_pass`` (the live server's causal tracking)."""
+    runs as ``track`` does: a first pass over the (transformed) clip's first 300 frames primes the
+    marker pupil prior, unless ``single_pass`` (the live server's causal tracking)."""
     from server.cli.track import open_input, result_row
     from server.tracking.config import TrackerConfig
-    from server.tracking.offline import learn_marker_prior
+    from server.tracking.offline import prime_marker_prior
     from server.tracking.pipeline import Tracker
 
     cv2.setNumThreads(1)
@@ -122,13 +122,13 @@ def run_task(shared: Path, mode: str, markers: str, tname: str, clip: str,
     ref, stats = transform_reference(ref0, t, common.signals, offset=offset, max_frames=max_frames)
     cfg = TrackerConfig(**{**(config or {}), "mode": mode, "markers": markers})
     c_start = time.process_time()
-    state = None
+    prior = None
     if mode == "markers" and not single_pass:
-        state = learn_marker_prior(_fed_frames(open_input(clip_video(shared, clip, mode)), t, max_frames), cfg)
+        prior = prime_marker_prior(_fed_frames(open_input(clip_video(shared, clip, mode)), t, max_frames), cfg)
     src = open_input(clip_video(shared, clip, mode))
     tracker = Tracker(cfg)
-    if state is not None:
-        tracker.marker_prior.fix(state)
+    if prior is not None:
+        tracker.set_marker_prior(prior)
     pred: dict[int, dict] = {}
     rows: list[dict] = []
     fed = 0
@@ -288,7 +288,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--shared", type=Path, default=SHARED, help="the shared folder (data/, eval/)")
     ap.add_argument("--single-pass", action="store_true",
                     help="marker mode: track causally in one pass, as the live server does (default: as "
-                         "'track' does, a first pass learns the marker pupil prior over the whole clip)")
+                         "'track' does, a first pass over the clip's first 300 frames primes the marker pupil prior)")
     ap.add_argument("--config", type=json.loads, default=None, metavar="JSON",
                     help='extra tracker configuration, e.g. \'{"face": {"haar_every": 3}}\' '
                          "(TrackerConfig fields; see docs/tracking.md)")

@@ -197,43 +197,24 @@ def test_state_is_none_before_min_frames_then_the_relations_medians() -> None:
     assert st.angle == pytest.approx(0.0, abs=1e-9)         # pupil line parallel to the brow line
 
 
-def test_history_none_keeps_every_frame() -> None:
-    rng = np.random.default_rng(7)
-    prior, windowed = PupilPrior(history=None), PupilPrior(history=300)
-    for i in range(700):
-        # the first 400 frames' detector separation 10 % too wide, then right: the whole-input
-        # median is still the too-wide one (400 of 700), the last-300 window's the right one
-        out = 0.05 * IPD if i < 400 else 0.0                # each pupil pushed outwards
-        truth, brows = _face(320, 240)
-        meas = {"pupil_l": PointObs(truth["pupil_l"].x + out + rng.normal(0, 0.2), truth["pupil_l"].y),
-                "pupil_r": PointObs(truth["pupil_r"].x - out, truth["pupil_r"].y)}
-        prior.update(meas, brows)
-        windowed.update(meas, brows)
-    assert prior.state().frames == 700 and windowed.state().frames == 300
-    assert prior.state().ratio == pytest.approx(1.1 * _span_ratio(), rel=0.01)
-    assert windowed.state().ratio == pytest.approx(_span_ratio(), rel=0.01)
-
-
-def test_a_fixed_state_constrains_from_the_first_frame_and_stops_learning() -> None:
+def test_rewind_keeps_the_medians_and_resets_the_counters() -> None:
     rng = np.random.default_rng(8)
-    learner = PupilPrior(history=None)
-    for i in range(200):
+    prior = PupilPrior()
+    for i in range(200):                                     # priming pass over an input's start
         truth, brows = _face(320 + i, 240, roll_deg=3.0)
-        learner.update(_noisy(truth, rng, 1.0), brows)
-    st = learner.state()
-    assert st is not None
-    fresh, fixed = PupilPrior(), PupilPrior()
-    fixed.fix(st)
-    assert fixed.fixed and fixed.state() == st
+        prior.update(_noisy(truth, rng, 1.0), brows)
+    st = prior.state()
+    assert st is not None and prior.constrained > 0
+    prior.rewind()
+    assert prior.state() == st and prior.constrained == prior.outliers == prior.rejected == 0
+    fresh = PupilPrior()
     truth, brows = _face(400, 250, roll_deg=3.0)
     wide = {"pupil_l": PointObs(truth["pupil_l"].x + 0.06 * IPD, truth["pupil_l"].y),
             "pupil_r": PointObs(truth["pupil_r"].x - 0.06 * IPD, truth["pupil_r"].y)}   # 12 % too wide
     assert fresh.update(wide, brows) == wide                 # a live prior waits for min_frames
-    out = fixed.update(wide, brows)                          # the fixed one constrains at once
+    out = prior.update(wide, brows)                          # the primed one constrains at once
     sep = math.hypot(out["pupil_l"].x - out["pupil_r"].x, out["pupil_l"].y - out["pupil_r"].y)
     assert abs(sep - IPD) < 0.03 * IPD                       # 0.8 x k x span + 0.2 x measured
-    for _ in range(100):                                     # nothing more is learnt
-        fixed.update(wide, brows)
-    assert fixed.state() == st and fixed.constrained == 101
-    fixed.reset()                                            # reset forgets the given state too
-    assert fixed.state() is None and not fixed.fixed
+    assert prior.constrained == 1
+    prior.reset()                                            # reset forgets the medians too
+    assert prior.state() is None

@@ -1,8 +1,9 @@
-"""Offline marker tracking in two passes: the marker pupil prior learnt over the whole input first.
+"""Offline marker tracking in two passes: the marker pupil prior primed on the start of the input.
 
-``python -m server track --mode markers`` runs a first pass that learns the pupils' relations to
-the brow markers over every frame (``server.tracking.offline.learn_marker_prior``) and tracks with
-them fixed from the first frame; ``--single-pass`` tracks causally, exactly as the live server does.
+``python -m server track --mode markers`` runs a first pass over the input's first 300 frames that
+learns the pupils' relations to the brow markers (``server.tracking.offline.prime_marker_prior``),
+and tracks the whole input starting with that prior; ``--single-pass`` tracks causally, exactly as
+the live server does.
 Synthetic actor with stickers (an image folder, lossless) for the wiring; lp_d3's painted-marker
 clip for what it is for (its detector pupils are ~10 % too wide for the first 70 frames, which a
 live prior's running median learns and then unlearns).
@@ -21,7 +22,8 @@ from server.__main__ import main
 from server.cli.track import result_row
 from server.sources.synthetic import SyntheticActor
 from server.tracking.config import TrackerConfig
-from server.tracking.offline import learn_marker_prior
+from server.tracking.markers.pupil_prior import _RunningMedian
+from server.tracking.offline import prime_marker_prior
 from server.tracking.pipeline import Tracker
 
 FRAMES = 36
@@ -44,11 +46,11 @@ def _rows(path: Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines()]
 
 
-def _live(frames: list[np.ndarray], state=None) -> list[dict]:
+def _live(frames: list[np.ndarray], prior=None) -> list[dict]:
     """What the library gives frame by frame (a folder's timestamps are i / 30)."""
     tracker = Tracker(TrackerConfig(mode="markers", markers="blue"))
-    if state is not None:
-        tracker.marker_prior.fix(state)
+    if prior is not None:
+        tracker.set_marker_prior(prior)
     return [json.loads(json.dumps(result_row(i, tracker.process(f, i / 30.0)), separators=(",", ":")))
             for i, f in enumerate(frames)]
 
@@ -62,18 +64,18 @@ def test_single_pass_is_the_live_trackers_output(marker_folder, tmp_path: Path, 
     assert _rows(dest) == _live(frames)
 
 
-def test_two_passes_track_with_the_state_learnt_over_the_input(marker_folder, tmp_path: Path, capsys) -> None:
+def test_two_passes_track_with_the_prior_primed_on_the_input(marker_folder, tmp_path: Path, capsys) -> None:
     folder, frames = marker_folder
     dest = tmp_path / "two.jsonl"
     assert main(["track", str(folder), "--out", str(dest), "--mode", "markers", "--markers", "blue",
                  "--quiet"]) == 0
     assert "(2 passes)" in capsys.readouterr().err
     cfg = TrackerConfig(mode="markers", markers="blue")
-    state = learn_marker_prior(((i / 30.0, f) for i, f in enumerate(frames)), cfg)
-    assert state is not None and state.frames >= FRAMES - 2   # (every frame: history=None)
+    prior = prime_marker_prior(((i / 30.0, f) for i, f in enumerate(frames)), cfg)
+    assert prior is not None and prior.state().frames >= FRAMES - 2 and prior.constrained == 0
     rows = _rows(dest)
-    assert rows == _live(frames, state)
-    # the live prior waits for 15 consistent frames; the fixed one constrains the first frame
+    assert rows == _live(frames, prior)
+    # the live prior waits for 15 consistent frames; the primed one constrains the first frame
     assert rows[0]["points"]["pupil_l"] != _live(frames[:1])[0]["points"]["pupil_l"]
     assert all(r["points"]["brow_l_mid"] is not None for r in rows)
 
@@ -114,7 +116,7 @@ def test_too_few_frames_to_learn_falls_back_to_one_pass(marker_folder, tmp_path:
 @pytest.mark.data
 def test_lp_d3_mouth_wide_gains_from_the_learnt_prior(shared_data: Path, shared_eval: Path) -> None:
     """lp_d3's first 240 frames: the live prior's ratio drifts 0.78 -> 0.69 (r mouth_wide 0.795 when
-    measured); learnt over the input it is fixed at 0.69 (0.911)."""
+    measured); primed on the same frames it starts at 0.69 (0.911)."""
     import importlib.util
 
     spec = importlib.util.spec_from_file_location("shared_eval_common_tp", shared_eval / "common.py")
@@ -129,13 +131,13 @@ def test_lp_d3_mouth_wide_gains_from_the_learnt_prior(shared_data: Path, shared_
         assert ok
         frames.append(f)
     cfg = TrackerConfig(mode="markers", markers="blue")
-    state = learn_marker_prior(((i / 30.0, f) for i, f in enumerate(frames)), cfg)
-    assert state is not None
 
-    def r_wide(fixed) -> float:
+    def r_wide(primed: bool) -> float:
         tracker = Tracker(cfg)
-        if fixed is not None:
-            tracker.marker_prior.fix(fixed)
+        if primed:
+            prior = prime_marker_prior(((i / 30.0, f) for i, f in enumerate(frames)), cfg)
+            assert prior is not None
+            tracker.set_marker_prior(prior)
         ours, theirs = [], []
         for i, f in enumerate(frames):
             pts = {k: [p.x, p.y] for k, p in tracker.process(f, i / 30.0).points.items()}
@@ -146,25 +148,28 @@ def test_lp_d3_mouth_wide_gains_from_the_learnt_prior(shared_data: Path, shared_
         assert len(ours) >= 230
         return float(np.corrcoef(ours, theirs)[0, 1])
 
-    one, two = r_wide(None), r_wide(state)
+    one, two = r_wide(False), r_wide(True)
     assert two >= 0.88 and two >= one + 0.08, (one, two)
 
 
 def test_marker_mode_eye_corners_centre_on_the_checked_pupils(marker_folder) -> None:
-    """The corners' long-term eye centres come from the pupils the prior returned: with a learnt
+    """The corners' long-term eye centres come from the pupils the prior returned: with a primed
     separation 15 % narrower, the pupils move inwards and the corners with them, so each eye's
-    centre-to-pupil offset (the gaze) is what it was with the learnt one.  From the detector's
+    centre-to-pupil offset (the gaze) is what it was with the primed one.  From the detector's
     pupils the corners would stay put: offsets +0.07 / -0.065 IPD further (measured)."""
-    import dataclasses
-
     _folder, frames = marker_folder
     cfg = TrackerConfig(mode="markers", markers="blue")
-    state = learn_marker_prior(((i / 30.0, f) for i, f in enumerate(frames)), cfg)
-    assert state is not None
 
-    def offsets(st) -> dict[str, float]:
+    def offsets(scale: float) -> dict[str, float]:
+        prior = prime_marker_prior(((i / 30.0, f) for i, f in enumerate(frames)), cfg)
+        assert prior is not None
+        ratio = _RunningMedian(prior.history)                  # a full window at scale x the primed
+        for _ in range(prior.history):                         # ratio (the tracking pass's own
+            ratio.append(scale * prior.state().ratio)          # frames cannot move its median)
+        prior._ratio = ratio
+        prior.separation_weight = 1.0                          # the separation from the brows alone
         tracker = Tracker(cfg)
-        tracker.marker_prior.fix(st)
+        tracker.set_marker_prior(prior)
         offs: dict[str, list[float]] = {"l": [], "r": []}
         for i, f in enumerate(frames):
             p = tracker.process(f, i / 30.0).points
@@ -174,6 +179,6 @@ def test_marker_mode_eye_corners_centre_on_the_checked_pupils(marker_folder) -> 
                 offs[side].append((centre - p[f"pupil_{side}"].x) / ipd)
         return {side: float(np.mean(v[10:])) for side, v in offs.items()}
 
-    learnt, narrow = offsets(state), offsets(dataclasses.replace(state, ratio=0.85 * state.ratio))
+    learnt, narrow = offsets(1.0), offsets(0.85)
     for side in ("l", "r"):
         assert abs(narrow[side] - learnt[side]) < 0.01, (side, learnt, narrow)

@@ -111,7 +111,7 @@ class Summary:
     bad_frames: int = 0
     seconds: float = 0.0
     stage_ms: dict[str, float] = field(default_factory=dict)
-    #: 2 when a first pass learnt the marker pupil relations (seconds include it, stage_ms do not)
+    #: 2 when a first pass primed the marker pupil prior (seconds include it, stage_ms do not)
     passes: int = 1
 
     def add(self, result: TrackResult) -> None:
@@ -194,59 +194,58 @@ def _sample_profile(args: argparse.Namespace, first: np.ndarray):
 
 
 def two_passes(args: argparse.Namespace) -> bool:
-    """Whether ``track`` learns the marker pupil relations over the whole input first (marker
+    """Whether ``track`` primes the marker pupil prior on the start of the input first (marker
     mode, unless ``--single-pass``)."""
     return args.mode == "markers" and not getattr(args, "single_pass", False)
 
 
-def learn_marker_prior(inp: Path, args: argparse.Namespace, progress: bool):
-    """Pass 1 of marker-mode tracking (:func:`server.tracking.offline.learn_marker_prior`): the
-    pupils' relations to the brow markers learnt over every frame of the input.  None when too few
-    frames had both pupils and the brow markers (then one pass)."""
-    from server.tracking.offline import learn_marker_prior as learn
+def prime_marker_prior(inp: Path, args: argparse.Namespace, progress: bool):
+    """Pass 1 of marker-mode tracking (:func:`server.tracking.offline.prime_marker_prior`): the
+    pupils' relations to the brow markers learnt over the input's first frames (at most the
+    prior's window, 300).  None when too few of them had both pupils and the brow markers
+    (then one pass)."""
+    from server.tracking.offline import prime_marker_prior as prime
 
     src = open_input(inp)
-    bar = Progress(f"{inp.name} (pass 1/2)", src.count, progress)
-    done = 0
-
-    def frames() -> Iterator[tuple[float, np.ndarray | None]]:
-        nonlocal done
-        for i, t, frame in src.frames:
-            done = i + 1
-            bar.update(done)
-            yield t, frame
-
     first = next(src.frames, None)
     if first is None:
         return None
     profile = _sample_profile(args, first[2]) if args.sample is not None and first[2] is not None else None
+    total = min(src.count, 300) if src.count else 300
+    bar = Progress(f"{inp.name} (pass 1/2)", total, progress)
+    done = 0
 
-    def with_first() -> Iterator[tuple[float, np.ndarray | None]]:
+    def frames() -> Iterator[tuple[float, np.ndarray | None]]:
+        nonlocal done
         yield first[1], first[2]
-        yield from frames()
+        done = 1
+        for _i, t, frame in src.frames:
+            done += 1
+            bar.update(done)
+            yield t, frame
 
-    state = learn(with_first(), tracker_config(args), profile)
+    prior = prime(frames(), tracker_config(args), profile)
     bar.update(max(done, 1), final=True)
-    if state is None:
+    if prior is None:
         log.warning("%s: too few frames with both pupils and the brow markers to learn their relations; "
                     "tracking in one pass", inp)
-    return state
+    return prior
 
 
 def track_one(inp: Path, dest: Path, args: argparse.Namespace, progress: bool) -> Summary:
     t0 = time.perf_counter()
-    state = learn_marker_prior(inp, args, progress) if two_passes(args) else None
+    prior = prime_marker_prior(inp, args, progress) if two_passes(args) else None
     src = open_input(inp)
     tracker = make_tracker(args)
-    if state is not None:
-        tracker.marker_prior.fix(state)
+    if prior is not None:
+        tracker.set_marker_prior(prior)
     draw = None
     writer = None
     annotated = dest.with_name(dest.stem + ".annotated.mp4")
     if args.annotate:
         from server.tracking.draw import draw_annotations as draw
-    summary = Summary(passes=2 if state is not None else 1)
-    bar = Progress(f"{inp.name} (pass 2/2)" if state is not None else inp.name, src.count, progress)
+    summary = Summary(passes=2 if prior is not None else 1)
+    bar = Progress(f"{inp.name} (pass 2/2)" if prior is not None else inp.name, src.count, progress)
     dest.parent.mkdir(parents=True, exist_ok=True)
     take = None
     if args.take:
@@ -313,8 +312,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.add_argument("--single-pass", action="store_true",
                         help="marker mode: track causally in one pass, exactly as the live server does "
-                             "(default: a first pass learns the pupils' relations to the brow markers over "
-                             "the whole input, used from the first frame on; about twice the time)")
+                             "(default: a first pass over the input's first 300 frames learns how the "
+                             "pupils sit against the brow markers, and tracking starts with that)")
     parser.add_argument("--haar-every", type=_positive_int, default=None, metavar="N",
                         help="face tracker: Haar on every N-th frame, the box carried by the face's "
                              "measured shift in between (default 1: Haar on every frame)")

@@ -1,31 +1,35 @@
-"""What offline tracking can do that a live stream cannot: look at the whole input first.
+"""What offline tracking can do that a live stream cannot: read the start of the input first.
 
 Marker mode's :class:`~server.tracking.markers.pupil_prior.PupilPrior` learns, per stream, how the
 pupils relate to the brow markers (inter-pupil distance / brow span, the pupils' heights and places
-beside their brows) as running medians.  Live, those medians start empty and settle over the first
-seconds, so the early frames are constrained with whatever the detector gave then.  Offline, a first
-pass over the whole input learns them from every frame (:func:`learn_marker_prior`), and the
-tracking pass uses them, fixed, from its first frame (``PupilPrior.fix``).  Both passes run the
-same detectors on the same frames; the learnt state is the detector's own, from that input.
+beside their brows) as running medians over its last ``history`` (300) consistent frames.  Live,
+those medians start empty and settle over the first seconds, so the early frames are constrained
+with whatever the detector gave then.  Offline, a first pass over the input's first ``history``
+frames fills them (:func:`prime_marker_prior`), and the tracking pass starts from the first frame
+with that prior (rewound: learnt medians kept, per-frame state reset), going on learning as live.
+Both passes run the same detectors on the same frames; what is learnt is the detector's own, from
+that input.  The first pass costs at most ``history`` frames of tracking, whatever the input's length.
 
-Frames in, a state out: no files, no camera (the ``track`` command feeds it).
+Frames in, a prior out: no files, no camera (the ``track`` command and the robustness bench feed it).
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterable
+from itertools import islice
 from typing import Any
 
 import numpy as np
 
 from .config import TrackerConfig
-from .markers.pupil_prior import PriorState, PupilPrior
+from .markers.pupil_prior import PupilPrior
 from .pipeline import Tracker
 
 
-def learn_marker_prior(frames: Iterable[tuple[float, np.ndarray | None]], config: TrackerConfig,
-                       profile: Any | None = None) -> PriorState | None:
-    """The marker pupil prior's medians over every frame of ``frames`` ((t seconds, BGR frame)).
+def prime_marker_prior(frames: Iterable[tuple[float, np.ndarray | None]], config: TrackerConfig,
+                       profile: Any | None = None) -> PupilPrior | None:
+    """A marker pupil prior learnt over the first ``PupilPrior().history`` of ``frames`` ((t seconds,
+    BGR frame); the rest is not read), rewound for a tracking pass over the same input.
 
     ``config`` is the tracking pass's (its marker profile spec is used unless ``profile``, a ready
     ``MarkerProfile``, e.g. sampled from the first frame, is given).  The post-processor is left
@@ -35,7 +39,11 @@ def learn_marker_prior(frames: Iterable[tuple[float, np.ndarray | None]], config
     tracker = Tracker(cfg)
     if profile is not None:
         tracker.set_marker_profile(profile)
-    tracker.set_marker_prior(PupilPrior(history=None))
-    for t, frame in frames:
+    prior = PupilPrior()
+    tracker.set_marker_prior(prior)
+    for t, frame in islice(frames, prior.history):
         tracker.process(frame, t)
-    return tracker.marker_prior.state()
+    if prior.state() is None:
+        return None
+    prior.rewind()
+    return prior

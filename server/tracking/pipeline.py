@@ -125,8 +125,8 @@ class Tracker:
         return None if self._markers is None else self._markers.tracker.pupil_prior
 
     def set_marker_prior(self, prior: Any) -> None:
-        """Use ``prior`` (a ``PupilPrior``, e.g. one with ``history=None`` for a learning pass over a
-        whole input, or one given a learnt state with ``fix``); switches to marker mode."""
+        """Use ``prior`` (a ``PupilPrior``, e.g. one primed on the start of the same input by
+        :func:`server.tracking.offline.prime_marker_prior`); switches to marker mode."""
         if self._markers is None:
             self._markers = _MarkerSeam(self.config.markers)
         self._markers.tracker.pupil_prior = prior

@@ -31,13 +31,14 @@ the expression, and are learnt per stream (running medians, so no population con
    separation), a lagging face box in a fast head move puts both detections on whatever dark
    spot the ROIs hold, at unrelated places.
 
-**Learnt over a whole input** (offline tracking, ``python -m server track --mode markers``): the
-running medians start empty, so a live stream's first seconds constrain with whatever the
-detector gave then (on lp_d3 its first 70 frames' pupils are ~10 % too wide, and the median
-ratio drifts from 0.78 to 0.69 over three seconds, drifting r mouth_wide with it).  A first pass
-with ``history=None`` (every frame kept) gives :meth:`PupilPrior.state`, the relations' medians
-over the whole input; :meth:`PupilPrior.fix` makes a prior use them, unchanged, from the first
-frame on.  The medians are the detector's own, from the same input: nothing from a reference.
+**Primed offline** (``python -m server track --mode markers``): the running medians start empty,
+so a live stream's first seconds are constrained with whatever the detector gave then (on lp_d3
+its first 70 frames' pupils are ~10 % too wide, and the median ratio drifts from 0.78 to 0.69
+over three seconds, drifting r mouth_wide with it).  A file can be read twice: a first pass over
+its first ``history`` frames fills the medians, :meth:`PupilPrior.rewind` then keeps them and
+forgets the per-frame state, and the tracking pass starts from the first frame with a full window
+(and goes on learning as live).  The medians are the detector's own, from the same input: nothing
+from a reference.
 
 Only the relative geometry is constrained: the midpoint (gaze, brow raise against the pupils)
 stays the detector's.  No pupil is invented: a missing pupil stays missing, and without the brow
@@ -63,7 +64,7 @@ BROW_R_NAMES = ("brow_r_inner", "brow_r_mid", "brow_r_outer")
 
 @dataclass(frozen=True)
 class PriorState:
-    """What a :class:`PupilPrior` learnt: the medians of its relations, and over how many frames.
+    """What a :class:`PupilPrior` has learnt: the medians of its relations, and over how many frames.
 
     ``ratio``: IPD / brow span; ``angle``: pupil line minus brow line (rad); ``dh``: left minus right
     pupil height (spans); ``hl`` / ``hr``: each pupil's height above its brows; ``ul`` / ``ur``: each
@@ -99,50 +100,45 @@ class PupilPrior:
     ~2.5 % (1-4 % on the reference clips), so 5^2 / (5^2 + 2.5^2) = 0.8.
     """
 
-    def __init__(self, history: int | None = 300, min_frames: int = 15, gate: float = 0.08,
+    def __init__(self, history: int = 300, min_frames: int = 15, gate: float = 0.08,
                  gate_across: float = 0.3, separation_weight: float = 0.8, gate_conj: float = 0.2,
                  gate_sep: float = 0.1) -> None:
-        if ((history is not None and history < 1) or min_frames < 1 or gate <= 0 or gate_across <= 0
-                or gate_conj <= 0 or gate_sep <= 0 or not 0 <= separation_weight <= 1):
-            raise ValueError("history (None = every frame) and min_frames must be >= 1, gates > 0, "
-                             "separation_weight in [0, 1]")
+        if (history < 1 or min_frames < 1 or gate <= 0 or gate_across <= 0 or gate_conj <= 0 or gate_sep <= 0
+                or not 0 <= separation_weight <= 1):
+            raise ValueError("history and min_frames must be >= 1, gates > 0, separation_weight in [0, 1]")
         self.history, self.min_frames, self.gate, self.gate_across = history, min_frames, gate, gate_across
         self.gate_conj, self.gate_sep = gate_conj, gate_sep
         self.separation_weight = separation_weight
         self.reset()
 
     def reset(self) -> None:
-        """Forget everything, a state given to :meth:`fix` included."""
+        """Forget everything (a new stream)."""
         n = self.history
-        self._ratio: _RunningMedian | _Fixed = _RunningMedian(n)   # IPD / brow span
-        self._angle: _RunningMedian | _Fixed = _RunningMedian(n)   # pupil line angle - brow line angle, rad
-        self._dh: _RunningMedian | _Fixed = _RunningMedian(n)      # left minus right pupil height, spans
-        self._hl: _RunningMedian | _Fixed = _RunningMedian(n)      # left pupil height above left brows, spans
-        self._hr: _RunningMedian | _Fixed = _RunningMedian(n)
-        self._ul: _RunningMedian | _Fixed = _RunningMedian(n)      # left pupil across-offset from left brows
-        self._ur: _RunningMedian | _Fixed = _RunningMedian(n)
-        self.fixed = False
+        self._ratio = _RunningMedian(n)   # IPD / brow span
+        self._angle = _RunningMedian(n)   # pupil line angle - brow line angle, rad
+        self._dh = _RunningMedian(n)      # left minus right pupil height, spans
+        self._hl = _RunningMedian(n)      # left pupil height above left brows, spans
+        self._hr = _RunningMedian(n)
+        self._ul = _RunningMedian(n)      # left pupil across-offset from left brows
+        self._ur = _RunningMedian(n)
+        self.rewind()
+
+    def rewind(self) -> None:
+        """Start the stream again from its first frame, keeping what was learnt (the medians): the
+        last consistent frame's brow motion and the counters are reset.  Offline tracking primes a
+        prior over an input's first ``history`` frames, rewinds it and tracks the input with it."""
         self.constrained = 0  # frames whose separation was set from the brows
         self.outliers = 0     # frames where an eye was off its place (rebuilt or dropped)
         self.rejected = 0     # frames where both pupils were off their place: dropped
         self._c_last = 0.0    # common height departure (brow motion) of the last consistent frame
 
     def state(self) -> PriorState | None:
-        """The medians learnt so far (over the last ``history`` consistent frames, or every one with
-        ``history=None``); None before ``min_frames`` of them."""
+        """The medians learnt so far (over the last ``history`` consistent frames); None before
+        ``min_frames`` of them."""
         if len(self._ratio) < self.min_frames:
             return None
         return PriorState(self._ratio.median(), self._angle.median(), self._dh.median(), self._hl.median(),
                           self._hr.median(), self._ul.median(), self._ur.median(), len(self._ratio))
-
-    def fix(self, state: PriorState) -> None:
-        """Use ``state``'s medians from now on, unchanged (no more learning; :meth:`reset` forgets
-        them): the first frame is constrained at once, with the relations of the whole input."""
-        n = max(int(state.frames), self.min_frames)
-        self._ratio, self._angle = _Fixed(state.ratio, n), _Fixed(state.angle, n)
-        self._dh, self._hl, self._hr = _Fixed(state.dh, n), _Fixed(state.hl, n), _Fixed(state.hr, n)
-        self._ul, self._ur = _Fixed(state.ul, n), _Fixed(state.ur, n)
-        self.fixed = True
 
     def update(self, pupils: dict[str, PointObs], brows: dict[str, PointObs]) -> dict[str, PointObs]:
         """The pupils of this frame, constrained when possible (a new dict; inputs untouched)."""
@@ -228,33 +224,14 @@ class PupilPrior:
         self._hr.append(hr)
 
 
-class _Fixed:
-    """A median that was learnt elsewhere (:meth:`PupilPrior.fix`): it reports ``n`` values and
-    ignores new ones."""
-
-    __slots__ = ("_v", "_n")
-
-    def __init__(self, v: float, n: int) -> None:
-        self._v, self._n = float(v), int(n)
-
-    def __len__(self) -> int:
-        return self._n
-
-    def append(self, v: float) -> None:
-        pass
-
-    def median(self) -> float:
-        return self._v
-
-
 class _RunningMedian:
-    """The last ``n`` values (every one for ``n=None``) and their median: a sorted copy kept
-    alongside (insert/remove by bisection), so no per-frame sort; the median is
-    ``statistics.median``'s (the middle value, or the mean of the two middle ones)."""
+    """The last ``n`` values and their median: a sorted copy kept alongside (insert/remove by
+    bisection), so no per-frame sort; the median is ``statistics.median``'s (the middle value,
+    or the mean of the two middle ones)."""
 
     __slots__ = ("_vals", "_sorted")
 
-    def __init__(self, n: int | None) -> None:
+    def __init__(self, n: int) -> None:
         self._vals: deque[float] = deque(maxlen=n)
         self._sorted: list[float] = []
 
