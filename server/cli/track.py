@@ -7,6 +7,10 @@ One JSON object per frame, the format ``../shared/eval/score.py`` reads::
 
 Per input ``OUT/<input stem>.jsonl`` (or the file OUT itself for one input and an OUT
 ending in .jsonl); ``--annotate`` also writes ``<stem>.annotated.mp4`` beside it.
+
+Marker mode reads each input twice: a first pass over its first 300 frames primes the marker
+pupil prior (:mod:`server.tracking.offline`), the second tracks the whole input starting with it;
+``--single-pass`` tracks causally in one pass, exactly as the live server does.
 """
 
 from __future__ import annotations
@@ -204,6 +208,7 @@ def prime_marker_prior(inp: Path, args: argparse.Namespace, progress: bool):
     pupils' relations to the brow markers learnt over the input's first frames (at most the
     prior's window, 300).  None when too few of them had both pupils and the brow markers
     (then one pass)."""
+    from server.tracking.offline import PRIME_FRAMES
     from server.tracking.offline import prime_marker_prior as prime
 
     src = open_input(inp)
@@ -211,7 +216,7 @@ def prime_marker_prior(inp: Path, args: argparse.Namespace, progress: bool):
     if first is None:
         return None
     profile = _sample_profile(args, first[2]) if args.sample is not None and first[2] is not None else None
-    total = min(src.count, 300) if src.count else 300
+    total = min(src.count, PRIME_FRAMES) if src.count else PRIME_FRAMES
     bar = Progress(f"{inp.name} (pass 1/2)", total, progress)
     done = 0
 

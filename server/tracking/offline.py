@@ -22,13 +22,16 @@ from typing import Any
 import numpy as np
 
 from .config import TrackerConfig
-from .markers.pupil_prior import PupilPrior
+from .markers.pupil_prior import HISTORY, PupilPrior
 from .pipeline import Tracker
+
+#: frames the priming pass reads: the prior's window
+PRIME_FRAMES = HISTORY
 
 
 def prime_marker_prior(frames: Iterable[tuple[float, np.ndarray | None]], config: TrackerConfig,
                        profile: Any | None = None) -> PupilPrior | None:
-    """A marker pupil prior learnt over the first ``PupilPrior().history`` of ``frames`` ((t seconds,
+    """A marker pupil prior learnt over the first ``PRIME_FRAMES`` (300) of ``frames`` ((t seconds,
     BGR frame); the rest is not read), rewound for a tracking pass over the same input.
 
     ``config`` is the tracking pass's (its marker profile spec is used unless ``profile``, a ready
@@ -41,7 +44,7 @@ def prime_marker_prior(frames: Iterable[tuple[float, np.ndarray | None]], config
         tracker.set_marker_profile(profile)
     prior = PupilPrior()
     tracker.set_marker_prior(prior)
-    for t, frame in islice(frames, prior.history):
+    for t, frame in islice(frames, PRIME_FRAMES):
         tracker.process(frame, t)
     if prior.state() is None:
         return None

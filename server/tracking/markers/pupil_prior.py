@@ -60,6 +60,8 @@ from server.tracking.result import PointObs
 SPAN_PAIRS = (("brow_l_mid", "brow_r_mid"), ("brow_l_outer", "brow_r_outer"))
 BROW_L_NAMES = ("brow_l_inner", "brow_l_mid", "brow_l_outer")
 BROW_R_NAMES = ("brow_r_inner", "brow_r_mid", "brow_r_outer")
+#: frames of the running medians (10 s at 30 fps): follows yaw, outlasts a detector's error episode
+HISTORY = 300
 
 
 @dataclass(frozen=True)
@@ -100,7 +102,7 @@ class PupilPrior:
     ~2.5 % (1-4 % on the reference clips), so 5^2 / (5^2 + 2.5^2) = 0.8.
     """
 
-    def __init__(self, history: int = 300, min_frames: int = 15, gate: float = 0.08,
+    def __init__(self, history: int = HISTORY, min_frames: int = 15, gate: float = 0.08,
                  gate_across: float = 0.3, separation_weight: float = 0.8, gate_conj: float = 0.2,
                  gate_sep: float = 0.1) -> None:
         if (history < 1 or min_frames < 1 or gate <= 0 or gate_across <= 0 or gate_conj <= 0 or gate_sep <= 0
