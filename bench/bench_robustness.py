@@ -93,26 +93,18 @@ def clip_video(shared: Path, clip: str, mode: str) -> Path:
     return shared / "data" / "clips" / f"{clip}.mp4"
 
 
-def _fed_frames(src, t, max_frames: int | None):
-    """(t seconds, transformed frame) of the frames a transform keeps (for the priming pass)."""
-    for i, ts, frame in src.frames:
-        if max_frames is not None and i >= max_frames:
-            break
-        if t.keeps(i):
-            yield ts, (t.apply(frame, i) if frame is not None else None)
-
-
 def run_task(shared: Path, mode: str, markers: str, tname: str, clip: str,
              max_frames: int | None, keep: Path | None, offset: float = REF_PIXEL_OFFSET,
              config: dict | None = None, single_pass: bool = False) -> dict:
     """Track one transformed clip and score it: the scorer's per-clip result plus counts.
 
     ``config``: extra TrackerConfig fields (e.g. ``{"face": {"haar_every": 3}}``).  Marker mode
-    runs as ``track`` does: a first pass over the (transformed) clip's first 300 frames primes the
-    marker pupil prior, unless ``single_pass`` (the live server's causal tracking)."""
+    runs as ``track`` does (``server.tracking.offline.PrimedMarkerRun``: the marker pupil prior
+    primed on the transformed clip's first 300 frames), unless ``single_pass`` (the live server's
+    causal tracking)."""
     from server.cli.track import open_input, result_row
     from server.tracking.config import TrackerConfig
-    from server.tracking.offline import prime_marker_prior
+    from server.tracking.offline import PrimedMarkerRun
     from server.tracking.pipeline import Tracker
 
     cv2.setNumThreads(1)
@@ -121,34 +113,44 @@ def run_task(shared: Path, mode: str, markers: str, tname: str, clip: str,
     ref0 = common.load_reference(str(shared / "data" / "reference" / f"{clip}.json"))
     ref, stats = transform_reference(ref0, t, common.signals, offset=offset, max_frames=max_frames)
     cfg = TrackerConfig(**{**(config or {}), "mode": mode, "markers": markers})
-    c_start = time.process_time()
-    prior = None
-    if mode == "markers" and not single_pass:
-        prior = prime_marker_prior(_fed_frames(open_input(clip_video(shared, clip, mode)), t, max_frames), cfg)
     src = open_input(clip_video(shared, clip, mode))
-    tracker = Tracker(cfg)
-    if prior is not None:
-        tracker.set_marker_prior(prior)
     pred: dict[int, dict] = {}
     rows: list[dict] = []
-    fed = 0
-    cpu_transform = cpu_track = 0.0
-    for i, ts, frame in src.frames:
-        if max_frames is not None and i >= max_frames:
-            break
-        if not t.keeps(i):
-            continue
+    indices: list[int] = []  # the fed frames' indices, in order (results come in the same order)
+    cpu_feed = 0.0           # decode + transform
+
+    def fed():
+        nonlocal cpu_feed
         c0 = time.process_time()
-        img = t.apply(frame, i) if frame is not None else None
-        c1 = time.process_time()
-        row = result_row(i, tracker.process(img, ts))
-        cpu_transform += c1 - c0
-        cpu_track += time.process_time() - c1
-        fed += 1
+        for i, ts, frame in src.frames:
+            if max_frames is not None and i >= max_frames:
+                break
+            if not t.keeps(i):
+                continue
+            img = t.apply(frame, i) if frame is not None else None
+            indices.append(i)
+            cpu_feed += time.process_time() - c0
+            yield ts, img
+            c0 = time.process_time()
+        cpu_feed += time.process_time() - c0
+
+    c_start = time.process_time()
+    if mode == "markers" and not single_pass:
+        run = PrimedMarkerRun(fed(), cfg)
+        tracker = run.tracker
+        results = (result for _frame, _readable, result in run)
+    else:
+        tracker = Tracker(cfg)
+        results = (tracker.process(img, ts) for ts, img in fed())
+    for k, result in enumerate(results):
+        i = indices[k]
+        row = result_row(i, result)
         pred[i] = pred_frame(row, common.POINT_NAMES)
         if keep is not None:
             rows.append(row)
     cpu_total = time.process_time() - c_start
+    fed_n = len(indices)
+    cpu_track = cpu_total - cpu_feed
     if keep is not None:
         out = keep / mode / tname.replace("/", "_")
         (out / "ref").mkdir(parents=True, exist_ok=True)
@@ -159,9 +161,9 @@ def run_task(shared: Path, mode: str, markers: str, tname: str, clip: str,
     oracle = score.score_clip(ref, with_ref_pupils(ref, pred))
     return {"mode": mode, "transform": tname, "clip": clip, "result": result, "oracle": oracle,
             "ref": asdict(stats),
-            "fed": fed, "tracker_dropped": dict(tracker.dropped), "cpu_s": cpu_total,
-            "cpu_track_ms": 1000 * cpu_track / max(fed, 1),
-            "cpu_transform_ms": 1000 * cpu_transform / max(fed, 1)}
+            "fed": fed_n, "tracker_dropped": dict(tracker.dropped), "cpu_s": cpu_total,
+            "cpu_track_ms": 1000 * cpu_track / max(fed_n, 1),
+            "cpu_transform_ms": 1000 * cpu_feed / max(fed_n, 1)}  # decode + transform
 
 
 def with_ref_pupils(ref: dict, pred: dict[int, dict]) -> dict[int, dict]:
@@ -362,7 +364,7 @@ def main(argv: list[str] | None = None) -> int:
     trk = sum(d["cpu_track_ms"] * d["fed"] for d in done) / max(n_frames, 1)
     xf = sum(d["cpu_transform_ms"] * d["fed"] for d in done) / max(n_frames, 1)
     print(f"\n{n_frames} frames tracked in {wall:.0f} s wall ({a.jobs} job(s)); CPU {cpu:.0f} s: "
-          f"tracking {trk:.2f} ms/frame, transform {xf:.2f} ms/frame, rest = decode + scoring")
+          f"tracking {trk:.2f} ms/frame, decode + transform {xf:.2f} ms/frame, rest = scoring")
     report["runtime"] = {"wall_s": wall, "cpu_s": cpu, "frames": n_frames, "track_ms": trk, "transform_ms": xf}
     if a.json is not None:
         a.json.parent.mkdir(parents=True, exist_ok=True)

@@ -1,9 +1,9 @@
-"""Offline marker tracking in two passes: the marker pupil prior primed on the start of the input.
+"""Offline marker tracking with the marker pupil prior primed on the start of the input.
 
-``python -m server track --mode markers`` runs a first pass over the input's first 300 frames that
-learns the pupils' relations to the brow markers (``server.tracking.offline.prime_marker_prior``),
-and tracks the whole input starting with that prior; ``--single-pass`` tracks causally, exactly as
-the live server does.
+``python -m server track --mode markers`` learns the pupils' relations to the brow markers on the
+input's first 300 frames (``server.tracking.offline.PrimedMarkerRun``) and tracks the whole input
+from its first frame with that prior (each frame detected once); ``--single-pass`` tracks
+causally, exactly as the live server does.
 Synthetic actor with stickers (an image folder, lossless) for the wiring; lp_d3's painted-marker
 clip for what it is for (its detector pupils are ~10 % too wide for the first 70 frames, which a
 live prior's running median learns and then unlearns).
@@ -60,16 +60,16 @@ def test_single_pass_is_the_live_trackers_output(marker_folder, tmp_path: Path, 
     dest = tmp_path / "one.jsonl"
     assert main(["track", str(folder), "--out", str(dest), "--mode", "markers", "--markers", "blue",
                  "--single-pass", "--quiet"]) == 0
-    assert "2 passes" not in capsys.readouterr().err
+    assert "pupil prior primed" not in capsys.readouterr().err
     assert _rows(dest) == _live(frames)
 
 
-def test_two_passes_track_with_the_prior_primed_on_the_input(marker_folder, tmp_path: Path, capsys) -> None:
+def test_track_starts_with_the_prior_primed_on_the_input(marker_folder, tmp_path: Path, capsys) -> None:
     folder, frames = marker_folder
     dest = tmp_path / "two.jsonl"
     assert main(["track", str(folder), "--out", str(dest), "--mode", "markers", "--markers", "blue",
                  "--quiet"]) == 0
-    assert "(2 passes)" in capsys.readouterr().err
+    assert "(pupil prior primed)" in capsys.readouterr().err
     cfg = TrackerConfig(mode="markers", markers="blue")
     prior = prime_marker_prior(((i / 30.0, f) for i, f in enumerate(frames)), cfg)
     assert prior is not None and prior.state().frames >= FRAMES - 2 and prior.constrained == 0
@@ -84,19 +84,19 @@ def test_marker_less_tracking_is_one_pass(marker_folder, tmp_path: Path, capsys)
     folder, frames = marker_folder
     dest = tmp_path / "ml.jsonl"
     assert main(["track", str(folder), "--out", str(dest), "--quiet"]) == 0
-    assert "2 passes" not in capsys.readouterr().err
+    assert "pupil prior primed" not in capsys.readouterr().err
     tracker = Tracker(TrackerConfig())
     live = [json.loads(json.dumps(result_row(i, tracker.process(f, i / 30.0)))) for i, f in enumerate(frames[:5])]
     assert _rows(dest)[:5] == live
 
 
-def test_sampled_colour_is_used_by_both_passes(marker_folder, tmp_path: Path, capsys) -> None:
+def test_sampled_colour_is_used_for_priming_and_tracking(marker_folder, tmp_path: Path, capsys) -> None:
     folder, frames = marker_folder
     # a brow marker's pixel: the first frame's detected brow_l_mid, from a blue-preset run
     x, y = (int(round(v)) for v in _live(frames[:1])[0]["points"]["brow_l_mid"])
     dest = tmp_path / "sampled.jsonl"
     assert main(["track", str(folder), "--out", str(dest), "--sample", f"{x},{y}", "--quiet"]) == 0
-    assert "(2 passes)" in capsys.readouterr().err
+    assert "(pupil prior primed)" in capsys.readouterr().err
     rows = _rows(dest)
     assert sum(r["points"]["brow_l_mid"] is not None for r in rows) >= FRAMES - 2
 
@@ -109,7 +109,7 @@ def test_too_few_frames_to_learn_falls_back_to_one_pass(marker_folder, tmp_path:
         cv2.imwrite(str(short / f"{i:04d}.png"), frames[i])
     dest = tmp_path / "short.jsonl"
     assert main(["track", str(short), "--out", str(dest), "--mode", "markers", "--markers", "blue"]) == 0
-    assert "too few frames" in caplog.text and "(2 passes)" not in capsys.readouterr().err
+    assert "too few frames" in caplog.text and "(pupil prior primed)" not in capsys.readouterr().err
     assert _rows(dest) == _live(frames[:5])
 
 
@@ -182,3 +182,29 @@ def test_marker_mode_eye_corners_centre_on_the_checked_pupils(marker_folder) -> 
     learnt, narrow = offsets(1.0), offsets(0.85)
     for side in ("l", "r"):
         assert abs(narrow[side] - learnt[side]) < 0.01, (side, learnt, narrow)
+
+
+def test_each_frame_is_detected_once_and_every_frame_annotated(marker_folder, tmp_path: Path,
+                                                                 monkeypatch) -> None:
+    """Priming keeps the first frames' detections and finishes them later: no second detection
+    pass (the cost is the prior and the post-processing of those frames, twice).  The annotated
+    video still has every frame (the primed ones are decoded again for drawing)."""
+    folder, frames = marker_folder
+    detected: list[float] = []
+    original = Tracker.detect
+
+    def spy(self, frame, t):
+        detected.append(t)
+        return original(self, frame, t)
+
+    monkeypatch.setattr(Tracker, "detect", spy)
+    dest = tmp_path / "ann.jsonl"
+    assert main(["track", str(folder), "--out", str(dest), "--mode", "markers", "--markers", "blue",
+                 "--annotate", "--quiet"]) == 0
+    assert len(detected) == FRAMES
+    assert len(_rows(dest)) == FRAMES
+    cap = cv2.VideoCapture(str(tmp_path / "ann.annotated.mp4"))
+    n = 0
+    while cap.read()[0]:
+        n += 1
+    assert n == FRAMES

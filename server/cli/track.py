@@ -8,14 +8,15 @@ One JSON object per frame, the format ``../shared/eval/score.py`` reads::
 Per input ``OUT/<input stem>.jsonl`` (or the file OUT itself for one input and an OUT
 ending in .jsonl); ``--annotate`` also writes ``<stem>.annotated.mp4`` beside it.
 
-Marker mode reads each input twice: a first pass over its first 300 frames primes the marker
-pupil prior (:mod:`server.tracking.offline`), the second tracks the whole input starting with it;
-``--single-pass`` tracks causally in one pass, exactly as the live server does.
+Marker mode primes the marker pupil prior on each input's first 300 frames and tracks the whole
+input starting with it (:mod:`server.tracking.offline`; every frame is still detected once);
+``--single-pass`` tracks causally, exactly as the live server does.
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import logging
 import math
@@ -115,7 +116,7 @@ class Summary:
     bad_frames: int = 0
     seconds: float = 0.0
     stage_ms: dict[str, float] = field(default_factory=dict)
-    #: 2 when a first pass primed the marker pupil prior (seconds include it, stage_ms do not)
+    #: 2 when the marker pupil prior was primed on the first frames (they were finished twice)
     passes: int = 1
 
     def add(self, result: TrackResult) -> None:
@@ -128,7 +129,7 @@ class Summary:
         n = max(self.frames, 1)
         stages = ", ".join(f"{k} {v / n:.2f}" for k, v in self.stage_ms.items())
         fps = self.frames / self.seconds if self.seconds > 0 else 0.0
-        passes = " (2 passes)" if self.passes > 1 else ""
+        passes = " (pupil prior primed)" if self.passes > 1 else ""
         return (f"{name}: {self.frames} frames, face in {self.faces} ({self.faces / n:.1%}), "
                 f"{self.bad_frames} unreadable, {fps:.0f} fps{passes}; ms/frame: {stages}")
 
@@ -197,60 +198,62 @@ def _sample_profile(args: argparse.Namespace, first: np.ndarray):
     return profile_from_sample(first, x, y)
 
 
-def two_passes(args: argparse.Namespace) -> bool:
-    """Whether ``track`` primes the marker pupil prior on the start of the input first (marker
-    mode, unless ``--single-pass``)."""
+def primes_marker_prior(args: argparse.Namespace) -> bool:
+    """Whether ``track`` primes the marker pupil prior on the start of each input (marker mode,
+    unless ``--single-pass``)."""
     return args.mode == "markers" and not getattr(args, "single_pass", False)
 
 
-def prime_marker_prior(inp: Path, args: argparse.Namespace, progress: bool):
-    """Pass 1 of marker-mode tracking (:func:`server.tracking.offline.prime_marker_prior`): the
-    pupils' relations to the brow markers learnt over the input's first frames (at most the
-    prior's window, 300).  None when too few of them had both pupils and the brow markers
-    (then one pass)."""
-    from server.tracking.offline import PRIME_FRAMES
-    from server.tracking.offline import prime_marker_prior as prime
-
-    src = open_input(inp)
+def _results(inp: Path, src: FrameSource, args: argparse.Namespace, progress: bool
+             ) -> tuple[Iterator[tuple[int, np.ndarray | None, bool, TrackResult]], bool]:
+    """(index, frame, readable, result) for every frame of ``src``, and whether the marker pupil
+    prior was primed.  Marker mode (unless ``--single-pass``): :class:`PrimedMarkerRun` detects
+    the first 300 frames, primes the prior on them and finishes them with it (their frames are
+    not kept: ``frame`` is None there, ``readable`` says whether there was one); otherwise one
+    tracker, frame by frame, exactly as live."""
     first = next(src.frames, None)
     if first is None:
-        return None
-    profile = _sample_profile(args, first[2]) if args.sample is not None and first[2] is not None else None
+        return iter(()), False
+    sample = args.sample is not None and first[2] is not None
+    if not primes_marker_prior(args):
+        tracker = make_tracker(args)
+        if sample:
+            tracker.set_marker_profile(_sample_profile(args, first[2]))
+
+        def live() -> Iterator[tuple[int, np.ndarray | None, bool, TrackResult]]:
+            for i, t, frame in itertools.chain([first], src.frames):
+                yield i, frame, frame is not None, tracker.process(frame, t)
+
+        return live(), False
+    from server.tracking.offline import PRIME_FRAMES, PrimedMarkerRun
+
     total = min(src.count, PRIME_FRAMES) if src.count else PRIME_FRAMES
-    bar = Progress(f"{inp.name} (pass 1/2)", total, progress)
-    done = 0
-
-    def frames() -> Iterator[tuple[float, np.ndarray | None]]:
-        nonlocal done
-        yield first[1], first[2]
-        done = 1
-        for _i, t, frame in src.frames:
-            done += 1
-            bar.update(done)
-            yield t, frame
-
-    prior = prime(frames(), tracker_config(args), profile)
-    bar.update(max(done, 1), final=True)
-    if prior is None:
+    bar = Progress(f"{inp.name} (priming)", total, progress)
+    frames = ((t, frame) for _i, t, frame in itertools.chain([first], src.frames))
+    run = PrimedMarkerRun(frames, tracker_config(args), _sample_profile(args, first[2]) if sample else None,
+                          on_frame=bar.update)
+    bar.update(run.head_frames, final=True)
+    if not run.primed:
         log.warning("%s: too few frames with both pupils and the brow markers to learn their relations; "
                     "tracking in one pass", inp)
-    return prior
+    return ((i, frame, readable, result) for i, (frame, readable, result) in enumerate(run)), run.primed
 
 
 def track_one(inp: Path, dest: Path, args: argparse.Namespace, progress: bool) -> Summary:
     t0 = time.perf_counter()
-    prior = prime_marker_prior(inp, args, progress) if two_passes(args) else None
     src = open_input(inp)
-    tracker = make_tracker(args)
-    if prior is not None:
-        tracker.set_marker_prior(prior)
+    results, primed = _results(inp, src, args, progress)
     draw = None
     writer = None
+    redecode = None  # the primed first frames again, for the annotated video only
     annotated = dest.with_name(dest.stem + ".annotated.mp4")
     if args.annotate:
         from server.tracking.draw import draw_annotations as draw
-    summary = Summary(passes=2 if prior is not None else 1)
-    bar = Progress(f"{inp.name} (pass 2/2)" if prior is not None else inp.name, src.count, progress)
+
+        if primed:
+            redecode = open_input(inp).frames
+    summary = Summary(passes=2 if primed else 1)
+    bar = Progress(inp.name, src.count, progress)
     dest.parent.mkdir(parents=True, exist_ok=True)
     take = None
     if args.take:
@@ -259,12 +262,11 @@ def track_one(inp: Path, dest: Path, args: argparse.Namespace, progress: bool) -
         take = ResultTakeWriter(dest.with_suffix(SUFFIX), fps=src.fps, source=str(inp),
                                 mode=args.mode, overwrite=True)
     with open(dest, "w", encoding="utf-8") as fh:
-        for i, t, frame in src.frames:
-            if frame is None:
+        for i, frame, readable, result in results:
+            if not readable:
                 summary.bad_frames += 1
-            if i == 0 and args.sample is not None and frame is not None:
-                tracker.set_marker_profile(_sample_profile(args, frame))
-            result = tracker.process(frame, t)
+            if frame is None and readable and redecode is not None:
+                frame = next(redecode)[2]
             summary.add(result)
             fh.write(json.dumps(result_row(i, result), separators=(",", ":")) + "\n")
             if take is not None:
@@ -316,9 +318,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "replayable with 'python -m server --source replay:TAKE'")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.add_argument("--single-pass", action="store_true",
-                        help="marker mode: track causally in one pass, exactly as the live server does "
-                             "(default: a first pass over the input's first 300 frames learns how the "
-                             "pupils sit against the brow markers, and tracking starts with that)")
+                        help="marker mode: track causally, exactly as the live server does (default: "
+                             "learn how the pupils sit against the brow markers on the input's first 300 "
+                             "frames, then track the input from its first frame with that)")
     parser.add_argument("--haar-every", type=_positive_int, default=None, metavar="N",
                         help="face tracker: Haar on every N-th frame, the box carried by the face's "
                              "measured shift in between (default 1: Haar on every frame)")

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import time
+from dataclasses import dataclass, field
 from typing import Any
 
 import cv2
@@ -55,8 +56,9 @@ class _MarkerSeam:
         self.tracker.set_profile(profile)
 
     def detect(self, frame: np.ndarray, face: tuple[float, float, float, float],
-               rois: dict[str, tuple[int, int, int, int]], pupils: dict[str, PointObs]) -> Any:
-        return self.tracker.detect(frame, face, rois, pupils)
+               rois: dict[str, tuple[int, int, int, int]], pupils: dict[str, PointObs],
+               constrain: bool = True) -> Any:
+        return self.tracker.detect(frame, face, rois, pupils, constrain)
 
     def reset(self) -> None:
         self.tracker.reset()
@@ -64,6 +66,26 @@ class _MarkerSeam:
     def face_support(self, frame: np.ndarray) -> Any:
         """For FaceTracker.update: the markers' rigid motion carries the box over Haar misses."""
         return lambda predicted: self.tracker.follow(frame, predicted)
+
+
+@dataclass(slots=True)
+class FrameDetection:
+    """What :meth:`Tracker.detect` measured on one frame's pixels; :meth:`Tracker.finish` makes the
+    result of it (marker mode's pupil prior, the eye corners, post-processing: no pixels)."""
+
+    t: float
+    width: int
+    height: int
+    #: why there is no face (a bad frame's problem, "no face"), else None
+    lost: str | None = None
+    box: tuple[float, float, float, float] | None = None
+    rois: dict[str, Any] = field(default_factory=dict)
+    #: the detectors' points (marker mode: without the pupils, which the prior checks first)
+    points: dict[str, PointObs] = field(default_factory=dict)
+    #: marker mode: the pupil detector's pupils and the markers' detection
+    pupils: dict[str, PointObs] = field(default_factory=dict)
+    markers: Any | None = None
+    timings: dict[str, float] = field(default_factory=dict)
 
 
 class Tracker:
@@ -164,6 +186,12 @@ class Tracker:
 
     def process(self, frame: np.ndarray, t: float) -> TrackResult:
         """Track one BGR frame taken at time ``t`` (seconds)."""
+        return self.finish(self.detect(frame, t))
+
+    def detect(self, frame: np.ndarray, t: float) -> FrameDetection:
+        """The per-pixel half of :meth:`process`: face, ROIs, pupils, then brows + mouth or the
+        markers.  Its state never depends on :meth:`finish`'s, so detections can be finished later
+        (offline tracking primes the marker pupil prior on them first, ``server.tracking.offline``)."""
         self.frames += 1
         t = float(t) if isinstance(t, (int, float)) else 0.0
         problem = frame_problem(frame, self.config.min_frame_px)
@@ -171,61 +199,73 @@ class Tracker:
             self.dropped["bad_frames"] += 1
             shape = getattr(frame, "shape", (0, 0))
             h, w = (int(shape[0]), int(shape[1])) if len(shape) >= 2 else (0, 0)
-            return self._lost(t, w, h, problem, {})
+            return FrameDetection(t, w, h, lost=problem)
         h, w = frame.shape[:2]
         timings: dict[str, float] = {}
         t0 = time.perf_counter()
         gray = cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
-        support = None
-        if self.config.mode == "markers" and self._markers is not None:
-            support = self._markers.face_support(frame)
+        markers_on = self.config.mode == "markers" and self._markers is not None
+        support = self._markers.face_support(frame) if markers_on else None
         obs = self.face.update(gray, t, support)
         t1 = time.perf_counter()
         timings["face"] = (t1 - t0) * 1000.0
         if obs is None:
             self.dropped["no_face"] += 1
-            return self._lost(t, w, h, "no face", timings)
+            return FrameDetection(t, w, h, lost="no face", timings=timings)
         box = obs.box
         rois = select_rois(box, w, h)
-        points: dict[str, PointObs] = {}
+        d = FrameDetection(t, w, h, box=box, rois=rois, timings=timings)
         # both eyes at once: the two-eye check (IPD, pupil line) rejects a wild single eye
+        pupils = d.pupils if markers_on else d.points
         for side, eye in self.pupils.detect_pair(gray, rois, box).items():
             if eye.pupil is not None:
-                points[f"pupil_{side}"] = PointObs(eye.pupil[0], eye.pupil[1], eye.conf)
-        # eye corners: head-fixed (long-term eye centre in the face frame), never the pupil's
-        if not (self.config.mode == "markers" and self._markers is not None):
-            points.update(self.corners.update(box, points, t))
+                pupils[f"pupil_{side}"] = PointObs(eye.pupil[0], eye.pupil[1], eye.conf)
+        if not markers_on:
+            # eye corners: head-fixed (long-term eye centre in the face frame), never the pupil's;
+            # the brow detector reads them (marker mode: in finish, from the checked pupils)
+            d.points.update(self.corners.update(box, d.points, t))
         t2 = time.perf_counter()
         timings["pupils"] = (t2 - t1) * 1000.0
-        message = ""
-        markers = []
-        mask: np.ndarray | None = None
-        mask_roi: tuple[int, int, int, int] | None = None
-        if self.config.mode == "markers" and self._markers is not None:
-            pupils = {k: v for k, v in points.items() if k.startswith("pupil_")}
-            det = self._markers.detect(frame, box, rois, pupils)
-            for name in pupils:  # the pupils checked against the brow markers' frame
-                del points[name]
-            points.update(det.pupils)
-            # the corners' eye centres from the pupils the prior checked (their separation is the
-            # brow markers' then; the detector's would put the corners wider or narrower)
-            points.update(self.corners.update(box, points, t))
-            points.update(det.points)
-            markers = list(det.markers)
-            mask, mask_roi = det.mask, det.mask_roi
-            message = det.state
+        if markers_on:
+            d.markers = self._markers.detect(frame, box, rois, d.pupils, constrain=False)
             timings["markers"] = (time.perf_counter() - t2) * 1000.0
         else:
-            for name, p in self.brows.detect(gray, rois, points, box).items():
-                points[name] = p
+            for name, p in self.brows.detect(gray, rois, d.points, box).items():
+                d.points[name] = p
             t3 = time.perf_counter()
             timings["brows"] = (t3 - t2) * 1000.0
             rois.update(self.brows.last_rois)
             for name, p in self.mouth.detect(frame, rois["mouth"], box).items():
-                points[name] = p
+                d.points[name] = p
             timings["mouth"] = (time.perf_counter() - t3) * 1000.0
-        raw = TrackResult(t=t, width=w, height=h, face=box, points=points, markers=markers,
-                          state="tracking", mode=self.config.mode, timings=timings, rois=rois,
+        return d
+
+    def finish(self, d: FrameDetection) -> TrackResult:
+        """The result of a :meth:`detect`: marker mode's pupils checked against the brow markers,
+        the eye corners, post-processing.  Call it once per detection, in the detections' order."""
+        if d.lost is not None:
+            return self._lost(d.t, d.width, d.height, d.lost, d.timings)
+        points = d.points
+        message = ""
+        markers = []
+        mask: np.ndarray | None = None
+        mask_roi: tuple[int, int, int, int] | None = None
+        det = d.markers
+        if det is not None:
+            t0 = time.perf_counter()
+            prior = self._markers.tracker.pupil_prior if self._markers is not None else None
+            # the pupils checked against the brow markers' frame
+            points.update(prior.update(d.pupils, det.points) if d.pupils and prior is not None else d.pupils)
+            # the corners' eye centres from the pupils the prior checked (their separation is the
+            # brow markers' then; the detector's would put the corners wider or narrower)
+            points.update(self.corners.update(d.box, points, d.t))
+            points.update(det.points)
+            markers = list(det.markers)
+            mask, mask_roi = det.mask, det.mask_roi
+            message = det.state
+            d.timings["markers"] = d.timings.get("markers", 0.0) + (time.perf_counter() - t0) * 1000.0
+        raw = TrackResult(t=d.t, width=d.width, height=d.height, face=d.box, points=points, markers=markers,
+                          state="tracking", mode=self.config.mode, timings=d.timings, rois=d.rois,
                           message=message)
         if mask is not None:
             raw.mask, raw.mask_roi = mask, mask_roi

@@ -82,17 +82,19 @@ class MarkerTracker:
     # ---- per frame ------------------------------------------------------------------------
     def detect(self, frame_bgr: np.ndarray, face_box: Box | None,
                rois: dict[str, tuple[int, int, int, int]] | None = None,
-               pupils: dict[str, PointObs] | None = None) -> MarkerDetection:
+               pupils: dict[str, PointObs] | None = None, constrain: bool = True) -> MarkerDetection:
         """Markers of one frame.  ``rois`` is accepted for the pipeline's convenience and unused:
         markers are searched in the enlarged face box, which contains every marker ROI.
-        ``det.pupils`` replaces the given pupils (checked against the brow markers)."""
-        det = self._detect(frame_bgr, face_box, pupils)
+        ``det.pupils`` replaces the given pupils (checked against the brow markers).  With
+        ``constrain=False`` the pupil prior is left to the caller (``det.pupils`` = the given
+        pupils; ``pupil_prior.update(pupils, det.points)`` is then what ``detect`` would have done)."""
+        det = self._detect(frame_bgr, face_box, pupils, constrain)
         if not self._prior_ran:
             det.pupils = dict(pupils or {})
         return det
 
     def _detect(self, frame_bgr: np.ndarray, face_box: Box | None,
-                pupils: dict[str, PointObs] | None) -> MarkerDetection:
+                pupils: dict[str, PointObs] | None, constrain: bool = True) -> MarkerDetection:
         self.frames += 1
         self._prior_ran = False
         if not _is_bgr(frame_bgr):
@@ -122,7 +124,7 @@ class MarkerTracker:
         uv = frame.to_face(xy)
         assign = self._namer.assign(xy, uv, [b.role for b in blobs], frame)
         self._fill(det, blobs, assign)
-        if pupils:
+        if pupils and constrain:
             det.pupils = self.pupil_prior.update(pupils, det.points)
             self._prior_ran = True
         self._last_brows = {n: (p.x, p.y) for n, p in det.points.items() if n.startswith("brow_")}
