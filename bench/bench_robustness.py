@@ -2,12 +2,13 @@
 
     python bench/bench_robustness.py [--mode markerless|markers|both] [--transforms a,b,...]
         [--clips lp_d0,lp_d3] [--max-frames N] [--jobs N] [--json OUT] [--keep DIR]
-        [--ref-pupils] [--per-clip] [--single-pass]
+        [--ref-pupils] [--per-clip] [--causal]
 
 The accuracy targets are judged on faces we do not have; tuning on the four dev clips can
 overfit them.  This re-runs the tracker (as ``python -m server track`` does: a fresh
-``Tracker(TrackerConfig(mode=..., markers=...))`` per clip, timestamps ``i / fps``; in marker
-mode after a first pass that primes the marker pupil prior, unless ``--single-pass``) on each
+``Tracker(TrackerConfig(mode=..., markers=...))`` per clip, timestamps ``i / fps``, offline:
+post-processing both ways, in marker mode the pupil prior primed; ``--causal`` for the live
+server's frame-by-frame tracking) on each
 clip changed by a transform whose effect on the reference is known exactly (mirror, scale,
 rotation) or nil (light, colour, noise, compression, blur, frame rate), moves the reference
 points the same way, and scores with the shared scorer's own functions.  Frames are
@@ -95,16 +96,16 @@ def clip_video(shared: Path, clip: str, mode: str) -> Path:
 
 def run_task(shared: Path, mode: str, markers: str, tname: str, clip: str,
              max_frames: int | None, keep: Path | None, offset: float = REF_PIXEL_OFFSET,
-             config: dict | None = None, single_pass: bool = False) -> dict:
+             config: dict | None = None, causal: bool = False) -> dict:
     """Track one transformed clip and score it: the scorer's per-clip result plus counts.
 
-    ``config``: extra TrackerConfig fields (e.g. ``{"face": {"haar_every": 3}}``).  Marker mode
-    runs as ``track`` does (``server.tracking.offline.PrimedMarkerRun``: the marker pupil prior
-    primed on the transformed clip's first 300 frames), unless ``single_pass`` (the live server's
-    causal tracking)."""
+    ``config``: extra TrackerConfig fields (e.g. ``{"face": {"haar_every": 3}}``).  Runs as
+    ``track`` does (``server.tracking.offline.OfflineRun``: post-processing both ways, in marker
+    mode the pupil prior primed on the transformed clip's first 300 frames), unless ``causal``
+    (the live server's tracking, frame by frame)."""
     from server.cli.track import open_input, result_row
     from server.tracking.config import TrackerConfig
-    from server.tracking.offline import PrimedMarkerRun
+    from server.tracking.offline import OfflineRun
     from server.tracking.pipeline import Tracker
 
     cv2.setNumThreads(1)
@@ -116,7 +117,6 @@ def run_task(shared: Path, mode: str, markers: str, tname: str, clip: str,
     src = open_input(clip_video(shared, clip, mode))
     pred: dict[int, dict] = {}
     rows: list[dict] = []
-    indices: list[int] = []  # the fed frames' indices, in order (results come in the same order)
     cpu_feed = 0.0           # decode + transform
 
     def fed():
@@ -128,28 +128,27 @@ def run_task(shared: Path, mode: str, markers: str, tname: str, clip: str,
             if not t.keeps(i):
                 continue
             img = t.apply(frame, i) if frame is not None else None
-            indices.append(i)
             cpu_feed += time.process_time() - c0
-            yield ts, img
+            yield i, ts, img
             c0 = time.process_time()
         cpu_feed += time.process_time() - c0
 
     c_start = time.process_time()
-    if mode == "markers" and not single_pass:
-        run = PrimedMarkerRun(fed(), cfg)
-        tracker = run.tracker
-        results = (result for _frame, _readable, result in run)
-    else:
+    if causal:
         tracker = Tracker(cfg)
-        results = (tracker.process(img, ts) for ts, img in fed())
-    for k, result in enumerate(results):
-        i = indices[k]
+        results = ((i, tracker.process(img, ts)) for i, ts, img in fed())
+    else:
+        run = OfflineRun(fed(), cfg)
+        tracker = run.tracker
+        results = ((i, result) for i, _readable, result in run)
+    fed_n = 0
+    for i, result in results:
         row = result_row(i, result)
         pred[i] = pred_frame(row, common.POINT_NAMES)
+        fed_n += 1
         if keep is not None:
             rows.append(row)
     cpu_total = time.process_time() - c_start
-    fed_n = len(indices)
     cpu_track = cpu_total - cpu_feed
     if keep is not None:
         out = keep / mode / tname.replace("/", "_")
@@ -288,9 +287,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="also print r with the reference pupils put in the predictions (diagnostic)")
     ap.add_argument("--per-clip", action="store_true", help="also print every clip's row")
     ap.add_argument("--shared", type=Path, default=SHARED, help="the shared folder (data/, eval/)")
-    ap.add_argument("--single-pass", action="store_true",
-                    help="marker mode: track causally in one pass, as the live server does (default: as "
-                         "'track' does, a first pass over the clip's first 300 frames primes the marker pupil prior)")
+    ap.add_argument("--causal", action="store_true",
+                    help="track as the live server does, frame by frame (default: as 'track' does offline: "
+                         "post-processing both ways, the marker pupil prior primed on the first 300 frames)")
     ap.add_argument("--config", type=json.loads, default=None, metavar="JSON",
                     help='extra tracker configuration, e.g. \'{"face": {"haar_every": 3}}\' '
                          "(TrackerConfig fields; see docs/tracking.md)")
@@ -322,7 +321,7 @@ def main(argv: list[str] | None = None) -> int:
         except (TypeError, ValueError) as exc:
             print(f"error: --config: {exc}", file=sys.stderr)
             return 2
-    tasks = [(a.shared, m, a.markers, t, c, a.max_frames, a.keep, a.ref_pixel_offset, a.config, a.single_pass)
+    tasks = [(a.shared, m, a.markers, t, c, a.max_frames, a.keep, a.ref_pixel_offset, a.config, a.causal)
              for m in modes for t in names for c in clips]
     print(f"{len(tasks)} runs: modes {modes}, {len(names)} transforms x {len(clips)} clips"
           + (f", first {a.max_frames} frames each" if a.max_frames else ""), file=sys.stderr)

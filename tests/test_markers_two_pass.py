@@ -23,7 +23,7 @@ from server.cli.track import result_row
 from server.sources.synthetic import SyntheticActor
 from server.tracking.config import TrackerConfig
 from server.tracking.markers.pupil_prior import _RunningMedian
-from server.tracking.offline import prime_marker_prior
+from server.tracking.offline import OfflineRun, PrimedMarkerRun, prime_marker_prior
 from server.tracking.pipeline import Tracker
 
 FRAMES = 36
@@ -55,39 +55,55 @@ def _live(frames: list[np.ndarray], prior=None) -> list[dict]:
             for i, f in enumerate(frames)]
 
 
-def test_single_pass_is_the_live_trackers_output(marker_folder, tmp_path: Path, capsys) -> None:
+def _offline(frames: list[np.ndarray], mode: str = "markers") -> list[dict]:
+    """What the library's offline run gives (OfflineRun: the prior primed, post-processing both ways)."""
+    run = OfflineRun(((i, i / 30.0, f) for i, f in enumerate(frames)),
+                     TrackerConfig(mode=mode, markers="blue"))
+    return [json.loads(json.dumps(result_row(i, r), separators=(",", ":"))) for i, _ok, r in run]
+
+
+def test_causal_is_the_live_trackers_output(marker_folder, tmp_path: Path, capsys) -> None:
     folder, frames = marker_folder
     dest = tmp_path / "one.jsonl"
     assert main(["track", str(folder), "--out", str(dest), "--mode", "markers", "--markers", "blue",
-                 "--single-pass", "--quiet"]) == 0
-    assert "pupil prior primed" not in capsys.readouterr().err
+                 "--causal", "--quiet"]) == 0
+    err = capsys.readouterr().err
+    assert "primed" not in err and "both ways" not in err
     assert _rows(dest) == _live(frames)
 
 
-def test_track_starts_with_the_prior_primed_on_the_input(marker_folder, tmp_path: Path, capsys) -> None:
+def test_offline_track_is_the_offline_run(marker_folder, tmp_path: Path, capsys) -> None:
     folder, frames = marker_folder
     dest = tmp_path / "two.jsonl"
     assert main(["track", str(folder), "--out", str(dest), "--mode", "markers", "--markers", "blue",
                  "--quiet"]) == 0
-    assert "(pupil prior primed)" in capsys.readouterr().err
-    cfg = TrackerConfig(mode="markers", markers="blue")
-    prior = prime_marker_prior(((i / 30.0, f) for i, f in enumerate(frames)), cfg)
-    assert prior is not None and prior.state().frames >= FRAMES - 2 and prior.constrained == 0
+    assert "(pupil prior primed, smoothed both ways)" in capsys.readouterr().err
     rows = _rows(dest)
-    assert rows == _live(frames, prior)
-    # the live prior waits for 15 consistent frames; the primed one constrains the first frame
-    assert rows[0]["points"]["pupil_l"] != _live(frames[:1])[0]["points"]["pupil_l"]
+    assert rows == _offline(frames)
     assert all(r["points"]["brow_l_mid"] is not None for r in rows)
 
 
-def test_marker_less_tracking_is_one_pass(marker_folder, tmp_path: Path, capsys) -> None:
+def test_primed_run_is_a_tracker_with_the_primed_prior(marker_folder) -> None:
+    _folder, frames = marker_folder
+    cfg = TrackerConfig(mode="markers", markers="blue")
+    prior = prime_marker_prior(((i / 30.0, f) for i, f in enumerate(frames)), cfg)
+    assert prior is not None and prior.state().frames >= FRAMES - 2 and prior.constrained == 0
+    run = PrimedMarkerRun(((i / 30.0, f) for i, f in enumerate(frames)), cfg)
+    assert run.primed and run.head_frames == FRAMES
+    rows = [json.loads(json.dumps(result_row(i, r), separators=(",", ":")))
+            for i, (_frame, _ok, r) in enumerate(run)]
+    assert rows == _live(frames, prior)
+    # the live prior waits for 15 consistent frames; the primed one constrains the first frame
+    assert rows[0]["points"]["pupil_l"] != _live(frames[:1])[0]["points"]["pupil_l"]
+
+
+def test_marker_less_offline_track_is_not_primed(marker_folder, tmp_path: Path, capsys) -> None:
     folder, frames = marker_folder
     dest = tmp_path / "ml.jsonl"
     assert main(["track", str(folder), "--out", str(dest), "--quiet"]) == 0
-    assert "pupil prior primed" not in capsys.readouterr().err
-    tracker = Tracker(TrackerConfig())
-    live = [json.loads(json.dumps(result_row(i, tracker.process(f, i / 30.0)))) for i, f in enumerate(frames[:5])]
-    assert _rows(dest)[:5] == live
+    err = capsys.readouterr().err
+    assert "primed" not in err and "(smoothed both ways)" in err
+    assert _rows(dest) == _offline(frames, "markerless")
 
 
 def test_sampled_colour_is_used_for_priming_and_tracking(marker_folder, tmp_path: Path, capsys) -> None:
@@ -96,12 +112,12 @@ def test_sampled_colour_is_used_for_priming_and_tracking(marker_folder, tmp_path
     x, y = (int(round(v)) for v in _live(frames[:1])[0]["points"]["brow_l_mid"])
     dest = tmp_path / "sampled.jsonl"
     assert main(["track", str(folder), "--out", str(dest), "--sample", f"{x},{y}", "--quiet"]) == 0
-    assert "(pupil prior primed)" in capsys.readouterr().err
+    assert "(pupil prior primed" in capsys.readouterr().err
     rows = _rows(dest)
     assert sum(r["points"]["brow_l_mid"] is not None for r in rows) >= FRAMES - 2
 
 
-def test_too_few_frames_to_learn_falls_back_to_one_pass(marker_folder, tmp_path: Path, capsys, caplog) -> None:
+def test_too_few_frames_to_learn_leave_the_prior_empty(marker_folder, tmp_path: Path, capsys, caplog) -> None:
     folder, frames = marker_folder
     short = tmp_path / "short"
     short.mkdir()
@@ -109,8 +125,13 @@ def test_too_few_frames_to_learn_falls_back_to_one_pass(marker_folder, tmp_path:
         cv2.imwrite(str(short / f"{i:04d}.png"), frames[i])
     dest = tmp_path / "short.jsonl"
     assert main(["track", str(short), "--out", str(dest), "--mode", "markers", "--markers", "blue"]) == 0
-    assert "too few frames" in caplog.text and "(pupil prior primed)" not in capsys.readouterr().err
-    assert _rows(dest) == _live(frames[:5])
+    assert "too few frames" in caplog.text and "primed" not in capsys.readouterr().err
+    cfg = TrackerConfig(mode="markers", markers="blue")
+    run = PrimedMarkerRun(((i / 30.0, f) for i, f in enumerate(frames[:5])), cfg)
+    assert not run.primed
+    rows = [json.loads(json.dumps(result_row(i, r), separators=(",", ":")))
+            for i, (_frame, _ok, r) in enumerate(run)]
+    assert rows == _live(frames[:5])                         # exactly the live tracking
 
 
 @pytest.mark.data

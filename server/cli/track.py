@@ -8,9 +8,10 @@ One JSON object per frame, the format ``../shared/eval/score.py`` reads::
 Per input ``OUT/<input stem>.jsonl`` (or the file OUT itself for one input and an OUT
 ending in .jsonl); ``--annotate`` also writes ``<stem>.annotated.mp4`` beside it.
 
-Marker mode primes the marker pupil prior on each input's first 300 frames and tracks the whole
-input starting with it (:mod:`server.tracking.offline`; every frame is still detected once);
-``--single-pass`` tracks causally, exactly as the live server does.
+Offline tracking looks ahead (:mod:`server.tracking.offline`; every frame is still detected
+once): the post-processing runs forwards and backwards in time and the two are averaged (no
+smoothing lag), and in marker mode the marker pupil prior is primed on each input's first 300
+frames.  ``--causal`` tracks exactly as the live server does.
 """
 
 from __future__ import annotations
@@ -116,8 +117,8 @@ class Summary:
     bad_frames: int = 0
     seconds: float = 0.0
     stage_ms: dict[str, float] = field(default_factory=dict)
-    #: 2 when the marker pupil prior was primed on the first frames (they were finished twice)
-    passes: int = 1
+    #: what offline tracking did ("" = causal, as live)
+    offline: str = ""
 
     def add(self, result: TrackResult) -> None:
         self.frames += 1
@@ -129,7 +130,7 @@ class Summary:
         n = max(self.frames, 1)
         stages = ", ".join(f"{k} {v / n:.2f}" for k, v in self.stage_ms.items())
         fps = self.frames / self.seconds if self.seconds > 0 else 0.0
-        passes = " (pupil prior primed)" if self.passes > 1 else ""
+        passes = f" ({self.offline})" if self.offline else ""
         return (f"{name}: {self.frames} frames, face in {self.faces} ({self.faces / n:.1%}), "
                 f"{self.bad_frames} unreadable, {fps:.0f} fps{passes}; ms/frame: {stages}")
 
@@ -177,7 +178,7 @@ def _positive_int(text: str) -> int:
 
 
 def tracker_config(args: argparse.Namespace, postprocess: bool = True) -> TrackerConfig:
-    """The TrackerConfig the command line asks for (both passes use it)."""
+    """The TrackerConfig the command line asks for (every tracker and post-processor of a run)."""
     cfg = TrackerConfig(mode=args.mode, markers=args.markers or "blue", postprocess=postprocess)
     haar_every = getattr(args, "haar_every", None)
     if haar_every is not None:
@@ -198,61 +199,58 @@ def _sample_profile(args: argparse.Namespace, first: np.ndarray):
     return profile_from_sample(first, x, y)
 
 
-def primes_marker_prior(args: argparse.Namespace) -> bool:
-    """Whether ``track`` primes the marker pupil prior on the start of each input (marker mode,
-    unless ``--single-pass``)."""
-    return args.mode == "markers" and not getattr(args, "single_pass", False)
+def causal(args: argparse.Namespace) -> bool:
+    """``--causal``: track exactly as the live server does (each frame from the frames up to it)."""
+    return bool(getattr(args, "causal", False))
 
 
 def _results(inp: Path, src: FrameSource, args: argparse.Namespace, progress: bool
-             ) -> tuple[Iterator[tuple[int, np.ndarray | None, bool, TrackResult]], bool]:
-    """(index, frame, readable, result) for every frame of ``src``, and whether the marker pupil
-    prior was primed.  Marker mode (unless ``--single-pass``): :class:`PrimedMarkerRun` detects
-    the first 300 frames, primes the prior on them and finishes them with it (their frames are
-    not kept: ``frame`` is None there, ``readable`` says whether there was one); otherwise one
-    tracker, frame by frame, exactly as live."""
+             ) -> tuple[Iterator[tuple[int, np.ndarray | None, bool, TrackResult]], str]:
+    """(index, frame, readable, result) for every frame, in order, and what offline tracking did
+    ("" with ``--causal``: one tracker frame by frame, exactly as live).  Offline (the default,
+    :class:`~server.tracking.offline.OfflineRun`): the post-processing run both ways, and in
+    marker mode the pupil prior primed on the first 300 frames; the results then come in chunks,
+    with ``frame`` None (the frames are not kept: ``readable`` says whether there was one)."""
     first = next(src.frames, None)
     if first is None:
-        return iter(()), False
-    sample = args.sample is not None and first[2] is not None
-    if not primes_marker_prior(args):
+        return iter(()), ""
+    profile = _sample_profile(args, first[2]) if args.sample is not None and first[2] is not None else None
+    frames = itertools.chain([first], src.frames)
+    if causal(args):
         tracker = make_tracker(args)
-        if sample:
-            tracker.set_marker_profile(_sample_profile(args, first[2]))
+        if profile is not None:
+            tracker.set_marker_profile(profile)
+        return ((i, frame, frame is not None, tracker.process(frame, t)) for i, t, frame in frames), ""
+    from server.tracking.offline import PRIME_FRAMES, OfflineRun
 
-        def live() -> Iterator[tuple[int, np.ndarray | None, bool, TrackResult]]:
-            for i, t, frame in itertools.chain([first], src.frames):
-                yield i, frame, frame is not None, tracker.process(frame, t)
-
-        return live(), False
-    from server.tracking.offline import PRIME_FRAMES, PrimedMarkerRun
-
-    total = min(src.count, PRIME_FRAMES) if src.count else PRIME_FRAMES
-    bar = Progress(f"{inp.name} (priming)", total, progress)
-    frames = ((t, frame) for _i, t, frame in itertools.chain([first], src.frames))
-    run = PrimedMarkerRun(frames, tracker_config(args), _sample_profile(args, first[2]) if sample else None,
-                          on_frame=bar.update)
-    bar.update(run.head_frames, final=True)
-    if not run.primed:
-        log.warning("%s: too few frames with both pupils and the brow markers to learn their relations; "
-                    "tracking in one pass", inp)
-    return ((i, frame, readable, result) for i, (frame, readable, result) in enumerate(run)), run.primed
+    bar = None
+    if args.mode == "markers":
+        bar = Progress(f"{inp.name} (priming)", min(src.count, PRIME_FRAMES) if src.count else PRIME_FRAMES,
+                       progress)
+    run = OfflineRun(frames, tracker_config(args), profile, on_frame=bar.update if bar else None)
+    if bar is not None:
+        bar.update(bar.total, final=True)
+        if not run.primed:
+            log.warning("%s: too few frames with both pupils and the brow markers to learn their relations; "
+                        "the marker pupil prior starts empty", inp)
+    what = ("pupil prior primed, " if run.primed else "") + "smoothed both ways"
+    return ((i, None, readable, result) for i, readable, result in run), what
 
 
 def track_one(inp: Path, dest: Path, args: argparse.Namespace, progress: bool) -> Summary:
     t0 = time.perf_counter()
     src = open_input(inp)
-    results, primed = _results(inp, src, args, progress)
+    results, offline = _results(inp, src, args, progress)
     draw = None
     writer = None
-    redecode = None  # the primed first frames again, for the annotated video only
+    redecode = None  # offline results come without their frames: the input again, for drawing
     annotated = dest.with_name(dest.stem + ".annotated.mp4")
     if args.annotate:
         from server.tracking.draw import draw_annotations as draw
 
-        if primed:
+        if offline:
             redecode = open_input(inp).frames
-    summary = Summary(passes=2 if primed else 1)
+    summary = Summary(offline=offline)
     bar = Progress(inp.name, src.count, progress)
     dest.parent.mkdir(parents=True, exist_ok=True)
     take = None
@@ -265,7 +263,7 @@ def track_one(inp: Path, dest: Path, args: argparse.Namespace, progress: bool) -
         for i, frame, readable, result in results:
             if not readable:
                 summary.bad_frames += 1
-            if frame is None and readable and redecode is not None:
+            if redecode is not None:
                 frame = next(redecode)[2]
             summary.add(result)
             fh.write(json.dumps(result_row(i, result), separators=(",", ":")) + "\n")
@@ -317,10 +315,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="also write the tracked frames as a take (<stem>.frtake beside the jsonl), "
                              "replayable with 'python -m server --source replay:TAKE'")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
-    parser.add_argument("--single-pass", action="store_true",
-                        help="marker mode: track causally, exactly as the live server does (default: "
-                             "learn how the pupils sit against the brow markers on the input's first 300 "
-                             "frames, then track the input from its first frame with that)")
+    parser.add_argument("--causal", action="store_true",
+                        help="track exactly as the live server does, each frame from the frames up to it "
+                             "(default, offline: the post-processing also runs backwards in time and the two "
+                             "are averaged, so smoothing does not lag; in marker mode the pupil prior is first "
+                             "primed on the input's first 300 frames)")
     parser.add_argument("--haar-every", type=_positive_int, default=None, metavar="N",
                         help="face tracker: Haar on every N-th frame, the box carried by the face's "
                              "measured shift in between (default 1: Haar on every frame)")
@@ -356,7 +355,7 @@ def run(args: argparse.Namespace) -> int:
         total.faces += s.faces
         total.bad_frames += s.bad_frames
         total.seconds += s.seconds
-        total.passes = max(total.passes, s.passes)
+        total.offline = total.offline or s.offline
         for k, v in s.stage_ms.items():
             total.stage_ms[k] = total.stage_ms.get(k, 0.0) + v
         print(f"wrote {dest}", file=sys.stderr)

@@ -21,7 +21,9 @@ Frames in, results out: no files, no camera (the ``track`` command and the robus
 from __future__ import annotations
 
 import logging
+from collections import deque
 from collections.abc import Callable, Iterable, Iterator
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -29,7 +31,7 @@ import numpy as np
 from .config import TrackerConfig
 from .markers.pupil_prior import HISTORY, PupilPrior
 from .pipeline import FrameDetection, Tracker
-from .result import TrackResult
+from .result import PointObs, TrackResult
 
 log = logging.getLogger(__name__)
 
@@ -90,3 +92,126 @@ def prime_marker_prior(frames: Iterable[tuple[float, np.ndarray | None]], config
     too few frames had both pupils and the brow markers."""
     run = PrimedMarkerRun(frames, config.model_copy(update={"postprocess": False}), profile)
     return run.prior if run.primed else None
+
+
+# -- zero-lag post-processing -----------------------------------------------------------------
+
+#: frames emitted per backward run, and the frames beyond them the backward run starts from (2 s
+#: at 30 fps: the One-Euro filters' time constants are 0.05-0.3 s, the fixation's holds < 1 s)
+SMOOTH_CHUNK, SMOOTH_MARGIN = 300, 60
+
+
+class TwoWaySmoother:
+    """Post-processing without lag, for offline tracking: the mean of a forward and a backward run.
+
+    The live post-processor (:class:`~server.tracking.processing.PostProcessor`: fixation,
+    head-motion-compensated One-Euro smoothing, channels) is causal, so its smoothing lags moving
+    points and channels.  Offline the future is known: a second post-processor runs over the same
+    raw results backwards in time (timestamps negated), lagging the other way, and the two outputs
+    are averaged per frame: a point's position, every channel (points and channels of the forward
+    run where only it has them, of the backward run where only that one does), a point measured
+    in only one of them is not ``valid``; everything else (face box, markers, state, timings) is the
+    forward run's.  A point held over a dropout is then the mean of the last value before it and
+    the first after it.
+
+    Streaming: :meth:`push` takes each raw result (``postprocess=False`` tracking) with a tag and
+    returns the (tag, result) pairs that are ready, oldest first; :meth:`flush` returns the rest.
+    The backward run restarts every ``chunk`` frames from ``margin`` frames further on (the
+    margin settles it), so memory stays at chunk + margin raw results and the backward run costs
+    (chunk + margin) / chunk of the forward one."""
+
+    def __init__(self, config: TrackerConfig, chunk: int = SMOOTH_CHUNK, margin: int = SMOOTH_MARGIN) -> None:
+        from .pipeline import _post_processor
+
+        if chunk < 1 or margin < 0:
+            raise ValueError("chunk must be >= 1 and margin >= 0")
+        cfg = config.model_copy(update={"postprocess": True})
+        self._new = lambda: _post_processor(cfg)
+        self._forward = self._new()
+        if self._forward is None:
+            raise RuntimeError("the post-processor is not available")
+        self.chunk, self.margin = chunk, margin
+        self._buf: list[tuple[Any, TrackResult, TrackResult]] = []  # (tag, raw, forward result)
+
+    def push(self, tag: Any, raw: TrackResult) -> list[tuple[Any, TrackResult]]:
+        self._buf.append((tag, raw, self._forward.process(raw)))
+        if len(self._buf) >= self.chunk + self.margin:
+            return self._emit(self.chunk)
+        return []
+
+    def flush(self) -> list[tuple[Any, TrackResult]]:
+        return self._emit(len(self._buf))
+
+    def _emit(self, n: int) -> list[tuple[Any, TrackResult]]:
+        backward = self._new()
+        out: list[tuple[Any, TrackResult]] = [None] * n  # type: ignore[list-item]
+        for k in range(len(self._buf) - 1, -1, -1):
+            tag, raw, fwd = self._buf[k]
+            back = backward.process(replace(raw, t=-raw.t))
+            if k < n:
+                out[k] = (tag, _mean_result(fwd, back))
+        del self._buf[:n]
+        return out
+
+
+def _mean_result(fwd: TrackResult, back: TrackResult) -> TrackResult:
+    """``fwd`` with its points and channels averaged with ``back``'s (see :class:`TwoWaySmoother`)."""
+    points: dict[str, PointObs] = {}
+    # (in the forward result's order, then the backward-only names: a set's order changes per process)
+    for name in [*fwd.points, *(n for n in back.points if n not in fwd.points)]:
+        a, b = fwd.points.get(name), back.points.get(name)
+        if a is not None and b is not None:
+            points[name] = PointObs(0.5 * (a.x + b.x), 0.5 * (a.y + b.y), min(a.conf, b.conf), a.valid and b.valid)
+        else:
+            p = a if a is not None else b
+            points[name] = PointObs(p.x, p.y, p.conf, False)  # type: ignore[union-attr]
+    channels: dict[str, float | None] = {}
+    for name in [*fwd.channels, *(n for n in back.channels if n not in fwd.channels)]:
+        a, b = fwd.channels.get(name), back.channels.get(name)
+        channels[name] = 0.5 * (a + b) if a is not None and b is not None else (a if a is not None else b)
+    return replace(fwd, points=points, channels=channels)
+
+
+# -- the whole offline run ----------------------------------------------------------------------
+
+class OfflineRun:
+    """Offline tracking of one input: what ``python -m server track`` does unless ``--causal``.
+
+    ``frames``: (tag, t seconds, BGR frame or None) in order (the tag, e.g. the frame index, comes
+    back with its result).  Marker mode primes the pupil prior on the first ``PRIME_FRAMES``
+    (:class:`PrimedMarkerRun`, read by the constructor; ``on_frame(n)`` after each); every mode's
+    post-processing runs both ways (:class:`TwoWaySmoother`).  Iterating yields
+    ``(tag, readable, result)`` for every frame, in order, in chunks (the frames themselves are
+    not kept).  ``primed`` says whether the prior was primed; ``tracker`` is the detecting
+    tracker (no post-processor: its ``dropped`` counts are the detectors')."""
+
+    def __init__(self, frames: Iterable[tuple[Any, float, np.ndarray | None]], config: TrackerConfig,
+                 profile: Any | None = None, on_frame: Callable[[int], None] | None = None) -> None:
+        self._tags: deque[tuple[Any, bool]] = deque()
+        source = iter(frames)
+
+        def untagged() -> Iterator[tuple[float, np.ndarray | None]]:
+            for tag, t, frame in source:
+                self._tags.append((tag, frame is not None))
+                yield t, frame
+
+        raw_cfg = config.model_copy(update={"postprocess": False})
+        self.primed = False
+        if config.mode == "markers":
+            run = PrimedMarkerRun(untagged(), raw_cfg, profile, on_frame)
+            self.tracker, self.primed = run.tracker, run.primed
+            self._raw: Iterator[TrackResult] = (result for _frame, _readable, result in run)
+        else:
+            self.tracker = Tracker(raw_cfg)
+            if profile is not None:
+                self.tracker.set_marker_profile(profile)
+            self._raw = (self.tracker.process(frame, t) for t, frame in untagged())
+        self._smoother = TwoWaySmoother(config)
+
+    def __iter__(self) -> Iterator[tuple[Any, bool, TrackResult]]:
+        for raw in self._raw:
+            raw.mask = None  # the live preview's; not kept over the smoother's window
+            for (tag, readable), result in self._smoother.push(self._tags.popleft(), raw):
+                yield tag, readable, result
+        for (tag, readable), result in self._smoother.flush():
+            yield tag, readable, result
