@@ -1,9 +1,10 @@
-"""Offline marker tracking with the marker pupil prior primed on the start of the input.
+"""Offline tracking (``python -m server track``, unless ``--causal``): ``OfflineRun``.
 
-``python -m server track --mode markers`` learns the pupils' relations to the brow markers on the
-input's first 300 frames (``server.tracking.offline.PrimedMarkerRun``) and tracks the whole input
-from its first frame with that prior (each frame detected once); ``--single-pass`` tracks
-causally, exactly as the live server does.
+In marker mode it learns the pupils' relations to the brow markers on the input's first 300 frames
+(``server.tracking.offline.PrimedMarkerRun``) and tracks the whole input from its first frame with
+that prior (each frame detected once); in every mode the post-processing runs both ways
+(``TwoWaySmoother``, see test_offline_smoother.py).  ``--causal`` tracks exactly as the live
+server does.
 Synthetic actor with stickers (an image folder, lossless) for the wiring; lp_d3's painted-marker
 clip for what it is for (its detector pupils are ~10 % too wide for the first 70 frames, which a
 live prior's running median learns and then unlearns).
