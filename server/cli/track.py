@@ -229,7 +229,7 @@ def _results(inp: Path, src: FrameSource, args: argparse.Namespace, progress: bo
                        progress)
     run = OfflineRun(frames, tracker_config(args), profile, on_frame=bar.update if bar else None)
     if bar is not None:
-        bar.update(bar.total, final=True)
+        bar.update(run.head_frames, final=True)
         if not run.primed:
             log.warning("%s: too few frames with both pupils and the brow markers to learn their relations; "
                         "the marker pupil prior starts empty", inp)

@@ -197,9 +197,10 @@ class OfflineRun:
 
         raw_cfg = config.model_copy(update={"postprocess": False})
         self.primed = False
+        self.head_frames = 0  # frames the constructor read (marker mode's priming)
         if config.mode == "markers":
             run = PrimedMarkerRun(untagged(), raw_cfg, profile, on_frame)
-            self.tracker, self.primed = run.tracker, run.primed
+            self.tracker, self.primed, self.head_frames = run.tracker, run.primed, run.head_frames
             self._raw: Iterator[TrackResult] = (result for _frame, _readable, result in run)
         else:
             self.tracker = Tracker(raw_cfg)
