@@ -230,3 +230,44 @@ def test_each_frame_is_detected_once_and_every_frame_annotated(marker_folder, tm
     while cap.read()[0]:
         n += 1
     assert n == FRAMES
+
+
+@pytest.mark.data
+def test_lp_d0_offline_beats_the_live_tracking(shared_data: Path, shared_eval: Path) -> None:
+    """Marker-less lp_d0 (78 frames): the both-ways post-processing reads r mouth_open 0.989 and
+    r brow 0.871 (measured), the causal one 0.975 and 0.836."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("shared_eval_common_off", shared_eval / "common.py")
+    assert spec is not None and spec.loader is not None
+    common = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(common)
+    ref = {f["i"]: f for f in json.loads((shared_data / "reference" / "lp_d0.json").read_text())["frames"]}
+    cap = cv2.VideoCapture(str(shared_data / "clips" / "lp_d0.mp4"))
+    frames = []
+    while True:
+        ok, f = cap.read()
+        if not ok:
+            break
+        frames.append(f)
+    assert len(frames) == 78
+
+    def r_of(results) -> dict[str, float]:
+        pairs: dict[str, tuple[list[float], list[float]]] = {}
+        for i, res in results:
+            pts = {k: [p.x, p.y] for k, p in res.points.items()}
+            sp, sr = common.signals(pts, "outer"), common.signals(ref[i]["points"], "outer")
+            for k in ("mouth_open", "brow_l_raise", "brow_r_raise"):
+                if sp[k] is not None and sr[k] is not None:
+                    pairs.setdefault(k, ([], []))
+                    pairs[k][0].append(sp[k])
+                    pairs[k][1].append(sr[k])
+        r = {k: float(np.corrcoef(a, b)[0, 1]) for k, (a, b) in pairs.items()}
+        return {"open": r["mouth_open"], "brow": 0.5 * (r["brow_l_raise"] + r["brow_r_raise"])}
+
+    tracker = Tracker(TrackerConfig())
+    live = r_of((i, tracker.process(f, i / 25.0)) for i, f in enumerate(frames))
+    run = OfflineRun(((i, i / 25.0, f) for i, f in enumerate(frames)), TrackerConfig())
+    offline = r_of((i, res) for i, _ok, res in run)
+    assert offline["open"] >= 0.98 and offline["brow"] >= 0.85, (live, offline)
+    assert offline["open"] > live["open"] and offline["brow"] > live["brow"], (live, offline)
