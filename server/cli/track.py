@@ -264,7 +264,7 @@ def track_one(inp: Path, dest: Path, args: argparse.Namespace, progress: bool) -
             if not readable:
                 summary.bad_frames += 1
             if redecode is not None:
-                frame = next(redecode)[2]
+                frame = next(redecode, (0, 0.0, None))[2]  # (None past a shorter second decode)
             summary.add(result)
             fh.write(json.dumps(result_row(i, result), separators=(",", ":")) + "\n")
             if take is not None:
