@@ -1,26 +1,31 @@
-"""What offline tracking can do that a live stream cannot: look at the start of the input first.
+"""What offline tracking can do that a live stream cannot: look ahead.
 
-Marker mode's :class:`~server.tracking.markers.pupil_prior.PupilPrior` learns, per stream, how the
-pupils relate to the brow markers (inter-pupil distance / brow span, the pupils' heights and places
-beside their brows) as running medians over its last ``history`` (300) consistent frames.  Live,
-those medians start empty and settle over the first seconds, so the early frames are constrained
-with whatever the detector gave then.  Offline, the prior is first primed on the input's first
-``PRIME_FRAMES`` frames, rewound (learnt medians kept, per-frame state reset), and the whole input
-is then tracked with it from its first frame, learning on as live.  What is learnt is the detector's
-own, from that input.
+:class:`OfflineRun` is ``python -m server track`` (unless ``--causal``), in two parts:
 
-Each frame is detected once (:class:`PrimedMarkerRun`): the first frames' detections
-(:meth:`Tracker.detect`, which never depends on what :meth:`Tracker.finish` does) are kept, the
-prior learns on them, then they are finished with the primed prior and the rest of the input is
-tracked as usual.  So priming costs the prior and the post-processing of at most 300 frames twice
-(well under a millisecond a frame), not a second detection pass.
+* **Post-processing both ways** (:class:`TwoWaySmoother`, every mode).  The live post-processor is
+  causal, so its smoothing lags moving points and channels; offline a second one runs over the
+  same raw results backwards in time and the two are averaged per frame: no lag.
+* **Marker mode: the pupil prior primed** (:class:`PrimedMarkerRun`).  The
+  :class:`~server.tracking.markers.pupil_prior.PupilPrior` learns, per stream, how the pupils
+  relate to the brow markers (inter-pupil distance / brow span, the pupils' heights and places
+  beside their brows) as running medians over its last ``history`` (300) consistent frames.  Live,
+  those medians start empty and settle over the first seconds, so the early frames are
+  constrained with whatever the detector gave then.  Offline, the prior first learns on the
+  input's first ``PRIME_FRAMES`` frames, is rewound (learnt medians kept, per-frame state reset),
+  and the whole input is then tracked with it from its first frame, learning on as live.  What
+  is learnt is the detector's own, from that input.
+
+Each frame is detected once: the first frames' detections (:meth:`Tracker.detect`, which never
+depends on what :meth:`Tracker.finish` does) are kept while the prior learns on them, then
+finished with the primed prior.  So priming costs the prior's update of at most 300 frames twice,
+and the two-way smoothing one more post-processing per frame (about 0.4 ms), not a second
+detection pass.
 
 Frames in, results out: no files, no camera (the ``track`` command and the robustness bench feed it).
 """
 
 from __future__ import annotations
 
-import logging
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import replace
@@ -33,7 +38,6 @@ from .markers.pupil_prior import HISTORY, PupilPrior
 from .pipeline import FrameDetection, Tracker
 from .result import PointObs, TrackResult
 
-log = logging.getLogger(__name__)
 
 #: frames the prior is primed on: its window
 PRIME_FRAMES = HISTORY
