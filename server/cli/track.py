@@ -177,19 +177,19 @@ def _positive_int(text: str) -> int:
     return n
 
 
-def tracker_config(args: argparse.Namespace, postprocess: bool = True) -> TrackerConfig:
+def tracker_config(args: argparse.Namespace) -> TrackerConfig:
     """The TrackerConfig the command line asks for (every tracker and post-processor of a run)."""
-    cfg = TrackerConfig(mode=args.mode, markers=args.markers or "blue", postprocess=postprocess)
+    cfg = TrackerConfig(mode=args.mode, markers=args.markers or "blue")
     haar_every = getattr(args, "haar_every", None)
     if haar_every is not None:
         cfg.face.haar_every = haar_every
     return cfg
 
 
-def make_tracker(args: argparse.Namespace, postprocess: bool = True):
+def make_tracker(args: argparse.Namespace):
     from server.tracking.pipeline import Tracker
 
-    return Tracker(tracker_config(args, postprocess))
+    return Tracker(tracker_config(args))
 
 
 def _sample_profile(args: argparse.Namespace, first: np.ndarray):

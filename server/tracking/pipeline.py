@@ -140,12 +140,6 @@ class Tracker:
         self.post.set_option(name, value)
         return getattr(self.post.config, name)
 
-    @property
-    def marker_prior(self) -> Any | None:
-        """Marker mode's :class:`~server.tracking.markers.pupil_prior.PupilPrior` (the pupils checked
-        against the brow markers), or None in marker-less mode."""
-        return None if self._markers is None else self._markers.tracker.pupil_prior
-
     def set_marker_prior(self, prior: Any) -> None:
         """Use ``prior`` (a ``PupilPrior``, e.g. one primed on the start of the same input by
         :func:`server.tracking.offline.prime_marker_prior`); switches to marker mode."""
