@@ -2,6 +2,8 @@
 
 Used by the accuracy-floor tests (test_tracking_clips.py, test_tracking_eyes_clips.py,
 test_tracking_mouth_clips.py); each decides which tracker to run and what to predict.
+``load_scorer`` and ``read_frames`` serve tests that score one clip their own way
+(test_offline_track.py).
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 import cv2
+import numpy as np
 
 from server.cli.track import result_row
 from server.tracking.pipeline import Tracker
@@ -28,12 +31,32 @@ def row_prediction(index: int, result: TrackResult) -> dict[str, Any]:
     return {"face": row["face"], "points": {k: v for k, v in row["points"].items() if v is not None}}
 
 
+def load_scorer(shared_eval: Path) -> Any:
+    """The shared scorer module (``../shared/eval/score.py``: ``score_clip(ref, pred)``)."""
+    if str(shared_eval) not in sys.path:
+        sys.path.insert(0, str(shared_eval))
+    import score  # type: ignore[import-not-found]
+
+    return score
+
+
+def read_frames(path: Path, n: int | None = None) -> list[np.ndarray]:
+    """The first ``n`` (default: all) decoded frames of a video."""
+    cap = cv2.VideoCapture(str(path))
+    frames: list[np.ndarray] = []
+    while n is None or len(frames) < n:
+        ok, frame = cap.read()
+        if not ok:
+            break
+        frames.append(frame)
+    cap.release()
+    return frames
+
+
 def score_clips(shared_data: Path, shared_eval: Path, n_frames: int, make_tracker: Callable[[], Tracker],
                 predict: Predict = row_prediction) -> Iterator[dict[str, Any]]:
     """``score.score_clip`` of each clip (name order) on its first ``n_frames`` frames, a fresh tracker each."""
-    sys.path.insert(0, str(shared_eval))
-    import score  # type: ignore[import-not-found]
-
+    score = load_scorer(shared_eval)
     for ref_path in sorted((shared_data / "reference").glob("*.json")):
         ref = json.loads(ref_path.read_text())
         ref["frames"] = ref["frames"][:n_frames]

@@ -19,6 +19,7 @@ import cv2
 import numpy as np
 import pytest
 
+from _scoring import load_scorer, read_frames, row_prediction
 from server.__main__ import main
 from server.cli.track import result_row
 from server.sources.synthetic import SyntheticActor
@@ -139,19 +140,11 @@ def test_too_few_frames_to_learn_leave_the_prior_empty(marker_folder, tmp_path: 
 def test_lp_d3_mouth_wide_gains_from_the_learnt_prior(shared_data: Path, shared_eval: Path) -> None:
     """lp_d3's first 240 frames: the live prior's ratio drifts 0.78 -> 0.69 (r mouth_wide 0.795 when
     measured); primed on the same frames it starts at 0.69 (0.911)."""
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("shared_eval_common_tp", shared_eval / "common.py")
-    assert spec is not None and spec.loader is not None
-    common = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(common)
+    score = load_scorer(shared_eval)
     ref = json.loads((shared_data / "reference" / "lp_d3.json").read_text())
-    cap = cv2.VideoCapture(str(shared_data / "clips_markers" / "lp_d3_markers.mp4"))
-    frames = []
-    for _ in range(240):
-        ok, f = cap.read()
-        assert ok
-        frames.append(f)
+    ref["frames"] = ref["frames"][:240]
+    frames = read_frames(shared_data / "clips_markers" / "lp_d3_markers.mp4", 240)
+    assert len(frames) == 240
     cfg = TrackerConfig(mode="markers", markers="blue")
 
     def r_wide(primed: bool) -> float:
@@ -160,15 +153,8 @@ def test_lp_d3_mouth_wide_gains_from_the_learnt_prior(shared_data: Path, shared_
             prior = prime_marker_prior(((i / 30.0, f) for i, f in enumerate(frames)), cfg)
             assert prior is not None
             tracker.set_marker_prior(prior)
-        ours, theirs = [], []
-        for i, f in enumerate(frames):
-            pts = {k: [p.x, p.y] for k, p in tracker.process(f, i / 30.0).points.items()}
-            sp, sr = common.signals(pts, "outer"), common.signals(ref["frames"][i]["points"], "outer")
-            if sp["mouth_wide"] is not None and sr["mouth_wide"] is not None:
-                ours.append(sp["mouth_wide"])
-                theirs.append(sr["mouth_wide"])
-        assert len(ours) >= 230
-        return float(np.corrcoef(ours, theirs)[0, 1])
+        pred = {i: row_prediction(i, tracker.process(f, i / 30.0)) for i, f in enumerate(frames)}
+        return score.score_clip(ref, pred)["r"]["mouth_wide"]
 
     one, two = r_wide(False), r_wide(True)
     assert two >= 0.88 and two >= one + 0.08, (one, two)
@@ -236,38 +222,19 @@ def test_each_frame_is_detected_once_and_every_frame_annotated(marker_folder, tm
 def test_lp_d0_offline_beats_the_live_tracking(shared_data: Path, shared_eval: Path) -> None:
     """Marker-less lp_d0 (78 frames): the both-ways post-processing reads r mouth_open 0.989 and
     r brow 0.871 (measured), the causal one 0.975 and 0.836."""
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("shared_eval_common_off", shared_eval / "common.py")
-    assert spec is not None and spec.loader is not None
-    common = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(common)
-    ref = {f["i"]: f for f in json.loads((shared_data / "reference" / "lp_d0.json").read_text())["frames"]}
-    cap = cv2.VideoCapture(str(shared_data / "clips" / "lp_d0.mp4"))
-    frames = []
-    while True:
-        ok, f = cap.read()
-        if not ok:
-            break
-        frames.append(f)
+    score = load_scorer(shared_eval)
+    ref = json.loads((shared_data / "reference" / "lp_d0.json").read_text())
+    frames = read_frames(shared_data / "clips" / "lp_d0.mp4")
     assert len(frames) == 78
+    fps = ref["fps"]
 
     def r_of(results) -> dict[str, float]:
-        pairs: dict[str, tuple[list[float], list[float]]] = {}
-        for i, res in results:
-            pts = {k: [p.x, p.y] for k, p in res.points.items()}
-            sp, sr = common.signals(pts, "outer"), common.signals(ref[i]["points"], "outer")
-            for k in ("mouth_open", "brow_l_raise", "brow_r_raise"):
-                if sp[k] is not None and sr[k] is not None:
-                    pairs.setdefault(k, ([], []))
-                    pairs[k][0].append(sp[k])
-                    pairs[k][1].append(sr[k])
-        r = {k: float(np.corrcoef(a, b)[0, 1]) for k, (a, b) in pairs.items()}
-        return {"open": r["mouth_open"], "brow": 0.5 * (r["brow_l_raise"] + r["brow_r_raise"])}
+        r = score.score_clip(ref, {i: row_prediction(i, res) for i, res in results})["r"]
+        return {"open": r["mouth_open"], "brow": r["brow"]}
 
     tracker = Tracker(TrackerConfig())
-    live = r_of((i, tracker.process(f, i / 25.0)) for i, f in enumerate(frames))
-    run = OfflineRun(((i, i / 25.0, f) for i, f in enumerate(frames)), TrackerConfig())
+    live = r_of((i, tracker.process(f, i / fps)) for i, f in enumerate(frames))
+    run = OfflineRun(((i, i / fps, f) for i, f in enumerate(frames)), TrackerConfig())
     offline = r_of((i, res) for i, _ok, res in run)
     assert offline["open"] >= 0.98 and offline["brow"] >= 0.85, (live, offline)
     assert offline["open"] > live["open"] and offline["brow"] > live["brow"], (live, offline)
