@@ -119,6 +119,21 @@ def test_sampled_colour_is_used_for_priming_and_tracking(marker_folder, tmp_path
     assert sum(r["points"]["brow_l_mid"] is not None for r in rows) >= FRAMES - 2
 
 
+@pytest.mark.parametrize("where", ["outside", "skin"])
+def test_bad_sample_pixel_is_a_clear_error_not_a_traceback(marker_folder, tmp_path: Path, capsys, where) -> None:
+    folder, frames = marker_folder
+    h, w = frames[0].shape[:2]
+    # outside the frame, or a pupil (dark, not a saturated sticker colour)
+    x, y = (w + 50, h + 50) if where == "outside" else \
+        (int(round(v)) for v in _live(frames[:1])[0]["points"]["pupil_l"])
+    dest = tmp_path / "bad.jsonl"
+    assert main(["track", str(folder), "--out", str(dest), "--sample", f"{x},{y}", "--quiet"]) == 1
+    err = capsys.readouterr().err
+    assert f"--sample {x},{y}" in err and "Traceback" not in err
+    assert ("outside" in err) if where == "outside" else ("not a saturated colour marker" in err)
+    assert not dest.exists()
+
+
 def test_too_few_frames_to_learn_leave_the_prior_empty(marker_folder, tmp_path: Path, capsys, caplog) -> None:
     folder, frames = marker_folder
     short = tmp_path / "short"

@@ -192,11 +192,16 @@ def make_tracker(args: argparse.Namespace):
     return Tracker(tracker_config(args))
 
 
-def _sample_profile(args: argparse.Namespace, first: np.ndarray):
-    from server.tracking.markers import profile_from_sample
+def _sample_profile(inp: Path, args: argparse.Namespace, first: np.ndarray):
+    """The marker profile sampled at ``--sample X,Y`` on the input's first frame; InputError when
+    the pixel is outside the frame or its colour cannot be a sticker's."""
+    from server.tracking.markers import ProfileError, profile_from_sample
 
     x, y = args.sample
-    return profile_from_sample(first, x, y)
+    try:
+        return profile_from_sample(first, x, y)
+    except ProfileError as exc:
+        raise InputError(f"{inp}: --sample {x},{y}: {exc}") from None
 
 
 def causal(args: argparse.Namespace) -> bool:
@@ -214,7 +219,7 @@ def _results(inp: Path, src: FrameSource, args: argparse.Namespace, progress: bo
     first = next(src.frames, None)
     if first is None:
         return iter(()), ""
-    profile = _sample_profile(args, first[2]) if args.sample is not None and first[2] is not None else None
+    profile = _sample_profile(inp, args, first[2]) if args.sample is not None and first[2] is not None else None
     frames = itertools.chain([first], src.frames)
     if causal(args):
         tracker = make_tracker(args)
