@@ -140,8 +140,15 @@ def to_wire(msg: Message) -> dict[str, Any]:
 
 
 def encode(msg: Message, *, max_size: int | None = None) -> bytes:
-    """A message -> msgpack bytes.  Floats go out as float32 (timestamps are integers)."""
-    data: bytes = msgpack.packb(to_wire(msg), use_bin_type=True, use_single_float=True)
+    """A message -> msgpack bytes.  Floats go out as float32 (timestamps are integers).
+
+    Raises ProtocolError: ``too_large`` over ``max_size``, ``bad_message`` for content msgpack
+    cannot carry (an object of no msgpack type, a float beyond float32's range, an integer
+    beyond 64 bits)."""
+    try:
+        data: bytes = msgpack.packb(to_wire(msg), use_bin_type=True, use_single_float=True)
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise ProtocolError("bad_message", f"{msg.type} cannot be encoded: {exc}") from None
     if max_size is not None and len(data) > max_size:
         raise ProtocolError("too_large", f"{msg.type} encodes to {len(data)} bytes, limit {max_size}")
     return data

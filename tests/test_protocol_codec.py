@@ -92,6 +92,16 @@ def test_encode_refuses_messages_over_the_limit() -> None:
     assert exc.value.code == "too_large"
 
 
+@pytest.mark.parametrize("value", [1e300, -1e300, 2 ** 64, object()])
+def test_encode_reports_content_msgpack_cannot_carry(value) -> None:
+    # beyond float32 (floats go out as float32), beyond 64 bits, or no msgpack type at all:
+    # a ProtocolError like every other refusal, not msgpack's OverflowError / TypeError
+    msg = m.Control(id=1, op="set_option", args={"name": "beta", "value": value})
+    with pytest.raises(codec.ProtocolError) as exc:
+        codec.encode(msg)
+    assert exc.value.code == "bad_message" and "control cannot be encoded" in exc.value.message
+
+
 def test_unknown_control_op_reports_its_request_id() -> None:
     data = msgpack.packb({"v": [1, 0], "type": "control", "id": 99, "op": "warp_drive"})
     with pytest.raises(codec.ProtocolError) as exc:

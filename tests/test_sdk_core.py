@@ -300,6 +300,8 @@ def test_bad_control_arguments_raise_value_error() -> None:
     conn = ws_ready()
     with pytest.raises(ValueError):
         conn.send_control("set_option", {"name": object()})
+    with pytest.raises(ValueError, match="cannot be encoded"):       # beyond float32: not OverflowError
+        conn.send_control("set_option", {"name": "beta", "value": 1e300})
     with pytest.raises(ValueError):
         conn.send_control("x" * 100)
     with pytest.raises(ValueError):

@@ -377,9 +377,7 @@ class ClientConnection:
                                 max_size=self._send_limit)
         except ValidationError as exc:
             raise ValueError(f"invalid control request {op!r}: {exc.errors()[0].get('msg')}") from None
-        except codec.ProtocolError as exc:
-            raise ValueError(f"invalid control request {op!r}: {exc}") from None
-        except (TypeError, ValueError) as exc:  # msgpack cannot encode an argument
+        except codec.ProtocolError as exc:  # too large, or an argument msgpack cannot carry
             raise ValueError(f"invalid control request {op!r}: {exc}") from None
         timeout = self.control_timeout if timeout is None else timeout
         p = _Pending(op, data, deadline=now + timeout, timeout=timeout, retry_interval=self.retry_interval)
