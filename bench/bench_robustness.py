@@ -2,13 +2,13 @@
 
     python bench/bench_robustness.py [--mode markerless|markers|both] [--transforms a,b,...]
         [--clips lp_d0,lp_d3] [--max-frames N] [--jobs N] [--json OUT] [--keep DIR]
-        [--ref-pupils] [--per-clip] [--causal]
+        [--ref-pupils] [--per-clip] [--causal] [--lookahead N]
 
 The accuracy targets are judged on faces we do not have; tuning on the four dev clips can
 overfit them.  This re-runs the tracker (as ``python -m server track`` does: a fresh
 ``Tracker(TrackerConfig(mode=..., markers=...))`` per clip, timestamps ``i / fps``, offline:
 post-processing both ways, in marker mode the pupil prior primed; ``--causal`` for the live
-server's frame-by-frame tracking) on each
+server's frame-by-frame tracking, ``--lookahead N`` for the live server's with that option) on each
 clip changed by a transform whose effect on the reference is known exactly (mirror, scale,
 rotation) or nil (light, colour, noise, compression, blur, frame rate), moves the reference
 points the same way, and scores with the shared scorer's own functions.  Frames are
@@ -96,13 +96,14 @@ def clip_video(shared: Path, clip: str, mode: str) -> Path:
 
 def run_task(shared: Path, mode: str, markers: str, tname: str, clip: str,
              max_frames: int | None, keep: Path | None, offset: float = REF_PIXEL_OFFSET,
-             config: dict | None = None, causal: bool = False) -> dict:
+             config: dict | None = None, causal: bool = False, lookahead: int = 0) -> dict:
     """Track one transformed clip and score it: the scorer's per-clip result plus counts.
 
     ``config``: extra TrackerConfig fields (e.g. ``{"face": {"haar_every": 3}}``).  Runs as
     ``track`` does (``server.tracking.offline.OfflineRun``: post-processing both ways, in marker
     mode the pupil prior primed on the transformed clip's first 300 frames), unless ``causal``
-    (the live server's tracking, frame by frame)."""
+    (the live server's tracking, frame by frame) or ``lookahead`` N (the live server's with
+    ``--lookahead N``: each frame N frames late, its post-processing run both ways)."""
     from server.cli.track import open_input, result_row
     from server.tracking.config import TrackerConfig
     from server.tracking.offline import OfflineRun
@@ -134,7 +135,18 @@ def run_task(shared: Path, mode: str, markers: str, tname: str, clip: str,
         cpu_feed += time.process_time() - c0
 
     c_start = time.process_time()
-    if causal:
+    if lookahead:
+        from server.tracking.lookahead import LookaheadTracker
+
+        ahead = LookaheadTracker(Tracker(cfg), lookahead)
+        tracker = ahead.tracker
+
+        def live_ahead():
+            for i, ts, img in fed():
+                yield from ahead.push(i, img, ts)
+            yield from ahead.flush()
+        results = live_ahead()
+    elif causal:
         tracker = Tracker(cfg)
         results = ((i, tracker.process(img, ts)) for i, ts, img in fed())
     else:
@@ -290,6 +302,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--causal", action="store_true",
                     help="track as the live server does, frame by frame (default: as 'track' does offline: "
                          "post-processing both ways, the marker pupil prior primed on the first 300 frames)")
+    ap.add_argument("--lookahead", type=int, default=0, metavar="N",
+                    help="track as the live server does with --lookahead N (each frame N frames late, "
+                         "its post-processing run both ways; 1-30, implies --causal)")
     ap.add_argument("--config", type=json.loads, default=None, metavar="JSON",
                     help='extra tracker configuration, e.g. \'{"face": {"haar_every": 3}}\' '
                          "(TrackerConfig fields; see docs/tracking.md)")
@@ -299,6 +314,9 @@ def main(argv: list[str] | None = None) -> int:
         scorer(a.shared)
     except (ValueError, FileNotFoundError) as exc:
         print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if not 0 <= a.lookahead <= 30:
+        print("error: --lookahead must be 0..30 frames", file=sys.stderr)
         return 2
     if a.max_frames is not None and a.max_frames < 10:
         print("error: --max-frames must be >= 10 (the scorer needs 10 paired frames for r)", file=sys.stderr)
@@ -321,7 +339,7 @@ def main(argv: list[str] | None = None) -> int:
         except (TypeError, ValueError) as exc:
             print(f"error: --config: {exc}", file=sys.stderr)
             return 2
-    tasks = [(a.shared, m, a.markers, t, c, a.max_frames, a.keep, a.ref_pixel_offset, a.config, a.causal)
+    tasks = [(a.shared, m, a.markers, t, c, a.max_frames, a.keep, a.ref_pixel_offset, a.config, a.causal, a.lookahead)
              for m in modes for t in names for c in clips]
     print(f"{len(tasks)} runs: modes {modes}, {len(names)} transforms x {len(clips)} clips"
           + (f", first {a.max_frames} frames each" if a.max_frames else ""), file=sys.stderr)

@@ -19,7 +19,7 @@ import sys
 import time
 from typing import Any
 
-from server.capture import CaptureThread
+from server.capture import Captured, CaptureThread
 from server.config import ServerSettings
 from server.hub.engine import TrackerFactory, TrackingEngine, make_tracker_factory
 from server.hub.hub import Hub
@@ -98,6 +98,8 @@ class Server:
         self.ws_port = 0
         self.udp_port = 0
         self._frame_event = asyncio.Event()
+        #: the source ended or was lost: publish what a look-ahead holds back
+        self._flush_pending = False
         self._tasks: list[asyncio.Task[Any]] = []
         self._stopped = False
         self._track_fail_logged = 0.0
@@ -151,7 +153,7 @@ class Server:
                 factory, tracker_name = make_tracker_factory(settings)
             except RuntimeError as exc:
                 raise StartupError(str(exc)) from None
-        self.engine = TrackingEngine(factory)
+        self.engine = TrackingEngine(factory, lookahead=settings.lookahead)
         try:
             await self.engine.start()
         except Exception as exc:
@@ -192,6 +194,8 @@ class Server:
 
         def on_state(state: str, text: str) -> None:
             loop.call_soon_threadsafe(hub.on_source_state, state, text)
+            if state in ("source_ended", "source_lost"):
+                loop.call_soon_threadsafe(self._request_flush)
 
         def on_frame() -> None:
             loop.call_soon_threadsafe(self._frame_event.set)
@@ -221,36 +225,65 @@ class Server:
                  "required" if settings.control_token_required else "not required")
 
     # ------------------------------------------------------------------ loops
+    def _request_flush(self) -> None:
+        self._flush_pending = True
+        self._frame_event.set()
+
     async def _track_loop(self) -> None:
         assert self.capture is not None and self.engine is not None and self.hub is not None
-        capture, engine, hub = self.capture, self.engine, self.hub
+        capture = self.capture
         while True:
             await self._frame_event.wait()
             self._frame_event.clear()
             item = capture.slot.take()
-            if item is None:
-                continue
-            if item.pretracked is not None:  # a replayed take: frames are tracked already
-                try:
-                    result = _result_from_frame(item.pretracked)
-                except Exception as exc:
-                    hub.on_track_error(exc)
-                    continue
-                hub.publish(result, item, conf=item.pretracked.conf)
-                continue
+            while item is not None:
+                await self._track_item(item)
+                item = capture.slot.take()  # a frame that came in meanwhile (the source's last one?)
+            # the source ended or was lost, and its last frame is tracked (the capture thread puts
+            # a frame before it reports the end): publish what the look-ahead holds back
+            if self._flush_pending:
+                self._flush_pending = False
+                await self._publish_held()
+
+    async def _track_item(self, item: Captured) -> None:
+        engine, hub = self.engine, self.hub
+        assert engine is not None and hub is not None
+        if item.pretracked is not None:  # a replayed take: frames are tracked already
             try:
-                result = await engine.process(item.image, item.t)
-            except asyncio.CancelledError:
-                raise
+                result = _result_from_frame(item.pretracked)
             except Exception as exc:
-                now = time.monotonic()
-                if now - self._track_fail_logged > 10.0:
-                    self._track_fail_logged = now
-                    log.error("tracking failed on frame %d (%d failures so far)", item.index, engine.errors,
-                              exc_info=True)
                 hub.on_track_error(exc)
-                continue
-            hub.publish(result, item)
+                return
+            hub.publish(result, item, conf=item.pretracked.conf)
+            return
+        try:
+            ready = await engine.track(item)
+        except asyncio.CancelledError:
+            raise
+        except Exception as exc:
+            now = time.monotonic()
+            if now - self._track_fail_logged > 10.0:
+                self._track_fail_logged = now
+                log.error("tracking failed on frame %d (%d failures so far)", item.index, engine.errors,
+                          exc_info=True)
+            hub.on_track_error(exc)
+            return
+        for captured, result in ready:
+            hub.publish(result, captured)
+
+    async def _publish_held(self) -> None:
+        engine, hub = self.engine, self.hub
+        assert engine is not None and hub is not None
+        try:
+            ready = await engine.flush()
+        except asyncio.CancelledError:
+            raise
+        except Exception as exc:
+            log.error("publishing the look-ahead's held-back frames failed", exc_info=True)
+            hub.on_track_error(exc)
+            return
+        for captured, result in ready:
+            hub.publish(result, captured)
 
     async def _tick_loop(self) -> None:
         assert self.hub is not None
@@ -291,6 +324,8 @@ class Server:
         for task in self._tasks:
             task.cancel()
         await asyncio.gather(*self._tasks, return_exceptions=True)
+        if self.engine is not None and self.engine.pending:
+            log.info("look-ahead: %d tracked frames not published (shutting down)", self.engine.pending)
         if self.hub is not None:
             await self.hub.shutdown()
         await self._drain(0.5)

@@ -65,6 +65,11 @@ class ServerSettings(BaseSettings):
     mode: Literal["markerless", "markers"] = Field("markerless", description="initial tracking mode")
     markers: str = Field("blue", max_length=512,
                          description="marker profile: preset name or profile file (marker mode)")
+    lookahead: int = Field(
+        0, ge=0, le=30,
+        description="publish each frame this many frames late, its smoothing run both ways as `track` "
+        "does offline (no smoothing lag; 3 gives all of it); 0 = no delay",
+    )
 
     # --- network ---
     host: str = Field(

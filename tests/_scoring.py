@@ -2,15 +2,16 @@
 
 Used by the accuracy-floor tests (test_tracking_clips.py, test_tracking_eyes_clips.py,
 test_tracking_mouth_clips.py); each decides which tracker to run and what to predict.
-``load_scorer`` and ``read_frames`` serve tests that score one clip their own way
-(test_offline_track.py).
+``load_scorer`` and ``read_frames`` serve tests that score one clip their own way, and
+``ScoredClip`` tests that compare ways of tracking one clip (test_offline_track.py,
+test_lookahead.py).
 """
 
 from __future__ import annotations
 
 import json
 import sys
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -38,6 +39,21 @@ def load_scorer(shared_eval: Path) -> Any:
     import score  # type: ignore[import-not-found]
 
     return score
+
+
+class ScoredClip:
+    """One real clip (``NAME.mp4``, its frames decoded), its reference and the shared scorer, for
+    tests that compare ways of tracking it: :meth:`r` scores (index, TrackResult) pairs."""
+
+    def __init__(self, shared_data: Path, shared_eval: Path, name: str) -> None:
+        self.score = load_scorer(shared_eval)
+        self.ref = json.loads((shared_data / "reference" / f"{name}.json").read_text())
+        self.frames = read_frames(shared_data / "clips" / f"{name}.mp4")
+        self.fps = float(self.ref["fps"])
+
+    def r(self, results: Iterable[tuple[int, TrackResult]]) -> dict[str, float]:
+        """The scorer's per-clip Pearson r per signal (mouth_open, mouth_wide, brow, gaze, roll)."""
+        return self.score.score_clip(self.ref, {i: row_prediction(i, res) for i, res in results})["r"]
 
 
 def read_frames(path: Path, n: int | None = None) -> list[np.ndarray]:

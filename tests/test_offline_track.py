@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 import pytest
 
-from _scoring import load_scorer, read_frames, row_prediction
+from _scoring import ScoredClip, load_scorer, read_frames, row_prediction
 from server.__main__ import main
 from server.cli.track import result_row
 from server.sources.synthetic import SyntheticActor
@@ -237,19 +237,12 @@ def test_each_frame_is_detected_once_and_every_frame_annotated(marker_folder, tm
 def test_lp_d0_offline_beats_the_live_tracking(shared_data: Path, shared_eval: Path) -> None:
     """Marker-less lp_d0 (78 frames): the both-ways post-processing reads r mouth_open 0.989 and
     r brow 0.871 (measured), the causal one 0.975 and 0.836."""
-    score = load_scorer(shared_eval)
-    ref = json.loads((shared_data / "reference" / "lp_d0.json").read_text())
-    frames = read_frames(shared_data / "clips" / "lp_d0.mp4")
+    clip = ScoredClip(shared_data, shared_eval, "lp_d0")
+    frames, fps = clip.frames, clip.fps
     assert len(frames) == 78
-    fps = ref["fps"]
-
-    def r_of(results) -> dict[str, float]:
-        r = score.score_clip(ref, {i: row_prediction(i, res) for i, res in results})["r"]
-        return {"open": r["mouth_open"], "brow": r["brow"]}
-
     tracker = Tracker(TrackerConfig())
-    live = r_of((i, tracker.process(f, i / fps)) for i, f in enumerate(frames))
+    live = clip.r((i, tracker.process(f, i / fps)) for i, f in enumerate(frames))
     run = OfflineRun(((i, i / fps, f) for i, f in enumerate(frames)), TrackerConfig())
-    offline = r_of((i, res) for i, _ok, res in run)
-    assert offline["open"] >= 0.98 and offline["brow"] >= 0.85, (live, offline)
-    assert offline["open"] > live["open"] and offline["brow"] > live["brow"], (live, offline)
+    offline = clip.r((i, res) for i, _ok, res in run)
+    assert offline["mouth_open"] >= 0.98 and offline["brow"] >= 0.85, (live, offline)
+    assert offline["mouth_open"] > live["mouth_open"] and offline["brow"] > live["brow"], (live, offline)

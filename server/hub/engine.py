@@ -80,12 +80,19 @@ def make_tracker_factory(settings: "ServerSettings") -> tuple[TrackerFactory, st
 
 
 class TrackingEngine:
-    """Owns the tracker and its worker thread."""
+    """Owns the tracker and its worker thread.
 
-    def __init__(self, factory: TrackerFactory) -> None:
+    ``lookahead`` N > 0 (``--lookahead``): results come N frames late, smoothed both ways
+    (:class:`server.tracking.lookahead.LookaheadTracker` around a pipeline tracker; another
+    tracker runs without it, with a warning).  :meth:`track` then returns the frames that are
+    ready, each with the item it was pushed with, and :meth:`flush` the held-back ones."""
+
+    def __init__(self, factory: TrackerFactory, lookahead: int = 0) -> None:
         self._factory = factory
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="tracker")
         self.tracker: TrackerLike | None = None
+        self.lookahead = lookahead
+        self._ahead: Any | None = None  # the LookaheadTracker around ``tracker``, when on
         #: mean tracking time per frame (ms), exponentially smoothed
         self.track_ms = 0.0
         self.frames = 0
@@ -94,16 +101,53 @@ class TrackingEngine:
     async def start(self) -> None:
         loop = asyncio.get_running_loop()
         self.tracker = await loop.run_in_executor(self._executor, self._factory)
+        if self.lookahead > 0:
+            from server.tracking.lookahead import LookaheadTracker
 
-    def _timed_process(self, image: np.ndarray, t: float) -> TrackResult:
-        assert self.tracker is not None
+            try:
+                self._ahead = LookaheadTracker(self.tracker, self.lookahead)  # type: ignore[arg-type]
+            except (AttributeError, ValueError) as exc:
+                log.warning("look-ahead off: %s", exc if isinstance(exc, ValueError)
+                            else f"the {type(self.tracker).__name__} tracker has no two-way smoothing")
+                self.lookahead = 0
+
+    def _timed(self, fn: Callable[..., Any], *args: Any) -> Any:
         t0 = time.perf_counter()
         try:
-            return self.tracker.process(image, t)
+            return fn(*args)
         finally:
             ms = (time.perf_counter() - t0) * 1000.0
             self.track_ms = ms if self.frames == 0 else self.track_ms + 0.05 * (ms - self.track_ms)
             self.frames += 1
+
+    def _timed_process(self, image: np.ndarray, t: float) -> TrackResult:
+        assert self.tracker is not None
+        return self._timed(self.tracker.process, image, t)
+
+    async def track(self, item: Any) -> list[tuple[Any, TrackResult]]:
+        """Track the captured ``item`` (``.image``, ``.t``) on the worker thread: the (item,
+        result) pairs ready now, oldest first (with a look-ahead, none for its first frames);
+        exceptions propagate (the caller reports them)."""
+        if self._ahead is None:
+            return [(item, await self.process(item.image, item.t))]
+        loop = asyncio.get_running_loop()
+        try:
+            return await loop.run_in_executor(self._executor, self._timed, self._ahead.push, item, item.image, item.t)
+        except Exception:
+            self.errors += 1
+            raise
+
+    @property
+    def pending(self) -> int:
+        """Frames tracked whose results a look-ahead still holds back."""
+        return self._ahead.pending if self._ahead is not None else 0
+
+    async def flush(self) -> list[tuple[Any, TrackResult]]:
+        """The results a look-ahead still holds back, oldest first (the source ended or was lost)."""
+        if self._ahead is None or not self._ahead.pending:
+            return []
+        loop = asyncio.get_running_loop()
+        return await loop.run_in_executor(self._executor, self._ahead.flush)
 
     async def process(self, image: np.ndarray, t: float) -> TrackResult:
         """Track one frame on the worker thread; exceptions propagate (the caller reports them)."""

@@ -488,6 +488,7 @@ class Hub:
             "size": [self.width, self.height],
             "fps": round(capture.fps(), 2) if capture is not None else 0.0,
             "track_ms": round(self.engine.track_ms, 2),
+            "lookahead": self.engine.lookahead,
             "fanout_ms": round(self.stats.fanout_ms, 3),
             "fanout_max_ms": round(self.stats.fanout_max_ms, 3),
             "seq": 0 if self.stats.frames == 0 else self.seq,

@@ -118,24 +118,41 @@ class TwoWaySmoother:
     forward run's.  A point held over a dropout is then the mean of the last value before it and
     the first after it.
 
-    Streaming: :meth:`push` takes each raw result (``postprocess=False`` tracking) with a tag and
-    returns the (tag, result) pairs that are ready, oldest first; :meth:`flush` returns the rest.
-    The backward run restarts every ``chunk`` frames from ``margin`` frames further on (the
-    margin settles it), so memory stays at chunk + margin raw results and the backward run costs
-    (chunk + margin) / chunk of the forward one."""
+    Streaming: :meth:`push` takes each raw result (``postprocess=False`` tracking, or
+    :meth:`Tracker.finish_raw`) with a tag and returns the (tag, result) pairs that are ready,
+    oldest first; :meth:`flush` returns the rest.  The backward run restarts every ``chunk`` frames
+    from ``margin`` frames further on (the margin settles it), so memory stays at chunk + margin
+    raw results and the backward run costs (chunk + margin) / chunk of the forward one.  With
+    ``chunk`` 1 it is a fixed-lag smoother: each result comes ``margin`` frames late
+    (:class:`~server.tracking.lookahead.LookaheadTracker`, the live server's ``--lookahead``).
 
-    def __init__(self, config: TrackerConfig, chunk: int = SMOOTH_CHUNK, margin: int = SMOOTH_MARGIN) -> None:
+    ``forward``: the forward post-processor (default: a new one from ``config``), e.g. a live
+    tracker's own, so that its options and neutral (``set_option``, ``calibrate_neutral``) are
+    the ones used; each backward run starts from a copy of its options and neutral."""
+
+    def __init__(self, config: TrackerConfig, chunk: int = SMOOTH_CHUNK, margin: int = SMOOTH_MARGIN,
+                 forward: Any | None = None) -> None:
         from .pipeline import _post_processor
 
         if chunk < 1 or margin < 0:
             raise ValueError("chunk must be >= 1 and margin >= 0")
-        cfg = config.model_copy(update={"postprocess": True})
-        self._new = lambda: _post_processor(cfg)
-        self._forward = self._new()
+        self._forward = forward if forward is not None else _post_processor(
+            config.model_copy(update={"postprocess": True}))
         if self._forward is None:
             raise RuntimeError("the post-processor is not available")
         self.chunk, self.margin = chunk, margin
         self._buf: list[tuple[Any, TrackResult, TrackResult]] = []  # (tag, raw, forward result)
+
+    def __len__(self) -> int:
+        """Raw results pushed and not yet returned."""
+        return len(self._buf)
+
+    def _backward(self) -> Any:
+        """A fresh post-processor with the forward one's current options and neutral."""
+        fwd = self._forward
+        back = type(fwd)(fwd.config)
+        back.neutral = None if fwd.neutral is None else replace(fwd.neutral)
+        return back
 
     def push(self, tag: Any, raw: TrackResult) -> list[tuple[Any, TrackResult]]:
         self._buf.append((tag, raw, self._forward.process(raw)))
@@ -147,13 +164,16 @@ class TwoWaySmoother:
         return self._emit(len(self._buf))
 
     def _emit(self, n: int) -> list[tuple[Any, TrackResult]]:
-        backward = self._new()
+        backward = self._backward()
         out: list[tuple[Any, TrackResult]] = [None] * n  # type: ignore[list-item]
         for k in range(len(self._buf) - 1, -1, -1):
             tag, raw, fwd = self._buf[k]
             back = backward.process(replace(raw, t=-raw.t))
             if k < n:
-                out[k] = (tag, _mean_result(fwd, back))
+                res = _mean_result(fwd, back)
+                if raw.mask is not None:  # marker mode's mask (the post-processors build new results)
+                    res.mask, res.mask_roi = raw.mask, raw.mask_roi
+                out[k] = (tag, res)
         del self._buf[:n]
         return out
 

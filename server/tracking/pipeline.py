@@ -168,16 +168,6 @@ class Tracker:
             self.post.reset()
 
     # -- per frame ---------------------------------------------------------------------------
-    def _lost(self, t: float, w: int, h: int, message: str, timings: dict[str, float]) -> TrackResult:
-        raw = TrackResult(t=t, width=w, height=h, state="face_lost", mode=self.config.mode,
-                          timings=timings, message=message)
-        if self.post is not None:
-            try:
-                return self.post.process(raw)
-            except Exception:  # noqa: BLE001 - never let post-processing kill a frame
-                log.exception("post-processing failed on a face-lost frame")
-        return raw
-
     def process(self, frame: np.ndarray, t: float) -> TrackResult:
         """Track one BGR frame taken at time ``t`` (seconds)."""
         return self.finish(self.detect(frame, t))
@@ -237,8 +227,15 @@ class Tracker:
     def finish(self, d: FrameDetection) -> TrackResult:
         """The result of a :meth:`detect`: marker mode's pupils checked against the brow markers,
         the eye corners, post-processing.  Call it once per detection, in the detections' order."""
+        return self.post_process(self.finish_raw(d))
+
+    def finish_raw(self, d: FrameDetection) -> TrackResult:
+        """:meth:`finish` without the post-processing: the raw result (marker mode's pupils
+        checked, the eye corners; a face-lost result for a detection without a face), for a
+        post-processing that runs elsewhere (``server.tracking.offline``, ``.lookahead``)."""
         if d.lost is not None:
-            return self._lost(d.t, d.width, d.height, d.lost, d.timings)
+            return TrackResult(t=d.t, width=d.width, height=d.height, state="face_lost", mode=self.config.mode,
+                               timings=d.timings, message=d.lost)
         points = d.points
         message = ""
         markers = []
@@ -263,13 +260,18 @@ class Tracker:
                           message=message)
         if mask is not None:
             raw.mask, raw.mask_roi = mask, mask_roi
+        return raw
+
+    def post_process(self, raw: TrackResult) -> TrackResult:
+        """``raw`` (from :meth:`finish_raw`) through this tracker's post-processor; ``raw`` itself
+        without one, or when post-processing fails (logged: a processing bug must not stop tracking)."""
         if self.post is None:
             return raw
         try:
             out = self.post.process(raw)
-        except Exception:  # noqa: BLE001 - a processing bug must not stop tracking
-            log.exception("post-processing failed; returning the raw result")
+        except Exception:  # noqa: BLE001 - never let post-processing kill a frame
+            log.exception("post-processing failed on a %s frame; returning the raw result", raw.state)
             return raw
-        if mask is not None:  # the post-processor builds a new result: carry the marker mask over
-            out.mask, out.mask_roi = mask, mask_roi
+        if raw.mask is not None:  # the post-processor builds a new result: carry the marker mask over
+            out.mask, out.mask_roi = raw.mask, raw.mask_roi
         return out
