@@ -51,7 +51,7 @@ def test_three_frames_of_look_ahead_remove_the_causal_lag() -> None:
     err_causal = float(np.mean(np.abs(causal[s] - truth[s])))
     err_ahead = float(np.mean(np.abs(ahead[s] - truth[s])))
     err_offline = float(np.mean(np.abs(offline[s] - truth[s])))
-    assert err_ahead < 0.4 * err_causal, (err_causal, err_ahead)       # measured 0.98 -> 0.29 px
+    assert err_ahead < 0.4 * err_causal, (err_causal, err_ahead)       # measured 0.98 -> 0.24 px (offline 0.29)
     assert err_ahead < err_offline + 0.05, (err_ahead, err_offline)     # as good as offline
 
 
