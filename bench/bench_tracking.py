@@ -1,9 +1,12 @@
 """Tracking speed benchmark: single thread, decode included, on the development clips.
 
-    python bench/bench_tracking.py [--config JSON] [CLIPS...]   (default: ../shared/data/clips/*.mp4)
+    python bench/bench_tracking.py [--config JSON] [--lookahead N] [CLIPS...]
+                                   (default: ../shared/data/clips/*.mp4)
 
 ``--config`` takes extra TrackerConfig fields, e.g. ``'{"face": {"haar_every": 2}}'``, to time a
-configuration without a code change.
+configuration without a code change.  ``--lookahead N`` times the live server's ``--lookahead N``
+(``server.tracking.lookahead.LookaheadTracker``: N + 1 more post-processings a frame, in the
+"processing" stage; the held-back frames' flush at each clip's end counts as tracking).
 
 Prints fps overall (wall and CPU time), ms per frame per stage, and the 50th/99th-percentile
 frame time (decode + tracking; re-detection spikes count).  The machine is shared: the CPU
@@ -29,6 +32,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from server.tracking.config import TrackerConfig  # noqa: E402
+from server.tracking.lookahead import MAX_LOOKAHEAD, LookaheadTracker  # noqa: E402
 from server.tracking.pipeline import Tracker  # noqa: E402
 
 STAGES = {"face": ("face", "update"), "pupils": ("pupils", "detect_pair"), "corners": ("corners", "update"),
@@ -59,8 +63,13 @@ def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", metavar="JSON", default="{}",
                     help="extra TrackerConfig fields as a JSON object, e.g. '{\"face\": {\"haar_every\": 2}}'")
+    ap.add_argument("--lookahead", type=int, default=0, metavar="N",
+                    help=f"time the live server's --lookahead N (1-{MAX_LOOKAHEAD}; default 0: none)")
     ap.add_argument("clips", nargs="*", type=Path, help="video files (default: ../shared/data/clips/*.mp4)")
     args = ap.parse_args(argv)
+    if not 0 <= args.lookahead <= MAX_LOOKAHEAD:
+        print(f"--lookahead: 0..{MAX_LOOKAHEAD} frames", file=sys.stderr)
+        return 2
     cv2.setNumThreads(1)
     try:
         config = json.loads(args.config)
@@ -87,6 +96,7 @@ def main(argv: list[str]) -> int:
         fps = cap.get(cv2.CAP_PROP_FPS) or 30.0
         tracker = Tracker(TrackerConfig(**config))
         _timed(tracker, stage_cpu)
+        ahead = LookaheadTracker(tracker, args.lookahead) if args.lookahead else None
         i = 0
         while True:
             c0, t0 = time.process_time(), time.perf_counter()
@@ -94,23 +104,34 @@ def main(argv: list[str]) -> int:
             c1, t1 = time.process_time(), time.perf_counter()
             if not ok:
                 break
-            r = tracker.process(frame, i / fps)
+            if ahead is None:
+                results = [tracker.process(frame, i / fps)]
+            else:
+                results = [r for _, r in ahead.push(i, frame, i / fps)]
             c2, t2 = time.process_time(), time.perf_counter()
             decode_ms += (t1 - t0) * 1000
             frame_ms.append((t2 - t0) * 1000)
             frame_cpu.append((c2 - c0) * 1000)
             cpu_decode += (c1 - c0) * 1000
             cpu_track += (c2 - c1) * 1000
-            for k, v in r.timings.items():
-                stages[k] = stages.get(k, 0.0) + v
+            for r in results:
+                for k, v in r.timings.items():
+                    stages[k] = stages.get(k, 0.0) + v
             i += 1
+        if ahead is not None:
+            c1 = time.process_time()
+            for _, r in ahead.flush():
+                for k, v in r.timings.items():
+                    stages[k] = stages.get(k, 0.0) + v
+            cpu_track += (time.process_time() - c1) * 1000
         cap.release()
     n = len(frame_ms)
     if not n:
         print("no frame could be decoded", file=sys.stderr)
         return 1
     total = sum(frame_ms)
-    print(f"{n} frames from {len(clips)} clips, single thread, decode included")
+    print(f"{n} frames from {len(clips)} clips, single thread, decode included"
+          + (f", look-ahead {args.lookahead} frames" if args.lookahead else ""))
     print(f"overall: {1000 * n / total:.0f} fps ({total / n:.2f} ms/frame)")
     cpu = cpu_decode + cpu_track
     print(f"CPU time: {1000 * n / cpu:.0f} fps ({cpu / n:.2f} ms/frame: decode {cpu_decode / n:.2f}, "
