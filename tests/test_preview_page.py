@@ -207,6 +207,8 @@ class TestMarkerless:
         page, server = live
         assert float(page.get_attribute("#st-fps", "data-value")) > 0
         assert float(page.get_attribute("#st-track", "data-value")) > 0
+        _wait(page, "() => document.getElementById('st-lookahead').dataset.value === '0'")
+        assert "off" in page.inner_text("#st-lookahead")                  # no --lookahead
         sub = msgpack.packb({"v": [1, 0], "type": "subscribe", "client": "test-extra"})
         udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:

@@ -438,6 +438,11 @@
       $("st-clients").dataset.value = JSON.stringify(st.clients);
     }
     if (typeof st.fps === "number" && $("st-fps").textContent === "—") $("st-fps").textContent = fmt(st.fps, 1) + " /s";
+    if (typeof st.lookahead === "number") {
+      // --lookahead N: every frame comes N frames late, smoothed both ways (docs/server.md)
+      $("st-lookahead").textContent = st.lookahead ? st.lookahead + " frames (smoothed both ways)" : "off (no delay)";
+      $("st-lookahead").dataset.value = String(st.lookahead);
+    }
     renderDrops();
     var dl = $("raw-status");
     dl.textContent = "";
