@@ -120,3 +120,39 @@ def test_bad_arguments_raise() -> None:
         TwoWaySmoother(TrackerConfig(), chunk=0)
     with pytest.raises(ValueError):
         TwoWaySmoother(TrackerConfig(), margin=-1)
+
+
+class _FailingAt:
+    """A post-processor class that raises on the raw result at time ``t`` (forward: t > 0; a
+    backward run sees -t)."""
+
+    @staticmethod
+    def make(t: float):
+        from server.tracking.processing import PostProcessor
+
+        class Failing(PostProcessor):
+            def process(self, raw):  # type: ignore[no-untyped-def]
+                if abs(raw.t - t) < 1e-9:
+                    raise RuntimeError("boom")
+                return super().process(raw)
+
+        return Failing
+
+
+@pytest.mark.parametrize("where", ["forward", "backward"])
+def test_a_post_processing_failure_loses_no_frame_and_keeps_memory_bounded(where: str, caplog) -> None:
+    # as Tracker.post_process: a processing bug must not stop tracking (forward: the raw result
+    # stands in; backward: the forward results of that emit), and the buffer is still trimmed
+    from server.tracking.processing import ProcessingConfig
+
+    raws = _raws(n=60)
+    t_bad = raws[20].t if where == "forward" else -raws[20].t
+    sm = TwoWaySmoother(TrackerConfig(), chunk=1, margin=3, forward=_FailingAt.make(t_bad)(ProcessingConfig()))
+    out = []
+    for i, r in enumerate(raws):
+        out += sm.push(i, r)
+        assert len(sm) <= 4
+    out += sm.flush()
+    assert [tag for tag, _ in out] == list(range(60))
+    assert "failed" in caplog.text
+    assert all(r.points for _, r in out)

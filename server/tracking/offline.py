@@ -26,6 +26,7 @@ Frames in, results out: no files, no camera (the ``track`` command and the robus
 
 from __future__ import annotations
 
+import logging
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import replace
@@ -37,6 +38,8 @@ from .config import TrackerConfig
 from .markers.pupil_prior import HISTORY, PupilPrior
 from .pipeline import FrameDetection, Tracker
 from .result import PointObs, TrackResult
+
+log = logging.getLogger(__name__)
 
 
 #: frames the prior is primed on: its window
@@ -155,7 +158,12 @@ class TwoWaySmoother:
         return back
 
     def push(self, tag: Any, raw: TrackResult) -> list[tuple[Any, TrackResult]]:
-        self._buf.append((tag, raw, self._forward.process(raw)))
+        try:
+            fwd = self._forward.process(raw)
+        except Exception:  # noqa: BLE001 - as Tracker.post_process: a processing bug must not stop tracking
+            log.exception("post-processing failed on a %s frame; keeping the raw result", raw.state)
+            fwd = raw
+        self._buf.append((tag, raw, fwd))
         if len(self._buf) >= self.chunk + self.margin:
             return self._emit(self.chunk)
         return []
@@ -168,7 +176,14 @@ class TwoWaySmoother:
         out: list[tuple[Any, TrackResult]] = [None] * n  # type: ignore[list-item]
         for k in range(len(self._buf) - 1, -1, -1):
             tag, raw, fwd = self._buf[k]
-            back = backward.process(replace(raw, t=-raw.t))
+            try:
+                back = backward.process(replace(raw, t=-raw.t))
+            except Exception:  # noqa: BLE001 - the forward results of the rest, the buffer still trimmed
+                log.exception("backward post-processing failed; the forward results stand for %d frames",
+                              min(k + 1, n))
+                for j in range(min(k + 1, n)):
+                    out[j] = (self._buf[j][0], self._buf[j][2])
+                break
             if k < n:
                 res = _mean_result(fwd, back)
                 if raw.mask is not None:  # marker mode's mask (the post-processors build new results)
