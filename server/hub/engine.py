@@ -102,13 +102,15 @@ class TrackingEngine:
         loop = asyncio.get_running_loop()
         self.tracker = await loop.run_in_executor(self._executor, self._factory)
         if self.lookahead > 0:
-            from server.tracking.lookahead import LookaheadTracker
-
             try:
-                self._ahead = LookaheadTracker(self.tracker, self.lookahead)  # type: ignore[arg-type]
-            except (AttributeError, ValueError) as exc:
-                log.warning("look-ahead off: %s", exc if isinstance(exc, ValueError)
-                            else f"the {type(self.tracker).__name__} tracker has no two-way smoothing")
+                from server.tracking.lookahead import LookaheadTracker
+                from server.tracking.pipeline import Tracker
+
+                if not isinstance(self.tracker, Tracker):
+                    raise ValueError(f"the {type(self.tracker).__name__} tracker has no two-way smoothing")
+                self._ahead = LookaheadTracker(self.tracker, self.lookahead)
+            except (ImportError, ValueError) as exc:  # no pipeline, another tracker, or no post-processor
+                log.warning("look-ahead off: %s", exc)
                 self.lookahead = 0
 
     def _timed(self, fn: Callable[..., Any], *args: Any) -> Any:
