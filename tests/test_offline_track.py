@@ -74,6 +74,30 @@ def test_causal_is_the_live_trackers_output(marker_folder, tmp_path: Path, capsy
     assert _rows(dest) == _live(frames)
 
 
+def test_lookahead_is_the_live_servers_look_ahead(marker_folder, tmp_path: Path, capsys) -> None:
+    from server.tracking.lookahead import LookaheadTracker
+
+    folder, frames = marker_folder
+    dest = tmp_path / "late.jsonl"
+    annotated = tmp_path / "late.annotated.mp4"
+    assert main(["track", str(folder), "--out", str(dest), "--mode", "markers", "--markers", "blue",
+                 "--lookahead", "2", "--annotate", "--quiet"]) == 0
+    assert "live with a 2-frame look-ahead" in capsys.readouterr().err
+    ahead = LookaheadTracker(Tracker(TrackerConfig(mode="markers", markers="blue")), 2)
+    got = []
+    for i, f in enumerate(frames):
+        got += ahead.push(i, f, i / 30.0)
+    want = [json.loads(json.dumps(result_row(i, r), separators=(",", ":"))) for i, r in got + ahead.flush()]
+    assert _rows(dest) == want
+    assert _rows(dest) != _live(frames)                          # not the causal tracking
+    cap = cv2.VideoCapture(str(annotated))
+    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == FRAMES      # every frame drawn
+    cap.release()
+    with pytest.raises(SystemExit) as exc:                       # out of range: a usage error
+        main(["track", str(folder), "--out", str(dest), "--lookahead", "31"])
+    assert exc.value.code == 2 and "expected 0..30 frames" in capsys.readouterr().err
+
+
 def test_offline_track_is_the_offline_run(marker_folder, tmp_path: Path, capsys) -> None:
     folder, frames = marker_folder
     dest = tmp_path / "two.jsonl"

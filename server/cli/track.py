@@ -11,7 +11,8 @@ ending in .jsonl); ``--annotate`` also writes ``<stem>.annotated.mp4`` beside it
 Offline tracking looks ahead (:mod:`server.tracking.offline`; every frame is still detected
 once): the post-processing runs forwards and backwards in time and the two are averaged (no
 smoothing lag), and in marker mode the marker pupil prior is primed on each input's first 300
-frames.  ``--causal`` tracks exactly as the live server does.
+frames.  ``--causal`` tracks exactly as the live server does, ``--lookahead N`` as the live
+server does with ``--lookahead N``.
 """
 
 from __future__ import annotations
@@ -212,7 +213,8 @@ def causal(args: argparse.Namespace) -> bool:
 def _results(inp: Path, src: FrameSource, args: argparse.Namespace, progress: bool
              ) -> tuple[Iterator[tuple[int, np.ndarray | None, bool, TrackResult]], str]:
     """(index, frame, readable, result) for every frame, in order, and what offline tracking did
-    ("" with ``--causal``: one tracker frame by frame, exactly as live).  Offline (the default,
+    ("" with ``--causal``: one tracker frame by frame, exactly as live; ``--lookahead N``: as live
+    with that look-ahead, ``frame`` None).  Offline (the default,
     :class:`~server.tracking.offline.OfflineRun`): the post-processing run both ways, and in
     marker mode the pupil prior primed on the first 300 frames; the results then come in chunks,
     with ``frame`` None (the frames are not kept: ``readable`` says whether there was one)."""
@@ -221,11 +223,24 @@ def _results(inp: Path, src: FrameSource, args: argparse.Namespace, progress: bo
         return iter(()), ""
     profile = _sample_profile(inp, args, first[2]) if args.sample is not None and first[2] is not None else None
     frames = itertools.chain([first], src.frames)
-    if causal(args):
+    lookahead = int(getattr(args, "lookahead", 0) or 0)
+    if causal(args) or lookahead:
         tracker = make_tracker(args)
         if profile is not None:
             tracker.set_marker_profile(profile)
-        return ((i, frame, frame is not None, tracker.process(frame, t)) for i, t, frame in frames), ""
+        if not lookahead:
+            return ((i, frame, frame is not None, tracker.process(frame, t)) for i, t, frame in frames), ""
+        from server.tracking.lookahead import LookaheadTracker
+
+        ahead = LookaheadTracker(tracker, lookahead)
+
+        def late() -> Iterator[tuple[int, np.ndarray | None, bool, TrackResult]]:
+            for i, t, frame in frames:
+                for (j, readable), result in ahead.push((i, frame is not None), frame, t):
+                    yield j, None, readable, result
+            for (j, readable), result in ahead.flush():
+                yield j, None, readable, result
+        return late(), f"live with a {lookahead}-frame look-ahead"
     from server.tracking.offline import PRIME_FRAMES, OfflineRun
 
     bar = None
@@ -296,6 +311,18 @@ def track_one(inp: Path, dest: Path, args: argparse.Namespace, progress: bool) -
     return summary
 
 
+def _lookahead(text: str) -> int:
+    from server.tracking.lookahead import MAX_LOOKAHEAD
+
+    try:
+        n = int(text)
+    except ValueError:
+        n = -1
+    if not 0 <= n <= MAX_LOOKAHEAD:
+        raise argparse.ArgumentTypeError(f"expected 0..{MAX_LOOKAHEAD} frames, got {text!r}")
+    return n
+
+
 def _xy(text: str) -> tuple[int, int]:
     try:
         x, y = (int(v) for v in text.split(","))
@@ -325,6 +352,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(default, offline: the post-processing also runs backwards in time and the two "
                              "are averaged, so smoothing does not lag; in marker mode the pupil prior is first "
                              "primed on the input's first 300 frames)")
+    parser.add_argument("--lookahead", type=_lookahead, default=0, metavar="N",
+                        help="track exactly as the live server does with --lookahead N (1-30): each frame "
+                             "N frames late, its post-processing run both ways; implies --causal (no marker "
+                             "prior priming)")
     parser.add_argument("--haar-every", type=_positive_int, default=None, metavar="N",
                         help="face tracker: Haar on every N-th frame, the box carried by the face's "
                              "measured shift in between (default 1: Haar on every frame)")
