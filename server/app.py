@@ -100,6 +100,9 @@ class Server:
         self._frame_event = asyncio.Event()
         #: the source ended or was lost: publish what a look-ahead holds back
         self._flush_pending = False
+        #: tracking + publishing one frame, and publishing the held-back ones, one at a time (a
+        #: ``record_stop`` flushes from a control request: the frames must stay in order)
+        self._publish_lock = asyncio.Lock()
         self._tasks: list[asyncio.Task[Any]] = []
         self._stopped = False
         self._track_fail_logged = 0.0
@@ -174,6 +177,7 @@ class Server:
         self.hub = Hub(settings, self.engine, recorder=recorder,
                        preview=PreviewEncoder(settings.preview_quality), tracker_name=tracker_name)
         self.hub.set_source_info(source.description, width, height, source.fps or settings.fps)
+        self.hub.flush_held = self._publish_held
 
         self.ws = WebSocketTransport(self.hub, settings)
         self.udp = UdpTransport(self.hub, settings)
@@ -246,6 +250,10 @@ class Server:
                 await self._publish_held()
 
     async def _track_item(self, item: Captured) -> None:
+        async with self._publish_lock:
+            await self._track_and_publish(item)
+
+    async def _track_and_publish(self, item: Captured) -> None:
         engine, hub = self.engine, self.hub
         assert engine is not None and hub is not None
         if item.pretracked is not None:  # a replayed take: frames are tracked already
@@ -272,18 +280,20 @@ class Server:
             hub.publish(result, captured)
 
     async def _publish_held(self) -> None:
+        """Publish what the look-ahead holds back (the source ended or was lost, or a take stops)."""
         engine, hub = self.engine, self.hub
         assert engine is not None and hub is not None
-        try:
-            ready = await engine.flush()
-        except asyncio.CancelledError:
-            raise
-        except Exception as exc:
-            log.error("publishing the look-ahead's held-back frames failed", exc_info=True)
-            hub.on_track_error(exc)
-            return
-        for captured, result in ready:
-            hub.publish(result, captured)
+        async with self._publish_lock:
+            try:
+                ready = await engine.flush()
+            except asyncio.CancelledError:
+                raise
+            except Exception as exc:
+                log.error("publishing the look-ahead's held-back frames failed", exc_info=True)
+                hub.on_track_error(exc)
+                return
+            for captured, result in ready:
+                hub.publish(result, captured)
 
     async def _tick_loop(self) -> None:
         assert self.hub is not None

@@ -105,3 +105,44 @@ def test_lookahead_setting_is_validated() -> None:
     assert load_settings({"lookahead": 30}).lookahead == 30
     with pytest.raises(Exception, match="lookahead"):
         load_settings({"lookahead": 31})
+
+
+def test_a_take_holds_the_frames_captured_between_start_and_stop() -> None:
+    # with a look-ahead the frames published after record_start were captured before it (they
+    # are left out), and the frames captured up to record_stop are still held back (they are
+    # published into the take before it closes)
+    from protocol.codec import decode
+    from server.hub.testing import FakeRecorder
+
+    seen: dict[str, Any] = {}
+
+    class Checking(FakeRecorder):
+        def stop(self) -> dict[str, Any]:
+            seen["pending"] = server.engine.pending
+            seen["last_seq"] = server.hub.seq
+            return super().stop()
+
+    recorder = Checking()
+
+    async def main() -> None:
+        nonlocal server
+        async with running_server(source=FakeSource(fps=30.0, live=True), recorder=recorder, lookahead=4) as srv:
+            server = srv
+            ws = await _subscribe(srv)
+            await recv_until(ws, lambda m: m["type"] == "frame" and m["seq"] >= 8, 20.0)
+            await ws.send(pk({"v": V, "type": "control", "id": 1, "op": "record_start", "args": {}}))
+            await recv_until(ws, lambda m: m["type"] == "ack" and m["id"] == 1, 10.0)
+            since = srv.hub._record_since_us
+            await recv_until(ws, lambda m: m["type"] == "frame" and m["seq"] >= 30, 20.0)
+            await ws.send(pk({"v": V, "type": "control", "id": 2, "op": "record_stop", "args": {}}))
+            ack = await recv_until(ws, lambda m: m["type"] == "ack" and m["id"] == 2, 10.0)
+            frames = [decode(b, max_size=1 << 20) for b in recorder.frames]
+            assert ack["result"]["frames"] == len(frames) >= 10
+            assert all(f.t_cap >= since for f in frames)                    # none from before the start
+            seqs = [f.seq for f in frames]
+            assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))         # consecutive
+            assert seen["pending"] == 0 and seqs[-1] == seen["last_seq"]    # nothing held back at the stop
+            await ws.close()
+
+    server: Any = None
+    asyncio.run(main())

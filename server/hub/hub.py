@@ -190,6 +190,12 @@ class Hub:
         #: loaded lazily, None until then or when it cannot be loaded
         self._marker_profile: Any = None
         self._tasks: set[asyncio.Task[Any]] = set()
+        #: publishes what a look-ahead holds back, in order with the tracking (set by the server);
+        #: ``record_stop`` calls it so a take ends with the frames captured up to the stop
+        self.flush_held: Callable[[], Awaitable[None]] | None = None
+        #: capture time (µs) from which a take records: with a look-ahead, frames captured before
+        #: ``record_start`` are still published after it
+        self._record_since_us = 0
         self._listeners: list[Callable[[str], None]] = []
         self._ops: dict[str, Callable[[dict[str, Any], Peer], Awaitable[dict[str, Any]]]] = {
             "set_option": self._op_set_option,
@@ -380,7 +386,7 @@ class Hub:
         st = self.stats
         st.fanout_ms = ms if st.frames == 1 else st.fanout_ms + 0.05 * (ms - st.fanout_ms)
         st.fanout_max_ms = max(st.fanout_max_ms, ms)
-        if self.recorder is not None and self.recorder.recording:
+        if self.recorder is not None and self.recorder.recording and captured.t_cap >= self._record_since_us:
             try:
                 self.recorder.write(data, frame)
                 if self.settings.record_video:
@@ -639,12 +645,16 @@ class Hub:
         if self.recorder is None:
             raise OpFailed("recording is not available in this build (no takes engine is installed)")
         take = self.recorder.start(a.name or None)
+        # with a look-ahead the frames published next were captured before this moment
+        self._record_since_us = now_us() if self.engine.lookahead else 0
         self.broadcast_state()
         return {"take": str(take)[:512]}
 
     async def _op_record_stop(self, args: dict[str, Any], peer: Peer) -> dict[str, Any]:
         if self.recorder is None:
             raise OpFailed("recording is not available in this build (no takes engine is installed)")
+        if self.flush_held is not None and self.engine.lookahead and self.recorder.recording:
+            await self.flush_held()  # the frames captured up to now, held by the look-ahead, into the take
         out = dict(self.recorder.stop())
         self.broadcast_state()
         return {"take": str(out.get("take", ""))[:512], "frames": int(out.get("frames", 0)),
