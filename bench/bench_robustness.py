@@ -140,12 +140,7 @@ def run_task(shared: Path, mode: str, markers: str, tname: str, clip: str,
 
         ahead = LookaheadTracker(Tracker(cfg), lookahead)
         tracker = ahead.tracker
-
-        def live_ahead():
-            for i, ts, img in fed():
-                yield from ahead.push(i, img, ts)
-            yield from ahead.flush()
-        results = live_ahead()
+        results = ahead.run((i, img, ts) for i, ts, img in fed())
     elif causal:
         tracker = Tracker(cfg)
         results = ((i, tracker.process(img, ts)) for i, ts, img in fed())
@@ -315,8 +310,10 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, FileNotFoundError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    if not 0 <= a.lookahead <= 30:
-        print("error: --lookahead must be 0..30 frames", file=sys.stderr)
+    from server.tracking.lookahead import MAX_LOOKAHEAD
+
+    if not 0 <= a.lookahead <= MAX_LOOKAHEAD:
+        print(f"error: --lookahead must be 0..{MAX_LOOKAHEAD} frames", file=sys.stderr)
         return 2
     if a.max_frames is not None and a.max_frames < 10:
         print("error: --max-frames must be >= 10 (the scorer needs 10 paired frames for r)", file=sys.stderr)

@@ -2,7 +2,7 @@
 
 The lag itself is measured on hand-built raw results (exact geometry, no pixels) through the
 same fixed-lag smoother (``TwoWaySmoother(chunk=1, margin=N)``); the tracker's mechanics (order,
-delay, flush, reset, the tracker's own options and neutral) on the synthetic actor's frames.
+delay, flush, the tracker's own options and neutral) on the synthetic actor's frames.
 """
 
 from __future__ import annotations
@@ -69,6 +69,8 @@ def test_results_come_late_in_order_and_the_flush_returns_the_rest(frames) -> No
     assert [r.t for _, r in got] == pytest.approx([i / 30.0 for i in range(FRAMES)])
     assert sum(r.state == "tracking" for _, r in got) >= FRAMES - 2
     assert all(r.channels for _, r in got if r.state == "tracking")
+    again = LookaheadTracker(Tracker(TrackerConfig()), 3).run((("frame", i), f, i / 30.0) for i, f in enumerate(frames))
+    assert [(tag, r.points) for tag, r in again] == [(tag, r.points) for tag, r in got]   # run = push + flush
 
 
 def test_the_trackers_own_options_drive_both_runs(frames) -> None:
@@ -80,10 +82,8 @@ def test_the_trackers_own_options_drive_both_runs(frames) -> None:
     tracker = Tracker(TrackerConfig())
     ahead = LookaheadTracker(tracker, 2)
     assert tracker.set_option("smoothing", "none") == "none"
-    got = []
-    for i, f in enumerate(frames):
-        got += ahead.push(i, f, i / 30.0)
-    got += ahead.flush()
+    got = list(ahead.run((i, f, i / 30.0) for i, f in enumerate(frames)))
+    assert len(got) == len(want)
     for (_, r), w in zip(got, want):
         assert set(r.points) == set(w.points)
         for name, p in r.points.items():
@@ -97,10 +97,8 @@ def _channels(frames, calibrate: bool, lookahead: int) -> list[dict]:
         tracker.calibrate_neutral(10)
     if ahead is None:
         return [tracker.process(f, i / 30.0).channels for i, f in enumerate(frames)]
-    got = []
-    for i, f in enumerate(frames):
-        got += ahead.push(i, f, i / 30.0)
-    return [r.channels for _, r in got + ahead.flush()]
+    got = list(ahead.run((i, f, i / 30.0) for i, f in enumerate(frames)))
+    return [r.channels for _, r in got]
 
 
 def test_a_neutral_calibrated_on_the_tracker_holds_in_the_look_ahead(frames) -> None:
@@ -129,24 +127,12 @@ def test_head_scale_is_relative_to_the_streams_first_face_in_both_runs() -> None
     causal = Tracker(TrackerConfig())
     want = [causal.process(f, i / 30.0).channels.get("head_scale") for i, f in enumerate(frames)]
     ahead = LookaheadTracker(Tracker(TrackerConfig()), 3)
-    got = []
-    for i, f in enumerate(frames):
-        got += ahead.push(i, f, i / 30.0)
-    got = [r.channels.get("head_scale") for _, r in got + ahead.flush()]
+    got = list(ahead.run((i, f, i / 30.0) for i, f in enumerate(frames)))
+    got = [r.channels.get("head_scale") for _, r in got]
     assert got[0] == pytest.approx(1.0, abs=1e-6)
     late = [(g, w) for g, w in zip(got[120:], want[120:]) if g is not None and w is not None]
     assert len(late) >= 20 and min(w for _, w in late) > 1.1              # the head came closer
     assert max(abs(g - w) for g, w in late) < 0.02, late
-
-
-def test_reset_drops_the_held_frames_and_says_how_many(frames) -> None:
-    ahead = LookaheadTracker(Tracker(TrackerConfig()), 4)
-    for i, f in enumerate(frames[:6]):
-        ahead.push(i, f, i / 30.0)
-    assert ahead.pending == 4
-    assert ahead.reset() == 4
-    assert ahead.pending == 0 and ahead.flush() == []
-    assert ahead.push(0, frames[0], 10.0) == []              # tracking again from an empty buffer
 
 
 @pytest.mark.parametrize("n", [0, -1, MAX_LOOKAHEAD + 1])
@@ -169,9 +155,7 @@ def test_lp_d0_with_three_frames_of_look_ahead_reads_as_offline(shared_data: Pat
     causal = Tracker(TrackerConfig())
     live = clip.r((i, causal.process(f, i / fps)) for i, f in enumerate(frames))
     ahead = LookaheadTracker(Tracker(TrackerConfig()), 3)
-    got = []
-    for i, f in enumerate(frames):
-        got += ahead.push(i, f, i / fps)
-    late = clip.r(got + ahead.flush())
+    got = list(ahead.run((i, f, i / fps) for i, f in enumerate(frames)))
+    late = clip.r(got)
     assert late["mouth_open"] >= 0.98 and late["brow"] >= 0.85, (live, late)
     assert late["mouth_open"] > live["mouth_open"] and late["brow"] > live["brow"], (live, late)

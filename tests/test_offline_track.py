@@ -84,10 +84,8 @@ def test_lookahead_is_the_live_servers_look_ahead(marker_folder, tmp_path: Path,
                  "--lookahead", "2", "--annotate", "--quiet"]) == 0
     assert "live with a 2-frame look-ahead" in capsys.readouterr().err
     ahead = LookaheadTracker(Tracker(TrackerConfig(mode="markers", markers="blue")), 2)
-    got = []
-    for i, f in enumerate(frames):
-        got += ahead.push(i, f, i / 30.0)
-    want = [json.loads(json.dumps(result_row(i, r), separators=(",", ":"))) for i, r in got + ahead.flush()]
+    got = ahead.run((i, f, i / 30.0) for i, f in enumerate(frames))
+    want = [json.loads(json.dumps(result_row(i, r), separators=(",", ":"))) for i, r in got]
     assert _rows(dest) == want
     assert _rows(dest) != _live(frames)                          # not the causal tracking
     cap = cv2.VideoCapture(str(annotated))

@@ -232,15 +232,9 @@ def _results(inp: Path, src: FrameSource, args: argparse.Namespace, progress: bo
             return ((i, frame, frame is not None, tracker.process(frame, t)) for i, t, frame in frames), ""
         from server.tracking.lookahead import LookaheadTracker
 
-        ahead = LookaheadTracker(tracker, lookahead)
-
-        def late() -> Iterator[tuple[int, np.ndarray | None, bool, TrackResult]]:
-            for i, t, frame in frames:
-                for (j, readable), result in ahead.push((i, frame is not None), frame, t):
-                    yield j, None, readable, result
-            for (j, readable), result in ahead.flush():
-                yield j, None, readable, result
-        return late(), f"live with a {lookahead}-frame look-ahead"
+        late = LookaheadTracker(tracker, lookahead).run(((i, frame is not None), frame, t) for i, t, frame in frames)
+        return ((i, None, readable, result) for (i, readable), result in late), \
+            f"live with a {lookahead}-frame look-ahead"
     from server.tracking.offline import PRIME_FRAMES, OfflineRun
 
     bar = None

@@ -6,7 +6,7 @@ second post-processor run backwards in time (:class:`~server.tracking.offline.Tw
 which cancels the lag.  Live, the same works with a few frames of delay: when frame t + N has
 been detected, frame t is published as the mean of the forward post-processor's result for it and
 a backward run from t + N down to t (a fresh post-processor, so N + 1 extra post-processings per
-frame, about 0.4 ms each).  Measured on the development clips (``docs/tracking.md``,
+frame: about 1.5-2 ms a frame at N = 3, ``bench/bench_tracking.py --lookahead 3``).  Measured on the development clips (``docs/tracking.md``,
 "Look-ahead"), N = 3 already gives what the offline two-way smoothing gives.
 
 :class:`LookaheadTracker` wraps a :class:`~server.tracking.pipeline.Tracker`: the tracker
@@ -19,6 +19,7 @@ Frames in, results out: no sockets, no threads, no camera.
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Iterator
 from typing import Any
 
 import numpy as np
@@ -36,9 +37,8 @@ class LookaheadTracker:
 
     :meth:`push` tracks one frame and returns the (tag, result) pairs that are ready (none for
     the first ``frames`` frames, then one each); :meth:`flush` returns the held-back ones (a
-    source that ended or was lost: nothing is dropped); :meth:`reset` forgets them with the
-    tracker's state and returns how many were dropped.  The tracker needs its post-processor
-    (``postprocess=True``, the default)."""
+    source that ended or was lost: nothing is dropped); :meth:`run` does both over a whole
+    input.  The tracker needs its post-processor (``postprocess=True``, the default)."""
 
     def __init__(self, tracker: Tracker, frames: int) -> None:
         if not 1 <= frames <= MAX_LOOKAHEAD:
@@ -62,9 +62,8 @@ class LookaheadTracker:
         """Every held-back result, oldest first (the backward run then starts at the newest frame)."""
         return self._smoother.flush()
 
-    def reset(self) -> int:
-        """Forget the tracked face, all temporal state and the held-back frames; returns their count."""
-        dropped = self.pending
-        self.tracker.reset()
-        self._smoother = TwoWaySmoother(self.tracker.config, chunk=1, margin=self.frames, forward=self.tracker.post)
-        return dropped
+    def run(self, frames: Iterable[tuple[Any, np.ndarray | None, float]]) -> Iterator[tuple[Any, TrackResult]]:
+        """Every (tag, result) of ``frames`` ((tag, frame, t s) in order), then the flush: a whole input."""
+        for tag, frame, t in frames:
+            yield from self.push(tag, frame, t)
+        yield from self.flush()
