@@ -75,7 +75,8 @@ def test_results_come_late_in_order_and_the_flush_returns_the_rest(frames) -> No
 
 def test_the_trackers_own_options_drive_both_runs(frames) -> None:
     # smoothing off on the tracker: the forward run is its post-processor, and the backward runs
-    # start from its options, so the look-ahead gives exactly the causal unsmoothed points
+    # start from its options, so the look-ahead gives exactly the causal unsmoothed points (the
+    # measured ones: a point fixation holds is held from the past forwards, from the future backwards)
     causal = Tracker(TrackerConfig())
     causal.set_option("smoothing", "none")
     want = [causal.process(f, i / 30.0) for i, f in enumerate(frames)]
@@ -84,10 +85,14 @@ def test_the_trackers_own_options_drive_both_runs(frames) -> None:
     assert tracker.set_option("smoothing", "none") == "none"
     got = list(ahead.run((i, f, i / 30.0) for i, f in enumerate(frames)))
     assert len(got) == len(want)
+    compared = 0
     for (_, r), w in zip(got, want):
         assert set(r.points) == set(w.points)
         for name, p in r.points.items():
-            assert (p.x, p.y) == pytest.approx((w.points[name].x, w.points[name].y), abs=1e-6)
+            if w.points[name].valid:
+                compared += 1
+                assert (p.x, p.y) == pytest.approx((w.points[name].x, w.points[name].y), abs=1e-6)
+    assert compared > 0.9 * sum(len(w.points) for w in want)
 
 
 def _channels(frames, calibrate: bool, lookahead: int) -> list[dict]:

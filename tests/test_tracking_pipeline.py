@@ -153,3 +153,39 @@ def test_set_option_reaches_the_post_processor_and_validates() -> None:
         tracker.set_option("warp", 1)
     with pytest.raises(ValueError, match="invalid value"):
         tracker.set_option("smoothing", "sideways")
+
+
+@pytest.mark.parametrize("mode", ["markerless", "markers"])
+def test_an_eye_the_detector_does_not_vouch_for_is_held(actor: SyntheticActor, mode: str,
+                                                         monkeypatch: pytest.MonkeyPatch) -> None:
+    """A pupil the detector does not vouch for (``EyeObs.valid`` False: a closed eye, the weaker
+    eye of an inconsistent pair) reaches the post-processor as not valid, which holds the last
+    pupil instead of following the detection; marker mode's pupils go to the brow-marker prior
+    as they are (holding them there cost r brow and mouth_wide on the robustness bench)."""
+    from server.tracking.pupils import EyeObs, PupilDetector
+
+    real = PupilDetector.detect_pair
+    wild = {"on": False}
+
+    def detect_pair(self, gray, rois, box):  # type: ignore[no-untyped-def]
+        out = real(self, gray, rois, box)
+        e = out["l"]
+        if wild["on"] and e.pupil is not None:  # 30 px off, not vouched for
+            out["l"] = EyeObs((e.pupil[0], e.pupil[1] - 30.0), e.conf, valid=False)
+        return out
+
+    monkeypatch.setattr(PupilDetector, "detect_pair", detect_pair)
+    raw, post = Tracker(TrackerConfig(mode=mode, postprocess=False)), Tracker(TrackerConfig(mode=mode))
+    for i in range(12):
+        img, truth = actor.render(i)
+        wild["on"] = i >= 10
+        r, p = raw.process(img, i / actor.fps), post.process(img, i / actor.fps)
+        if i == 9:
+            before = (p.points["pupil_l"].x, p.points["pupil_l"].y)
+    rl, pl = r.points["pupil_l"], p.points["pupil_l"]
+    if mode == "markerless":
+        assert not rl.valid
+        assert not pl.valid and abs(pl.y - before[1]) < 2.0, (pl, before)  # held, not 30 px up
+    else:
+        assert rl.valid  # the prior, not the fixation, judges marker mode's pupils
+

@@ -106,9 +106,12 @@ def test_closed_eye_gets_a_low_confidence() -> None:
     for _ in range(15):
         open_ = det.detect_pair(_face(truth), rois, BOX)
     assert min(open_["r"].conf, open_["l"].conf) > 0.5
+    assert open_["r"].valid and open_["l"].valid
     shut = det.detect_pair(_face(truth, closed=("r",)), rois, BOX)
     assert shut["r"].conf < 0.2, shut["r"]
     assert shut["l"].conf > 0.5
+    # the detector does not vouch for the closed eye (the post-processor holds it), only for the open one
+    assert not shut["r"].valid and shut["l"].valid
     # the eye opens again: found where it was
     again = det.detect_pair(_face(truth), rois, BOX)
     ipd = truth["l"][0] - truth["r"][0]

@@ -203,7 +203,9 @@ class Tracker:
         pupils = d.pupils if markers_on else d.points
         for side, eye in self.pupils.detect_pair(gray, rois, box).items():
             if eye.pupil is not None:
-                pupils[f"pupil_{side}"] = PointObs(eye.pupil[0], eye.pupil[1], eye.conf)
+                # marker mode: the prior checks the pupils against the brow markers (holding the
+                # eyes the detector does not vouch for cost its brow and mouth_wide)
+                pupils[f"pupil_{side}"] = PointObs(eye.pupil[0], eye.pupil[1], eye.conf, eye.valid or markers_on)
         if not markers_on:
             # eye corners: head-fixed (long-term eye centre in the face frame), never the pupil's;
             # the brow detector reads them (marker mode: in finish, from the checked pupils)

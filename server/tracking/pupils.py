@@ -162,6 +162,11 @@ class EyeObs:
     inner: tuple[float, float] | None = None   # corner on the nose side
     outer: tuple[float, float] | None = None
     corner_conf: float = 0.0
+    #: the detector vouches for the pupil: False when it lowered the confidence (an eye rated
+    #: below OPEN_FRAC of its usual rating, or the weaker eye of an inconsistent pair), so the
+    #: post-processor holds the eye (``PointObs.valid``; marker mode's prior checks the pupils
+    #: against the brow markers instead)
+    valid: bool = True
 
 
 @dataclass(slots=True)
@@ -451,8 +456,9 @@ class PupilDetector:
             for side, c in cands.items():
                 if c is not None:
                     self._accept(side == "r", c, 0)
-                    out[side] = EyeObs(self._refine(gray, rois[f"eye_{side}"], c, 0),
-                                       c.conf * self._open(side == "r", c, 0))
+                    opened = self._open(side == "r", c, 0)
+                    out[side] = EyeObs(self._refine(gray, rois[f"eye_{side}"], c, 0), c.conf * opened,
+                                       valid=opened >= 1.0)
                     if out[side].conf >= WILD_CONF and bw > 1:
                         self._held_at[side == "r"] = (float(box[0]) + 0.5 * bw, float(box[1]) + 0.5 * float(box[3]))
             return out
@@ -485,6 +491,7 @@ class PupilDetector:
         for side, c, k in (("r", cr, int(i)), ("l", cl, int(j))):
             opened = self._open(side == "r", c, k)
             conf = prior_conf = c.conf * opened
+            vouched = opened >= 1.0
             if ok < PAIR_OK:
                 # one of the two is wild: the one rated lower (relative to its usual rating)
                 # is not the next frame's prior, and loses confidence (the post-processor
@@ -499,12 +506,13 @@ class PupilDetector:
                     prior_conf = conf * ok / PAIR_OK
                     if self._hold_better(side == "r", d[i, j], ipd_ref * bw, roll_ref, box):
                         conf = prior_conf
+                        vouched = False
             if prior_conf >= WILD_CONF:
                 # only an open, consistent eye is the next frame's prior
                 self._accept(side == "r", c, k)
             if conf >= WILD_CONF:
                 self._held_at[side == "r"] = (float(box[0]) + 0.5 * bw, float(box[1]) + 0.5 * float(box[3]))
-            out[side] = EyeObs(self._refine(gray, rois[f"eye_{side}"], c, k), float(conf))
+            out[side] = EyeObs(self._refine(gray, rois[f"eye_{side}"], c, k), float(conf), valid=vouched)
         return out
 
     def _hold_better(self, key: bool, d: np.ndarray, ipd_px: float, roll: float,
