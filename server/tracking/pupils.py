@@ -26,8 +26,10 @@ Per eye ROI (which also holds the brow and, at the top, maybe hair):
    consistent) wins.  A still inconsistent pair lowers the weaker eye's confidence (unless
    the face box moved further since that eye's last confident pupil than the pair misses by:
    a hold would then be further off than the detection), and an
-   eye rated far below its usual rating (closed) gets a low confidence too: the
-   post-processor's fixation holds such an eye;
+   eye rated below half its usual rating (closed) gets a lower confidence too.  An eye
+   whose confidence was lowered at all is not vouched for (``EyeObs.valid`` False): the
+   post-processor's fixation holds it, whatever the confidence (which includes the eye's
+   contrast, so an absolute floor would hold every eye in dim light);
 7. vertical refinement (:func:`refine_pupil`): the output pupil's y is re-rated on the source
    resampled to ``REFINE_PX`` per ROI width (the work image's ~0.02 IPD pixels limited the
    brow raise), and re-rated again from its result when it landed at its grid's edge
