@@ -180,3 +180,56 @@ def test_return_after_an_accepted_glitch_is_accepted_at_once():
     r = pp.process(raw)
     assert r.points["pupil_l"].valid and r.points["pupil_l"].x == pytest.approx(x0 - 0.15 * fw)
     assert pp.stats["returns"] == 1 and pp.stats["jumps"] == 0
+
+
+def _blink(r, names=("pupil_l", "pupil_r"), dx=0.0, dy=0.0):
+    """``r`` with the named pupils moved by (dx, dy) and marked not valid (the detector does not vouch)."""
+    pts = dict(r.points)
+    for n in names:
+        p = pts[n]
+        pts[n] = PointObs(p.x + dx, p.y + dy, p.conf, False)
+    r.points = pts
+    return r
+
+
+@pytest.mark.parametrize("follow", [True, False])
+def test_a_blink_s_held_pupils_follow_the_detections_common_sideways_offset(follow: bool):
+    """Both pupils not vouched for (a blink): held, but with ``blink_gaze`` (the default) the held pair
+    moves sideways by the detections' mean horizontal offset (a saccade made during the blink), while
+    their distance and heights stay held (the detections' own spread and lid-line heights do not enter)."""
+    pp = _pp(blink_gaze=follow)
+    assert ProcessingConfig().blink_gaze  # on by default (the live, causal post-processing)
+    first = pp.process(make_face(t=0.0))
+    l0, r0 = first.points["pupil_l"], first.points["pupil_r"]
+    # both detections 12 px to the image right on average (l +16, r +8), 9 px up onto the lash line
+    raw = _blink(make_face(t=DT), ("pupil_l",), dx=16.0, dy=-9.0)
+    raw = _blink(raw, ("pupil_r",), dx=8.0, dy=-9.0)
+    r = pp.process(raw)
+    pl, pr = r.points["pupil_l"], r.points["pupil_r"]
+    assert not pl.valid and not pr.valid  # held
+    shift = 12.0 if follow else 0.0
+    assert pl.x == pytest.approx(l0.x + shift) and pr.x == pytest.approx(r0.x + shift)
+    assert pl.y == pytest.approx(l0.y) and pr.y == pytest.approx(r0.y)  # heights held
+    assert pl.x - pr.x == pytest.approx(l0.x - r0.x)  # the pupil distance held
+
+
+def test_one_unvouched_pupil_is_held_where_it_was():
+    """Only one pupil not vouched for (the weaker eye of an inconsistent pair): a plain hold."""
+    pp = _pp()
+    l0 = pp.process(make_face(t=0.0)).points["pupil_l"]
+    r = pp.process(_blink(make_face(t=DT), ("pupil_l",), dx=15.0, dy=-9.0))
+    assert not r.points["pupil_l"].valid and r.points["pupil_l"].x == pytest.approx(l0.x)
+    assert r.points["pupil_r"].valid
+
+
+def test_two_way_smoothing_holds_a_blink_s_pupils():
+    """The offline / look-ahead smoother turns ``blink_gaze`` off on its post-processors (it fills a
+    blink from both sides, which measured better than following the blink's detections)."""
+    from server.tracking.config import TrackerConfig
+    from server.tracking.offline import TwoWaySmoother
+
+    sm = TwoWaySmoother(TrackerConfig(), chunk=1, margin=2)
+    assert sm._forward.config.blink_gaze is False and sm._backward().config.blink_gaze is False
+    live = PostProcessor()
+    TwoWaySmoother(TrackerConfig(), chunk=1, margin=2, forward=live)  # --lookahead: the tracker's own
+    assert live.config.blink_gaze is False

@@ -131,7 +131,9 @@ class TwoWaySmoother:
 
     ``forward``: the forward post-processor (default: a new one from ``config``), e.g. a live
     tracker's own, so that its options and neutral (``set_option``, ``calibrate_neutral``) are
-    the ones used; each backward run starts from a copy of its options and neutral."""
+    the ones used; each backward run starts from a copy of its options and neutral.  The option
+    ``blink_gaze`` is turned off on it (a blink's held pupils are filled from both sides here;
+    following the blink's detections sideways helps the causal post-processing only)."""
 
     def __init__(self, config: TrackerConfig, chunk: int = SMOOTH_CHUNK, margin: int = SMOOTH_MARGIN,
                  forward: Any | None = None) -> None:
@@ -143,6 +145,10 @@ class TwoWaySmoother:
             config.model_copy(update={"postprocess": True}))
         if self._forward is None:
             raise RuntimeError("the post-processor is not available")
+        if getattr(self._forward.config, "blink_gaze", False):
+            # a blink's held pupils are filled from both sides here: following the blink's noisy
+            # detections sideways (the causal default) measured worse two-way (docs/tracking.md)
+            self._forward.set_option("blink_gaze", False)
         self.chunk, self.margin = chunk, margin
         self._buf: list[tuple[Any, TrackResult, TrackResult]] = []  # (tag, raw, forward result)
 

@@ -131,6 +131,14 @@ class ProcessingConfig(BaseModel):
     held_conf: float = Field(0.5, ge=0.0, le=1.0,
                              description="confidence factor of a held point at the start of its hold; it then "
                                          "decays linearly to 0 at the hold limit")
+    blink_gaze: bool = Field(
+        True,
+        description="while both pupils are held because the pupil detector does not vouch for them (a "
+                    "blink, both eyes squeezed), move the held pair sideways by the detections' common "
+                    "horizontal offset from it: the eyes move together, so their mean follows a saccade "
+                    "made during the blink, while the pupil distance and the heights stay held.  On by "
+                    "default, for the causal live post-processing; the offline / --lookahead two-way "
+                    "smoothing turns it off (it fills the gap from both sides, which measured better)")
     # Timestamps.
     max_gap_s: float = Field(1.0, gt=0.0, le=3600.0,
                              description="a timestamp gap larger than this restarts the filters")

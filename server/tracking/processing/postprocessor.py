@@ -50,7 +50,8 @@ _FEATURE_GROUPS = np.array([0 if name.startswith(("pupil", "brow")) else 3 if _M
                             else 1 if name.startswith("mouth") else 2
                             for i, name in enumerate(POINT_NAMES)], dtype=np.int64)
 _LIVE_OPTIONS = {"marker_min_cutoff", "motion_noise_sigmas", "ipd_tau_s",  # read from self.config every frame
-                 "mouth_min_cutoff", "mouth_open_min_cutoff", "brow_min_cutoff"}
+                 "mouth_min_cutoff", "mouth_open_min_cutoff", "brow_min_cutoff", "blink_gaze"}
+_PUPIL_L, _PUPIL_R = _INDEX["pupil_l"], _INDEX["pupil_r"]
 
 
 class PostProcessor:
@@ -223,6 +224,8 @@ class PostProcessor:
         pix: dict[str, tuple[float, float]] = {}
         accept = step.accept.tolist()
         out_xy = smooth.tolist()
+        if self.config.blink_gaze and step.held[_PUPIL_L] and step.held[_PUPIL_R]:
+            _follow_blink_gaze(step.held_xy, xy_l, valid_l)
         held_xy = step.held_xy.tolist() if np.count_nonzero(step.held) else None
         held_conf = step.held_conf.tolist() if held_xy is not None else None
         for i, (name, ok) in enumerate(zip(POINT_NAMES, accept)):
@@ -319,6 +322,23 @@ class PostProcessor:
                            face=None, points={}, channels={name: None for name in CHANNEL_NAMES},
                            markers=list(raw.markers or []), state=state, mode=raw.mode, timings=timings,
                            rois={}, message=message)
+
+
+def _follow_blink_gaze(held_xy: np.ndarray, obs_xy: list[float], valid: list[bool]) -> None:
+    """Both pupils held while the detector still sees both but vouches for neither (a blink): move the
+    held pair (``held_xy``, in place) sideways by the mean horizontal offset of the detections from it.
+
+    The eyes move together, so the mean of the two (individually noisy) detections follows a saccade
+    made during the blink, which a plain hold lags until the eyes open; their difference (the pupil
+    distance, which mouth_wide / mouth_open / roll divide by or measure) and both heights (a closing lid
+    pulls the detections onto the lash line: brow raise) stay held.  ``ProcessingConfig.blink_gaze``."""
+    xl, xr = obs_xy[2 * _PUPIL_L], obs_xy[2 * _PUPIL_R]
+    if valid[_PUPIL_L] or valid[_PUPIL_R] or not (math.isfinite(xl) and math.isfinite(xr)):
+        return  # a pupil held for another reason (missing, an implausible jump): the hold stands
+    dx = 0.5 * ((xl - held_xy[_PUPIL_L, 0]) + (xr - held_xy[_PUPIL_R, 0]))
+    if math.isfinite(dx):
+        held_xy[_PUPIL_L, 0] += dx
+        held_xy[_PUPIL_R, 0] += dx
 
 
 def _make_filter(c: ProcessingConfig) -> PointFilter:
