@@ -223,13 +223,19 @@ def test_one_unvouched_pupil_is_held_where_it_was():
 
 
 def test_two_way_smoothing_holds_a_blink_s_pupils():
-    """The offline / look-ahead smoother turns ``blink_gaze`` off on its post-processors (it fills a
-    blink from both sides, which measured better than following the blink's detections)."""
+    """The offline / look-ahead smoother marks its post-processors ``two_way``, which ignore
+    ``blink_gaze`` (a blink is filled from both sides there, which measured better than following
+    the blink's detections)."""
     from server.tracking.config import TrackerConfig
     from server.tracking.offline import TwoWaySmoother
 
     sm = TwoWaySmoother(TrackerConfig(), chunk=1, margin=2)
-    assert sm._forward.config.blink_gaze is False and sm._backward().config.blink_gaze is False
+    assert sm._forward.two_way and sm._backward().two_way
     live = PostProcessor()
+    assert not live.two_way
     TwoWaySmoother(TrackerConfig(), chunk=1, margin=2, forward=live)  # --lookahead: the tracker's own
-    assert live.config.blink_gaze is False
+    assert live.two_way and live.config.blink_gaze  # the option itself is left as it was
+    pp = PostProcessor(ProcessingConfig(smoothing="none"), two_way=True)
+    first = pp.process(make_face(t=0.0))
+    r = pp.process(_blink(make_face(t=DT), dx=12.0, dy=-9.0))
+    assert not r.points["pupil_l"].valid and r.points["pupil_l"].x == pytest.approx(first.points["pupil_l"].x)

@@ -131,9 +131,10 @@ class TwoWaySmoother:
 
     ``forward``: the forward post-processor (default: a new one from ``config``), e.g. a live
     tracker's own, so that its options and neutral (``set_option``, ``calibrate_neutral``) are
-    the ones used; each backward run starts from a copy of its options and neutral.  The option
-    ``blink_gaze`` is turned off on it (a blink's held pupils are filled from both sides here;
-    following the blink's detections sideways helps the causal post-processing only)."""
+    the ones used; each backward run starts from a copy of its options and neutral.  Both runs
+    are marked ``two_way`` (``PostProcessor.two_way``): their rest cut-offs are scaled by
+    ``two_way_cutoff_scale`` (their mean has no lag, so it can smooth more than a causal run) and
+    ``blink_gaze`` is off (a blink's held pupils are filled from both sides here)."""
 
     def __init__(self, config: TrackerConfig, chunk: int = SMOOTH_CHUNK, margin: int = SMOOTH_MARGIN,
                  forward: Any | None = None) -> None:
@@ -145,10 +146,9 @@ class TwoWaySmoother:
             config.model_copy(update={"postprocess": True}))
         if self._forward is None:
             raise RuntimeError("the post-processor is not available")
-        if getattr(self._forward.config, "blink_gaze", False):
-            # a blink's held pupils are filled from both sides here: following the blink's noisy
-            # detections sideways (the causal default) measured worse two-way (docs/tracking.md)
-            self._forward.set_option("blink_gaze", False)
+        # both runs smooth as one half of a two-way pair: lower rest cut-offs (no lag to trade
+        # against noise), a blink's held pupils filled from both sides (docs/tracking.md)
+        self._forward.two_way = True
         self.chunk, self.margin = chunk, margin
         self._buf: list[tuple[Any, TrackResult, TrackResult]] = []  # (tag, raw, forward result)
 
@@ -160,6 +160,7 @@ class TwoWaySmoother:
         """A fresh post-processor with the forward one's current options and neutral."""
         fwd = self._forward
         back = type(fwd)(fwd.config)
+        back.two_way = True
         back.neutral = None if fwd.neutral is None else replace(fwd.neutral)
         return back
 

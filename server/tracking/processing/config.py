@@ -136,9 +136,18 @@ class ProcessingConfig(BaseModel):
         description="while both pupils are held because the pupil detector does not vouch for them (a "
                     "blink, both eyes squeezed), move the held pair sideways by the detections' common "
                     "horizontal offset from it: the eyes move together, so their mean follows a saccade "
-                    "made during the blink, while the pupil distance and the heights stay held.  On by "
-                    "default, for the causal live post-processing; the offline / --lookahead two-way "
-                    "smoothing turns it off (it fills the gap from both sides, which measured better)")
+                    "made during the blink, while the pupil distance and the heights stay held.  Causal "
+                    "post-processing only: the two-way smoothing of offline track / --lookahead "
+                    "(PostProcessor.two_way) ignores it (it fills the gap from both sides, which measured "
+                    "better)")
+    two_way_cutoff_scale: float = Field(
+        0.5, gt=0.0, le=1.0,
+        description="factor on the rest cut-offs of the rows with a speed term (beta > 0: pupils, brows, eye "
+                    "corners, by default not the mouth, whose mouth_beta is 0) when the post-processor runs in "
+                    "the two-way smoothing of offline track / --lookahead (PostProcessor.two_way): the mean of "
+                    "a forward and a backward run has no lag, so it can smooth more than the causal live run, "
+                    "whose cut-offs trade noise against lag; a fast move still opens those rows' filters, "
+                    "while a constant low-pass (the mouth) would attenuate speech-rate motion")
     # Timestamps.
     max_gap_s: float = Field(1.0, gt=0.0, le=3600.0,
                              description="a timestamp gap larger than this restarts the filters")

@@ -57,8 +57,12 @@ _PUPIL_L, _PUPIL_R = _INDEX["pupil_l"], _INDEX["pupil_r"]
 class PostProcessor:
     """Stateful per-stream post-processing of detector results (one instance per video stream)."""
 
-    def __init__(self, config: ProcessingConfig | None = None) -> None:
+    def __init__(self, config: ProcessingConfig | None = None, two_way: bool = False) -> None:
         self.config = config if config is not None else ProcessingConfig()
+        #: one run of a two-way (forward + backward) smoother (``server.tracking.offline.TwoWaySmoother``):
+        #: the rest cut-offs are scaled by ``two_way_cutoff_scale`` (no lag to trade against noise)
+        #: and ``blink_gaze`` is off (the blink is filled from both sides)
+        self.two_way = bool(two_way)
         self.neutral: Neutral | None = population_neutral()
         self._pix: dict[str, tuple[float, float]] = {}  # last frame's output points (pixels)
         self._relative: dict[str, tuple[float, float]] | None = {}  # ... in face units, built when asked
@@ -224,7 +228,7 @@ class PostProcessor:
         pix: dict[str, tuple[float, float]] = {}
         accept = step.accept.tolist()
         out_xy = smooth.tolist()
-        if self.config.blink_gaze and step.held[_PUPIL_L] and step.held[_PUPIL_R]:
+        if self.config.blink_gaze and not self.two_way and step.held[_PUPIL_L] and step.held[_PUPIL_R]:
             _follow_blink_gaze(step.held_xy, xy_l, valid_l)
         held_xy = step.held_xy.tolist() if np.count_nonzero(step.held) else None
         held_conf = step.held_conf.tolist() if held_xy is not None else None
@@ -289,14 +293,16 @@ class PostProcessor:
 
     def _row_cutoffs(self, raw: TrackResult) -> np.ndarray | None:
         """Per-row One-Euro rest cut-off: the mouth gets ``mouth_min_cutoff``, marker-sourced points
-        ``marker_min_cutoff``; None when every row uses ``min_cutoff``."""
+        ``marker_min_cutoff``; in a two-way run (``two_way``) those of the rows with a speed term
+        (beta > 0) times ``two_way_cutoff_scale``; None when every row uses ``min_cutoff``."""
         markers = raw.markers
         names = frozenset(m.name for m in markers if getattr(m, "name", None)) if markers else frozenset()
         c = self.config
         mouth, brow, vert = c.mouth_min_cutoff, c.brow_min_cutoff, c.mouth_open_min_cutoff
-        if not names and mouth is None and brow is None and vert is None:
+        scale = float(c.two_way_cutoff_scale) if self.two_way else 1.0
+        if not names and mouth is None and brow is None and vert is None and scale == 1.0:
             return None
-        key = (names, c.min_cutoff, mouth, vert, brow, c.marker_min_cutoff)
+        key = (names, c.min_cutoff, mouth, vert, brow, c.marker_min_cutoff, scale)
         if self._cut_key == key:
             return self._cut  # (the filter only reads it)
         cut = np.full(_N, float(c.min_cutoff))
@@ -310,6 +316,11 @@ class PostProcessor:
             i = _INDEX.get(name)
             if i is not None:
                 cut[i] = float(c.marker_min_cutoff)
+        if scale != 1.0:
+            # only rows with a speed term: a fast move opens their filter, so a lower rest cut-off
+            # removes noise at rest; a row without one (the mouth, mouth_beta 0) is a constant
+            # low-pass, and a lower cut-off would attenuate speech-rate motion (docs/tracking.md)
+            cut[_row_beta(c) > 0] *= scale
         self._cut_key, self._cut = key, cut
         return cut
 
