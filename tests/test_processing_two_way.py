@@ -69,3 +69,15 @@ def test_two_way_cutoff_scale_is_validated():
         ProcessingConfig(two_way_cutoff_scale=0.0)
     with pytest.raises(ValueError):
         ProcessingConfig(two_way_cutoff_scale=1.5)
+
+
+def test_the_scale_and_the_speed_gains_are_live_options_of_a_two_way_run():
+    """set_option on a running two-way post-processor changes its cut-offs at once (no stale cache)."""
+    pp = PostProcessor(ProcessingConfig(), two_way=True)
+    raw = make_face(t=0.0, ipd=IPD)
+    before = pp._row_cutoffs(raw).copy()
+    pp.set_option("two_way_cutoff_scale", 0.25)
+    assert np.allclose(pp._row_cutoffs(raw)[~MOUTH], 0.5 * before[~MOUTH])  # 0.5 -> 0.25
+    assert not hasattr(pp._fix, "two_way_cutoff_scale")  # not mistaken for a fixation option
+    pp.set_option("mouth_beta", 2.0)  # the mouth now has a speed term: scaled too
+    assert np.allclose(pp._row_cutoffs(raw)[MOUTH], 0.25 * before[MOUTH])

@@ -50,7 +50,8 @@ _FEATURE_GROUPS = np.array([0 if name.startswith(("pupil", "brow")) else 3 if _M
                             else 1 if name.startswith("mouth") else 2
                             for i, name in enumerate(POINT_NAMES)], dtype=np.int64)
 _LIVE_OPTIONS = {"marker_min_cutoff", "motion_noise_sigmas", "ipd_tau_s",  # read from self.config every frame
-                 "mouth_min_cutoff", "mouth_open_min_cutoff", "brow_min_cutoff", "blink_gaze"}
+                 "mouth_min_cutoff", "mouth_open_min_cutoff", "brow_min_cutoff", "blink_gaze",
+                 "two_way_cutoff_scale"}
 _PUPIL_L, _PUPIL_R = _INDEX["pupil_l"], _INDEX["pupil_r"]
 
 
@@ -302,7 +303,9 @@ class PostProcessor:
         scale = float(c.two_way_cutoff_scale) if self.two_way else 1.0
         if not names and mouth is None and brow is None and vert is None and scale == 1.0:
             return None
-        key = (names, c.min_cutoff, mouth, vert, brow, c.marker_min_cutoff, scale)
+        # (the speed gains decide which rows a two-way run scales)
+        key = (names, c.min_cutoff, mouth, vert, brow, c.marker_min_cutoff, scale,
+               (c.beta, c.pupil_beta, c.mouth_beta) if scale != 1.0 else None)
         if self._cut_key == key:
             return self._cut  # (the filter only reads it)
         cut = np.full(_N, float(c.min_cutoff))
