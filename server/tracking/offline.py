@@ -37,6 +37,7 @@ import numpy as np
 from .config import TrackerConfig
 from .markers.pupil_prior import HISTORY, PupilPrior
 from .pipeline import FrameDetection, Tracker
+from .processing.despike import despike_mouth
 from .result import PointObs, TrackResult
 
 log = logging.getLogger(__name__)
@@ -121,6 +122,12 @@ class TwoWaySmoother:
     forward run's.  A point held over a dropout is then the mean of the last value before it and
     the first after it.
 
+    Before either run, a marker-less mouth point that the detector got wrong for a single frame
+    is taken out (:func:`~server.tracking.processing.despike.despike_mouth`, the median of the
+    mouth's shape over the frame and its two neighbours; ``ProcessingConfig.mouth_despike``).  So
+    the forward run processes each raw result when the next one has come, and a backward run
+    that starts at the newest result takes that one as it is (it lies in the margin).
+
     Streaming: :meth:`push` takes each raw result (``postprocess=False`` tracking, or
     :meth:`Tracker.finish_raw`) with a tag and returns the (tag, result) pairs that are ready,
     oldest first; :meth:`flush` returns the rest.  The backward run restarts every ``chunk`` frames
@@ -150,7 +157,10 @@ class TwoWaySmoother:
         # against noise), a blink's held pupils filled from both sides (docs/tracking.md)
         self._forward.two_way = True
         self.chunk, self.margin = chunk, margin
-        self._buf: list[tuple[Any, TrackResult, TrackResult]] = []  # (tag, raw, forward result)
+        #: [tag, raw, despiked raw, forward result]: the last two are None until the next raw
+        #: result has come (the despike looks one frame ahead) or the buffer is emitted
+        self._buf: list[list[Any]] = []
+        self._recent: deque[TrackResult] = deque(maxlen=3)  # the last raw results (despike's window)
 
     def __len__(self) -> int:
         """Raw results pushed and not yet returned."""
@@ -165,31 +175,52 @@ class TwoWaySmoother:
         return back
 
     def push(self, tag: Any, raw: TrackResult) -> list[tuple[Any, TrackResult]]:
-        try:
-            fwd = self._forward.process(raw)
-        except Exception:  # noqa: BLE001 - as Tracker.post_process: a processing bug must not stop tracking
-            log.exception("post-processing failed on a %s frame; keeping the raw result", raw.state)
-            fwd = raw
-        self._buf.append((tag, raw, fwd))
+        self._recent.append(raw)
+        self._buf.append([tag, raw, None, None])
+        if len(self._buf) >= 2:
+            # the previous frame's neighbours are known now: despike it, run it forward
+            prev = self._recent[-3] if len(self._recent) == 3 else None
+            self._finish(self._buf[-2], prev, raw)
         if len(self._buf) >= self.chunk + self.margin:
             return self._emit(self.chunk)
         return []
 
     def flush(self) -> list[tuple[Any, TrackResult]]:
-        return self._emit(len(self._buf))
+        """Every held-back result; the next pushed result starts a new stream (no despike across)."""
+        out = self._emit(len(self._buf))
+        self._recent.clear()
+        return out
+
+    def _finish(self, entry: list[Any], prev: TrackResult | None, nxt: TrackResult | None) -> None:
+        """``entry``'s despiked raw result (``ProcessingConfig.mouth_despike``) and its forward result."""
+        raw = entry[1]
+        c = self._forward.config
+        clean = despike_mouth(prev, raw, nxt) if c.mouth_despike and c.smoothing != "none" else raw
+        try:
+            fwd = self._forward.process(clean)
+        except Exception:  # noqa: BLE001 - as Tracker.post_process: a processing bug must not stop tracking
+            log.exception("post-processing failed on a %s frame; keeping the raw result", raw.state)
+            fwd = clean
+        entry[2], entry[3] = clean, fwd
 
     def _emit(self, n: int) -> list[tuple[Any, TrackResult]]:
+        if n == len(self._buf) and self._buf and self._buf[-1][3] is None:
+            # the newest frame goes too (a flush, or no margin): no next frame to despike it with
+            prev = self._recent[-2] if len(self._recent) >= 2 else None
+            self._finish(self._buf[-1], prev, None)
         backward = self._backward()
         out: list[tuple[Any, TrackResult]] = [None] * n  # type: ignore[list-item]
         for k in range(len(self._buf) - 1, -1, -1):
-            tag, raw, fwd = self._buf[k]
+            tag, orig, raw, fwd = self._buf[k]
+            if raw is None:  # the newest, still waiting for its next frame: in the margin, as it is
+                raw = orig
             try:
                 back = backward.process(replace(raw, t=-raw.t))
             except Exception:  # noqa: BLE001 - the forward results of the rest, the buffer still trimmed
                 log.exception("backward post-processing failed; the forward results stand for %d frames",
                               min(k + 1, n))
                 for j in range(min(k + 1, n)):
-                    out[j] = (self._buf[j][0], self._buf[j][2])
+                    out[j] = (self._buf[j][0], self._buf[j][3])
                 break
             if k < n:
                 res = _mean_result(fwd, back)

@@ -148,6 +148,13 @@ class ProcessingConfig(BaseModel):
                     "a forward and a backward run has no lag, so it can smooth more than the causal live run, "
                     "whose cut-offs trade noise against lag; a fast move still opens those rows' filters, "
                     "while a constant low-pass (the mouth) would attenuate speech-rate motion")
+    mouth_despike: bool = Field(
+        True,
+        description="offline track and --lookahead only (they know the next frame): each marker-less mouth "
+                    "point's offset from the corners' midpoint is the median over the frame and its two "
+                    "neighbours, so a lip edge the detector gets wrong for a single frame (the chin's flush, "
+                    "the philtrum) is taken out before the smoothing spreads it; a steady change of shape "
+                    "passes unchanged (server/tracking/processing/despike.py); off with smoothing 'none' (the detector's points)")
     # Timestamps.
     max_gap_s: float = Field(1.0, gt=0.0, le=3600.0,
                              description="a timestamp gap larger than this restarts the filters")
