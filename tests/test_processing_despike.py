@@ -14,7 +14,7 @@ import pytest
 
 from server.tracking.config import TrackerConfig
 from server.tracking.offline import TwoWaySmoother
-from server.tracking.processing.despike import MOUTH_POINTS, TOLERANCE_W, despike_mouth
+from server.tracking.processing.despike import MOUTH_POINTS, TOLERANCE_W, despike_brows, despike_mouth
 from server.tracking.processing.testing import make_face
 from server.tracking.result import PointObs
 
@@ -124,3 +124,56 @@ def test_mouth_despike_is_a_live_option_and_smoothing_none_turns_it_off() -> Non
     assert out[4].points["mouth_bottom"].y > out2[4].points["mouth_bottom"].y + 5.0
     raw_out = _run(raws, smoothing="none")
     assert raw_out[4].points["mouth_bottom"].y == pytest.approx(raws[4].points["mouth_bottom"].y)
+
+
+# -- the brows, from the pupils ---------------------------------------------------------------
+
+def _raise(r, side: str = "l") -> float:
+    """Brow mid height above the pupils' midpoint, px (image y down)."""
+    m = 0.5 * (r.points["pupil_l"].y + r.points["pupil_r"].y)
+    return m - r.points[f"brow_{side}_mid"].y
+
+
+def test_a_brow_wrong_for_one_frame_is_brought_back_from_the_pupils() -> None:
+    a, b, c = (make_face(t=i / FPS, brow_l=0.2) for i in range(3))
+    spiked = _moved(b, "brow_l_mid", dy=25.0)                        # onto the eyelid crease
+    out = despike_brows(a, spiked, c)
+    tol = TOLERANCE_W * b.face[2]
+    assert out.points["brow_l_mid"].y == pytest.approx(b.points["brow_l_mid"].y + tol)
+    for name in ("brow_l_inner", "brow_l_outer", "brow_r_mid", "pupil_l", "mouth_bottom"):
+        assert _xy(out, name) == pytest.approx(_xy(b, name))
+
+
+def test_pupils_off_for_one_frame_leave_the_brow_raise_steady() -> None:
+    a, b, c = (make_face(t=i / FPS, brow_l=0.2, brow_r=0.2) for i in range(3))
+    low = _moved(_moved(b, "pupil_l", dy=12.0), "pupil_r", dy=12.0)   # both pupils 12 px low, still vouched
+    raw_error = abs(_raise(low) - _raise(b))
+    out = despike_brows(a, low, c)
+    assert raw_error == pytest.approx(12.0)
+    assert abs(_raise(out) - _raise(b)) <= TOLERANCE_W * b.face[2] + 1e-9
+    assert _xy(out, "pupil_l") == _xy(low, "pupil_l")                # the pupils themselves are not moved
+
+
+def test_the_brows_are_left_alone_without_vouched_pupils_in_all_three_frames() -> None:
+    a, b, c = (make_face(t=i / FPS, brow_l=0.2) for i in range(3))
+    spiked = _moved(b, "brow_l_mid", dy=25.0)
+    p = a.points["pupil_r"]
+    blink = replace(a, points={**a.points, "pupil_r": PointObs(p.x, p.y, p.conf, False)})
+    assert despike_brows(blink, spiked, c) is spiked                 # a blink's pupils would drag the brows
+    assert despike_brows(None, spiked, c) is spiked
+    assert despike_brows(replace(a, mode="markers"), replace(spiked, mode="markers"),
+                         replace(c, mode="markers")).points["brow_l_mid"].y == spiked.points["brow_l_mid"].y
+    assert despike_brows(a, spiked, make_face(t=0.1, brow_l=0.2, drop=("pupil_l",))) is spiked
+
+
+def test_the_two_way_smoothing_despikes_the_brows_and_brow_despike_turns_it_off() -> None:
+    truth = [make_face(t=i / FPS, brow_l=0.15 + 0.1 * math.sin(2 * math.pi * i / FPS)) for i in range(90)]
+    raws = list(truth)
+    for k in (30, 61):
+        raws[k] = _moved(raws[k], "brow_l_mid", dy=25.0)
+    clean = np.array([r.points["brow_l_mid"].y for r in _run(truth)])
+    on = np.array([r.points["brow_l_mid"].y for r in _run(raws)])
+    off = np.array([r.points["brow_l_mid"].y for r in _run(raws, brow_despike=False)])
+    for k in (30, 61):
+        assert abs(off[k] - clean[k]) > 5.0
+        assert abs(on[k] - clean[k]) < 0.2 * abs(off[k] - clean[k]), k

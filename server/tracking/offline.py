@@ -37,7 +37,7 @@ import numpy as np
 from .config import TrackerConfig
 from .markers.pupil_prior import HISTORY, PupilPrior
 from .pipeline import FrameDetection, Tracker
-from .processing.despike import despike_mouth
+from .processing.despike import despike_brows, despike_mouth
 from .result import PointObs, TrackResult
 
 log = logging.getLogger(__name__)
@@ -195,7 +195,12 @@ class TwoWaySmoother:
         """``entry``'s despiked raw result (``ProcessingConfig.mouth_despike``) and its forward result."""
         raw = entry[1]
         c = self._forward.config
-        clean = despike_mouth(prev, raw, nxt) if c.mouth_despike and c.smoothing != "none" else raw
+        clean = raw
+        if c.smoothing != "none":
+            if c.mouth_despike:
+                clean = despike_mouth(prev, clean, nxt)
+            if c.brow_despike:
+                clean = despike_brows(prev, clean, nxt)
         try:
             fwd = self._forward.process(clean)
         except Exception:  # noqa: BLE001 - as Tracker.post_process: a processing bug must not stop tracking

@@ -155,6 +155,12 @@ class ProcessingConfig(BaseModel):
                     "neighbours, so a lip edge the detector gets wrong for a single frame (the chin's flush, "
                     "the philtrum) is taken out before the smoothing spreads it; a steady change of shape "
                     "passes unchanged (server/tracking/processing/despike.py); off with smoothing 'none' (the detector's points)")
+    brow_despike: bool = Field(
+        True,
+        description="offline track and --lookahead only, as mouth_despike: each marker-less brow point's offset "
+                    "from the pupils' midpoint is the median over the frame and its two neighbours (the brow "
+                    "raise is measured from the pupils), when both pupils are vouched for in all three frames "
+                    "(server/tracking/processing/despike.py)")
     # Timestamps.
     max_gap_s: float = Field(1.0, gt=0.0, le=3600.0,
                              description="a timestamp gap larger than this restarts the filters")

@@ -1,4 +1,4 @@
-"""A lip edge that is wrong for one frame, taken out of a raw track: the mouth's shape over three frames.
+"""A lip edge or a brow that is wrong for one frame, taken out of a raw track: the shape over three frames.
 
 The marker-less mouth detector (``server/tracking/mouth.py``) picks one colour edge per lip and
 the lip colour's extremes for the corners, frame by frame.  On some frames it takes a wrong edge
@@ -32,6 +32,10 @@ midpoint, taken as the median over the frame and its two neighbours (x and y apa
 
 Marker mode is left alone: a marker's ellipse centre does not jump between edges, and there the
 median only clipped the peaks (markers r mouth_open 0.9961 -> 0.9951 on 20 of 20 rows).
+
+:func:`despike_brows` does the same for the brows, their offsets taken from the pupils' midpoint
+(the brow raise is the brow's height above its pupil), when both pupils are vouched for in all
+three frames (``ProcessingConfig.brow_despike``).
 
 Pure: results in, a result out; no state.
 """
@@ -93,4 +97,48 @@ def despike_mouth(prev: TrackResult | None, cur: TrackResult, nxt: TrackResult |
         dx += max(-tol, min(tol, ox - dx))
         dy += max(-tol, min(tol, oy - dy))
         points[name] = PointObs(m1[0] + dx, m1[1] + dy, p1.conf, p1.valid)
+    return replace(cur, points=points)
+
+
+#: the brows' points, per brow
+BROWS = (("brow_l_inner", "brow_l_mid", "brow_l_outer"), ("brow_r_inner", "brow_r_mid", "brow_r_outer"))
+
+
+def _pupils_mid(r: TrackResult) -> tuple[float, float] | None:
+    """The pupils' midpoint, if both are seen and vouched for (a blink's pupils on the lash line are not)."""
+    if r.mode != "markerless" or r.face is None:
+        return None
+    a, b = r.points.get("pupil_l"), r.points.get("pupil_r")
+    if a is None or b is None or not (a.valid and b.valid):
+        return None
+    return 0.5 * (a.x + b.x), 0.5 * (a.y + b.y)
+
+
+def despike_brows(prev: TrackResult | None, cur: TrackResult, nxt: TrackResult | None) -> TrackResult:
+    """``cur`` with its brow points' offsets from the pupils' midpoint the median of the three
+    frames' (within ``TOLERANCE_W`` of its own), as :func:`despike_mouth` does for the mouth.
+
+    The brow raise is the brow's height above its pupil, so a brow that the detector put on a
+    furrow or an eyelid crease for one frame, or pupils off for one frame, read as a brow move
+    there.  Taken from the pupils, the brows' median shape over the three frames keeps the raise
+    steady through either.  Only when both pupils are vouched for (``PointObs.valid``) in all
+    three frames: a blink's pupils on the lash line would drag the brows down with them."""
+    if prev is None or nxt is None:
+        return cur
+    m0, m1, m2 = _pupils_mid(prev), _pupils_mid(cur), _pupils_mid(nxt)
+    if m0 is None or m1 is None or m2 is None:
+        return cur
+    tol = TOLERANCE_W * cur.face[2]
+    points = dict(cur.points)
+    for brow in BROWS:
+        for name in brow:
+            p0, p1, p2 = prev.points.get(name), cur.points.get(name), nxt.points.get(name)
+            if p0 is None or p1 is None or p2 is None:
+                continue
+            ox, oy = p1.x - m1[0], p1.y - m1[1]
+            dx = _median3(p0.x - m0[0], ox, p2.x - m2[0])
+            dy = _median3(p0.y - m0[1], oy, p2.y - m2[1])
+            dx += max(-tol, min(tol, ox - dx))
+            dy += max(-tol, min(tol, oy - dy))
+            points[name] = PointObs(m1[0] + dx, m1[1] + dy, p1.conf, p1.valid)
     return replace(cur, points=points)

@@ -51,7 +51,7 @@ _FEATURE_GROUPS = np.array([0 if name.startswith(("pupil", "brow")) else 3 if _M
                             for i, name in enumerate(POINT_NAMES)], dtype=np.int64)
 _LIVE_OPTIONS = {"marker_min_cutoff", "motion_noise_sigmas", "ipd_tau_s",  # read from self.config every frame
                  "mouth_min_cutoff", "mouth_open_min_cutoff", "brow_min_cutoff", "blink_gaze",
-                 "two_way_cutoff_scale", "mouth_despike"}
+                 "two_way_cutoff_scale", "mouth_despike", "brow_despike"}
 _PUPIL_L, _PUPIL_R = _INDEX["pupil_l"], _INDEX["pupil_r"]
 
 
