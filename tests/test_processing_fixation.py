@@ -239,3 +239,32 @@ def test_two_way_smoothing_holds_a_blink_s_pupils():
     first = pp.process(make_face(t=0.0))
     r = pp.process(_blink(make_face(t=DT), dx=12.0, dy=-9.0))
     assert not r.points["pupil_l"].valid and r.points["pupil_l"].x == pytest.approx(first.points["pupil_l"].x)
+
+
+def test_mouth_corners_have_their_own_lower_jump_threshold():
+    # a corner 0.1 W off for one frame (the lip colour's extreme on a cheek patch) is a jump for the
+    # corners (0.05 W a frame) but not for the top / bottom or the brows (jump_max 0.2 W)
+    pp = _pp(mouth_hold_seconds=None)
+    a = pp.process(make_face(t=0.0))
+    fw = a.face[2]
+    raw = make_face(t=DT)
+    moved = {n: raw.points[n] for n in ("mouth_l", "mouth_top", "brow_l_mid")}
+    for n, p in moved.items():
+        raw.points[n] = PointObs(p.x + 0.1 * fw, p.y)
+    r = pp.process(raw)
+    assert not r.points["mouth_l"].valid and r.points["mouth_l"].x == pytest.approx(a.points["mouth_l"].x)
+    assert r.points["mouth_top"].valid and r.points["mouth_top"].x == pytest.approx(moved["mouth_top"].x + 0.1 * fw)
+    assert r.points["brow_l_mid"].valid
+    # a real fast move: accepted on its second frame
+    for k in (2, 3):
+        raw = make_face(t=k * DT)
+        raw.points["mouth_l"] = PointObs(moved["mouth_l"].x + 0.1 * fw, moved["mouth_l"].y)
+        r = pp.process(raw)
+    assert r.points["mouth_l"].valid and r.points["mouth_l"].x == pytest.approx(moved["mouth_l"].x + 0.1 * fw)
+    # None = the common jump_max; the option is live
+    assert _pp(mouth_corner_jump_max=None)._fix.jump_max == pytest.approx(0.2)
+    pp.set_option("mouth_corner_jump_max", None)
+    assert pp._fix.jump_max == pytest.approx(0.2)
+    pp.set_option("jump_max", 0.3)
+    pp.set_option("mouth_corner_jump_max", 0.04)
+    assert sorted(set(pp._fix.jump_max.tolist())) == pytest.approx([0.04, 0.3])

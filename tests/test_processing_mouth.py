@@ -63,8 +63,11 @@ def _alpha(cutoff_hz: float) -> float:
 
 def _wide_step(cfg: ProcessingConfig, frames_after: int = 4) -> tuple[list[float], list[float]]:
     """Fractions of a one-frame step that the mouth width and the mouth gap show, per frame after it
-    (the mouth widens 0 -> 1 and opens 0 -> 1 in the same frame)."""
-    ref, pp = PostProcessor(ProcessingConfig(smoothing="none")), PostProcessor(cfg)
+    (the mouth widens 0 -> 1 and opens 0 -> 1 in the same frame).  Such a step is far faster than a
+    mouth corner moves, so the corners' own jump threshold is off here (this is about the filters)."""
+    cfg = cfg.model_copy(update={"mouth_corner_jump_max": None})
+    ref = PostProcessor(ProcessingConfig(smoothing="none", mouth_corner_jump_max=None))
+    pp = PostProcessor(cfg)
     for k in range(10):
         ref.process(make_face(t=k * DT, ipd=IPD)), pp.process(make_face(t=k * DT, ipd=IPD))
     w0 = [ref.process(make_face(t=9 * DT, ipd=IPD)).points[n].x for n in ("mouth_l", "mouth_r")]

@@ -125,6 +125,13 @@ class ProcessingConfig(BaseModel):
     jump_max: float = Field(0.2, gt=0.0, le=10.0,
                             description="largest plausible single-frame move of a point relative to the face "
                                         "box, in face widths; a larger one is treated as a dropout")
+    mouth_corner_jump_max: float | None = Field(
+        0.05, gt=0.0, le=10.0,
+        description="jump_max of the mouth corners, in face widths per frame (None = jump_max): a corner moves "
+                    "at most ~0.02 W a frame (the reference mouth's 90th-percentile speed, 1 IPD/s, at 25 fps), "
+                    "while the lip colour's extremes jump further onto a cheek patch or a pale lip end for a "
+                    "frame; a real fast move is accepted on its second frame (jump_confirm).  The top / bottom "
+                    "keep jump_max: a jaw drops faster (0.05 for all four cost r mouth_open)")
     jump_confirm: int = Field(2, ge=1, le=100,
                               description="consecutive consistent 'jumped' observations that are accepted as a "
                                           "real relocation")

@@ -60,7 +60,7 @@ class Fixation:
     """Dropout hold, expiry and jump rejection for ``n`` points."""
 
     def __init__(self, n: int, *, hold_frames: int = 8, hold_seconds: float = 0.5, conf_floor: float = 0.2,
-                 jump_max: float = 0.2, jump_confirm: int = 2, held_conf: float = 0.5,
+                 jump_max: float | np.ndarray = 0.2, jump_confirm: int = 2, held_conf: float = 0.5,
                  row_hold_seconds: np.ndarray | None = None) -> None:
         self.n = n
         self.hold_frames = hold_frames
@@ -69,6 +69,7 @@ class Fixation:
         #: mouth, whose shape changes within a few frames, so a stale shape is soon wrong
         self.row_hold_seconds = row_hold_seconds
         self.conf_floor = conf_floor
+        #: face widths per elapsed frame; a float, or (n,) per row (the mouth corners' own)
         self.jump_max = jump_max
         self.jump_confirm = jump_confirm
         self.held_conf = held_conf

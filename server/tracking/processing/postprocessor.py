@@ -42,6 +42,7 @@ _MOUTH = np.array([name.startswith("mouth") for name in POINT_NAMES])
 #: the mouth's vertical points (mouth_open subtracts them), apart from the corners (mouth_wide)
 _MOUTH_VERTICAL = np.array([name.startswith("mouth") and name.endswith(("_top", "_bottom")) for name in POINT_NAMES])
 _BROWS = np.array([name.startswith("brow") for name in POINT_NAMES])
+_MOUTH_CORNERS = np.array([name in ("mouth_l", "mouth_r") for name in POINT_NAMES])
 #: link groups of ``link_cutoffs="features"``: pupils with brows (the brow raise subtracts them),
 #: the mouth corners (mouth_wide subtracts them), the mouth's top/bottom points (mouth_open), the
 #: eye corners (gaze subtracts them from the pupils, but they are modelled from the face box, so
@@ -86,7 +87,7 @@ class PostProcessor:
         c = self.config
         self._filter: PointFilter = _make_filter(c)
         self._fix = Fixation(_N, hold_frames=c.hold_frames, hold_seconds=c.hold_seconds, conf_floor=c.conf_floor,
-                             jump_max=c.jump_max, jump_confirm=c.jump_confirm, held_conf=c.held_conf,
+                             jump_max=_row_jump_max(c), jump_confirm=c.jump_confirm, held_conf=c.held_conf,
                              row_hold_seconds=_row_hold_seconds(c))
 
     def reset(self) -> None:
@@ -145,6 +146,8 @@ class PostProcessor:
                 self._filter = _make_filter(new)
         elif name == "mouth_hold_seconds":
             self._fix.row_hold_seconds = _row_hold_seconds(new)
+        elif name in ("jump_max", "mouth_corner_jump_max"):
+            self._fix.jump_max = _row_jump_max(new)
         elif name not in _FILTER_OPTIONS and name not in _LIVE_OPTIONS:
             setattr(self._fix, name, getattr(new, name))
         log.info("processing option %s = %r", name, getattr(new, name))
@@ -368,6 +371,13 @@ def _row_beta(c: ProcessingConfig) -> np.ndarray:
     """Per-row One-Euro beta: the pupils' own, the mouth's own (when set), else ``beta``."""
     mouth = c.beta if c.mouth_beta is None else c.mouth_beta
     return np.where(_PUPILS, c.pupil_beta, np.where(_MOUTH, mouth, c.beta))
+
+
+def _row_jump_max(c: ProcessingConfig) -> float | np.ndarray:
+    """The fixation's jump threshold (face widths per frame): per row when the mouth corners have their own."""
+    if c.mouth_corner_jump_max is None:
+        return float(c.jump_max)
+    return np.where(_MOUTH_CORNERS, float(c.mouth_corner_jump_max), float(c.jump_max))
 
 
 def _row_hold_seconds(c: ProcessingConfig) -> np.ndarray | None:
