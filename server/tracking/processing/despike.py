@@ -42,6 +42,7 @@ Pure: results in, a result out; no state.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterable
 from dataclasses import replace
 
 from ..result import PointObs, TrackResult
@@ -72,22 +73,19 @@ def _median3(a: float, b: float, c: float) -> float:
     return max(min(a, b), min(max(a, b), c))
 
 
-def despike_mouth(prev: TrackResult | None, cur: TrackResult, nxt: TrackResult | None) -> TrackResult:
-    """``cur`` with its mouth points' offsets from the corners' midpoint the median of ``prev``'s,
-    its own and ``nxt``'s (the three consecutive raw results of one stream), or within
-    ``TOLERANCE_W`` face widths of that median where its own is farther.
-
-    ``cur`` itself is returned when there is no neighbour on either side, when any of the three
-    is not a marker-less face with both mouth corners, and a point missing in any of them keeps
-    its own position.  Confidence and validity stay ``cur``'s."""
+def _despike(prev: TrackResult | None, cur: TrackResult, nxt: TrackResult | None,
+             anchor: Callable[[TrackResult], tuple[float, float] | None], names: Iterable[str]) -> TrackResult:
+    """``cur`` with the offsets of ``names`` from ``anchor`` (each frame's own) the median of the three
+    frames' offsets, or within ``TOLERANCE_W`` face widths of it; ``cur`` itself without both
+    neighbours or an anchor in each of the three, a point missing in any of them as it is."""
     if prev is None or nxt is None:
         return cur
-    m0, m1, m2 = _midpoint(prev), _midpoint(cur), _midpoint(nxt)
+    m0, m1, m2 = anchor(prev), anchor(cur), anchor(nxt)
     if m0 is None or m1 is None or m2 is None:
         return cur
-    tol = TOLERANCE_W * cur.face[2]
+    tol = TOLERANCE_W * cur.face[2]  # (an anchor needs a face)
     points = dict(cur.points)
-    for name in MOUTH_POINTS:
+    for name in names:
         p0, p1, p2 = prev.points.get(name), cur.points.get(name), nxt.points.get(name)
         if p0 is None or p1 is None or p2 is None:
             continue
@@ -100,8 +98,19 @@ def despike_mouth(prev: TrackResult | None, cur: TrackResult, nxt: TrackResult |
     return replace(cur, points=points)
 
 
-#: the brows' points, per brow
-BROWS = (("brow_l_inner", "brow_l_mid", "brow_l_outer"), ("brow_r_inner", "brow_r_mid", "brow_r_outer"))
+def despike_mouth(prev: TrackResult | None, cur: TrackResult, nxt: TrackResult | None) -> TrackResult:
+    """``cur`` with its mouth points' offsets from the corners' midpoint the median of ``prev``'s,
+    its own and ``nxt``'s (the three consecutive raw results of one stream), or within
+    ``TOLERANCE_W`` face widths of that median where its own is farther.
+
+    ``cur`` itself is returned when there is no neighbour on either side, when any of the three
+    is not a marker-less face with both mouth corners, and a point missing in any of them keeps
+    its own position.  Confidence and validity stay ``cur``'s."""
+    return _despike(prev, cur, nxt, _midpoint, MOUTH_POINTS)
+
+
+#: the brows' points
+BROW_POINTS = ("brow_l_inner", "brow_l_mid", "brow_l_outer", "brow_r_inner", "brow_r_mid", "brow_r_outer")
 
 
 def _pupils_mid(r: TrackResult) -> tuple[float, float] | None:
@@ -123,22 +132,4 @@ def despike_brows(prev: TrackResult | None, cur: TrackResult, nxt: TrackResult |
     there.  Taken from the pupils, the brows' median shape over the three frames keeps the raise
     steady through either.  Only when both pupils are vouched for (``PointObs.valid``) in all
     three frames: a blink's pupils on the lash line would drag the brows down with them."""
-    if prev is None or nxt is None:
-        return cur
-    m0, m1, m2 = _pupils_mid(prev), _pupils_mid(cur), _pupils_mid(nxt)
-    if m0 is None or m1 is None or m2 is None:
-        return cur
-    tol = TOLERANCE_W * cur.face[2]
-    points = dict(cur.points)
-    for brow in BROWS:
-        for name in brow:
-            p0, p1, p2 = prev.points.get(name), cur.points.get(name), nxt.points.get(name)
-            if p0 is None or p1 is None or p2 is None:
-                continue
-            ox, oy = p1.x - m1[0], p1.y - m1[1]
-            dx = _median3(p0.x - m0[0], ox, p2.x - m2[0])
-            dy = _median3(p0.y - m0[1], oy, p2.y - m2[1])
-            dx += max(-tol, min(tol, ox - dx))
-            dy += max(-tol, min(tol, oy - dy))
-            points[name] = PointObs(m1[0] + dx, m1[1] + dy, p1.conf, p1.valid)
-    return replace(cur, points=points)
+    return _despike(prev, cur, nxt, _pupils_mid, BROW_POINTS)
