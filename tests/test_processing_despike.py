@@ -177,3 +177,15 @@ def test_the_two_way_smoothing_despikes_the_brows_and_brow_despike_turns_it_off(
     for k in (30, 61):
         assert abs(off[k] - clean[k]) > 5.0
         assert abs(on[k] - clean[k]) < 0.2 * abs(off[k] - clean[k]), k
+
+
+def test_a_non_finite_neighbour_spreads_nothing() -> None:
+    a, b, c = (make_face(t=i / FPS, mouth_open=0.3, brow_l=0.2) for i in range(3))
+    nan_corner = _moved(a, "mouth_l", dx=float("nan"))
+    assert despike_mouth(nan_corner, b, c) is b                         # the anchor is not finite
+    nan_bottom = _moved(a, "mouth_bottom", dy=float("nan"))
+    out = despike_mouth(nan_bottom, _moved(b, "mouth_bottom", dy=30.0), c)
+    assert math.isfinite(out.points["mouth_bottom"].y)                   # kept as it was
+    nan_brow = _moved(c, "brow_l_mid", dy=float("inf"))
+    out = despike_brows(a, b, nan_brow)
+    assert all(math.isfinite(p.x) and math.isfinite(p.y) for p in out.points.values())

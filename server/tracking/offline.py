@@ -122,9 +122,10 @@ class TwoWaySmoother:
     forward run's.  A point held over a dropout is then the mean of the last value before it and
     the first after it.
 
-    Before either run, a marker-less mouth point that the detector got wrong for a single frame
-    is taken out (:func:`~server.tracking.processing.despike.despike_mouth`, the median of the
-    mouth's shape over the frame and its two neighbours; ``ProcessingConfig.mouth_despike``).  So
+    Before either run, a marker-less mouth or brow point that the detector got wrong for a single
+    frame is taken out (:mod:`~server.tracking.processing.despike`: the median of the mouth's
+    shape, and of the brows' offsets from the pupils, over the frame and its two neighbours;
+    ``ProcessingConfig.mouth_despike`` / ``brow_despike``).  So
     the forward run processes each raw result when the next one has come, and a backward run
     that starts at the newest result takes that one as it is (it lies in the margin).
 
@@ -192,7 +193,7 @@ class TwoWaySmoother:
         return out
 
     def _finish(self, entry: list[Any], prev: TrackResult | None, nxt: TrackResult | None) -> None:
-        """``entry``'s despiked raw result (``ProcessingConfig.mouth_despike``) and its forward result."""
+        """``entry``'s despiked raw result (``mouth_despike`` / ``brow_despike``) and its forward result."""
         raw = entry[1]
         c = self._forward.config
         clean = raw

@@ -42,6 +42,7 @@ Pure: results in, a result out; no state.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Iterable
 from dataclasses import replace
 
@@ -81,14 +82,16 @@ def _despike(prev: TrackResult | None, cur: TrackResult, nxt: TrackResult | None
     if prev is None or nxt is None:
         return cur
     m0, m1, m2 = anchor(prev), anchor(cur), anchor(nxt)
-    if m0 is None or m1 is None or m2 is None:
+    if m0 is None or m1 is None or m2 is None or not math.isfinite(sum(m0) + sum(m1) + sum(m2)):
         return cur
     tol = TOLERANCE_W * cur.face[2]  # (an anchor needs a face)
+    if not math.isfinite(tol):
+        return cur
     points = dict(cur.points)
     for name in names:
         p0, p1, p2 = prev.points.get(name), cur.points.get(name), nxt.points.get(name)
-        if p0 is None or p1 is None or p2 is None:
-            continue
+        if p0 is None or p1 is None or p2 is None or not math.isfinite(p0.x + p0.y + p1.x + p1.y + p2.x + p2.y):
+            continue  # (a non-finite point is the post-processor's to drop and count, not to spread)
         ox, oy = p1.x - m1[0], p1.y - m1[1]
         dx = _median3(p0.x - m0[0], ox, p2.x - m2[0])
         dy = _median3(p0.y - m0[1], oy, p2.y - m2[1])
