@@ -161,7 +161,8 @@ class ProcessingConfig(BaseModel):
                     "point's offset from the corners' midpoint is the median over the frame and its two "
                     "neighbours, so a lip edge the detector gets wrong for a single frame (the chin's flush, "
                     "the philtrum) is taken out before the smoothing spreads it; a steady change of shape "
-                    "passes unchanged (server/tracking/processing/despike.py); off with smoothing 'none' (the detector's points)")
+                    "passes unchanged (server/tracking/processing/despike.py); off with smoothing 'none' (the "
+                    "detector's points)")
     brow_despike: bool = Field(
         True,
         description="offline track and --lookahead only, as mouth_despike: each marker-less brow point's offset "

@@ -56,18 +56,32 @@ from ..result import PointObs, TrackResult
 #: and kept the clean clip's (lp_d0's) frame-to-frame lip motion whole (0.78 of the reference's,
 #: as without; the plain median 0.74)
 TOLERANCE_W = 0.01
-#: the mouth's points, the corners first (their midpoint is the reference)
+#: the mouth's points; the corners' midpoint is their reference
 MOUTH_CORNERS = ("mouth_l", "mouth_r")
 MOUTH_POINTS = ("mouth_l", "mouth_r", "mouth_top", "mouth_bottom")
+#: the brows' points; the pupils' midpoint is their reference
+PUPILS = ("pupil_l", "pupil_r")
+BROW_POINTS = ("brow_l_inner", "brow_l_mid", "brow_l_outer", "brow_r_inner", "brow_r_mid", "brow_r_outer")
 
 
-def _midpoint(r: TrackResult) -> tuple[float, float] | None:
+def _pair_mid(r: TrackResult, pair: tuple[str, str], vouched: bool = False) -> tuple[float, float] | None:
+    """The midpoint of the two points ``pair`` of a marker-less face, None if either is missing (or,
+    with ``vouched``, not ``valid``)."""
     if r.mode != "markerless" or r.face is None:
         return None
-    a, b = r.points.get(MOUTH_CORNERS[0]), r.points.get(MOUTH_CORNERS[1])
-    if a is None or b is None:
+    a, b = r.points.get(pair[0]), r.points.get(pair[1])
+    if a is None or b is None or (vouched and not (a.valid and b.valid)):
         return None
     return 0.5 * (a.x + b.x), 0.5 * (a.y + b.y)
+
+
+def _corners_mid(r: TrackResult) -> tuple[float, float] | None:
+    return _pair_mid(r, MOUTH_CORNERS)
+
+
+def _pupils_mid(r: TrackResult) -> tuple[float, float] | None:
+    """Both pupils vouched for: a blink's pupils on the lash line would drag the brows down."""
+    return _pair_mid(r, PUPILS, vouched=True)
 
 
 def _median3(a: float, b: float, c: float) -> float:
@@ -109,21 +123,7 @@ def despike_mouth(prev: TrackResult | None, cur: TrackResult, nxt: TrackResult |
     ``cur`` itself is returned when there is no neighbour on either side, when any of the three
     is not a marker-less face with both mouth corners, and a point missing in any of them keeps
     its own position.  Confidence and validity stay ``cur``'s."""
-    return _despike(prev, cur, nxt, _midpoint, MOUTH_POINTS)
-
-
-#: the brows' points
-BROW_POINTS = ("brow_l_inner", "brow_l_mid", "brow_l_outer", "brow_r_inner", "brow_r_mid", "brow_r_outer")
-
-
-def _pupils_mid(r: TrackResult) -> tuple[float, float] | None:
-    """The pupils' midpoint, if both are seen and vouched for (a blink's pupils on the lash line are not)."""
-    if r.mode != "markerless" or r.face is None:
-        return None
-    a, b = r.points.get("pupil_l"), r.points.get("pupil_r")
-    if a is None or b is None or not (a.valid and b.valid):
-        return None
-    return 0.5 * (a.x + b.x), 0.5 * (a.y + b.y)
+    return _despike(prev, cur, nxt, _corners_mid, MOUTH_POINTS)
 
 
 def despike_brows(prev: TrackResult | None, cur: TrackResult, nxt: TrackResult | None) -> TrackResult:
