@@ -188,3 +188,49 @@ def test_teeth_rows_below_the_lips_need_a_lower_lip_below_them() -> None:
     z2[31:35] = 3.0
     _, ybot2 = MouthDetector._edges((red, 1.0, maps[2], 1.0), z2, 10.0, 10.0, 27.0, 0, 0, U, teeth, gray, 0.0)
     assert ybot2 > 30.0
+
+
+def _flushed_chin_mouth() -> tuple[tuple, np.ndarray, np.ndarray]:
+    """34 x 20 window of a closed mouth whose lip blob took a flushed chin: upper lip rows 15-19
+    (a* 2), the dark line rows 20-21, lower lip rows 22-27 (a* 6), skin at row 28, the chin's
+    flush rows 29-31 (a* 2, z 1.5: joined to the blob), then skin darker than the window's
+    (z -1.5, below the lip threshold's mirrored bound) on rows 32-33, the window's last rows."""
+    h, w = 34, 20
+    red, light, gray = _profiles({(15, 20): 2.0, (22, 28): 6.0, (29, 32): 2.0}, (20, 22), h, w)
+    zr = np.full(h, -0.5, np.float32)
+    zr[15:28], zr[29:32], zr[32:34] = 3.0, 1.5, -1.5
+    return (red, 1.0, light, 1.0), zr[:, None] * np.ones((1, w), np.float32), gray
+
+
+def test_rows_below_a_flushed_chin_are_not_the_mouth_interior() -> None:
+    """The rows under the flush are clearly below the skin's colour, like teeth or a dark gap,
+    but no lip lies below them: they are not the mouth's interior, so the lower lip's edge
+    (27.5) is found, not the bottom of the chin (32-33)."""
+    maps, z, gray = _flushed_chin_mouth()
+    ytop, ybot = MouthDetector._edges(maps, z, 10.0, 15.0, 32.0, 0, 0, U, None, gray)
+    assert ybot == pytest.approx(27.5, abs=0.6)
+    assert ytop == pytest.approx(14.5, abs=0.6)
+
+
+def test_rows_below_the_skins_colour_between_the_lips_stay_interior() -> None:
+    """The same rows with a lower lip under them (a dark gap of an open mouth) are interior:
+    the bottom is searched below them, on the lower lip's edge."""
+    h, w = 40, 20
+    red, light, gray = _profiles({(10, 15): 4.0, (22, 28): 6.0}, (15, 16), h, w)
+    zr = np.full(h, -0.5, np.float32)
+    zr[10:15], zr[17:21], zr[21:28] = 3.0, -3.0, 3.0
+    z = zr[:, None] * np.ones((1, w), np.float32)
+    _, ybot = MouthDetector._edges((red, 1.0, light, 1.0), z, 10.0, 10.0, 27.0, 0, 0, U, None, gray)
+    assert ybot == pytest.approx(27.5, abs=0.6)
+
+
+@pytest.mark.parametrize("rows, zp, kept", [
+    ([5, 6, 30, 31], [0.0] * 5 + [-2.0, -2.0] + [3.0] * 3 + [0.0] * 30, [5, 6]),   # lip at 7-9
+    ([5, 6], [0.0] * 40, []),                                                        # no lip at all
+    ([30, 31], [0.0] * 33 + [3.0] + [0.0] * 6, [30, 31]),                             # lip 2 rows under
+    ([30, 31], [0.0] * 38 + [3.0] * 2, []),                                           # lip out of reach
+])
+def test_with_lip_below_trims_only_the_unsupported_lowest_rows(rows: list[int], zp: list[float],
+                                                               kept: list[int]) -> None:
+    out = MouthDetector._with_lip_below(np.asarray(rows), np.asarray(zp), 5)
+    assert out.tolist() == kept

@@ -543,6 +543,11 @@ class MouthDetector:
             # the lip threshold's bound mirrored) within the lips' reach of the hull is interior
             # too, the interior spans them all and the lip edges are searched beyond them
             deep = np.nonzero((ys > ytop - wy0 - reach) & (ys < ybot - wy0 + reach) & (zp < -Z_LOW))[0]
+            # ... with the lower lip below them: such rows at the bottom of the blob with no lip
+            # colour within the lips' reach under them are the skin under a flushed chin that
+            # joined the blob, and taking them for the interior put the bottom on the chin
+            if deep.size:
+                deep = MouthDetector._with_lip_below(deep, zp, int(math.ceil(reach)))
             if deep.size:
                 top_end, bot_start = min(top_end, float(deep[0])), max(bot_start, float(deep[-1]))
                 ytop, ybot = min(ytop, wy0 + float(deep[0])), max(ybot, wy0 + float(deep[-1]))
@@ -607,6 +612,16 @@ class MouthDetector:
                 if yb is not None:
                     ybot = wy0 + yb
         return ytop, ybot
+
+    @staticmethod
+    def _with_lip_below(rows: np.ndarray, zp: np.ndarray, reach: int) -> np.ndarray:
+        """``rows`` (ascending) without its lowest ones that have no lip colour (``zp`` above
+        Z_LOW, the lip threshold's lower bound) within ``reach`` rows below them."""
+        lip = np.flatnonzero(zp > Z_LOW)
+        n = rows.size
+        while n and not ((lip > rows[n - 1]) & (lip <= rows[n - 1] + reach)).any():
+            n -= 1
+        return rows[:n]
 
     @staticmethod
     def _dark_lip_bottom(grad: np.ndarray, p_red: np.ndarray, pl: np.ndarray, l_skin: float, i_light: float,
