@@ -93,7 +93,8 @@ def test_a_one_frame_jump_of_the_bottom_is_rate_limited(scene) -> None:
     chin = img.copy()
     cv2.ellipse(chin, (int(bx), int(by + 0.25 * ipd)), (int(0.2 * ipd), int(0.22 * ipd)), 0, 0, 360,
                 (80, 62, 178), -1)
-    assert _bottom_err(MouthDetector(), chin, truth, box, ipd) > 0.4
+    # (0.68 IPD low before the interior rows needed lip below them, 0.355 since)
+    assert _bottom_err(MouthDetector(), chin, truth, box, ipd) > 0.3
     det = MouthDetector()
     assert abs(_bottom_err(det, img, truth, box, ipd)) < 0.05
     assert _bottom_err(det, chin, truth, box, ipd) < MAX_STEP * box[2] / ipd + 0.05
