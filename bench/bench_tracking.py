@@ -36,7 +36,7 @@ from server.tracking.lookahead import MAX_LOOKAHEAD, LookaheadTracker  # noqa: E
 from server.tracking.pipeline import Tracker  # noqa: E402
 
 STAGES = {"face": ("face", "update"), "pupils": ("pupils", "detect_pair"), "corners": ("corners", "update"),
-          "brows": ("brows", "detect"), "mouth": ("mouth", "detect"), "processing": ("post", "process")}
+          "lids": ("lids", "measure"), "brows": ("brows", "detect"), "mouth": ("mouth", "detect"), "processing": ("post", "process")}
 
 
 def _timed(tracker: Tracker, cpu: dict[str, float]) -> None:

@@ -46,7 +46,8 @@ def _points(n_valid: int) -> list[Any]:
 
 
 def valid_messages() -> dict[str, m.Message]:
-    channels: list[float | None] = [0.25, -0.125, 0.5, 0.375, 0.0625, 0.0625, 0.0625, -3.5, 0.125, -0.25, 1.125]
+    channels: list[float | None] = [0.25, -0.125, 0.5, 0.375, 0.0625, 0.0625, 0.0625, -3.5, 0.125, -0.25, 1.125,
+                                    0.0, 0.75]
     assert len(channels) == len(CHANNEL_NAMES)
     return {
         "hello": _hello(),

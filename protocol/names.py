@@ -1,4 +1,4 @@
-"""Names and order of points and channels in protocol v1.
+"""Names and order of points and channels in protocol v1 (v1.1: the blink channels appended).
 
 This module is the single source of truth for what a frame carries.  It has no
 dependencies so that every consumer (server, SDK, tests, code generators) can read it.
@@ -14,7 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 PROTOCOL_MAJOR = 1
-PROTOCOL_MINOR = 0
+PROTOCOL_MINOR = 1
 PROTOCOL_VERSION = (PROTOCOL_MAJOR, PROTOCOL_MINOR)
 
 #: Named 2D points, in wire order.  A frame's ``points`` array follows this order.
@@ -79,6 +79,11 @@ CHANNELS: tuple[ChannelSpec, ...] = (
                 "face centre vertical offset from neutral, in image half-heights; + = image down"),
     ChannelSpec("head_scale", 0.25, 4.0, 1.0, "ratio",
                 "face size relative to neutral; > 1 = closer to the camera"),
+    # v1.1
+    ChannelSpec("eye_blink_l", 0.0, 1.0, 0.0, "norm",
+                "actor's left eye closing; 0 = open (85 % or more of the eye's running open aperture), "
+                "1 = closed (35 % or less)"),
+    ChannelSpec("eye_blink_r", 0.0, 1.0, 0.0, "norm", "actor's right eye closing, as eye_blink_l"),
 )
 
 CHANNEL_NAMES: tuple[str, ...] = tuple(c.name for c in CHANNELS)
@@ -102,6 +107,9 @@ ARKIT_MAP: tuple[tuple[str, str, float], ...] = (
     ("eyeLookInLeft", "gaze_x_l", -1.0),
     ("eyeLookInRight", "gaze_x_r", 1.0),
     ("eyeLookOutRight", "gaze_x_r", -1.0),
+    # v1.1
+    ("eyeBlinkLeft", "eye_blink_l", 1.0),
+    ("eyeBlinkRight", "eye_blink_r", 1.0),
 )
 
 ARKIT_NAMES: tuple[str, ...] = tuple(a for a, _, _ in ARKIT_MAP)

@@ -164,12 +164,14 @@ def test_neutral_and_range_calibration_maths():
 
 
 def test_default_rows_from_arkit_morph_names():
-    morphs = ["jawOpen", "Face.browInnerUp", "FR_mouth_open", "eyeblinkleft", "mouthpucker", "Base"]
+    # (eyeBlinkLeft is a v1.1 ARKit name: a rig's blink morph now maps with no setup; eyeSquintLeft
+    # is not produced and stays unmapped)
+    morphs = ["jawOpen", "Face.browInnerUp", "FR_mouth_open", "eyeblinkleft", "eyeSquintLeft", "mouthpucker", "Base"]
     rows = mp.default_rows(morphs, ["Mouth Open", "Unrelated"])
     got = {(r.source, r.target.kind, r.target.name) for r in rows}
     assert got == {("jawOpen", "morph", "jawOpen"), ("browInnerUp", "morph", "Face.browInnerUp"),
                    ("mouth_open", "morph", "FR_mouth_open"), ("mouthPucker", "morph", "mouthpucker"),
-                   ("mouth_open", "userdata", "Mouth Open")}
+                   ("eyeBlinkLeft", "morph", "eyeblinkleft"), ("mouth_open", "userdata", "Mouth Open")}
     assert all(r.lo == 0.0 and r.hi == 1.0 for r in rows if r.target.kind == "morph")
 
 

@@ -140,7 +140,7 @@ def test_udp_subscribe_frames_drop_old_count_gaps(server):
         assert server.wait_client()
         assert wait_for(lambda: rx.schema is not None)
         sub = server.messages("subscribe")[0]
-        assert sub["client"].startswith("c4d-plugin/") and sub["streams"] == [0] and sub["v"] == [1, 0]
+        assert sub["client"].startswith("c4d-plugin/") and sub["streams"] == [0] and sub["v"] == [1, 1]
         for seq in (5, 6, 6, 4, 9, 8, 10):
             server.send(frame_map(seq, {"mouth_open": seq / 10.0}))
         assert wait_for(lambda: rx.status().last_seq == 10)

@@ -31,6 +31,9 @@ def result_from_truth(truth: Any, width: int, height: int, centre: tuple[float, 
             ch[name] = _clamp(name, float(p[name]))
     if "gaze_x_l" in ch and "gaze_x_r" in ch:
         ch["gaze_x"] = 0.5 * (ch["gaze_x_l"] + ch["gaze_x_r"])  # type: ignore[operator]
+    for side in ("l", "r"):
+        if f"blink_{side}" in p and math.isfinite(p[f"blink_{side}"]):
+            ch[f"eye_blink_{side}"] = _clamp(f"eye_blink_{side}", float(p[f"blink_{side}"]))
     if "head_x" in p:
         ch["head_x"] = _clamp("head_x", (float(p["head_x"]) - centre[0]) / (width / 2.0))
     if "head_y" in p:

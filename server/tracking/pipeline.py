@@ -3,7 +3,7 @@
     tracker = Tracker(TrackerConfig(mode="markerless"))
     result = tracker.process(frame_bgr, t)      # t = the frame's real timestamp in seconds
 
-Stages: face (Haar, tracked) -> ROIs (eq. 1-7) -> pupils (CDF) -> brows + mouth (marker-less
+Stages: face (Haar, tracked) -> ROIs (eq. 1-7) -> pupils (CDF) -> eyelids -> brows + mouth (marker-less
 detectors, or the colour-marker tracker in mode "markers") -> post-processing (smoothing,
 fixation, channels; :mod:`server.tracking.processing`).  Bad frames never raise: they give
 a "face_lost" result whose ``message`` says why.
@@ -24,6 +24,7 @@ from .config import TrackerConfig
 from .eyes import EyeCornerModel
 from .face import FaceTracker
 from .frames import frame_problem
+from .lids import EyelidDetector
 from .mouth import MouthDetector
 from .pupils import PupilDetector
 from .result import PointObs, TrackResult
@@ -85,6 +86,8 @@ class FrameDetection:
     #: marker mode: the pupil detector's pupils and the markers' detection
     pupils: dict[str, PointObs] = field(default_factory=dict)
     markers: Any | None = None
+    #: the eyelid aperture per eye (``"l"`` / ``"r"``)
+    eyelids: dict[str, float] = field(default_factory=dict)
     timings: dict[str, float] = field(default_factory=dict)
 
 
@@ -96,6 +99,8 @@ class Tracker:
         self.face = FaceTracker(self.config.face)
         self.pupils = PupilDetector(self.config.pupils)
         self.corners = EyeCornerModel()
+        self.lids = EyelidDetector()
+        self._lid_corners = EyeCornerModel()  # marker mode's eyelid patches (see detect)
         self.brows = BrowDetector(self.config.brows)
         self.mouth = MouthDetector(self.config.mouth)
         self.post = _post_processor(self.config)
@@ -159,6 +164,7 @@ class Tracker:
         self.face.reset()
         self.pupils.reset()
         self.corners.reset()
+        self._lid_corners.reset()
         self.mouth.reset()
         if hasattr(self.brows, "reset"):
             self.brows.reset()
@@ -212,6 +218,12 @@ class Tracker:
             d.points.update(self.corners.update(box, d.points, t))
         t2 = time.perf_counter()
         timings["pupils"] = (t2 - t1) * 1000.0
+        # the eyelids around the head-fixed eye corners (marker mode: a corner model of its own, fed
+        # with the detector's pupils; the output's corners wait for the pupil prior, in finish)
+        d.eyelids = self.lids.measure(frame, d.points if not markers_on else self._lid_corners.update(box, d.pupils, t))
+        t_lids = time.perf_counter()
+        timings["lids"] = (t_lids - t2) * 1000.0
+        t2 = t_lids
         if markers_on:
             d.markers = self._markers.detect(frame, box, rois, d.pupils, constrain=False)
             timings["markers"] = (time.perf_counter() - t2) * 1000.0
@@ -259,7 +271,7 @@ class Tracker:
             d.timings["markers"] = d.timings.get("markers", 0.0) + (time.perf_counter() - t0) * 1000.0
         raw = TrackResult(t=d.t, width=d.width, height=d.height, face=d.box, points=points, markers=markers,
                           state="tracking", mode=self.config.mode, timings=d.timings, rois=d.rois,
-                          message=message)
+                          message=message, eyelids=d.eyelids)
         if mask is not None:
             raw.mask, raw.mask_roi = mask, mask_roi
         return raw

@@ -41,6 +41,8 @@ class TrackResult:
     - ``channels``: protocol channel name -> value (None = not computable this frame);
     - ``state``: one of protocol.names.STATES ("tracking" or "face_lost" from a tracker);
     - ``timings``: stage name -> milliseconds, for benchmarks and the status line;
+    - ``eyelids``: the eyelid aperture per eye (``"l"`` / ``"r"``, :mod:`server.tracking.lids`), the
+      blink channels' input; absent = not measured this frame;
     - ``mask`` / ``mask_roi``: marker mode only, the colour-marker tracker's cleaned binary mask
       of the face ROI and that ROI (x, y, w, h) in source pixels (for the preview), else None.
     """
@@ -57,6 +59,7 @@ class TrackResult:
     timings: dict[str, float] = field(default_factory=dict)
     rois: dict[str, tuple[int, int, int, int]] = field(default_factory=dict)
     message: str = ""
+    eyelids: dict[str, float] = field(default_factory=dict)
     mask: np.ndarray | None = None
     mask_roi: tuple[int, int, int, int] | None = None
 

@@ -211,6 +211,16 @@ class Channels(Mapping[str, "float | None"]):
         """Face size relative to neutral, 0.25..4 (> 1 = closer)."""
         return self._values.get("head_scale")
 
+    @property
+    def eye_blink_l(self) -> float | None:
+        """Actor's left eye closing, 0..1 (0 = open, 1 = closed; protocol v1.1, None from a v1.0 server)."""
+        return self._values.get("eye_blink_l")
+
+    @property
+    def eye_blink_r(self) -> float | None:
+        """Actor's right eye closing, 0..1 (protocol v1.1, None from a v1.0 server)."""
+        return self._values.get("eye_blink_r")
+
 
 class Frame:
     """One tracked frame.

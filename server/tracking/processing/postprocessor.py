@@ -2,7 +2,7 @@
 
 Order per frame: input checks -> fixation (dropouts, jumps) -> smoothing (accepted points) ->
 hold positions for dropped-out points -> face-aligned frame -> features -> neutral
-calibration (if running) -> channels.  No I/O; the only clock read is the stage timing.
+calibration (if running) -> channels (the blink channels from the eyelid apertures).  No I/O; the only clock read is the stage timing.
 """
 
 from __future__ import annotations
@@ -16,6 +16,7 @@ import numpy as np
 from pydantic import ValidationError
 
 from protocol.names import CHANNEL_NAMES, EYE_CORNER_POINTS, POINT_NAMES
+from server.tracking.processing.blink import BlinkEstimator
 from server.tracking.processing.channels import channels_from_features, measure_features
 from server.tracking.processing.config import ProcessingConfig
 from server.tracking.processing.face_frame import FaceFrame, face_frame
@@ -80,6 +81,7 @@ class PostProcessor:
         self._prev_face: tuple[float, float, float, float] | None = None
         self.motion_source = "none"  # how the last frame's head motion was estimated
         self._ipd = PupilModel()  # opt-in (ipd_tau_s > 0): IPD following the face scale (server/tracking/pupil_model.py)
+        self.blink = BlinkEstimator()  # eyelid apertures -> eye_blink_l/r (processing/blink.py)
         self._build()
 
     # ------------------------------------------------------------------ state
@@ -98,6 +100,7 @@ class PostProcessor:
         self._prev_usable = np.zeros(_N, dtype=bool)
         self._prev_face = None
         self._ipd.reset()
+        self.blink.reset()
         self._pix, self._relative, self.frame, self.features = {}, {}, None, {}
 
     @property
@@ -269,11 +272,13 @@ class PostProcessor:
                 self._calib = None
                 log.info("neutral calibrated from %d frames: %s", neutral.frames, neutral.to_dict())
         channels = channels_from_features(self.features, neutral)
+        lids = raw.eyelids if isinstance(raw.eyelids, dict) else {}
+        channels.update(self.blink.update(t, lids))
         timings = dict(raw.timings)
         timings["processing"] = (time.perf_counter() - t0) * 1000.0
         return TrackResult(t=raw.t, width=raw.width, height=raw.height, face=face, points=points,
                            channels=channels, markers=list(raw.markers), state="tracking", mode=raw.mode,
-                           timings=timings, rois=dict(raw.rois), message=raw.message)
+                           timings=timings, rois=dict(raw.rois), message=raw.message, eyelids=dict(lids))
 
     def _head_motion(self, xy: np.ndarray, valid: np.ndarray, conf: np.ndarray,
                      face: tuple[float, float, float, float] | None) -> np.ndarray:

@@ -11,12 +11,14 @@ from __future__ import annotations
 
 import math
 
+from server.tracking.processing.blink import CLOSED_RATIO
 from server.tracking.processing.channels import BROW_FULL, MOUTH_OPEN_FULL, MOUTH_WIDE_FULL
 from server.tracking.processing.neutral import EYE_WIDTH_IPD, FACE_W_PER_IPD, Neutral, population_neutral
 from server.tracking.result import PointObs, TrackResult
 
 MOUTH_V = 1.17  # mouth centre below the pupil line, IPD (reference data: 1.18)
 FACE_H_PER_IPD = 2.75
+OPEN_APERTURE = 0.3  # an open eye's eyelid aperture (server/tracking/lids.py units; dev clips 0.15-0.33)
 
 
 def face_points_local(neutral: Neutral, *, mouth_open: float = 0.0, mouth_wide: float = 0.0,
@@ -53,11 +55,14 @@ def make_face(*, t: float = 0.0, width: int = 640, height: int = 480, cx: float 
               **expression: float) -> TrackResult:
     """A raw (detector-like) TrackResult of a face centred at (cx, cy) (default: image centre).
 
-    ``expression`` keys: mouth_open, mouth_wide, brow_l, brow_r, gaze (channel units).
-    ``drop`` names points to leave out.  The face box is axis-aligned, ``FACE_W_PER_IPD`` IPD
+    ``expression`` keys: mouth_open, mouth_wide, brow_l, brow_r, gaze (channel units), and
+    blink_l / blink_r (0 = open, 1 = closed: the eyelid aperture, an open eye's ``OPEN_APERTURE``
+    scaled down to ``CLOSED_RATIO`` of it; the blink channels read them once the open level is learnt).
+    ``drop`` names points to leave out (and ``"eyelids"`` the apertures).  The face box is axis-aligned, ``FACE_W_PER_IPD`` IPD
     wide and centred on (cx, cy).
     """
     n = neutral or population_neutral()
+    blinks = {side: float(expression.pop(f"blink_{side}", 0.0)) for side in ("l", "r")}
     cx = width / 2.0 if cx is None else cx
     cy = height / 2.0 if cy is None else cy
     th = math.radians(roll_deg)
@@ -71,5 +76,7 @@ def make_face(*, t: float = 0.0, width: int = 640, height: int = 480, cx: float 
             continue
         points[name] = PointObs(ox + ipd * (u * c - v * s), oy + ipd * (u * s + v * c), conf, True)
     fw, fh = FACE_W_PER_IPD * ipd, FACE_H_PER_IPD * ipd
+    lids = {} if "eyelids" in drop else \
+        {side: OPEN_APERTURE * (1.0 - b * (1.0 - CLOSED_RATIO)) for side, b in blinks.items()}
     return TrackResult(t=t, width=width, height=height, face=(cx - fw / 2.0, cy - fh / 2.0, fw, fh),
-                       points=points, state="tracking")
+                       points=points, state="tracking", eyelids=lids)
