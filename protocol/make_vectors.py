@@ -47,7 +47,7 @@ def _points(n_valid: int) -> list[Any]:
 
 def valid_messages() -> dict[str, m.Message]:
     channels: list[float | None] = [0.25, -0.125, 0.5, 0.375, 0.0625, 0.0625, 0.0625, -3.5, 0.125, -0.25, 1.125,
-                                    0.0, 0.75]
+                                    0.0, 0.75, 0.5, -0.25]
     assert len(channels) == len(CHANNEL_NAMES)
     return {
         "hello": _hello(),
@@ -144,7 +144,7 @@ def _jsonable(obj: Any) -> Any:
 def build() -> dict[str, bytes]:
     """All vector files: relative name -> content."""
     files: dict[str, bytes] = {}
-    manifest: dict[str, Any] = {"protocol": [1, 0], "valid": [], "invalid": []}
+    manifest: dict[str, Any] = {"protocol": list(m.CURRENT_VERSION), "valid": [], "invalid": []}
     for name, msg in valid_messages().items():
         data = codec.encode(msg)
         decoded = msgpack.unpackb(data, raw=False)

@@ -1,4 +1,4 @@
-"""Names and order of points and channels in protocol v1 (v1.1: the blink channels appended).
+"""Names and order of points and channels in protocol v1 (v1.1: the blink and smile channels appended).
 
 This module is the single source of truth for what a frame carries.  It has no
 dependencies so that every consumer (server, SDK, tests, code generators) can read it.
@@ -84,6 +84,10 @@ CHANNELS: tuple[ChannelSpec, ...] = (
                 "actor's left eye closing; 0 = open (85 % or more of the eye's running open aperture), "
                 "1 = closed (35 % or less)"),
     ChannelSpec("eye_blink_r", 0.0, 1.0, 0.0, "norm", "actor's right eye closing, as eye_blink_l"),
+    ChannelSpec("mouth_smile_l", -1.0, 1.0, 0.0, "norm",
+                "actor's left mouth corner height above the mouth's centre, beyond neutral; +1 = raised by "
+                "0.15 IPD (a broad smile), -1 = lowered by 0.15 IPD (a frown)"),
+    ChannelSpec("mouth_smile_r", -1.0, 1.0, 0.0, "norm", "actor's right mouth corner, as mouth_smile_l"),
 )
 
 CHANNEL_NAMES: tuple[str, ...] = tuple(c.name for c in CHANNELS)
@@ -110,6 +114,10 @@ ARKIT_MAP: tuple[tuple[str, str, float], ...] = (
     # v1.1
     ("eyeBlinkLeft", "eye_blink_l", 1.0),
     ("eyeBlinkRight", "eye_blink_r", 1.0),
+    ("mouthSmileLeft", "mouth_smile_l", 1.0),
+    ("mouthSmileRight", "mouth_smile_r", 1.0),
+    ("mouthFrownLeft", "mouth_smile_l", -1.0),
+    ("mouthFrownRight", "mouth_smile_r", -1.0),
 )
 
 ARKIT_NAMES: tuple[str, ...] = tuple(a for a, _, _ in ARKIT_MAP)

@@ -41,6 +41,8 @@ def test_every_channel_reads_its_neutral_value_at_the_neutral_face():
     ({"brow_l": 0.6}, "brow_l_raise", 0.6),
     ({"brow_r": -0.5}, "brow_r_raise", -0.5),
     ({"gaze": 0.3}, "gaze_x", 0.3),
+    ({"smile_l": 0.6, "smile_r": 0.6}, "mouth_smile_l", 0.6),
+    ({"smile_l": -0.4, "smile_r": -0.4}, "mouth_smile_r", -0.4),
     ({"gaze": -0.6}, "gaze_x_l", -0.6),
     ({"gaze": -0.6}, "gaze_x_r", -0.6),
 ])
@@ -48,7 +50,9 @@ def test_every_channel_reads_its_neutral_value_at_the_neutral_face():
 def test_expression_reads_back_with_sign_and_scale(expr, channel, value, roll):
     ch = _one(make_face(roll_deg=roll, ipd=60, **expr))
     assert ch[channel] == pytest.approx(value, abs=1e-9)
-    others = {"mouth_open", "mouth_wide", "brow_l_raise", "brow_r_raise"} - {channel}
+    others = {"mouth_open", "mouth_wide", "brow_l_raise", "brow_r_raise", "mouth_smile_l", "mouth_smile_r"} - {channel}
+    if channel.startswith("mouth_smile"):  # (both corners move in these cases)
+        others -= {"mouth_smile_l", "mouth_smile_r"}
     for name in others:
         assert ch[name] == pytest.approx(0.0, abs=1e-9), name  # no leakage
 
@@ -155,5 +159,6 @@ def test_population_neutral_matches_the_reference_data(shared_data):
     assert n.brow_l == pytest.approx((m["brow_l"] + m["brow_r"]) / 2, abs=0.02)
     assert n.gaze_l == pytest.approx((m["gaze_l"] - m["gaze_r"]) / 2, abs=0.02)
     assert n.gaze_r == -n.gaze_l
+    assert n.smile_l == n.smile_r == pytest.approx((m["smile_l"] + m["smile_r"]) / 2, abs=0.01)
     assert EYE_WIDTH_IPD == pytest.approx(m["eye_width"], abs=0.01)
     assert FACE_W_PER_IPD == pytest.approx(m["face_w_per_ipd"], abs=0.05)

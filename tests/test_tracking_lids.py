@@ -95,7 +95,7 @@ def test_open_level_learns_the_eye_and_survives_a_wink() -> None:
 
 
 def test_blink_channels_are_in_the_protocol() -> None:
-    assert CHANNEL_NAMES[-2:] == ("eye_blink_l", "eye_blink_r")  # appended: v1.0 indices unchanged
+    assert CHANNEL_NAMES[11:13] == ("eye_blink_l", "eye_blink_r")  # appended: v1.0 indices unchanged
     spec = CHANNEL_BY_NAME["eye_blink_l"]
     assert (spec.lo, spec.hi, spec.neutral) == (0.0, 1.0, 0.0)
     assert {"eyeBlinkLeft", "eyeBlinkRight"} <= set(ARKIT_NAMES)

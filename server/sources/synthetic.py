@@ -70,6 +70,7 @@ MOUTH_HALF_W = 30.0
 LIP_UP = 7.0
 LIP_LO = 8.5
 MOUTH_GAP = 0.5 * IPD
+SMILE_RAISE = 0.15 * IPD  # corner raise at mouth_smile = 1 (the channel's scale)
 MARKER_R = 4.5
 # template extent (local units)
 _TX0, _TX1, _TY0, _TY1 = -135.0, 135.0, -172.0, 200.0
@@ -352,7 +353,7 @@ class SyntheticActor:
         hw = MOUTH_HALF_W * (1.0 + 0.3 * p["mouth_wide"])
         inner_top = MOUTH_Y - 0.25 * gap
         inner_bot = MOUTH_Y + 0.75 * gap
-        return {"hw": hw, "hw_in": hw * 0.86, "corner_y": MOUTH_Y + 0.2 * gap,
+        return {"hw": hw, "hw_in": hw * 0.86, "corner_y": MOUTH_Y + 0.2 * gap - SMILE_RAISE * p["mouth_smile"],
                 "inner_top": inner_top, "inner_bot": inner_bot,
                 "top": inner_top - LIP_UP, "bot": inner_bot + LIP_LO}
 

@@ -26,6 +26,9 @@ NEUTRAL_PARAMS: dict[str, float] = {
     "gaze_x_r": 0.0,
     "blink_l": 0.0,
     "blink_r": 0.0,
+    # corner raise above the mouth's centre, channel units (+1 = 0.15 IPD: a broad smile; -1 a frown);
+    # not in the default script (its frames stay as they were), set it with render_params
+    "mouth_smile": 0.0,
     "head_roll": 0.0,
     "head_dx": 0.0,
     "head_dy": 0.0,

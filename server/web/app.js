@@ -36,7 +36,9 @@
     head_y: [-1, 1, 0, ""],
     head_scale: [0.25, 4, 1, "×"],
     eye_blink_l: [0, 1, 0, ""],
-    eye_blink_r: [0, 1, 0, ""]
+    eye_blink_r: [0, 1, 0, ""],
+    mouth_smile_l: [-1, 1, 0, ""],
+    mouth_smile_r: [-1, 1, 0, ""]
   };
 
   /** The server's built-in marker presets (server/tracking/markers/profile.py PRESETS). */

@@ -221,6 +221,16 @@ class Channels(Mapping[str, "float | None"]):
         """Actor's right eye closing, 0..1 (protocol v1.1, None from a v1.0 server)."""
         return self._values.get("eye_blink_r")
 
+    @property
+    def mouth_smile_l(self) -> float | None:
+        """Actor's left mouth corner raise, -1..1 (+ = smile, - = frown; protocol v1.1, None from v1.0)."""
+        return self._values.get("mouth_smile_l")
+
+    @property
+    def mouth_smile_r(self) -> float | None:
+        """Actor's right mouth corner raise, -1..1 (protocol v1.1, None from a v1.0 server)."""
+        return self._values.get("mouth_smile_r")
+
 
 class Frame:
     """One tracked frame.

@@ -11,6 +11,7 @@ with the neutral and applies the protocol's scalings:
 - head_roll   = roll - neutral roll, degrees (positive = actor's left pupil lower in the image)
 - head_x/y    = face centre offset from neutral in image half-widths / half-heights, clamped -1..1
 - head_scale  = face width / neutral face width, clamped 0.25..4
+- mouth_smile_X = (corner height above the mouth's centre - neutral) / 0.15, clamped -1..1
 """
 
 from __future__ import annotations
@@ -26,6 +27,10 @@ from server.tracking.processing.neutral import FEATURES, Neutral
 MOUTH_OPEN_FULL = 0.5  # IPD of extra outer-lip gap that reads 1
 MOUTH_WIDE_FULL = 0.3  # relative width change that reads +-1
 BROW_FULL = 0.15  # IPD of brow travel that reads +-1
+#: IPD of mouth-corner travel (above the mouth's vertical centre) that reads +-1: a broad smile
+#: raises the corners 0.15-0.2 IPD above their neutral (reference clips: 95th percentiles 0.12-0.24
+#: IPD against neutrals of 0.02-0.05), a frown lowers them by up to ~0.09 (5th percentiles)
+SMILE_FULL = 0.15
 
 
 _RANGE: dict[str, tuple[float, float]] = {name: (spec.lo, spec.hi) for name, spec in CHANNEL_BY_NAME.items()}
@@ -58,7 +63,12 @@ def measure_features(points: Mapping[str, tuple[float, float]], frame: FaceFrame
     f["roll_deg"] = frame.roll_deg
     top, bottom = get("mouth_top"), get("mouth_bottom")
     if top is not None and bottom is not None:
-        f["mouth_gap"] = v(bottom) - v(top)
+        vt, vb = v(top), v(bottom)
+        f["mouth_gap"] = vb - vt
+        for side in ("l", "r"):
+            corner = get("mouth_" + side)
+            if corner is not None:
+                f["smile_" + side] = 0.5 * (vt + vb) - v(corner)  # above the mouth's centre, up the face
     ml, mr = get("mouth_l"), get("mouth_r")
     if ml is not None and mr is not None:
         f["mouth_width"] = math.dist(ml, mr) / ipd
@@ -104,4 +114,8 @@ def channels_from_features(f: Mapping[str, float | None], neutral: Neutral) -> d
         out["head_y"] = _clamp("head_y", 2.0 * (cy - neutral.head_cy))
     if size is not None and neutral.head_size:
         out["head_scale"] = _clamp("head_scale", size / neutral.head_size)
+    for side, n0 in (("l", neutral.smile_l), ("r", neutral.smile_r)):
+        sm = get("smile_" + side)
+        if sm is not None:
+            out["mouth_smile_" + side] = _clamp("mouth_smile_" + side, (sm - n0) / SMILE_FULL)
     return out

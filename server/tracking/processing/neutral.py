@@ -6,6 +6,8 @@ Features are measured in the face-aligned frame (units of inter-pupil distance, 
 - ``mouth_width``: ``|mouth_l - mouth_r|``;
 - ``brow_l`` / ``brow_r``: height of ``brow_X_mid`` above ``pupil_X`` along the face's up axis;
 - ``gaze_l`` / ``gaze_r``: the raw per-eye gaze (see ``gaze.py``) when looking straight;
+- ``smile_l`` / ``smile_r``: height of ``mouth_l`` / ``mouth_r`` above the mouth's vertical centre
+  (the mean of ``mouth_top`` and ``mouth_bottom``) along the face's up axis;
 - ``roll_deg``: roll of the pupil line;
 - ``head_cx`` / ``head_cy``: face-box centre as a fraction of the image width / height;
 - ``head_size``: face-box width as a fraction of the image width (None = not known yet; the
@@ -25,6 +27,7 @@ long clip does not dominate.  Result (per-clip medians in brackets, d0/d12/d18/d
     gaze (l, r) +0.044 / -0.019  -> symmetric +-0.03 (the pupil sits slightly outward of the
                 corner midpoint when looking straight; a mirror-symmetric value generalises
                 better than two per-eye numbers from four clips)
+    smile (l, r) 0.035 / 0.027 IPD -> symmetric 0.03  [l: 0.036 0.047 0.034 0.021]
     eye width   0.436 IPD (|eye_l_inner - eye_l_outer|, median of all 831 frames)
     face box    2.23 IPD wide (the reference's face box, median of all frames)
 
@@ -49,7 +52,7 @@ EYE_WIDTH_IPD = 0.437
 FACE_W_PER_IPD = 2.23
 
 FEATURES: tuple[str, ...] = ("mouth_gap", "mouth_width", "brow_l", "brow_r", "gaze_l", "gaze_r", "roll_deg",
-                             "head_cx", "head_cy", "head_size")
+                             "head_cx", "head_cy", "head_size", "smile_l", "smile_r")
 
 
 @dataclass(slots=True)
@@ -66,6 +69,8 @@ class Neutral:
     head_cx: float = 0.5
     head_cy: float = 0.5
     head_size: float | None = None
+    smile_l: float = 0.03
+    smile_r: float = 0.03
     source: str = "population"  # "population" | "calibrated" | "dict"
     frames: int = 0  # frames averaged (0 for the population neutral)
 
@@ -194,6 +199,10 @@ def measure_population_neutral(clips: Iterable[Iterable[Mapping[str, Any]]],
             vt, vb = v("mouth_top"), v("mouth_bottom")
             if vt is not None and vb is not None:
                 row["mouth_gap"] = vb - vt
+                for side in ("l", "r"):
+                    vc = v(f"mouth_{side}")
+                    if vc is not None:
+                        row[f"smile_{side}"] = 0.5 * (vt + vb) - vc
             for side in ("l", "r"):
                 vb_ = v(f"brow_{side}_mid")
                 vp = v(f"pupil_{side}")

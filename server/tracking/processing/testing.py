@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 
 from server.tracking.processing.blink import CLOSED_RATIO
-from server.tracking.processing.channels import BROW_FULL, MOUTH_OPEN_FULL, MOUTH_WIDE_FULL
+from server.tracking.processing.channels import BROW_FULL, MOUTH_OPEN_FULL, MOUTH_WIDE_FULL, SMILE_FULL
 from server.tracking.processing.neutral import EYE_WIDTH_IPD, FACE_W_PER_IPD, Neutral, population_neutral
 from server.tracking.result import PointObs, TrackResult
 
@@ -22,7 +22,8 @@ OPEN_APERTURE = 0.3  # an open eye's eyelid aperture (server/tracking/lids.py un
 
 
 def face_points_local(neutral: Neutral, *, mouth_open: float = 0.0, mouth_wide: float = 0.0,
-                      brow_l: float = 0.0, brow_r: float = 0.0, gaze: float = 0.0) -> dict[str, tuple[float, float]]:
+                      brow_l: float = 0.0, brow_r: float = 0.0, gaze: float = 0.0,
+                      smile_l: float = 0.0, smile_r: float = 0.0) -> dict[str, tuple[float, float]]:
     """Points in face units (u = actor's left / image right, v = down, IPD = 1, origin between pupils)."""
     ew = EYE_WIDTH_IPD
     pts: dict[str, tuple[float, float]] = {}
@@ -39,8 +40,9 @@ def face_points_local(neutral: Neutral, *, mouth_open: float = 0.0, mouth_wide: 
         pts[f"brow_{tag}_outer"] = (side * 0.82, -h + 0.06)
     width = neutral.mouth_width * (1.0 + MOUTH_WIDE_FULL * mouth_wide)
     gap = neutral.mouth_gap + MOUTH_OPEN_FULL * max(0.0, mouth_open)
-    pts["mouth_l"] = (width / 2.0, MOUTH_V)
-    pts["mouth_r"] = (-width / 2.0, MOUTH_V)
+    # corners above the mouth's centre by the neutral's height plus the smile (channel units)
+    pts["mouth_l"] = (width / 2.0, MOUTH_V - neutral.smile_l - SMILE_FULL * smile_l)
+    pts["mouth_r"] = (-width / 2.0, MOUTH_V - neutral.smile_r - SMILE_FULL * smile_r)
     pts["mouth_top"] = (0.0, MOUTH_V - gap / 2.0)
     pts["mouth_bottom"] = (0.0, MOUTH_V + gap / 2.0)
     inner = max(0.0, gap - neutral.mouth_gap)
@@ -55,7 +57,7 @@ def make_face(*, t: float = 0.0, width: int = 640, height: int = 480, cx: float 
               **expression: float) -> TrackResult:
     """A raw (detector-like) TrackResult of a face centred at (cx, cy) (default: image centre).
 
-    ``expression`` keys: mouth_open, mouth_wide, brow_l, brow_r, gaze (channel units), and
+    ``expression`` keys: mouth_open, mouth_wide, brow_l, brow_r, gaze, smile_l, smile_r (channel units), and
     blink_l / blink_r (0 = open, 1 = closed: the eyelid aperture, an open eye's ``OPEN_APERTURE``
     scaled down to ``CLOSED_RATIO`` of it; the blink channels read them once the open level is learnt).
     ``drop`` names points to leave out (and ``"eyelids"`` the apertures).  The face box is axis-aligned, ``FACE_W_PER_IPD`` IPD

@@ -18,7 +18,7 @@ import json
 from dataclasses import dataclass, field
 from typing import Dict, Tuple
 
-#: v1.1 channels (v1.0's and the blink channels): name -> (lo, hi, neutral).  Must equal protocol/names.py (a test checks it).
+#: v1.1 channels (v1.0's, the blink and the smile channels): name -> (lo, hi, neutral).  Must equal protocol/names.py (a test checks it).
 CHANNEL_SPECS: Dict[str, Tuple[float, float, float]] = {
     "mouth_open": (0.0, 1.0, 0.0),
     "mouth_wide": (-1.0, 1.0, 0.0),
@@ -33,6 +33,8 @@ CHANNEL_SPECS: Dict[str, Tuple[float, float, float]] = {
     "head_scale": (0.25, 4.0, 1.0),
     "eye_blink_l": (0.0, 1.0, 0.0),
     "eye_blink_r": (0.0, 1.0, 0.0),
+    "mouth_smile_l": (-1.0, 1.0, 0.0),
+    "mouth_smile_r": (-1.0, 1.0, 0.0),
 }
 #: channels a range calibration rescales
 RANGE_CHANNELS = tuple(n for n in CHANNEL_SPECS if not n.startswith("head_"))

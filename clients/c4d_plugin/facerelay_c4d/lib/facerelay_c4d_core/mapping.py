@@ -34,10 +34,12 @@ PSR_COMPONENTS = ("pos.x", "pos.y", "pos.z", "rot.h", "rot.p", "rot.b")
 OPTION_KEYS = ("gain", "offset", "min", "max", "smooth")
 
 #: ARKit names of v1.1 in hello order (the server's hello is authoritative at run time; v1.1 appended
-#: eyeBlinkLeft / eyeBlinkRight, a v1.0 server simply has none).  The name ARKIT_V1 is kept: v1.x.
+#: eyeBlinkLeft/Right and mouthSmileLeft/Right, mouthFrownLeft/Right, a v1.0 server simply has none).
+#: The name ARKIT_V1 is kept: v1.x.
 ARKIT_V1 = ("jawOpen", "mouthClose", "mouthStretchLeft", "mouthStretchRight", "mouthPucker", "mouthFunnel",
             "browInnerUp", "browOuterUpLeft", "browOuterUpRight", "browDownLeft", "browDownRight",
-            "eyeLookOutLeft", "eyeLookInLeft", "eyeLookInRight", "eyeLookOutRight", "eyeBlinkLeft", "eyeBlinkRight")
+            "eyeLookOutLeft", "eyeLookInLeft", "eyeLookInRight", "eyeLookOutRight", "eyeBlinkLeft", "eyeBlinkRight",
+            "mouthSmileLeft", "mouthSmileRight", "mouthFrownLeft", "mouthFrownRight")
 
 
 @dataclass(frozen=True)
