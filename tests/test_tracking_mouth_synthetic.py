@@ -87,6 +87,25 @@ def test_a_whole_nose_base_shadow_above_the_lips_is_rejected(actor: SyntheticAct
     assert abs(pts["mouth_top"].y - ty) / ipd < 0.12
 
 
+def test_a_tracked_mouth_narrowing_into_a_pucker_is_not_taken_for_a_nostril() -> None:
+    """The synthetic actor's mouth sits high in the face box, as some real ones do (lp_d0's 0.03-0.045
+    box widths above the proportions' centre); narrowed to a pucker, its lip blob is both narrower
+    than NOSTRIL_W and higher than NOSTRIL_UP, i.e. nostril-like.  A fresh detector rejects it (the
+    nostril rule is right not to know better); one that tracked the mouth there keeps it."""
+    actor = SyntheticActor(640, 480, 30.0, seed=0)
+    fresh = Tracker(TrackerConfig(postprocess=False))
+    img, _ = actor.render_params({"mouth_wide": -0.4}, 0)
+    assert "mouth_l" not in fresh.process(img, 0.0).points  # (the premise: nostril-like when untracked)
+    tracker = Tracker(TrackerConfig(postprocess=False))
+    widths = []
+    for i, w in enumerate([0.0] * 5 + [-0.1, -0.2, -0.3, -0.4, -0.5] + [-0.5] * 5):
+        img, truth = actor.render_params({"mouth_wide": w}, i)
+        r = tracker.process(img, i / 30.0)
+        assert "mouth_l" in r.points and "mouth_bottom" in r.points, (i, w)
+        widths.append((r.points["mouth_l"].x - r.points["mouth_r"].x) / _ipd(truth))
+    assert widths[-1] < widths[0] - 0.05  # it does narrow
+
+
 def test_bad_rois_give_nothing(actor: SyntheticActor) -> None:
     img, _ = actor.render_params({}, 0)
     det = MouthDetector()

@@ -108,6 +108,10 @@ Z_LOW, Z_SEED = 1.0, 3.5
 #: mouth about 1.5 times that (0.25 and 0.3 alike on the clips; 0.18 let the whole nose base
 #: join the upper lip on lp_d3 / lp_d12)
 NOSTRIL_UP, NOSTRIL_W = 0.05, 0.25
+#: ... unless it sits on the last frame's mouth centre (within these W): the nose base lies
+#: 0.1-0.15 W above the mouth of the same face, while a mouth that narrows into a pucker on a face
+#: whose mouth sits high in the box (lp_d0's: 0.03-0.045 W above the expected centre) stays put
+LAST_NEAR_Y, LAST_NEAR_X = 0.03, 0.05
 #: outer top/bottom edge search: column band half width and reach beyond the hull, in W
 EDGE_BAND, EDGE_REACH = 0.04, 0.05
 #: the corners are taken from the lip pixels within this distance (W) of the mouth's middle
@@ -370,6 +374,9 @@ class MouthDetector:
                       "gray": fsum, "origin": (x0, y0), "s": s}
         wh = (wy1 - wy0) * (wx1 - wx0)
         lex, ley = ex - wx0, ey - wy0
+        # the last frame's mouth centre (window px): a blob on it is that mouth narrowed (a pucker),
+        # not a nostril, however high the mouth sits on this face
+        last = None if self._last is None else ((self._last[0] - x0) * s - wx0, (self._last[1] - y0) * s - wy0)
         best, best_cost = -1, np.inf
         # (plain Python numbers: a handful of components, numpy's per-element cost dominates)
         st, ce, sd = stats.tolist(), cents.tolist(), seeds.tolist()
@@ -378,7 +385,8 @@ class MouthDetector:
             if not sd[k] or area < 0.01 * wh or bw < 0.08 * U:
                 continue
             cx, cy = ce[k]
-            if _nose_like(cy, bw, ley, U):
+            if _nose_like(cy, bw, ley, U) and not (
+                    last is not None and abs(cy - last[1]) < LAST_NEAR_Y * U and abs(cx - last[0]) < LAST_NEAR_X * U):
                 continue
             cost = float(math.hypot((cx - lex) / U, (cy - ley) / U)) - 1.0 * area / wh
             if cost < best_cost:
