@@ -63,7 +63,8 @@ def test_osc_encoding() -> None:
     assert _parse_osc(msg) == ("/VMC/Ext/Blend/Val", ["jawOpen", 0.5])
 
 
-def test_vmc_forward_sends_blendshapes(server: FakeServer) -> None:
+@pytest.mark.parametrize("vrm", [False, True])
+def test_vmc_forward_sends_blendshapes(server: FakeServer, vrm: bool) -> None:
     vmc = _load("vmc_forward")
     rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     rx.bind(("127.0.0.1", 0))
@@ -72,7 +73,7 @@ def test_vmc_forward_sends_blendshapes(server: FakeServer) -> None:
 
     async def run() -> None:
         try:
-            await asyncio.wait_for(vmc.main(server.ws_url, "127.0.0.1", port, 60.0), 1.0)
+            await asyncio.wait_for(vmc.main(server.ws_url, "127.0.0.1", port, 60.0, vrm), 1.0)
         except asyncio.TimeoutError:
             pass
 
@@ -86,8 +87,23 @@ def test_vmc_forward_sends_blendshapes(server: FakeServer) -> None:
         pass
     rx.close()
     vals = {a[0]: a[1] for addr, a in seen if addr == "/VMC/Ext/Blend/Val"}
-    assert "jawOpen" in vals and all(0.0 <= float(v) <= 1.0 for v in vals.values())  # type: ignore[arg-type]
+    assert ("A" if vrm else "jawOpen") in vals and all(0.0 <= float(v) <= 1.0 for v in vals.values())  # type: ignore[arg-type]
+    if vrm:
+        assert not any(name[0].islower() for name in vals)  # VRM clips only, no ARKit names
     assert ("/VMC/Ext/Blend/Apply", []) in seen
+
+
+def test_vrm_clips_from_channels() -> None:
+    vmc = _load("vmc_forward")
+    got = vmc.vrm_clips({"mouth_open": 0.4, "eye_blink_l": 1.0, "eye_blink_r": 0.25, "mouth_smile_l": 0.6,
+                         "mouth_smile_r": 0.2, "gaze_x": -0.5})
+    # a wink of the left eye over a quarter-closed right one: Blink takes the common quarter
+    assert got == pytest.approx({"A": 0.4, "Blink": 0.25, "Blink_L": 0.75, "Blink_R": 0.0, "Joy": 0.4,
+                                 "Sorrow": 0.0, "LookLeft": 0.0, "LookRight": 0.5})
+    frown = vmc.vrm_clips({"mouth_smile_l": -0.5, "mouth_smile_r": -0.3, "mouth_open": 1.7})
+    assert frown == pytest.approx({"A": 1.0, "Joy": 0.0, "Sorrow": 0.4})
+    # a v1.0 server: no blink or smile channels, no such clips
+    assert vmc.vrm_clips({"mouth_open": 0.1, "eye_blink_l": None, "eye_blink_r": None}) == {"A": 0.1}
 
 
 def test_print_channels(server: FakeServer, capsys: pytest.CaptureFixture[str]) -> None:

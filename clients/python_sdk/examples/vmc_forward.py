@@ -4,7 +4,11 @@ Sends ``/VMC/Ext/Blend/Val <name> <float>`` for each ARKit shape, then ``/VMC/Ex
 at a steady rate, sampled from a jitter buffer ("smooth latest") so network bursts do not stutter.
 Uses python-osc when installed (``pip install facerelay[osc]``), else a tiny built-in OSC encoder.
 
-``python vmc_forward.py [--url ws://127.0.0.1:8765] [--to 127.0.0.1:39539] [--rate 60]``
+ARKit names drive "Perfect Sync" avatars.  ``--vrm`` sends VRM 0.x preset clips instead, which
+every VRM avatar has: ``A`` (mouth open), ``Blink_L`` / ``Blink_R`` (and ``Blink`` for both),
+``Joy`` (smile), ``Sorrow`` (frown), ``LookLeft`` / ``LookRight`` (see :func:`vrm_clips`).
+
+``python vmc_forward.py [--url ws://127.0.0.1:8765] [--to 127.0.0.1:39539] [--rate 60] [--vrm]``
 """
 
 from __future__ import annotations
@@ -50,7 +54,39 @@ def make_sender(host: str, port: int) -> Sender:
     return lambda address, args: client.send_message(address, args)
 
 
-async def main(url: str, host: str, port: int, rate: float) -> None:
+def vrm_clips(channels: dict[str, float | None]) -> dict[str, float]:
+    """VRM 0.x preset blend-shape clips (0..1) from FaceRelay channels.  Left/right are the
+    actor's own, as VRM's ``Blink_L`` / ``Blink_R`` are the avatar's own.  ``Blink`` carries the
+    common part of both eyes' closing and ``Blink_L`` / ``Blink_R`` the rest, so a plain blink does
+    not close each eye twice.  Channels that are None (a v1.0 server has no blink or smile) give no
+    clip."""
+    def get(name: str) -> float | None:
+        v = channels.get(name)
+        return None if v is None else float(v)
+
+    def clamp(v: float) -> float:
+        return min(1.0, max(0.0, v))
+
+    out: dict[str, float] = {}
+    opened = get("mouth_open")
+    if opened is not None:
+        out["A"] = clamp(opened)
+    bl, br = get("eye_blink_l"), get("eye_blink_r")
+    if bl is not None and br is not None:
+        both = min(bl, br)
+        out["Blink"] = clamp(both)
+        out["Blink_L"], out["Blink_R"] = clamp(bl - both), clamp(br - both)
+    sl, sr = get("mouth_smile_l"), get("mouth_smile_r")
+    if sl is not None and sr is not None:
+        smile = 0.5 * (sl + sr)
+        out["Joy"], out["Sorrow"] = clamp(smile), clamp(-smile)
+    gaze = get("gaze_x")
+    if gaze is not None:  # + = towards the actor's left
+        out["LookLeft"], out["LookRight"] = clamp(gaze), clamp(-gaze)
+    return out
+
+
+async def main(url: str, host: str, port: int, rate: float, vrm: bool = False) -> None:
     send = make_sender(host, port)
     jitter = facerelay.JitterBuffer()
     async with facerelay.connect(url, buffer=16) as client:
@@ -65,7 +101,8 @@ async def main(url: str, host: str, port: int, rate: float) -> None:
                 frame = jitter.sample()
                 if frame is None or not frame.tracking:
                     continue  # hold the last pose while the face is lost
-                for name, value in frame.arkit.items():
+                shapes = vrm_clips(dict(frame.channels)) if vrm else frame.arkit
+                for name, value in shapes.items():
                     send("/VMC/Ext/Blend/Val", [name, value])
                 send("/VMC/Ext/Blend/Apply", [])
         finally:
@@ -77,9 +114,11 @@ if __name__ == "__main__":
     parser.add_argument("--url", default="ws://127.0.0.1:8765")
     parser.add_argument("--to", default="127.0.0.1:39539", help="VMC receiver HOST:PORT (VSeeFace default 39539)")
     parser.add_argument("--rate", type=float, default=60.0, help="messages per second")
+    parser.add_argument("--vrm", action="store_true",
+                        help="send VRM 0.x preset clips (A, Blink, Joy, ...) instead of ARKit names")
     a = parser.parse_args()
     h, _, p = a.to.rpartition(":")
     try:
-        asyncio.run(main(a.url, h or "127.0.0.1", int(p), a.rate))
+        asyncio.run(main(a.url, h or "127.0.0.1", int(p), a.rate, a.vrm))
     except KeyboardInterrupt:
         pass
