@@ -107,9 +107,6 @@ class EyeCornerModel:
                 du, dv = du * step / m, dv * step / m
             st.u += du
             st.v += dv
-        return self._place(cx, cy, bw, ca, sa, ipd_w)
-
-    def _place(self, cx: float, cy: float, bw: float, ca: float, sa: float, ipd_w: float) -> dict[str, PointObs]:
         out: dict[str, PointObs] = {}
         half = 0.5 * EYE_WIDTH_IPD * ipd_w
         drop = CORNER_DROP_IPD * ipd_w

@@ -220,7 +220,8 @@ class Tracker:
         timings["pupils"] = (t2 - t1) * 1000.0
         # the eyelids around the head-fixed eye corners (marker mode: a corner model of its own, fed
         # with the detector's pupils; the output's corners wait for the pupil prior, in finish)
-        d.eyelids = self.lids.measure(frame, d.points if not markers_on else self._lid_corners.update(box, d.pupils, t))
+        lid_corners = self._lid_corners.update(box, d.pupils, t) if markers_on else d.points
+        d.eyelids = self.lids.measure(frame, lid_corners)
         t_lids = time.perf_counter()
         timings["lids"] = (t_lids - t2) * 1000.0
         t2 = t_lids

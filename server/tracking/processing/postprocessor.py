@@ -2,7 +2,8 @@
 
 Order per frame: input checks -> fixation (dropouts, jumps) -> smoothing (accepted points) ->
 hold positions for dropped-out points -> face-aligned frame -> features -> neutral
-calibration (if running) -> channels (the blink channels from the eyelid apertures).  No I/O; the only clock read is the stage timing.
+calibration (if running) -> channels (the blink channels from the eyelid apertures).  No I/O;
+the only clock read is the stage timing.
 """
 
 from __future__ import annotations
