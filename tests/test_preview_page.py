@@ -317,6 +317,15 @@ class TestMarkerMode:
                      fw: f.size[0], fh: f.size[1] }; }"""
         _wait(page, find)
         page.uncheck("#preview-on")
+        try:
+            self._sample_on_frozen_image(page, find)
+        finally:
+            # a failure must not leave the next test a frozen preview (it then times out waiting for images)
+            page.check("#preview-on")
+        ARTIFACTS.mkdir(exist_ok=True)
+        page.screenshot(path=str(ARTIFACTS / "preview-markers.png"), full_page=True)
+
+    def _sample_on_frozen_image(self, page: Any, find: str) -> None:
         _wait(page, "() => document.getElementById('preview').dataset.live === 'no'")
         time.sleep(0.3)  # an image already on its way may still arrive: read the target after it
         page.click("#colors fieldset.color .f-sample")  # arms sampling and focuses the image
@@ -358,9 +367,6 @@ class TestMarkerMode:
             for (let dy = -1; dy <= 1; dy++) for (let dx = -1; dx <= 1; dx++) n += d[((y + dy) * m.width + x + dx) * 4] === 255;
             return n; }""", target)
         assert near >= 5, near
-        page.check("#preview-on")
-        ARTIFACTS.mkdir(exist_ok=True)
-        page.screenshot(path=str(ARTIFACTS / "preview-markers.png"), full_page=True)
 
     @staticmethod
     def _mask(page: Any, after: int | None) -> Any:
