@@ -215,6 +215,10 @@ def test_read_token_required() -> None:
 
 
 def test_hello_fits_a_datagram_even_with_a_long_source_name() -> None:
+    """(v1.1's four channels and six ARKit names took the hello from 890 to 1075 bytes with a short
+    source: the shortened source is what keeps it under 1200, with every name still listed.)"""
+    from protocol.names import ARKIT_NAMES, CHANNEL_NAMES
+
     async def main() -> None:
         src = FakeSource(description="video:" + "a-very-long-file-name-" * 30 + ".mp4")
         async with running_server(source=src, tracker=FakeTracker()) as server:
@@ -222,6 +226,8 @@ def test_hello_fits_a_datagram_even_with_a_long_source_name() -> None:
             c.send(SUB)
             hello = await c.until(lambda m: m["type"] == "hello")
             assert hello["streams"][0]["source"].startswith("video:a-very-long")
+            assert hello["channels"] == list(CHANNEL_NAMES)
+            assert [a[0] for a in hello["arkit"]] == list(ARKIT_NAMES)
             assert max(c.sizes) <= 1200
     run(main())
 
@@ -256,3 +262,4 @@ def test_rate_tables_forget_idle_addresses() -> None:
     for i in range(300):  # never more than ``size``
         table.allow(("127.0.0.2", i), now=3.0)
     assert len(table) == 100
+
