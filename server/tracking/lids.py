@@ -27,9 +27,10 @@ it into the ``eye_blink_l/r`` channels against the eye's running open level
 (:mod:`server.tracking.processing.blink`).
 
 Checked against MediaPipe FaceMesh's lid gap (the reference model family) on the development clips:
-closed frames (MediaPipe gap below half its median) against open ones, ROC area 1.00 / 1.00 on
-lp_d0 and lp_d18, 0.90 / 0.82 on lp_d3 (long winks and frowning squints), 0.88 / 0.91 on lp_d12
-(a face ~100 px wide); ``docs/tracking.md``, "Eyelids".
+the blink channel on closed frames (MediaPipe gap below half its median) against open ones (above
+0.8 of it), ROC area (l / r, offline ``track``) 1.00 / 1.00 on lp_d0 and lp_d18, 0.91 / 0.84 on
+lp_d3 (long winks and frowning squints), 0.82 / 0.95 on lp_d12 (warm light: a dark iris as red as
+the skin); ``docs/tracking.md``, "Eyelids".
 """
 
 from __future__ import annotations

@@ -57,11 +57,11 @@ def make_face(*, t: float = 0.0, width: int = 640, height: int = 480, cx: float 
               **expression: float) -> TrackResult:
     """A raw (detector-like) TrackResult of a face centred at (cx, cy) (default: image centre).
 
-    ``expression`` keys: mouth_open, mouth_wide, brow_l, brow_r, gaze, smile_l, smile_r (channel units), and
-    blink_l / blink_r (0 = open, 1 = closed: the eyelid aperture, an open eye's ``OPEN_APERTURE``
-    scaled down to ``CLOSED_RATIO`` of it; the blink channels read them once the open level is learnt).
-    ``drop`` names points to leave out (and ``"eyelids"`` the apertures).  The face box is axis-aligned, ``FACE_W_PER_IPD`` IPD
-    wide and centred on (cx, cy).
+    ``expression`` keys: mouth_open, mouth_wide, brow_l, brow_r, gaze, smile_l, smile_r (channel
+    units), and blink_l / blink_r (0 = open, 1 = closed: the eyelid aperture, an open eye's
+    ``OPEN_APERTURE`` scaled down to ``CLOSED_RATIO`` of it; the blink channels read them once the
+    open level is learnt).  ``drop`` names points to leave out (and ``"eyelids"`` the apertures).
+    The face box is axis-aligned, ``FACE_W_PER_IPD`` IPD wide and centred on (cx, cy).
     """
     n = neutral or population_neutral()
     blinks = {side: float(expression.pop(f"blink_{side}", 0.0)) for side in ("l", "r")}
