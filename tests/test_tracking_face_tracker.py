@@ -339,3 +339,61 @@ def test_real_clip_face_is_kept_and_every_box_is_on_the_face(shared_data, clip: 
         off += not (x < cx < x + w and y < cy < y + h)
     assert found / len(face_frames) >= 0.989, (clip, found, len(face_frames))
     assert off == 0, (clip, off)
+
+
+# -- the idle gate: an empty scene is not searched on every frame ------------------------------
+
+def _empty(actor: SyntheticActor, i: int) -> np.ndarray:
+    img, _ = actor.render_params({"head_x": 4000.0}, i)  # the actor has left the frame
+    return _gray(img)
+
+
+def test_empty_scene_is_searched_every_frame_for_a_second_then_rarely(actor: SyntheticActor) -> None:
+    cfg = FaceConfig()
+    ft = FaceTracker(cfg)
+    n = 120  # 4 s
+    for i in range(n):
+        assert ft.update(_empty(actor, i), i / FPS) is None
+    grace = int(cfg.idle_after_s * FPS) + 1            # frames 0..30: every one searched
+    later = (n / FPS - cfg.idle_after_s) / cfg.idle_interval_s  # then one per idle_interval_s
+    assert grace <= ft.full_searches <= grace + math.ceil(later) + 1, ft.full_searches
+    assert ft.idle_skips == n - ft.full_searches
+    assert ft.idle_skips >= 80
+
+
+def test_face_entering_an_idle_scene_is_found_on_its_first_frame(actor: SyntheticActor) -> None:
+    ft = FaceTracker()
+    for i in range(60):
+        ft.update(_empty(actor, i), i / FPS)
+    skips = ft.idle_skips
+    assert skips > 0  # the gate is on
+    img, truth = actor.render_params({}, 60)
+    obs = ft.update(_gray(img), 60 / FPS)  # the scene changed: searched at once
+    assert obs is not None and ft.idle_skips == skips
+    assert abs(_centre(obs.box)[0] - _centre(truth.face_box)[0]) < 0.1 * truth.face_box[2]
+
+
+def test_idle_gate_waits_for_its_minimum_gap_even_when_the_scene_keeps_changing(actor: SyntheticActor) -> None:
+    # a busy faceless scene (the light flickers every frame): searched at most every idle_min_gap_s
+    cfg = FaceConfig(idle_min_gap_s=0.2)
+    ft = FaceTracker(cfg)
+    for i in range(90):
+        img, _ = actor.render_params({"head_x": 4000.0, "light_gain": 0.7 if i % 2 else 1.3}, i)
+        ft.update(_gray(img), i / FPS)
+    grace = int(cfg.idle_after_s * FPS) + 1
+    assert grace < ft.full_searches <= grace + math.ceil(2.0 / 0.2) + 1, ft.full_searches
+
+
+def test_idle_gate_off_and_new_source_grace(actor: SyntheticActor) -> None:
+    off = FaceTracker(FaceConfig(idle_interval_s=0.0))
+    for i in range(60):
+        off.update(_empty(actor, i), i / FPS)
+    assert off.full_searches == 60 and off.idle_skips == 0
+    ft = FaceTracker()
+    for i in range(60):
+        ft.update(_empty(actor, i), i / FPS)
+    before = ft.full_searches
+    ft.reset()  # a new source: a second of searching on every frame again
+    for i in range(10):
+        ft.update(_empty(actor, i), 100.0 + i / FPS)
+    assert ft.full_searches == before + 10

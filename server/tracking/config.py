@@ -65,6 +65,16 @@ class FaceConfig(_Section):
     max_lag: float = Field(0.03, ge=0.0, le=1.0)
     #: equalise the histogram of the search window (robust to exposure, small cost)
     equalize: bool = True
+    #: no face for this long (seconds; a new source counts from its first frame): the
+    #: whole-frame search (17-60 ms a frame on a 640 x 480 room) is idle-gated.  It then runs
+    #: when the scene changed since the last fruitless search (a thumbnail cell of 16 x 16 px
+    #: moved by ``idle_change`` grey levels), at most every ``idle_min_gap_s``, and anyway every
+    #: ``idle_interval_s``; the frames in between are "no face" at once (``idle_skips``).
+    #: ``idle_interval_s`` 0 turns the gate off (a whole-frame search on every faceless frame)
+    idle_after_s: float = Field(1.0, ge=0.0)
+    idle_interval_s: float = Field(0.5, ge=0.0)
+    idle_min_gap_s: float = Field(0.1, ge=0.0)
+    idle_change: float = Field(12.0, ge=0.0, le=255.0)
 
 
 class PupilConfig(_Section):

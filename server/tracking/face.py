@@ -141,6 +141,12 @@ def area_resize(img: np.ndarray, s: float) -> np.ndarray:
     return np.rint(cell).astype(np.uint8)
 
 
+def _thumbnail(gray: np.ndarray) -> np.ndarray:
+    """The frame's 16 x 16 px block means (the idle gate's change test; sensor noise averages out)."""
+    h, w = gray.shape[:2]
+    return cv2.resize(gray, (max(1, w // 16), max(1, h // 16)), interpolation=cv2.INTER_AREA)
+
+
 def _iou(a: Box, b: Box) -> float:
     ax, ay, aw, ah = a
     bx, by, bw, bh = b
@@ -286,11 +292,20 @@ class FaceTracker:
         self.flow_frames = 0  # frames whose box came from the shift alone (no Haar)
         self.full_searches = 0
         self.supported = 0  # frames carried by the external support (marker mode)
+        #: idle gate (FaceConfig.idle_*): first frame's time, the last fruitless whole-frame
+        #: search's time and thumbnail, and the faceless frames it skipped
+        self._start_t: float | None = None
+        self._idle_t = -math.inf
+        self._idle_thumb: np.ndarray | None = None
+        self.idle_skips = 0
 
     def reset(self) -> None:
         """Forget the face (e.g. a new source): the next search covers every size at once."""
         self._drop()
         self._prior = None
+        self._start_t = None
+        self._idle_t = -math.inf
+        self._idle_thumb = None
 
     def _drop(self) -> None:
         """The face is lost: forget the box and its motion (its last size stays a search hint)."""
@@ -388,11 +403,18 @@ class FaceTracker:
         face is ``_BAND_PX`` wide: ~3 ms instead of the 17-30 ms of a search over every size, which
         runs for a new face and once the lost one has been gone longer than that.
         """
+        px: float | None = None
+        whole = not (self._prior is not None and t - self._prior[1] <= _PRIOR_S)
+        thumb: np.ndarray | None = None
+        if whole and self._idle(t):
+            thumb = _thumbnail(gray)
+            if not self._idle_due(thumb, t):
+                self.idle_skips += 1
+                return None
         self._last_full = t
         self.full_searches += 1
-        px: float | None = None
-        if self._prior is not None and t - self._prior[1] <= _PRIOR_S:
-            pw = self._prior[0]
+        if not whole:
+            pw = self._prior[0]  # type: ignore[index]
             cands = self.search_band(gray, pw / _PRIOR_RANGE, pw * _PRIOR_RANGE, _BAND_PX)
             px = _LOOK_PX  # at least the resolution the candidate was found at
         else:
@@ -401,7 +423,26 @@ class FaceTracker:
             confirmed = self._confirm(gray, cand, px)
             if confirmed is not None:
                 return confirmed
+        if thumb is not None:
+            self._idle_t, self._idle_thumb = t, thumb
         return None
+
+    def _idle(self, t: float) -> bool:
+        """No face for ``idle_after_s`` (since the first frame for a new source): the gate is on."""
+        if self._start_t is None or t < self._start_t:
+            self._start_t = t
+        c = self.cfg
+        return c.idle_interval_s > 0 and t - max(self._last_seen, self._start_t) > c.idle_after_s
+
+    def _idle_due(self, thumb: np.ndarray, t: float) -> bool:
+        """Whether the idle gate lets a whole-frame search run now (see ``FaceConfig.idle_*``)."""
+        c = self.cfg
+        last = self._idle_thumb
+        if last is None or last.shape != thumb.shape or not (0.0 <= t - self._idle_t < c.idle_interval_s):
+            return True
+        if t - self._idle_t < c.idle_min_gap_s:
+            return False
+        return int(cv2.absdiff(thumb, last).max()) >= c.idle_change
 
     def _confirm(self, gray: np.ndarray, cand: Box, px: float | None = None) -> Box | None:
         """A second, finer window search around a candidate (the face ``px`` wide, default
