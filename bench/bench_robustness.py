@@ -58,6 +58,7 @@ from robustness.scoring import load_scorer, outlier_fractions, pool, pred_frame 
 from robustness.transforms import (  # noqa: E402
     FLOOR_TRANSFORMS,
     REF_PIXEL_OFFSET,
+    TILT_TRANSFORMS,
     TRANSFORMS,
     parse_names,
     transform_reference,
@@ -277,7 +278,8 @@ def print_per_clip(mode: str, per_json: dict[str, dict]) -> None:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--transforms", default="all",
-                    help=f"comma list (baseline always added), or 'all': {', '.join(TRANSFORMS)}")
+                    help="comma list (baseline always added); 'all' = the 20 standard rows, 'tilt' = the tilted-head "
+                         f"rows ({', '.join(TILT_TRANSFORMS)}): {', '.join(TRANSFORMS)}")
     ap.add_argument("--clips", default=None, help="comma list of clip names (default: every reference)")
     ap.add_argument("--mode", choices=("markerless", "markers", "both"), default="markerless")
     ap.add_argument("--markers", default="blue", help="marker profile for --mode markers (default blue)")

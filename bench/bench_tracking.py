@@ -1,12 +1,15 @@
 """Tracking speed benchmark: single thread, decode included, on the development clips.
 
-    python bench/bench_tracking.py [--config JSON] [--lookahead N] [CLIPS...]
+    python bench/bench_tracking.py [--config JSON] [--lookahead N] [--rotate DEG] [CLIPS...]
                                    (default: ../shared/data/clips/*.mp4)
 
 ``--config`` takes extra TrackerConfig fields, e.g. ``'{"face": {"haar_every": 2}}'``, to time a
 configuration without a code change.  ``--lookahead N`` times the live server's ``--lookahead N``
 (``server.tracking.lookahead.LookaheadTracker``: N + 1 more post-processings a frame, in the
 "processing" stage; the held-back frames' flush at each clip's end counts as tracking).
+``--rotate DEG`` turns every decoded frame by DEG degrees (counter-clockwise) first, to time a
+tilted head (the tracker's upright frame, ``server/tracking/upright.py``); the turn itself is
+timed neither as decode nor as tracking.
 
 Prints fps overall (wall and CPU time), ms per frame per stage, and the 50th/99th-percentile
 frame time (decode + tracking; re-detection spikes count).  The machine is shared: the CPU
@@ -65,6 +68,8 @@ def main(argv: list[str]) -> int:
                     help="extra TrackerConfig fields as a JSON object, e.g. '{\"face\": {\"haar_every\": 2}}'")
     ap.add_argument("--lookahead", type=int, default=0, metavar="N",
                     help=f"time the live server's --lookahead N (1-{MAX_LOOKAHEAD}; default 0: none)")
+    ap.add_argument("--rotate", type=float, default=0.0, metavar="DEG",
+                    help="turn every frame by DEG degrees first (a tilted head; the turn is not timed)")
     ap.add_argument("clips", nargs="*", type=Path, help="video files (default: ../shared/data/clips/*.mp4)")
     args = ap.parse_args(argv)
     if not 0 <= args.lookahead <= MAX_LOOKAHEAD:
@@ -104,6 +109,13 @@ def main(argv: list[str]) -> int:
             c1, t1 = time.process_time(), time.perf_counter()
             if not ok:
                 break
+            if args.rotate:
+                fh, fw = frame.shape[:2]
+                turn = cv2.getRotationMatrix2D(((fw - 1) / 2, (fh - 1) / 2), args.rotate, 1.0)
+                frame = cv2.warpAffine(frame, turn, (fw, fh), borderMode=cv2.BORDER_REPLICATE)
+                c_rot, t_rot = time.process_time() - c1, time.perf_counter() - t1
+                c0, t0 = c0 + c_rot, t0 + t_rot  # the turn is neither decode nor tracking
+                c1, t1 = c1 + c_rot, t1 + t_rot
             if ahead is None:
                 results = [tracker.process(frame, i / fps)]
             else:
@@ -131,7 +143,8 @@ def main(argv: list[str]) -> int:
         return 1
     total = sum(frame_ms)
     print(f"{n} frames from {len(clips)} clips, single thread, decode included"
-          + (f", look-ahead {args.lookahead} frames" if args.lookahead else ""))
+          + (f", look-ahead {args.lookahead} frames" if args.lookahead else "")
+          + (f", every frame turned {args.rotate:g} deg" if args.rotate else ""))
     print(f"overall: {1000 * n / total:.0f} fps ({total / n:.2f} ms/frame)")
     cpu = cpu_decode + cpu_track
     print(f"CPU time: {1000 * n / cpu:.0f} fps ({cpu / n:.2f} ms/frame: decode {cpu_decode / n:.2f}, "

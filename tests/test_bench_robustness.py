@@ -17,6 +17,7 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 from robustness.scoring import load_scorer, pool, pred_frame  # noqa: E402
 from robustness.transforms import (  # noqa: E402
+    TILT_TRANSFORMS,
     TRANSFORMS,
     Transform,
     apply_matrix,
@@ -181,7 +182,12 @@ def test_transform_reference_keeps_format_and_temporal_subsets() -> None:
 
 
 def test_parse_names() -> None:
-    assert parse_names("all", TRANSFORMS) == list(TRANSFORMS)
+    tilt = list(TILT_TRANSFORMS)
+    assert parse_names("all", TRANSFORMS) == [n for n in TRANSFORMS if n not in tilt]
+    assert len(parse_names("all", TRANSFORMS)) == 20 and parse_names(None, TRANSFORMS) == parse_names("all", TRANSFORMS)
+    assert parse_names("tilt", TRANSFORMS) == ["baseline", *tilt]
+    assert parse_names("all,tilt", TRANSFORMS) == list(TRANSFORMS)
+    assert parse_names("rot+30,mirror", TRANSFORMS) == ["baseline", "rot+30", "mirror"]
     assert parse_names("mirror,jpeg30", TRANSFORMS) == ["baseline", "mirror", "jpeg30"]
     with pytest.raises(ValueError, match="unknown transform"):
         parse_names("mirror,nope", TRANSFORMS)

@@ -241,9 +241,19 @@ def build_transforms() -> dict[str, Transform]:
         Transform("fps/2", "every 2nd frame only (half the frame rate, real timestamps)", _identity,
                   keep_every=2),
     ]
+    # the tilted head: beyond the rot+-8 rows, where the frontal cascade and the upright ROIs
+    # give out without the tracker's upright frame (server/tracking/upright.py); not in "all"
+    # (its 20 rows are the means quoted since the eleventh session), selected by "tilt"
+    ts += [Transform(f"rot{d:+d}", f"rotated {abs(d)} deg {'counter-' if d > 0 else ''}clockwise about the "
+                     "centre, border replicated (tilted head)", _rotate(float(d)),
+                     (lambda d: lambda w, h: rotation_matrix(w, h, float(d)))(d))
+           for d in TILT_DEGREES]
     return {t.name: t for t in ts}
 
 
+#: the "tilt" rows' rotations (degrees, + = counter-clockwise on screen)
+TILT_DEGREES = (15, -15, 22, -22, 30, -30)
+TILT_TRANSFORMS: tuple[str, ...] = tuple(f"rot{d:+d}" for d in TILT_DEGREES)
 TRANSFORMS: dict[str, Transform] = build_transforms()
 FLOOR_TRANSFORMS: tuple[str, ...] = tuple(f"shift{dx}x{dy}" for dx, dy in FLOOR_SHIFTS)
 
@@ -352,10 +362,17 @@ def transform_reference(ref: dict, t: Transform,
 
 
 def parse_names(text: str | None, known: Mapping[str, Transform]) -> list[str]:
-    """``--transforms a,b`` -> names (``all`` or None = every one); ValueError on unknown names."""
+    """``--transforms a,b`` -> names; ``all`` (or None) = every one but the tilt rows, ``tilt`` =
+    the tilt rows (:data:`TILT_TRANSFORMS`), both usable in the list; ValueError on unknown names."""
+    default = [n for n in known if n not in TILT_TRANSFORMS]
     if text is None or text.strip() in ("", "all"):
-        return list(known)
-    names = [s.strip() for s in text.split(",") if s.strip()]
+        return default
+    groups = {"all": default, "tilt": [n for n in TILT_TRANSFORMS if n in known]}
+    names: list[str] = []
+    for s in (s.strip() for s in text.split(",")):
+        for n in groups.get(s, [s] if s else []):
+            if n not in names:
+                names.append(n)
     bad = [n for n in names if n not in known]
     if bad:
         raise ValueError(f"unknown transform(s) {', '.join(bad)}; known: {', '.join(known)}")

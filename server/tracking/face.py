@@ -85,6 +85,10 @@ _FLOW_NOISE_PX = 0.1
 #: 0.978 -> 0.995 with 0 false faces on the dev clips; the retry runs on ~3 % of the frames,
 #: ~2.5 ms instead of ~1.3 ms
 _LOOK_PX = 48
+#: a whole-range search that finds nothing upright is tried at this roll either way next (one
+#: angle a search): the frontal cascade finds a face to about +-15-20 deg of roll, so 25 deg
+#: covers heads tilted to about 40 deg
+ACQUIRE_ROLL = math.radians(25.0)
 
 
 #: per-thread integral-image buffer for :func:`area_resize`: a fresh (h+1) x (w+1) int32 array per
@@ -298,6 +302,11 @@ class FaceTracker:
         self._idle_t = -math.inf
         self._idle_thumb: np.ndarray | None = None
         self.idle_skips = 0
+        #: the head roll (radians) this update searches at: the caller's estimate (``update``'s
+        #: ``roll``), or during a whole-range search the angle being tried; after ``update`` the
+        #: roll the face was found at (what the detectors' upright frame should use)
+        self.search_roll = 0.0
+        self._acq_k = 0  # whole-range searches so far (they cycle through ACQUIRE_ROLLS)
 
     def reset(self) -> None:
         """Forget the face (e.g. a new source): the next search covers every size at once."""
@@ -306,6 +315,7 @@ class FaceTracker:
         self._start_t = None
         self._idle_t = -math.inf
         self._idle_thumb = None
+        self._acq_k = 0
 
     def _drop(self) -> None:
         """The face is lost: forget the box and its motion (its last size stays a search hint)."""
@@ -326,24 +336,43 @@ class FaceTracker:
         return self._raw is not None
 
     # -- detection primitives --------------------------------------------------------------
-    def _detect(self, img: np.ndarray, min_px: int, max_px: int, scale_factor: float) -> np.ndarray:
+    def _detect(self, img: np.ndarray, min_px: int, max_px: int, scale_factor: float, roll: float = 0.0,
+                centre: tuple[float, float] | None = None) -> np.ndarray:
+        """Haar boxes in ``img``; with ``roll`` (radians, the head's pupil-line angle) on ``img``
+        turned about ``centre`` (default: its middle) so that such a head is upright, each box's
+        centre turned back (its size kept: the box is the face's, in the face's own frame)."""
+        m: np.ndarray | None = None
+        if roll:
+            h, w = img.shape[:2]
+            c = centre if centre is not None else ((w - 1) / 2.0, (h - 1) / 2.0)
+            m = cv2.getRotationMatrix2D(c, math.degrees(roll), 1.0)
+            img = cv2.warpAffine(img, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         if self.cfg.equalize:
             img = cv2.equalizeHist(img)
         found = self._cascade.detectMultiScale(
             img, scaleFactor=scale_factor, minNeighbors=self.cfg.min_neighbors,
             minSize=(min_px, min_px), maxSize=(max_px, max_px))
-        return np.asarray(found, dtype=np.float64).reshape(-1, 4)
+        found = np.asarray(found, dtype=np.float64).reshape(-1, 4)
+        if m is not None and len(found):
+            inv = cv2.invertAffineTransform(m)  # (pixel-centre coordinates; boxes are edge-based)
+            cx = found[:, 0] + found[:, 2] / 2.0 - 0.5
+            cy = found[:, 1] + found[:, 3] / 2.0 - 0.5
+            found[:, 0] = inv[0, 0] * cx + inv[0, 1] * cy + inv[0, 2] + 0.5 - found[:, 2] / 2.0
+            found[:, 1] = inv[1, 0] * cx + inv[1, 1] * cy + inv[1, 2] + 0.5 - found[:, 3] / 2.0
+        return found
 
-    def search_band(self, gray: np.ndarray, lo: float, hi: float, px: float | None = None) -> list[Box]:
+    def search_band(self, gray: np.ndarray, lo: float, hi: float, px: float | None = None,
+                    roll: float = 0.0) -> list[Box]:
         """Faces ``lo``..``hi`` px wide anywhere in the frame, largest first, searched on the frame
-        scaled so that a ``lo`` face is ``px`` wide (default ``detect_min_px``)."""
+        scaled so that a ``lo`` face is ``px`` wide (default ``detect_min_px``); a head rolled by
+        ``roll`` radians is looked for on the frame turned upright about its middle."""
         s = min(1.0, (px or self.cfg.detect_min_px) / max(lo, 1.0))
         img = gray if s >= 1.0 else area_resize(gray, s)
         min_px = max(20, int(round(lo * s)))
         max_px = min(max(img.shape[:2]), int(math.ceil(hi * s)))
         if min_px > min(img.shape[:2]) or max_px < min_px:
             return []
-        found = self._detect(img, min_px, max_px, 1.1) / s
+        found = self._detect(img, min_px, max_px, 1.1, roll) / s
         boxes = [tuple(map(float, b)) for b in found]
         boxes.sort(key=lambda b: -b[2] * b[3])
         return boxes  # type: ignore[return-value]
@@ -354,13 +383,23 @@ class FaceTracker:
         return self.search_band(gray, self.cfg.min_face_frac * min(h, w), float(max(h, w)))
 
     def detect_near(self, gray: np.ndarray, box: Box, margin: float | None = None,
-                    scale_range: float | None = None, px: float | None = None) -> Box | None:
-        """The face near ``box`` (window search with the face ``px`` wide, default ``track_px``), or None."""
+                    scale_range: float | None = None, px: float | None = None,
+                    roll: float | None = None) -> Box | None:
+        """The face near ``box`` (window search with the face ``px`` wide, default ``track_px``), or None.
+
+        ``roll`` (radians; default: the roll this update searches at, ``search_roll``): the window
+        is turned about the box centre so that a head rolled that much is upright for the cascade
+        (which loses a face beyond ~15-20 deg of roll); the window is grown so that the turned
+        one still holds the margin's pixels."""
         margin = self.cfg.search_margin if margin is None else margin
         scale_range = self.cfg.scale_range if scale_range is None else scale_range
+        roll = self.search_roll if roll is None else roll
         h, w = gray.shape[:2]
         x, y, bw, bh = box
         m = margin * bw
+        if roll:
+            grow = abs(math.cos(roll)) + abs(math.sin(roll))
+            m = (0.5 * bw + m) * grow - 0.5 * bw
         x0, y0 = max(0, int(x - m)), max(0, int(y - m))
         x1, y1 = min(w, int(math.ceil(x + bw + m))), min(h, int(math.ceil(y + bh + m)))
         if x1 - x0 < 20 or y1 - y0 < 20:
@@ -373,7 +412,8 @@ class FaceTracker:
         max_px = int(math.ceil(exp_px * scale_range))
         if min_px > min(img.shape[:2]):
             return None
-        found = self._detect(img, min_px, max_px, self.cfg.track_scale_factor)
+        centre = ((x + bw / 2 - x0) * s - 0.5, (y + bh / 2 - y0) * s - 0.5) if roll else None
+        found = self._detect(img, min_px, max_px, self.cfg.track_scale_factor, roll, centre)
         if len(found) == 0:
             return None
         found = found / s
@@ -403,7 +443,6 @@ class FaceTracker:
         face is ``_BAND_PX`` wide: ~3 ms instead of the 17-30 ms of a search over every size, which
         runs for a new face and once the lost one has been gone longer than that.
         """
-        px: float | None = None
         whole = not (self._prior is not None and t - self._prior[1] <= _PRIOR_S)
         thumb: np.ndarray | None = None
         if whole and self._idle(t):
@@ -415,14 +454,29 @@ class FaceTracker:
         self.full_searches += 1
         if not whole:
             pw = self._prior[0]  # type: ignore[index]
-            cands = self.search_band(gray, pw / _PRIOR_RANGE, pw * _PRIOR_RANGE, _BAND_PX)
-            px = _LOOK_PX  # at least the resolution the candidate was found at
+            cands = self.search_band(gray, pw / _PRIOR_RANGE, pw * _PRIOR_RANGE, _BAND_PX, self.search_roll)
+            found = self._first_confirmed(gray, cands, _LOOK_PX)  # at least the candidate's resolution
+            if found is not None:
+                return found
         else:
-            cands = self.detect_full(gray)
-        for cand in cands:
-            confirmed = self._confirm(gray, cand, px)
-            if confirmed is not None:
-                return confirmed
+            h, w = gray.shape[:2]
+            lo, hi = self.cfg.min_face_frac * min(h, w), float(max(h, w))
+            hint = self.search_roll
+            found = self._first_confirmed(gray, self.search_band(gray, lo, hi, roll=hint))
+            if found is not None:
+                return found
+            # a head tilted beyond the cascade's reach (about +-15-20 deg) is looked for at
+            # +-ACQUIRE_ROLL from the caller's roll, one angle on every 4th fruitless search (a
+            # faceless frame costs 1.25 searches on average; every other one cost 1.5, 73 instead
+            # of 45 ms a frame on lp_d12's empty room; an upright face is found at once)
+            k = self._acq_k
+            self._acq_k += 1
+            if k % 4 == 0:
+                self.search_roll = hint + (ACQUIRE_ROLL if k % 8 == 0 else -ACQUIRE_ROLL)
+                found = self._first_confirmed(gray, self.search_band(gray, lo, hi, roll=self.search_roll))
+                if found is not None:
+                    return found
+                self.search_roll = hint
         if thumb is not None:
             self._idle_t, self._idle_thumb = t, thumb
         return None
@@ -443,6 +497,14 @@ class FaceTracker:
         if t - self._idle_t < c.idle_min_gap_s:
             return False
         return int(cv2.absdiff(thumb, last).max()) >= c.idle_change
+
+    def _first_confirmed(self, gray: np.ndarray, cands: list[Box], px: float | None = None) -> Box | None:
+        """The first of ``cands`` (largest first) that :meth:`_confirm` confirms, or None."""
+        for cand in cands:
+            confirmed = self._confirm(gray, cand, px)
+            if confirmed is not None:
+                return confirmed
+        return None
 
     def _confirm(self, gray: np.ndarray, cand: Box, px: float | None = None) -> Box | None:
         """A second, finer window search around a candidate (the face ``px`` wide, default
@@ -605,7 +667,7 @@ class FaceTracker:
             self._tpl_src = None if cut is None else (cut[0].copy(), cut[1])
 
     def update(self, gray: np.ndarray, t: float,
-               support: Callable[[Box], Box | None] | None = None) -> FaceObs | None:
+               support: Callable[[Box], Box | None] | None = None, roll: float = 0.0) -> FaceObs | None:
         """Track the face in a grey frame at time ``t`` (seconds).
 
         ``support`` (marker mode): called with the predicted box when Haar misses a tracked face;
@@ -613,9 +675,15 @@ class FaceTracker:
         motion, :meth:`MarkerTracker.follow`) or None.  A supported frame counts as an observation
         (the face is kept, no full-frame search); the appearance template stays the last Haar
         face.  Without Haar or support the usual hold / bridge / loss rules apply.
+
+        ``roll`` (radians, the head's pupil-line angle in the image; the pipeline's estimate from
+        the last frames): the cascade searches turned by it, so a tilted head stays found;
+        ``search_roll`` then says the roll the face was found at (a whole-range search may find
+        it at another angle).
         """
         full = False
         det: Box | None = None
+        self.search_roll = float(roll)
         pred = self._predicted(t)
         moved = self._flow_step(gray) if pred is not None and self.haar_every > 1 else None
         if moved is not None:

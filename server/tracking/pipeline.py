@@ -29,6 +29,7 @@ from .mouth import MouthDetector
 from .pupils import PupilDetector
 from .result import PointObs, TrackResult
 from .rois import select_rois
+from .upright import RollTracker, Turn, UprightCanvas
 
 log = logging.getLogger(__name__)
 
@@ -104,6 +105,10 @@ class Tracker:
         self.brows = BrowDetector(self.config.brows)
         self.mouth = MouthDetector(self.config.mouth)
         self.post = _post_processor(self.config)
+        #: the head's roll, and the upright frame the marker-less detectors use for a tilted head
+        self.roll = RollTracker()
+        self._canvas = UprightCanvas()
+        self._turned = 0.0  # the roll the last detection frame was turned by
         self._markers: _MarkerSeam | None = None
         self.frames = 0
         self.dropped: dict[str, int] = {"bad_frames": 0, "no_face": 0}
@@ -163,6 +168,8 @@ class Tracker:
         """Forget the tracked face and all temporal state (e.g. on a new source)."""
         self.face.reset()
         self.pupils.reset()
+        self.roll.reset()
+        self._turned = 0.0
         self.corners.reset()
         self._lid_corners.reset()
         self.mouth.reset()
@@ -196,15 +203,46 @@ class Tracker:
         gray = cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
         markers_on = self.config.mode == "markers" and self._markers is not None
         support = self._markers.face_support(frame) if markers_on else None
-        obs = self.face.update(gray, t, support)
+        # a tilted head: Haar searches turned by its roll, the marker-less detectors run on the
+        # face region turned upright (upright.py); marker mode keeps the image (its markers are
+        # named from their own geometry)
+        ask = 0.0 if markers_on else self.roll.detect_roll
+        obs = self.face.update(gray, t, support, roll=ask)
         t1 = time.perf_counter()
         timings["face"] = (t1 - t0) * 1000.0
         if obs is None:
+            self.roll.lost(t)
             self.dropped["no_face"] += 1
             return FrameDetection(t, w, h, lost="no face", timings=timings)
         box = obs.box
+        turn: Turn | None = None
+        if not markers_on:
+            if self.face.search_roll != ask:  # found by a search at another angle
+                self.roll.found_at(self.face.search_roll, t)
+            if self.roll.detect_roll:
+                turn = Turn.about(box, self.roll.detect_roll)
+                frame, gray = self._canvas.warp(frame, box, turn)
+        r = turn.roll if turn is not None else 0.0
+        if r != self._turned:
+            self.pupils.turn(r - self._turned)
+            self._turned = r
         rois = select_rois(box, w, h)
         d = FrameDetection(t, w, h, box=box, rois=rois, timings=timings)
+        self._detect_features(d, frame, gray, box, rois, t, markers_on)
+        if not markers_on:
+            self.roll.update(self.pupils.pair_roll, d.points, r, t)
+        if turn is not None:
+            d.points = {k: turn.point_to_image(p) for k, p in d.points.items()}
+            d.rois = {k: turn.rect_to_image(v) for k, v in d.rois.items()}
+        return d
+
+    def _detect_features(self, d: FrameDetection, frame: np.ndarray, gray: np.ndarray,
+                         box: tuple[float, float, float, float], rois: dict[str, Any], t: float,
+                         markers_on: bool) -> None:
+        """Pupils, eyelids, then brows + mouth or the markers, into ``d`` (``frame`` / ``gray``:
+        the image, or the upright frame of a tilted head)."""
+        timings = d.timings
+        t1 = time.perf_counter()
         # both eyes at once: the two-eye check (IPD, pupil line) rejects a wild single eye
         pupils = d.pupils if markers_on else d.points
         for side, eye in self.pupils.detect_pair(gray, rois, box).items():
@@ -237,7 +275,6 @@ class Tracker:
             for name, p in self.mouth.detect(frame, rois["mouth"], box).items():
                 d.points[name] = p
             timings["mouth"] = (time.perf_counter() - t3) * 1000.0
-        return d
 
     def finish(self, d: FrameDetection) -> TrackResult:
         """The result of a :meth:`detect`: marker mode's pupils checked against the brow markers,

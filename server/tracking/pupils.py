@@ -421,6 +421,9 @@ class PupilDetector:
         self._typ: dict[bool, float] = {}
         #: face-box centre at each eye's last confident output (where a hold would stay)
         self._held_at: dict[bool, tuple[float, float]] = {}
+        #: the pupil line's angle (radians, image axes) of the pair accepted by the last
+        #: ``detect_pair`` call, None when it accepted none
+        self.pair_roll: float | None = None
 
     def reset(self) -> None:
         self._prev.clear()
@@ -428,6 +431,14 @@ class PupilDetector:
         self._held_at.clear()
         self._ipd_w, self._pairs, self._roll = 0.0, 0, None
         self._since = 0
+        self.pair_roll = None
+
+    def turn(self, angle: float) -> None:
+        """The images from now on are turned by ``angle`` radians (counter-clockwise on screen:
+        the pipeline's upright frame for a tilted head): the pair check's reference pupil line
+        turns with them.  The other priors are ROI-relative and stay."""
+        if self._roll is not None and angle:
+            self._roll -= angle
 
     # -- one eye ---------------------------------------------------------------------------------
     def detect(self, gray: np.ndarray, roi: Rect, inner_right: bool) -> EyeObs:
@@ -450,6 +461,7 @@ class PupilDetector:
         whose best consistent candidate is still off (or much weaker than usual: a closed
         eye) gets a lowered confidence, so the post-processor's fixation holds it.
         """
+        self.pair_roll = None
         cands = {side: self._candidates(gray, rois[f"eye_{side}"], side == "r") for side in ("r", "l")}
         out: dict[str, EyeObs] = {"r": EyeObs(None, 0.0), "l": EyeObs(None, 0.0)}
         cr, cl = cands["r"], cands["l"]
@@ -487,7 +499,7 @@ class PupilDetector:
             self._pairs += 1
             a = max(1.0 / self._pairs, IPD_ALPHA)
             self._ipd_w = float(dist[i, j]) if self._ipd_w <= 0 else self._ipd_w + a * (float(dist[i, j]) - self._ipd_w)
-            self._roll = float(ang[i, j])
+            self._roll = self.pair_roll = float(ang[i, j])
         else:
             self._since += 1
         for side, c, k in (("r", cr, int(i)), ("l", cl, int(j))):

@@ -1,0 +1,167 @@
+"""The detectors' upright frame for a tilted head.
+
+The paper's ROIs (equations 1-7) and every detector assume an upright face: the eye ROIs are
+axis-aligned bands, the brow detector looks for a horizontal band, the mouth's corners are its
+leftmost and rightmost lip pixels.  Beyond about 12 deg of roll the eyes leave their ROIs' sweet
+spot and the frontal Haar cascade starts to miss the face (about 15-20 deg).  So when the head is
+tilted (its pupil line, :class:`RollTracker`), the face region of the frame is turned about the
+face box's centre until the head is upright (one ``warpAffine`` of a region about 1.6 x 1.7 face
+widths, written into a reused full-frame canvas so that the coordinates stay the image's), the
+detectors run on that, and their points are turned back.  A point of the face and its image
+move alike (the turn is about the face's own centre, which moves with the head), so the
+detectors' temporal priors carry over from frame to frame as they do on the image itself.
+
+Only the pixels within :data:`REGION` of the face box are written; the detectors never read
+outside it (their ROIs, search windows and refinement patches lie within 1.35 box widths of the
+box's top-left corner).  A face whose roll stays under :data:`ROLL_ON` never uses the canvas:
+its results are bit for bit those of the image.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .result import PointObs
+
+Box = tuple[float, float, float, float]
+Rect = tuple[int, int, int, int]
+
+#: the upright frame is used from this roll on (radians) and dropped below ROLL_OFF (hysteresis:
+#: it does not switch on and off around one angle); the dev clips' heads stay within +-10.4 deg
+ROLL_ON = math.radians(12.0)
+ROLL_OFF = math.radians(7.0)
+#: ... and only when the mouth corners' line leans the same way by at least this much
+MOUTH_ON = math.radians(9.0)
+#: the region written, in face-box widths from the box's top-left corner: x0, y0, x1, y1
+REGION = (-0.3, -0.25, 1.3, 1.45)
+#: the roll estimate follows each accepted pupil pair by this fraction (one wild pair moves it
+#: by half its error; the pair check already rejects pupil lines far from the last one)
+ROLL_GAIN = 0.5
+#: a face gone this long (seconds) takes its roll with it: the next one is searched upright first
+FORGET_S = 1.0
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+class RollTracker:
+    """The head's roll in the image (radians: the pupil line's angle, image axes, + = the actor's
+    left pupil lower) from the pupil pairs the pupil detector accepts, and whether the detectors
+    should run in the upright frame (hysteresis between :data:`ROLL_OFF` and :data:`ROLL_ON`)."""
+
+    def __init__(self) -> None:
+        self.roll = 0.0
+        self.upright = False
+        self.mouth: float | None = None  # the mouth corners' line (radians, image axes)
+        self._seen: float | None = None
+
+    def reset(self) -> None:
+        self.roll, self.upright, self.mouth, self._seen = 0.0, False, None, None
+
+    @property
+    def detect_roll(self) -> float:
+        """The roll the detectors' frame is turned by (0: the image itself).  (Holding the turn
+        until the estimate moved by 4 deg instead: the 8 rotated rows' mean r roll 0.848 -> 0.807,
+        NME pupils 0.035 -> 0.038.)"""
+        return self.roll if self.upright else 0.0
+
+    def found_at(self, roll: float, t: float) -> None:
+        """The face tracker found the face searching at ``roll`` (a whole-range search at another
+        angle than asked: that angle is the estimate now)."""
+        self.roll = roll
+        self.upright = abs(roll) >= ROLL_ON
+        self._seen = t
+
+    def lost(self, t: float) -> None:
+        if self._seen is not None and t - self._seen > FORGET_S:
+            self.reset()
+
+    def update(self, pair_roll: float | None, points: dict[str, PointObs], used: float, t: float) -> None:
+        """After a frame: ``pair_roll`` is the accepted pupil pair's line (None: no pair accepted),
+        ``points`` the detectors' points, both in the frame turned by ``used``.
+
+        The roll follows the pupil line.  The upright frame is entered only when the mouth
+        corners' line leans the same way by at least :data:`MOUTH_ON`: a wrong pupil on a
+        shadowed eye (lp_d3 frames 257-270: the pupil line at -14 deg, the mouth's and the head's
+        at -5) does not turn the detectors' frame, a tilted head tilts both.  (The brows are
+        found from the pupils, so their line is no second opinion.)  Once entered, the pupils
+        alone steer it (the mouth's line is the less reliable one: lp_d12's pale, open mouth)."""
+        self._seen = t
+        ml, mr = points.get("mouth_l"), points.get("mouth_r")
+        if ml is not None and mr is not None and ml.x - mr.x > 1.0:
+            mouth = math.atan2(ml.y - mr.y, ml.x - mr.x) + used
+            self.mouth = mouth if self.mouth is None else self.mouth + ROLL_GAIN * _wrap(mouth - self.mouth)
+        if pair_roll is None:
+            return
+        self.roll += ROLL_GAIN * _wrap(pair_roll + used - self.roll)
+        if self.upright and abs(self.roll) < ROLL_OFF:
+            self.upright = False
+        elif (not self.upright and abs(self.roll) >= ROLL_ON and self.mouth is not None
+              and self.mouth * self.roll > 0 and abs(self.mouth) >= MOUTH_ON):
+            self.upright = True
+
+
+@dataclass(slots=True)
+class Turn:
+    """Image <-> upright frame for one frame: a turn by ``roll`` about the face centre."""
+
+    roll: float
+    m: np.ndarray     # 2x3, image -> upright (pixel-centre coordinates)
+    inv: np.ndarray   # 2x3, upright -> image
+
+    @classmethod
+    def about(cls, box: Box, roll: float) -> "Turn":
+        c = (box[0] + 0.5 * box[2] - 0.5, box[1] + 0.5 * box[3] - 0.5)
+        m = cv2.getRotationMatrix2D(c, math.degrees(roll), 1.0)
+        return cls(roll, m, cv2.invertAffineTransform(m))
+
+    def to_image(self, x: float, y: float) -> tuple[float, float]:
+        a = self.inv
+        return (float(a[0, 0] * x + a[0, 1] * y + a[0, 2]), float(a[1, 0] * x + a[1, 1] * y + a[1, 2]))
+
+    def point_to_image(self, p: PointObs) -> PointObs:
+        x, y = self.to_image(p.x, p.y)
+        return PointObs(x, y, p.conf, p.valid)
+
+    def rect_to_image(self, r: Rect) -> Rect:
+        """A rectangle of the upright frame as the same-size rectangle around its turned centre
+        (for drawing and reporting: the detectors have used it upright)."""
+        x, y = self.to_image(r[0] + 0.5 * r[2] - 0.5, r[1] + 0.5 * r[3] - 0.5)
+        return (int(round(x + 0.5 - 0.5 * r[2])), int(round(y + 0.5 - 0.5 * r[3])), r[2], r[3])
+
+
+class UprightCanvas:
+    """Reused full-frame canvases (BGR and grey) that hold the face region turned upright."""
+
+    def __init__(self) -> None:
+        self._bgr: np.ndarray | None = None
+        self._gray: np.ndarray | None = None
+
+    def warp(self, frame: np.ndarray, box: Box, turn: Turn) -> tuple[np.ndarray, np.ndarray]:
+        """The canvases with :data:`REGION` of ``box`` written from ``frame`` turned by ``turn``
+        (outside the region: whatever an earlier frame left, never read)."""
+        h, w = frame.shape[:2]
+        if self._bgr is None or self._bgr.shape != frame.shape:
+            self._bgr = np.zeros_like(frame)
+            self._gray = np.zeros((h, w), np.uint8)
+        assert self._gray is not None
+        bx, by, bw, _ = box
+        x0 = min(max(int(math.floor(bx + REGION[0] * bw)), 0), w)
+        y0 = min(max(int(math.floor(by + REGION[1] * bw)), 0), h)
+        x1 = min(max(int(math.ceil(bx + REGION[2] * bw)), 0), w)
+        y1 = min(max(int(math.ceil(by + REGION[3] * bw)), 0), h)
+        if x1 - x0 < 1 or y1 - y0 < 1:
+            return self._bgr, self._gray
+        m = turn.m.copy()
+        m[0, 2] -= x0
+        m[1, 2] -= y0
+        view = self._bgr[y0:y1, x0:x1]
+        cv2.warpAffine(frame, m, (x1 - x0, y1 - y0), dst=view, flags=cv2.INTER_LINEAR,
+                       borderMode=cv2.BORDER_REPLICATE)
+        cv2.cvtColor(view, cv2.COLOR_BGR2GRAY, dst=self._gray[y0:y1, x0:x1])
+        return self._bgr, self._gray

@@ -1,0 +1,210 @@
+"""The upright frame for a tilted head (server/tracking/upright.py) and the face tracker's turned
+searches, against the synthetic actor's exact truth; one data check that the dev clips never use it."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from server.sources.synthetic import SyntheticActor
+from server.tracking.config import TrackerConfig
+from server.tracking.face import ACQUIRE_ROLL, FaceTracker
+from server.tracking.pipeline import Tracker
+from server.tracking.result import PointObs
+from server.tracking.upright import MOUTH_ON, REGION, ROLL_OFF, ROLL_ON, RollTracker, Turn, UprightCanvas
+
+FPS = 30.0
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module")
+def actor() -> SyntheticActor:
+    return SyntheticActor(640, 480, FPS, seed=4)
+
+
+def _gray(img: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+
+
+# -- the geometry ------------------------------------------------------------------------------
+
+def test_turn_levels_a_tilted_line_and_maps_back_exactly() -> None:
+    box = (200.0, 100.0, 200.0, 200.0)
+    roll = math.radians(30.0)
+    turn = Turn.about(box, roll)
+    c = np.array([box[0] + 0.5 * box[2] - 0.5, box[1] + 0.5 * box[3] - 0.5])
+    # a pupil line at +30 deg (the actor's left pupil lower) through the face centre
+    d = 60.0 * np.array([math.cos(roll), math.sin(roll)])
+    pl, pr = c + d, c - d
+    m = turn.m
+    ul, ur = (m[:, :2] @ p + m[:, 2] for p in (pl, pr))
+    assert abs(ul[1] - ur[1]) < 1e-9 and ul[0] > ur[0]        # level, left pupil still image-right
+    np.testing.assert_allclose(m[:, :2] @ c + m[:, 2], c, atol=1e-9)  # the face centre stays
+    for p, u in ((pl, ul), (pr, ur)):
+        np.testing.assert_allclose(turn.to_image(*u), p, atol=1e-9)
+    q = turn.point_to_image(PointObs(float(ul[0]), float(ul[1]), 0.7, False))
+    assert (q.conf, q.valid) == (0.7, False) and math.hypot(q.x - pl[0], q.y - pl[1]) < 1e-9
+    # a rectangle keeps its size; its centre is turned back
+    r = (250, 150, 40, 30)
+    back = turn.rect_to_image(r)
+    assert back[2:] == (40, 30)
+    cx, cy = turn.to_image(r[0] + 19.5, r[1] + 14.5)
+    assert abs(back[0] + 19.5 - cx) <= 0.5 and abs(back[1] + 14.5 - cy) <= 0.5
+
+
+def test_canvas_holds_the_turned_region_in_image_coordinates() -> None:
+    rng = np.random.default_rng(1)
+    frame = cv2.GaussianBlur(rng.integers(0, 256, (480, 640, 3), dtype=np.uint8), (0, 0), 2.0)
+    box = (220.0, 120.0, 180.0, 180.0)
+    turn = Turn.about(box, math.radians(-20.0))
+    canvas = UprightCanvas()
+    bgr, gray = canvas.warp(frame, box, turn)
+    assert bgr.shape == frame.shape and gray.shape == frame.shape[:2]
+    whole = cv2.warpAffine(frame, turn.m, (640, 480), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    x0, y0 = int(math.floor(box[0] + REGION[0] * box[2])), int(math.floor(box[1] + REGION[1] * box[2]))
+    x1, y1 = int(math.ceil(box[0] + REGION[2] * box[2])), int(math.ceil(box[1] + REGION[3] * box[2]))
+    np.testing.assert_array_equal(bgr[y0:y1, x0:x1], whole[y0:y1, x0:x1])
+    np.testing.assert_array_equal(gray[y0:y1, x0:x1], cv2.cvtColor(whole[y0:y1, x0:x1], cv2.COLOR_BGR2GRAY))
+    # the canvases are reused, not reallocated, frame after frame
+    again, _ = canvas.warp(frame, box, turn)
+    assert again is bgr
+
+
+# -- the roll estimate and its hysteresis --------------------------------------------------------
+
+def _points(mouth_deg: float | None) -> dict[str, PointObs]:
+    if mouth_deg is None:
+        return {}
+    a = math.radians(mouth_deg)
+    return {"mouth_l": PointObs(300 + 40 * math.cos(a), 300 + 40 * math.sin(a)),
+            "mouth_r": PointObs(300 - 40 * math.cos(a), 300 - 40 * math.sin(a))}
+
+
+def test_roll_tracker_enters_only_when_the_mouth_agrees_and_leaves_below_roll_off() -> None:
+    rt = RollTracker()
+    for k in range(10):  # a wrong pupil line at -16 deg, the mouth level: never turned
+        rt.update(math.radians(-16.0), _points(-4.0), 0.0, k / FPS)
+    assert not rt.upright and rt.detect_roll == 0.0
+    rt.reset()
+    for k in range(10):  # a tilted head: pupils and mouth both at 25 deg
+        rt.update(math.radians(25.0), _points(25.0), 0.0, k / FPS)
+    assert rt.upright and abs(rt.detect_roll - math.radians(25.0)) < math.radians(0.5)
+    # in the upright frame the lines read the residual; the estimate stays (image axes)
+    for k in range(10, 20):
+        rt.update(0.0, _points(None), rt.detect_roll, k / FPS)
+    assert rt.upright and abs(math.degrees(rt.roll) - 25.0) < 0.5
+    # the head comes back upright: the frame is dropped once the roll is under ROLL_OFF
+    seen_between = False
+    for k in range(20, 60):
+        line = math.radians(max(0.0, 25.0 - (k - 20)))  # the image's pupil line: 25 -> 0 deg
+        rt.update(line - rt.detect_roll, _points(None), rt.detect_roll, k / FPS)
+        seen_between |= rt.upright and abs(rt.roll) < ROLL_ON
+    assert seen_between and not rt.upright  # hysteresis: kept between ROLL_OFF and ROLL_ON
+    assert ROLL_OFF < MOUTH_ON < ROLL_ON
+
+
+def test_roll_tracker_forgets_a_face_gone_for_a_second() -> None:
+    rt = RollTracker()
+    rt.found_at(ACQUIRE_ROLL, 0.0)
+    assert rt.upright and rt.detect_roll == ACQUIRE_ROLL
+    rt.lost(0.5)
+    assert rt.upright
+    rt.lost(1.6)
+    assert not rt.upright and rt.roll == 0.0
+
+
+# -- the face tracker's turned searches -----------------------------------------------------------
+
+def test_a_face_tilted_beyond_the_cascade_is_acquired_by_the_turned_search(actor: SyntheticActor) -> None:
+    upright_only = 0
+    ft = FaceTracker()
+    found_at = None
+    for i in range(8):
+        img, truth = actor.render_params({"head_roll": 35.0}, i)
+        gray = _gray(img)
+        upright_only += bool(ft.search_band(gray, 60.0, 480.0))
+        obs = ft.update(gray, i / FPS)
+        if obs is not None and found_at is None:
+            found_at = i
+            roll = ft.search_roll
+            c = (obs.box[0] + obs.box[2] / 2, obs.box[1] + obs.box[3] / 2)
+            tc = (truth.face_box[0] + truth.face_box[2] / 2, truth.face_box[1] + truth.face_box[3] / 2)
+    assert upright_only == 0  # the upright cascade does not see a 35 deg head at all
+    assert found_at is not None and found_at <= 3, found_at  # every other fruitless search turns
+    assert abs(roll) == pytest.approx(ACQUIRE_ROLL)
+    assert math.hypot(c[0] - tc[0], c[1] - tc[1]) < 0.15 * truth.face_box[2]
+
+
+def test_window_search_turned_by_the_roll_keeps_a_tilted_face(actor: SyntheticActor) -> None:
+    img, _ = actor.render_params({"head_roll": 0.0}, 0)
+    ft = FaceTracker()
+    obs = ft.update(_gray(img), 0.0)
+    assert obs is not None
+    box = obs.box
+    misses_upright = misses_turned = 0
+    for i in range(1, 20):
+        img, _ = actor.render_params({"head_roll": 35.0}, i)
+        gray = _gray(img)
+        misses_upright += ft.detect_near(gray, box, roll=0.0) is None
+        misses_turned += ft.detect_near(gray, box, roll=math.radians(35.0)) is None
+    assert misses_upright >= 15 and misses_turned == 0
+
+
+# -- the whole pipeline on a tilting head ---------------------------------------------------------
+
+def _track(actor: SyntheticActor, rolls: list[float]) -> tuple[int, dict[str, list[float]], Tracker, list[float]]:
+    tracker = Tracker(TrackerConfig(postprocess=False))
+    found, errs, est = 0, {}, []
+    for i, roll in enumerate(rolls):
+        img, truth = actor.render_params({"head_roll": roll, "mouth_open": 0.4 * (i % 40 >= 20)}, i)
+        r = tracker.process(img, i / FPS)
+        est.append(math.degrees(tracker.roll.roll))
+        if r.face is None:
+            continue
+        found += 1
+        ipd = math.dist(truth.points["pupil_l"], truth.points["pupil_r"])
+        for name, p in r.points.items():
+            if name in truth.points and i >= 10:
+                errs.setdefault(name.split("_")[0], []).append(math.dist((p.x, p.y), truth.points[name]) / ipd)
+    return found, errs, tracker, est
+
+
+def test_a_head_tilting_to_40_degrees_and_back_is_tracked_throughout(actor: SyntheticActor) -> None:
+    rolls = [40.0 * math.sin(math.pi * k / 150.0) for k in range(151)]  # 0 -> 40 -> 0 deg over 5 s
+    found, errs, tracker, est = _track(actor, rolls)
+    assert found == len(rolls)
+    upright = {g: float(np.median(v)) for g, v in _track(actor, [0.0] * 60)[1].items()}
+    tilted = {g: float(np.median(v)) for g, v in errs.items()}
+    # as accurate as the upright head (measured: pupil 0.012-0.013, brow 0.06-0.07, mouth 0.03)
+    for g in ("pupil", "brow", "mouth"):
+        assert tilted[g] < upright[g] + 0.02, (g, tilted, upright)
+    # the estimate follows the head within a few degrees, and the frame is dropped at the end
+    assert max(abs(e - r) for e, r in zip(est[10:], rolls[10:])) < 6.0
+    assert not tracker.roll.upright
+
+
+def test_an_upright_head_never_uses_the_turned_frame(actor: SyntheticActor) -> None:
+    _, _, tracker, est = _track(actor, [0.0] * 40)
+    assert not tracker.roll.upright and max(abs(e) for e in est) < 3.0
+
+
+@pytest.mark.data
+def test_dev_clip_with_a_shadowed_wrong_pupil_never_turns(shared_data: Path) -> None:
+    # lp_d3 frames 257-270: the detected pupil line reads -14..-17 deg while the head is at -5
+    clip = shared_data / "clips" / "lp_d3.mp4"
+    cap = cv2.VideoCapture(str(clip))
+    tracker = Tracker(TrackerConfig())
+    i, turned = 0, 0
+    while True:
+        ok, frame = cap.read()
+        if not ok:
+            break
+        tracker.process(frame, i / 30.0)
+        turned += tracker.roll.upright
+        i += 1
+    cap.release()
+    assert i > 300 and turned == 0
