@@ -76,32 +76,23 @@ def test_canvas_holds_the_turned_region_in_image_coordinates() -> None:
 
 # -- the roll estimate and its hysteresis --------------------------------------------------------
 
-def _points(mouth_deg: float | None) -> dict[str, PointObs]:
-    if mouth_deg is None:
-        return {}
-    a = math.radians(mouth_deg)
-    return {"mouth_l": PointObs(300 + 40 * math.cos(a), 300 + 40 * math.sin(a)),
-            "mouth_r": PointObs(300 - 40 * math.cos(a), 300 - 40 * math.sin(a))}
-
-
 def test_roll_tracker_enters_only_when_the_mouth_agrees_and_leaves_below_roll_off() -> None:
     rt = RollTracker()
     for k in range(10):  # a wrong pupil line at -16 deg, the mouth level: never turned
-        rt.update(math.radians(-16.0), _points(-4.0), 0.0, k / FPS)
+        rt.update(math.radians(-16.0), math.radians(-4.0), k / FPS)
     assert not rt.upright and rt.detect_roll == 0.0
     rt.reset()
     for k in range(10):  # a tilted head: pupils and mouth both at 25 deg
-        rt.update(math.radians(25.0), _points(25.0), 0.0, k / FPS)
+        rt.update(math.radians(25.0), math.radians(25.0), k / FPS)
     assert rt.upright and abs(rt.detect_roll - math.radians(25.0)) < math.radians(0.5)
-    # in the upright frame the lines read the residual; the estimate stays (image axes)
-    for k in range(10, 20):
-        rt.update(0.0, _points(None), rt.detect_roll, k / FPS)
+    for k in range(10, 20):  # no mouth: the pupils keep it
+        rt.update(math.radians(25.0), None, k / FPS)
     assert rt.upright and abs(math.degrees(rt.roll) - 25.0) < 0.5
     # the head comes back upright: the frame is dropped once the roll is under ROLL_OFF
     seen_between = False
     for k in range(20, 60):
-        line = math.radians(max(0.0, 25.0 - (k - 20)))  # the image's pupil line: 25 -> 0 deg
-        rt.update(line - rt.detect_roll, _points(None), rt.detect_roll, k / FPS)
+        line = math.radians(max(0.0, 25.0 - (k - 20)))  # the pupil line: 25 -> 0 deg
+        rt.update(line, line, k / FPS)
         seen_between |= rt.upright and abs(rt.roll) < ROLL_ON
     assert seen_between and not rt.upright  # hysteresis: kept between ROLL_OFF and ROLL_ON
     assert ROLL_OFF < MOUTH_ON < ROLL_ON
@@ -208,3 +199,24 @@ def test_dev_clip_with_a_shadowed_wrong_pupil_never_turns(shared_data: Path) -> 
         i += 1
     cap.release()
     assert i > 300 and turned == 0
+
+
+def test_marker_mode_turns_only_the_pupils_of_a_tilted_head() -> None:
+    actor = SyntheticActor(markers="blue", seed=3)
+    tracker = Tracker(TrackerConfig(mode="markers", markers="blue", postprocess=False))
+    errs: dict[str, list[float]] = {}
+    for i in range(60):
+        img, truth = actor.render_params({"head_roll": 30.0}, i)
+        r = tracker.process(img, i / FPS)
+        assert r.face is not None or i < 8
+        if r.face is None or i < 15:
+            continue
+        ipd = math.dist(truth.points["pupil_l"], truth.points["pupil_r"])
+        for name in ("pupil_l", "pupil_r", "brow_l_mid", "brow_r_outer", "mouth_l", "mouth_bottom"):
+            p = r.points.get(name)
+            assert p is not None, (i, name)
+            errs.setdefault(name, []).append(math.dist((p.x, p.y), truth.markers.get(name, truth.points[name])) / ipd)
+    assert tracker.roll.upright and abs(math.degrees(tracker.roll.roll) - 30.0) < 3.0
+    med = {n: float(np.median(v)) for n, v in errs.items()}
+    assert med["pupil_l"] < 0.03 and med["pupil_r"] < 0.03, med    # turned, found and turned back
+    assert all(med[n] < 0.01 for n in ("brow_l_mid", "brow_r_outer", "mouth_l", "mouth_bottom")), med

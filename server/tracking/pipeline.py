@@ -12,6 +12,7 @@ a "face_lost" result whose ``message`` says why.
 from __future__ import annotations
 
 import logging
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -44,6 +45,14 @@ def _post_processor(config: TrackerConfig) -> Any | None:
         log.warning("server.tracking.processing not available: channels stay empty")
         return None
     return PostProcessor(ProcessingConfig(**config.processing))
+
+
+def _line_angle(a: PointObs | None, b: PointObs | None) -> float | None:
+    """The angle (radians, image axes) of the line b -> a, None without both or when a is not
+    to the right of b."""
+    if a is None or b is None or a.x - b.x <= 1.0:
+        return None
+    return math.atan2(a.y - b.y, a.x - b.x)
 
 
 class _MarkerSeam:
@@ -203,10 +212,10 @@ class Tracker:
         gray = cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
         markers_on = self.config.mode == "markers" and self._markers is not None
         support = self._markers.face_support(frame) if markers_on else None
-        # a tilted head: Haar searches turned by its roll, the marker-less detectors run on the
-        # face region turned upright (upright.py); marker mode keeps the image (its markers are
-        # named from their own geometry)
-        ask = 0.0 if markers_on else self.roll.detect_roll
+        # a tilted head: Haar searches turned by its roll, the detectors run on the face region
+        # turned upright (upright.py); marker mode turns only the pupils and eyelids (its markers
+        # are found and named on the image, from their own geometry)
+        ask = self.roll.detect_roll
         obs = self.face.update(gray, t, support, roll=ask)
         t1 = time.perf_counter()
         timings["face"] = (t1 - t0) * 1000.0
@@ -215,32 +224,38 @@ class Tracker:
             self.dropped["no_face"] += 1
             return FrameDetection(t, w, h, lost="no face", timings=timings)
         box = obs.box
+        if self.face.search_roll != ask:  # found by a search at another angle
+            self.roll.found_at(self.face.search_roll, t)
         turn: Turn | None = None
-        if not markers_on:
-            if self.face.search_roll != ask:  # found by a search at another angle
-                self.roll.found_at(self.face.search_roll, t)
-            if self.roll.detect_roll:
-                turn = Turn.about(box, self.roll.detect_roll)
-                frame, gray = self._canvas.warp(frame, box, turn)
+        image = frame
+        if self.roll.detect_roll:
+            turn = Turn.about(box, self.roll.detect_roll)
+            frame, gray = self._canvas.warp(frame, box, turn)
         r = turn.roll if turn is not None else 0.0
         if r != self._turned:
             self.pupils.turn(r - self._turned)
             self._turned = r
         rois = select_rois(box, w, h)
         d = FrameDetection(t, w, h, box=box, rois=rois, timings=timings)
-        self._detect_features(d, frame, gray, box, rois, t, markers_on)
-        if not markers_on:
-            self.roll.update(self.pupils.pair_roll, d.points, r, t)
-        if turn is not None:
+        self._detect_features(d, frame, gray, box, rois, t, markers_on, image, turn)
+        # the roll from this frame: the accepted pupil pair's line and the mouth corners' (the
+        # markers' in marker mode, on the image), both in image axes
+        pair = self.pupils.pair_roll
+        mouth_pts = d.markers.points if markers_on and d.markers is not None else d.points
+        mouth = _line_angle(mouth_pts.get("mouth_l"), mouth_pts.get("mouth_r"))
+        self.roll.update(None if pair is None else pair + r,
+                         None if mouth is None else mouth + (0.0 if markers_on else r), t)
+        if turn is not None and not markers_on:
             d.points = {k: turn.point_to_image(p) for k, p in d.points.items()}
             d.rois = {k: turn.rect_to_image(v) for k, v in d.rois.items()}
         return d
 
     def _detect_features(self, d: FrameDetection, frame: np.ndarray, gray: np.ndarray,
                          box: tuple[float, float, float, float], rois: dict[str, Any], t: float,
-                         markers_on: bool) -> None:
+                         markers_on: bool, image: np.ndarray, turn: Turn | None) -> None:
         """Pupils, eyelids, then brows + mouth or the markers, into ``d`` (``frame`` / ``gray``:
-        the image, or the upright frame of a tilted head)."""
+        the image, or the upright frame of a tilted head, ``turn``; ``image``: the image, where
+        the markers are found; marker mode's pupils are turned back before they are)."""
         timings = d.timings
         t1 = time.perf_counter()
         # both eyes at once: the two-eye check (IPD, pupil line) rejects a wild single eye
@@ -264,7 +279,9 @@ class Tracker:
         timings["lids"] = (t_lids - t2) * 1000.0
         t2 = t_lids
         if markers_on:
-            d.markers = self._markers.detect(frame, box, rois, d.pupils, constrain=False)
+            if turn is not None:
+                d.pupils = {k: turn.point_to_image(p) for k, p in d.pupils.items()}
+            d.markers = self._markers.detect(image, box, rois, d.pupils, constrain=False)
             timings["markers"] = (time.perf_counter() - t2) * 1000.0
         else:
             for name, p in self.brows.detect(gray, rois, d.points, box).items():

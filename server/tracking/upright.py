@@ -81,9 +81,9 @@ class RollTracker:
         if self._seen is not None and t - self._seen > FORGET_S:
             self.reset()
 
-    def update(self, pair_roll: float | None, points: dict[str, PointObs], used: float, t: float) -> None:
-        """After a frame: ``pair_roll`` is the accepted pupil pair's line (None: no pair accepted),
-        ``points`` the detectors' points, both in the frame turned by ``used``.
+    def update(self, pupil_line: float | None, mouth_line: float | None, t: float) -> None:
+        """After a frame: the accepted pupil pair's line (None: no pair accepted) and the mouth
+        corners' line (None: not both corners), radians in image axes.
 
         The roll follows the pupil line.  The upright frame is entered only when the mouth
         corners' line leans the same way by at least :data:`MOUTH_ON`: a wrong pupil on a
@@ -92,13 +92,11 @@ class RollTracker:
         found from the pupils, so their line is no second opinion.)  Once entered, the pupils
         alone steer it (the mouth's line is the less reliable one: lp_d12's pale, open mouth)."""
         self._seen = t
-        ml, mr = points.get("mouth_l"), points.get("mouth_r")
-        if ml is not None and mr is not None and ml.x - mr.x > 1.0:
-            mouth = math.atan2(ml.y - mr.y, ml.x - mr.x) + used
-            self.mouth = mouth if self.mouth is None else self.mouth + ROLL_GAIN * _wrap(mouth - self.mouth)
-        if pair_roll is None:
+        if mouth_line is not None:
+            self.mouth = mouth_line if self.mouth is None else self.mouth + ROLL_GAIN * _wrap(mouth_line - self.mouth)
+        if pupil_line is None:
             return
-        self.roll += ROLL_GAIN * _wrap(pair_roll + used - self.roll)
+        self.roll += ROLL_GAIN * _wrap(pupil_line - self.roll)
         if self.upright and abs(self.roll) < ROLL_OFF:
             self.upright = False
         elif (not self.upright and abs(self.roll) >= ROLL_ON and self.mouth is not None
