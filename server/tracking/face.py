@@ -85,9 +85,9 @@ _FLOW_NOISE_PX = 0.1
 #: 0.978 -> 0.995 with 0 false faces on the dev clips; the retry runs on ~3 % of the frames,
 #: ~2.5 ms instead of ~1.3 ms
 _LOOK_PX = 48
-#: a whole-range search that finds nothing upright is tried at this roll either way next (one
-#: angle a search): the frontal cascade finds a face to about +-15-20 deg of roll, so 25 deg
-#: covers heads tilted to about 40 deg
+#: a whole-range search that finds nothing upright is tried turned by this roll, either way in
+#: turn, on every 4th such search: the frontal cascade finds a face to about +-15-20 deg of roll,
+#: so 25 deg covers heads tilted to about 40 deg
 ACQUIRE_ROLL = math.radians(25.0)
 
 
@@ -306,7 +306,7 @@ class FaceTracker:
         #: ``roll``), or during a whole-range search the angle being tried; after ``update`` the
         #: roll the face was found at (what the detectors' upright frame should use)
         self.search_roll = 0.0
-        self._acq_k = 0  # whole-range searches so far (they cycle through ACQUIRE_ROLLS)
+        self._acq_k = 0  # fruitless whole-range searches so far (every 4th also tries a turn)
 
     def reset(self) -> None:
         """Forget the face (e.g. a new source): the next search covers every size at once."""
@@ -377,10 +377,11 @@ class FaceTracker:
         boxes.sort(key=lambda b: -b[2] * b[3])
         return boxes  # type: ignore[return-value]
 
-    def detect_full(self, gray: np.ndarray) -> list[Box]:
-        """All faces in the frame (downscaled search over every size), largest first."""
+    def detect_full(self, gray: np.ndarray, roll: float = 0.0) -> list[Box]:
+        """All faces in the frame (downscaled search over every size), largest first; ``roll``:
+        heads rolled that much (radians), on the frame turned upright."""
         h, w = gray.shape[:2]
-        return self.search_band(gray, self.cfg.min_face_frac * min(h, w), float(max(h, w)))
+        return self.search_band(gray, self.cfg.min_face_frac * min(h, w), float(max(h, w)), roll=roll)
 
     def detect_near(self, gray: np.ndarray, box: Box, margin: float | None = None,
                     scale_range: float | None = None, px: float | None = None,
@@ -459,10 +460,8 @@ class FaceTracker:
             if found is not None:
                 return found
         else:
-            h, w = gray.shape[:2]
-            lo, hi = self.cfg.min_face_frac * min(h, w), float(max(h, w))
             hint = self.search_roll
-            found = self._first_confirmed(gray, self.search_band(gray, lo, hi, roll=hint))
+            found = self._first_confirmed(gray, self.detect_full(gray, hint))
             if found is not None:
                 return found
             # a head tilted beyond the cascade's reach (about +-15-20 deg) is looked for at
@@ -473,7 +472,7 @@ class FaceTracker:
             self._acq_k += 1
             if k % 4 == 0:
                 self.search_roll = hint + (ACQUIRE_ROLL if k % 8 == 0 else -ACQUIRE_ROLL)
-                found = self._first_confirmed(gray, self.search_band(gray, lo, hi, roll=self.search_roll))
+                found = self._first_confirmed(gray, self.detect_full(gray, self.search_roll))
                 if found is not None:
                     return found
                 self.search_roll = hint

@@ -114,7 +114,7 @@ class Tracker:
         self.brows = BrowDetector(self.config.brows)
         self.mouth = MouthDetector(self.config.mouth)
         self.post = _post_processor(self.config)
-        #: the head's roll, and the upright frame the marker-less detectors use for a tilted head
+        #: the head's roll, and the upright frame the detectors use for a tilted head (upright.py)
         self.roll = RollTracker()
         self._canvas = UprightCanvas()
         self._turned = 0.0  # the roll the last detection frame was turned by
