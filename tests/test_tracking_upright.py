@@ -15,7 +15,7 @@ from server.tracking.config import TrackerConfig
 from server.tracking.face import ACQUIRE_ROLL, FaceTracker
 from server.tracking.pipeline import Tracker
 from server.tracking.result import PointObs
-from server.tracking.upright import MOUTH_ON, REGION, ROLL_OFF, ROLL_ON, RollTracker, Turn, UprightCanvas
+from server.tracking.upright import MOUTH_ON, REGION, ROLL_OFF, ROLL_ON, RollTracker, Turn, UprightCanvas, turn_point
 
 FPS = 30.0
 ROOT = Path(__file__).resolve().parent.parent
@@ -220,3 +220,49 @@ def test_marker_mode_turns_only_the_pupils_of_a_tilted_head() -> None:
     med = {n: float(np.median(v)) for n, v in errs.items()}
     assert med["pupil_l"] < 0.03 and med["pupil_r"] < 0.03, med    # turned, found and turned back
     assert all(med[n] < 0.01 for n in ("brow_l_mid", "brow_r_outer", "mouth_l", "mouth_bottom")), med
+
+
+def test_turn_point_matches_the_canvas_turn() -> None:
+    box = (200.0, 100.0, 200.0, 200.0)
+    turn = Turn.about(box, math.radians(20.0))
+    c = (box[0] + 0.5 * box[2] - 0.5, box[1] + 0.5 * box[3] - 0.5)
+    for p in ((250.0, 160.0), (330.0, 290.0)):
+        exp = turn.m[:, :2] @ np.array(p) + turn.m[:, 2]
+        np.testing.assert_allclose(turn_point(p[0], p[1], math.radians(20.0), c), exp, atol=1e-9)
+
+
+def test_detectors_turn_their_position_priors_with_the_frame() -> None:
+    from server.tracking.brows import BrowDetector
+    from server.tracking.mouth import MouthDetector
+
+    c = (300.0, 200.0)
+    a = math.radians(15.0)
+    brows = BrowDetector()
+    brows._pair = (340.0, 180.0, 260.0, 180.0)
+    brows.turn(a, c)
+    lx, ly, rx, ry = brows._pair
+    # the pupil vector turns with the image (a 15 deg turn is no "jumped pupil" any more)
+    assert math.degrees(math.atan2(ly - ry, lx - rx)) == pytest.approx(-15.0)
+    assert math.hypot(lx - rx, ly - ry) == pytest.approx(80.0)
+    mouth = MouthDetector()
+    mouth._last = (300.0, 260.0, 270.0, 330.0)
+    mouth.turn(a, c)
+    nx, ny = turn_point(300.0, 260.0, a, c)
+    assert mouth._last == pytest.approx((nx, ny, 270.0 + nx - 300.0, 330.0 + nx - 300.0))
+    mouth.reset()
+    mouth.turn(a, c)  # nothing to turn
+    assert mouth._last is None
+
+
+def test_entering_the_upright_frame_is_no_jumped_pupil_for_the_brows(actor: SyntheticActor) -> None:
+    # a head at 16 deg from the first frame: the frame turns a few frames in; the brow detector's
+    # pupil-jump check must not take that turn for a mis-detected pupil (it would hang a brow on
+    # a made-up pupil for JUMP_HOLD frames: lp_d18 rotated -15 deg, brow errors 0.25 IPD)
+    tracker = Tracker(TrackerConfig(postprocess=False))
+    held = []
+    for i in range(20):
+        img, _ = actor.render_params({"head_roll": 16.0}, i)
+        tracker.process(img, i / FPS)
+        held.append(tracker.brows._held)
+    assert tracker.roll.upright
+    assert max(held) == 0, held

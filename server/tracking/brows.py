@@ -57,6 +57,7 @@ import numpy as np
 from .config import BrowConfig
 from .result import PointObs
 from .rois import Rect
+from .upright import turn_point
 
 #: brow ROI around the pupil, in IPD: (outward, inward, top above pupil, bottom above pupil)
 BROW_OUT, BROW_IN, BROW_TOP, BROW_BOTTOM = 0.60, 0.42, 0.60, 0.13
@@ -197,6 +198,14 @@ class BrowDetector:
         self.prior.clear()
         self._pair, self._held = None, 0
         self.last_rois = {}
+
+    def turn(self, angle: float, centre: tuple[float, float]) -> None:
+        """The images from now on are turned by ``angle`` radians about ``centre`` (the pipeline's
+        upright frame for a tilted head): the last pupil pair turns with them, or the jump check
+        would take the turn for a jumped pupil.  (The height priors are IPD-relative and stay.)"""
+        if self._pair is not None and angle:
+            lx, ly, rx, ry = self._pair
+            self._pair = (*turn_point(lx, ly, angle, centre), *turn_point(rx, ry, angle, centre))
 
     def brow_roi(self, side: str, pupil: tuple[float, float], ipd: float, w: int, h: int) -> Rect:
         """The brow ROI of the actor's ``side`` ("l" = image right) above ``pupil``."""

@@ -86,6 +86,7 @@ from .config import MouthConfig
 from .frames import black_level
 from .result import PointObs
 from .rois import Rect
+from .upright import turn_point
 
 #: expected mouth centre below the box top / across from its left, in box widths W
 EXPECT_DY, EXPECT_DX = 0.78, 0.50
@@ -245,6 +246,16 @@ class MouthDetector:
         """Forget the last mouth position and shape (a new source / face)."""
         self._last = None
         self._heights = None
+
+    def turn(self, angle: float, centre: tuple[float, float]) -> None:
+        """The images from now on are turned by ``angle`` radians about ``centre`` (the pipeline's
+        upright frame for a tilted head): the last mouth (the search window's prior) turns with
+        them; its corners' columns move with its centre.  (The heights are relative to the
+        corners' line and stay.)"""
+        if self._last is not None and angle:
+            cx, cy, lx, rx = self._last
+            nx, ny = turn_point(cx, cy, angle, centre)
+            self._last = (nx, ny, lx + nx - cx, rx + nx - cx)
 
     def detect(self, frame: np.ndarray, roi: Rect, face: tuple[float, float, float, float]
                ) -> dict[str, PointObs]:

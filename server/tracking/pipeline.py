@@ -233,7 +233,13 @@ class Tracker:
             frame, gray = self._canvas.warp(frame, box, turn)
         r = turn.roll if turn is not None else 0.0
         if r != self._turned:
-            self.pupils.turn(r - self._turned)
+            # the detection frame turned since the last frame: the detectors' position priors
+            # turn with it (about this frame's face centre, where the turn is made)
+            delta = r - self._turned
+            centre = (box[0] + 0.5 * box[2] - 0.5, box[1] + 0.5 * box[3] - 0.5)
+            self.pupils.turn(delta)
+            self.brows.turn(delta, centre)
+            self.mouth.turn(delta, centre)
             self._turned = r
         rois = select_rois(box, w, h)
         d = FrameDetection(t, w, h, box=box, rois=rois, timings=timings)

@@ -49,6 +49,15 @@ def _wrap(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
+def turn_point(x: float, y: float, angle: float, centre: tuple[float, float]) -> tuple[float, float]:
+    """Where the point (x, y) is once the image is turned by ``angle`` radians (counter-clockwise
+    on screen, as :class:`Turn`) about ``centre``: for a detector's position prior when the
+    detection frame turns between frames."""
+    ca, sa = math.cos(angle), math.sin(angle)
+    dx, dy = x - centre[0], y - centre[1]
+    return (centre[0] + ca * dx + sa * dy, centre[1] - sa * dx + ca * dy)
+
+
 class RollTracker:
     """The head's roll in the image (radians: the pupil line's angle, image axes, + = the actor's
     left pupil lower) from the pupil pairs the pupil detector accepts, and whether the detectors
