@@ -80,3 +80,23 @@ def test_bad_image_is_a_clear_error():
         draw_annotations(np.zeros((480, 640), np.uint8), r)
     with pytest.raises(ValueError, match="HxWx3 uint8"):
         draw_annotations(np.zeros((480, 640, 3), np.float32), r)
+
+
+def test_a_tilted_heads_box_is_drawn_turned_with_the_head():
+    img = np.zeros((480, 640, 3), np.uint8)
+    box = (220.0, 140.0, 200.0, 200.0)
+    turn = math.radians(30.0)  # the actor's left pupil lower: the head leans clockwise on screen
+    draw_annotations(img, TrackResult(t=0.0, width=640, height=480, face=box, state="tracking", turn=turn),
+                     channels=False)
+    cx, cy = 320.0, 240.0
+    # the midpoints of the turned box's edges are drawn; the upright box's corners are not
+    half = 100.0
+    for ex, ey in ((half, 0.0), (-half, 0.0), (0.0, half), (0.0, -half)):
+        x = cx + ex * math.cos(turn) - ey * math.sin(turn)
+        y = cy + ex * math.sin(turn) + ey * math.cos(turn)
+        assert img[int(round(y)) - 1:int(round(y)) + 2, int(round(x)) - 1:int(round(x)) + 2].any(), (ex, ey)
+    for x, y in ((220, 140), (419, 140), (220, 339), (419, 339)):
+        assert not img[y - 2:y + 3, x - 2:x + 3].any()
+    # the right edge's midpoint lies lower than the centre: turned clockwise, as the head is
+    right = (cx + half * math.cos(turn), cy + half * math.sin(turn))
+    assert right[1] > cy + 40

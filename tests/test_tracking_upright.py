@@ -266,3 +266,14 @@ def test_entering_the_upright_frame_is_no_jumped_pupil_for_the_brows(actor: Synt
         held.append(tracker.brows._held)
     assert tracker.roll.upright
     assert max(held) == 0, held
+
+
+def test_results_carry_the_turn_through_post_processing(actor: SyntheticActor) -> None:
+    tracker = Tracker(TrackerConfig())
+    for i in range(20):
+        img, _ = actor.render_params({"head_roll": 25.0}, i)
+        r = tracker.process(img, i / FPS)
+    assert r.state == "tracking" and math.degrees(r.turn) == pytest.approx(25.0, abs=2.0)
+    assert r.channels["head_roll"] is not None
+    img, _ = actor.render_params({}, 20)
+    assert Tracker(TrackerConfig()).process(img, 0.0).turn == 0.0

@@ -57,6 +57,22 @@ def _bar_fraction(spec: ChannelSpec, value: float) -> tuple[float, float]:
     return min(1.0, max(0.0, f(spec.neutral))), min(1.0, max(0.0, f(value)))
 
 
+def _rect(image: np.ndarray, r: tuple[float, ...], turn: float, colour: tuple[int, int, int], thick: int,
+          line: int) -> tuple[int, int]:
+    """The rectangle ``r`` (x, y, w, h), turned about its centre by ``turn`` radians (a tilted
+    head's upright frame, drawn the way the head leans); returns its top-left corner as drawn."""
+    x, y, w, h = (float(v) for v in r)
+    if not turn:
+        x0, y0 = int(round(x)), int(round(y))
+        cv2.rectangle(image, (x0, y0), (int(round(x + w)), int(round(y + h))), colour, thick, line)
+        return x0, y0
+    pts = cv2.boxPoints(((x + 0.5 * w, y + 0.5 * h), (w, h), math.degrees(turn)))
+    # boxPoints starts at the bottom-left corner and goes clockwise: [1] is the top-left one
+    poly = np.round(pts).astype(np.int32)
+    cv2.polylines(image, [poly], True, colour, thick, line)
+    return int(poly[1][0]), int(poly[1][1])
+
+
 def draw_annotations(image: np.ndarray, result: TrackResult, *, rois: bool = True, points: bool = True,
                      channels: bool = True, markers: bool = True) -> None:
     """Draw ``result`` onto ``image`` (H x W x 3 uint8 BGR) in place.  Bad image -> ValueError."""
@@ -71,17 +87,17 @@ def draw_annotations(image: np.ndarray, result: TrackResult, *, rois: bool = Tru
     radius = max(2, int(round(3 * unit)))
     font = 0.35 * unit + 0.05
 
+    turn = result.turn if isinstance(result.turn, float) and math.isfinite(result.turn) else 0.0
     face = result.face
     if face is not None and _ok(*face):
-        x, y, fw, fh = (int(round(v)) for v in face)
-        cv2.rectangle(image, (x, y), (x + fw, y + fh), FACE_COLOUR, thick, cv2.LINE_AA)
+        _rect(image, face, turn, FACE_COLOUR, thick, cv2.LINE_AA)
     if rois:
         for name, roi in result.rois.items():
             if roi is None or len(roi) != 4 or not _ok(*roi):
                 continue
-            x, y, rw, rh = (int(round(v)) for v in roi)
-            cv2.rectangle(image, (x, y), (x + rw, y + rh), ROI_COLOUR, 1, cv2.LINE_4)
+            corner = _rect(image, roi, turn, ROI_COLOUR, 1, cv2.LINE_4)
             if unit >= 0.75:
+                x, y = corner
                 cv2.putText(image, name, (x + 2, y + int(10 * unit)), _FONT, font * 0.8, ROI_COLOUR, 1, cv2.LINE_AA)
     if points:
         for name, p in result.points.items():

@@ -98,6 +98,8 @@ class FrameDetection:
     markers: Any | None = None
     #: the eyelid aperture per eye (``"l"`` / ``"r"``)
     eyelids: dict[str, float] = field(default_factory=dict)
+    #: the upright frame's turn for a tilted head (radians; 0 = the image itself)
+    turn: float = 0.0
     timings: dict[str, float] = field(default_factory=dict)
 
 
@@ -242,7 +244,7 @@ class Tracker:
             self.mouth.turn(delta, centre)
             self._turned = r
         rois = select_rois(box, w, h)
-        d = FrameDetection(t, w, h, box=box, rois=rois, timings=timings)
+        d = FrameDetection(t, w, h, box=box, rois=rois, timings=timings, turn=r)
         self._detect_features(d, frame, gray, box, rois, t, markers_on, image, turn)
         # the roll from this frame: the accepted pupil pair's line and the mouth corners' (the
         # markers' in marker mode, on the image), both in image axes
@@ -332,7 +334,7 @@ class Tracker:
             d.timings["markers"] = d.timings.get("markers", 0.0) + (time.perf_counter() - t0) * 1000.0
         raw = TrackResult(t=d.t, width=d.width, height=d.height, face=d.box, points=points, markers=markers,
                           state="tracking", mode=self.config.mode, timings=d.timings, rois=d.rois,
-                          message=message, eyelids=d.eyelids)
+                          message=message, eyelids=d.eyelids, turn=d.turn)
         if mask is not None:
             raw.mask, raw.mask_roi = mask, mask_roi
         return raw

@@ -43,6 +43,9 @@ class TrackResult:
     - ``timings``: stage name -> milliseconds, for benchmarks and the status line;
     - ``eyelids``: the eyelid aperture per eye (``"l"`` / ``"r"``, :mod:`server.tracking.lids`), the
       blink channels' input; absent = not measured this frame;
+    - ``turn``: the roll (radians, the pupil line's angle) the detectors' upright frame was turned
+      by for a tilted head (0: they ran on the image); ``face`` and ``rois`` are then that frame's
+      upright rectangles, placed around their turned-back centres (:mod:`server.tracking.upright`);
     - ``mask`` / ``mask_roi``: marker mode only, the colour-marker tracker's cleaned binary mask
       of the face ROI and that ROI (x, y, w, h) in source pixels (for the preview), else None.
     """
@@ -60,6 +63,7 @@ class TrackResult:
     rois: dict[str, tuple[int, int, int, int]] = field(default_factory=dict)
     message: str = ""
     eyelids: dict[str, float] = field(default_factory=dict)
+    turn: float = 0.0
     mask: np.ndarray | None = None
     mask_roi: tuple[int, int, int, int] | None = None
 

@@ -279,7 +279,8 @@ class PostProcessor:
         timings["processing"] = (time.perf_counter() - t0) * 1000.0
         return TrackResult(t=raw.t, width=raw.width, height=raw.height, face=face, points=points,
                            channels=channels, markers=list(raw.markers), state="tracking", mode=raw.mode,
-                           timings=timings, rois=dict(raw.rois), message=raw.message, eyelids=dict(lids))
+                           timings=timings, rois=dict(raw.rois), message=raw.message, eyelids=dict(lids),
+                           turn=raw.turn if isinstance(raw.turn, float) else 0.0)
 
     def _head_motion(self, xy: np.ndarray, valid: np.ndarray, conf: np.ndarray,
                      face: tuple[float, float, float, float] | None) -> np.ndarray:
