@@ -277,3 +277,11 @@ def test_results_carry_the_turn_through_post_processing(actor: SyntheticActor) -
     assert r.channels["head_roll"] is not None
     img, _ = actor.render_params({}, 20)
     assert Tracker(TrackerConfig()).process(img, 0.0).turn == 0.0
+
+
+def test_a_head_tilting_on_to_80_degrees_is_followed(actor: SyntheticActor) -> None:
+    # beyond the turned acquisition's reach (about 40 deg), the window search follows the roll
+    rolls = [80.0 * min(1.0, k / 90.0) for k in range(120)]
+    found, errs, tracker, est = _track(actor, rolls)
+    assert found == len(rolls) and abs(est[-1] - 80.0) < 3.0
+    assert float(np.median(errs["pupil"])) < 0.03
