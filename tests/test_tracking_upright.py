@@ -285,3 +285,26 @@ def test_a_head_tilting_on_to_80_degrees_is_followed(actor: SyntheticActor) -> N
     found, errs, tracker, est = _track(actor, rolls)
     assert found == len(rolls) and abs(est[-1] - 80.0) < 3.0
     assert float(np.median(errs["pupil"])) < 0.03
+
+
+def test_the_mouth_gets_the_images_black_level_not_the_canvas(actor: SyntheticActor) -> None:
+    # a lifted black (contrast halved about mid-grey): the mouth corrects its colours by the
+    # frame's black level; on the upright canvas the unwritten zeros would read as black 0
+    from server.tracking.frames import black_level
+
+    tracker = Tracker(TrackerConfig(postprocess=False))
+    seen: list[int | None] = []
+    real = tracker.mouth.detect
+
+    def spy(frame, roi, face, black=None):  # type: ignore[no-untyped-def]
+        seen.append(black if black is not None else black_level(frame))
+        return real(frame, roi, face, black)
+
+    tracker.mouth.detect = spy  # type: ignore[method-assign]
+    for i in range(20):
+        img, _ = actor.render_params({"head_roll": 25.0}, i)
+        img = (img // 2 + 64).astype(np.uint8)
+        tracker.process(img, i / FPS)
+    assert tracker.roll.upright
+    expected = black_level((actor.render_params({"head_roll": 25.0}, 19)[0] // 2 + 64).astype(np.uint8))
+    assert expected >= 64 and seen[-1] == expected

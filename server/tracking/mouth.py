@@ -257,9 +257,11 @@ class MouthDetector:
             nx, ny = turn_point(cx, cy, angle, centre)
             self._last = (nx, ny, lx + nx - cx, rx + nx - cx)
 
-    def detect(self, frame: np.ndarray, roi: Rect, face: tuple[float, float, float, float]
-               ) -> dict[str, PointObs]:
-        """Outer lip points in ``frame`` for the face box ``face``, searched in ``roi``.
+    def detect(self, frame: np.ndarray, roi: Rect, face: tuple[float, float, float, float],
+               black: int | None = None) -> dict[str, PointObs]:
+        """Outer lip points in ``frame`` for the face box ``face``, searched in ``roi``; ``black``:
+        the frame's black level (:func:`black_level`; default: measured on ``frame``, which must
+        then be the whole image, not the pipeline's upright canvas).
 
         The search window is centred on the face proportions' mouth centre, or on the last
         frame's mouth when that lies within FOLLOW_MAX of it: a fast head turn moves the
@@ -285,7 +287,7 @@ class MouthDetector:
                     bounds = (0, 0, frame.shape[1], frame.shape[0])
                 else:
                     other = self._last[0]
-        out = self._detect(frame, roi, bounds, face, ex, ey, other)
+        out = self._detect(frame, roi, bounds, face, ex, ey, other, black)
         if out:
             cxm, cym = 0.5 * (out["mouth_l"].x + out["mouth_r"].x), 0.5 * (out["mouth_l"].y + out["mouth_r"].y)
             if self._last is not None and math.hypot(cxm - self._last[0], cym - self._last[1]) > FOLLOW_MAX * fw:
@@ -318,7 +320,8 @@ class MouthDetector:
         return out
 
     def _detect(self, frame: np.ndarray, roi: Rect, bounds: Rect, face: tuple[float, float, float, float],
-                ex_src: float, ey_src: float, other_x: float | None = None) -> dict[str, PointObs]:
+                ex_src: float, ey_src: float, other_x: float | None = None, black: int | None = None
+                ) -> dict[str, PointObs]:
         rx, ry, rw, rh = roi
         if rw < 12 or rh < 12:
             return {}
@@ -354,7 +357,7 @@ class MouthDetector:
         # no lip colour and no lighter shading): eq. 9's numerator loses 0.5 b (its weights
         # sum to 0.5), the sum 3 b; the grey image is then the light above black, so the
         # dark line's / cavity's ratios to it are contrasts, not offsets
-        blk = float(black_level(frame))
+        blk = float(black_level(frame) if black is None else black)
         if blk > 0.0:
             num -= 0.5 * blk
             fsum -= 3.0 * blk

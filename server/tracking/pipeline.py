@@ -24,7 +24,7 @@ from .brows import BrowDetector
 from .config import TrackerConfig
 from .eyes import EyeCornerModel
 from .face import FaceTracker
-from .frames import frame_problem
+from .frames import black_level, frame_problem
 from .lids import EyelidDetector
 from .mouth import MouthDetector
 from .pupils import PupilDetector
@@ -297,7 +297,8 @@ class Tracker:
             t3 = time.perf_counter()
             timings["brows"] = (t3 - t2) * 1000.0
             rois.update(self.brows.last_rois)
-            for name, p in self.mouth.detect(frame, rois["mouth"], box).items():
+            black = None if turn is None else black_level(image)  # (the canvas is not the whole image)
+            for name, p in self.mouth.detect(frame, rois["mouth"], box, black).items():
                 d.points[name] = p
             timings["mouth"] = (time.perf_counter() - t3) * 1000.0
 

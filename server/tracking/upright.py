@@ -5,15 +5,16 @@ axis-aligned bands, the brow detector looks for a horizontal band, the mouth's c
 leftmost and rightmost lip pixels.  Beyond about 12 deg of roll the eyes leave their ROIs' sweet
 spot and the frontal Haar cascade starts to miss the face (about 15-20 deg).  So when the head is
 tilted (its pupil line, :class:`RollTracker`), the face region of the frame is turned about the
-face box's centre until the head is upright (one ``warpAffine`` of a region about 1.6 x 1.7 face
+face box's centre until the head is upright (one ``warpAffine`` of a region about 1.2 x 1.45 face
 widths, written into a reused full-frame canvas so that the coordinates stay the image's), the
 detectors run on that, and their points are turned back.  A point of the face and its image
 move alike (the turn is about the face's own centre, which moves with the head), so the
 detectors' temporal priors carry over from frame to frame as they do on the image itself.
 
 Only the pixels within :data:`REGION` of the face box are written; the detectors never read
-outside it (their ROIs, search windows and refinement patches lie within 1.35 box widths of the
-box's top-left corner).  A face whose roll stays under :data:`ROLL_ON` never uses the canvas:
+outside it (their ROIs, search windows and refinement patches lie within it: the mouth's widest
+follow window reaches 0.92 box widths across and 1.02 down, a brow ROI 0.6 IPD beside and above
+its pupil; the mouth's black level, a whole-frame statistic, is measured on the image).  A face whose roll stays under :data:`ROLL_ON` never uses the canvas:
 its results are bit for bit those of the image.
 """
 
@@ -36,8 +37,10 @@ ROLL_ON = math.radians(12.0)
 ROLL_OFF = math.radians(7.0)
 #: ... and only when the mouth corners' line leans the same way by at least this much
 MOUTH_ON = math.radians(9.0)
-#: the region written, in face-box widths from the box's top-left corner: x0, y0, x1, y1
-REGION = (-0.3, -0.25, 1.3, 1.45)
+#: the region written, in face-box widths from the box's top-left corner: x0, y0, x1, y1 (the
+#: tilt rows' outputs are byte for byte those of -0.3, -0.25, 1.3, 1.45, and of -0.05, -0.05,
+#: 1.05, 1.3; this one keeps a margin for faces whose features sit wider in the box)
+REGION = (-0.1, -0.1, 1.1, 1.35)
 #: the roll estimate follows each accepted pupil pair by this fraction (one wild pair moves it
 #: by half its error; the pair check already rejects pupil lines far from the last one)
 ROLL_GAIN = 0.5
