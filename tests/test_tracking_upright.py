@@ -217,6 +217,11 @@ def test_marker_mode_turns_only_the_pupils_of_a_tilted_head() -> None:
             assert p is not None, (i, name)
             errs.setdefault(name, []).append(math.dist((p.x, p.y), truth.markers.get(name, truth.points[name])) / ipd)
     assert tracker.roll.upright and abs(math.degrees(tracker.roll.roll) - 30.0) < 3.0
+    # the eye ROIs the pupils used are reported turned back, as in marker-less mode
+    from server.tracking.rois import select_rois
+    upright_rois = select_rois(r.face, img.shape[1], img.shape[0])
+    turn = Turn.about(r.face, r.turn)
+    assert r.rois["eye_l"] == turn.rect_to_image(upright_rois["eye_l"]) != upright_rois["eye_l"]
     med = {n: float(np.median(v)) for n, v in errs.items()}
     assert med["pupil_l"] < 0.03 and med["pupil_r"] < 0.03, med    # turned, found and turned back
     assert all(med[n] < 0.01 for n in ("brow_l_mid", "brow_r_outer", "mouth_l", "mouth_bottom")), med

@@ -30,7 +30,7 @@ from .mouth import MouthDetector
 from .pupils import PupilDetector
 from .result import PointObs, TrackResult
 from .rois import select_rois
-from .upright import RollTracker, Turn, UprightCanvas
+from .upright import RollTracker, Turn, UprightCanvas, face_centre
 
 log = logging.getLogger(__name__)
 
@@ -238,7 +238,7 @@ class Tracker:
             # the detection frame turned since the last frame: the detectors' position priors
             # turn with it (about this frame's face centre, where the turn is made)
             delta = r - self._turned
-            centre = (box[0] + 0.5 * box[2] - 0.5, box[1] + 0.5 * box[3] - 0.5)
+            centre = face_centre(box)
             self.pupils.turn(delta)
             self.brows.turn(delta, centre)
             self.mouth.turn(delta, centre)
@@ -253,9 +253,11 @@ class Tracker:
         mouth = _line_angle(mouth_pts.get("mouth_l"), mouth_pts.get("mouth_r"))
         self.roll.update(None if pair is None else pair + r,
                          None if mouth is None else mouth + (0.0 if markers_on else r), t)
-        if turn is not None and not markers_on:
-            d.points = {k: turn.point_to_image(p) for k, p in d.points.items()}
+        if turn is not None:
+            # the ROIs are the upright frame's in both modes (the markers do not use them)
             d.rois = {k: turn.rect_to_image(v) for k, v in d.rois.items()}
+            if not markers_on:  # (marker mode's pupils were turned back before the markers)
+                d.points = {k: turn.point_to_image(p) for k, p in d.points.items()}
         return d
 
     def _detect_features(self, d: FrameDetection, frame: np.ndarray, gray: np.ndarray,

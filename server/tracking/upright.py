@@ -14,8 +14,9 @@ detectors' temporal priors carry over from frame to frame as they do on the imag
 Only the pixels within :data:`REGION` of the face box are written; the detectors never read
 outside it (their ROIs, search windows and refinement patches lie within it: the mouth's widest
 follow window reaches 0.92 box widths across and 1.02 down, a brow ROI 0.6 IPD beside and above
-its pupil; the mouth's black level, a whole-frame statistic, is measured on the image).  A face whose roll stays under :data:`ROLL_ON` never uses the canvas:
-its results are bit for bit those of the image.
+its pupil; the mouth's black level, a whole-frame statistic, is measured on the image).  A face
+whose roll stays under :data:`ROLL_ON` never uses the canvas: its results are bit for bit those
+of the image.
 """
 
 from __future__ import annotations
@@ -50,6 +51,11 @@ FORGET_S = 1.0
 
 def _wrap(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def face_centre(box: Box) -> tuple[float, float]:
+    """The face box's centre in pixel-centre coordinates: the point every turn is made about."""
+    return (box[0] + 0.5 * box[2] - 0.5, box[1] + 0.5 * box[3] - 0.5)
 
 
 def turn_point(x: float, y: float, angle: float, centre: tuple[float, float]) -> tuple[float, float]:
@@ -126,8 +132,7 @@ class Turn:
 
     @classmethod
     def about(cls, box: Box, roll: float) -> "Turn":
-        c = (box[0] + 0.5 * box[2] - 0.5, box[1] + 0.5 * box[3] - 0.5)
-        m = cv2.getRotationMatrix2D(c, math.degrees(roll), 1.0)
+        m = cv2.getRotationMatrix2D(face_centre(box), math.degrees(roll), 1.0)
         return cls(roll, m, cv2.invertAffineTransform(m))
 
     def to_image(self, x: float, y: float) -> tuple[float, float]:
