@@ -33,7 +33,9 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
 
+from robustness.transforms import rotation_matrix  # noqa: E402
 from server.tracking.config import TrackerConfig  # noqa: E402
 from server.tracking.lookahead import MAX_LOOKAHEAD, LookaheadTracker  # noqa: E402
 from server.tracking.pipeline import Tracker  # noqa: E402
@@ -110,9 +112,9 @@ def main(argv: list[str]) -> int:
             if not ok:
                 break
             if args.rotate:
-                fh, fw = frame.shape[:2]
-                turn = cv2.getRotationMatrix2D(((fw - 1) / 2, (fh - 1) / 2), args.rotate, 1.0)
-                frame = cv2.warpAffine(frame, turn, (fw, fh), borderMode=cv2.BORDER_REPLICATE)
+                fh, fw = frame.shape[:2]  # (as the robustness bench's rot rows turn their frames)
+                frame = cv2.warpAffine(frame, rotation_matrix(fw, fh, args.rotate), (fw, fh),
+                                       flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
                 c_rot, t_rot = time.process_time() - c1, time.perf_counter() - t1
                 c0, t0 = c0 + c_rot, t0 + t_rot  # the turn is neither decode nor tracking
                 c1, t1 = c1 + c_rot, t1 + t_rot
