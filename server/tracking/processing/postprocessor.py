@@ -1,8 +1,9 @@
 """PostProcessor: detector output (raw TrackResult) in, smoothed points and channels out.
 
 Order per frame: input checks -> fixation (dropouts, jumps) -> smoothing (accepted points) ->
-hold positions for dropped-out points -> face-aligned frame -> features -> neutral
-calibration (if running) -> channels (the blink channels from the eyelid apertures).  No I/O;
+hold positions for dropped-out points -> face-aligned frame -> blink values (from the eyelid
+apertures) -> closing eyes' effective pupils (``closed_eyes.py``) -> features -> neutral
+calibration (if running) -> channels (a winking eye's gaze from the open one).  No I/O;
 the only clock read is the stage timing.
 """
 
@@ -19,6 +20,7 @@ from pydantic import ValidationError
 from protocol.names import CHANNEL_NAMES, EYE_CORNER_POINTS, POINT_NAMES
 from server.tracking.processing.blink import BlinkEstimator
 from server.tracking.processing.channels import channels_from_features, measure_features
+from server.tracking.processing.closed_eyes import ClosedEyes, conjugate_gaze
 from server.tracking.processing.config import ProcessingConfig
 from server.tracking.processing.face_frame import FaceFrame, face_frame
 from server.tracking.processing.filters import FilterEvents, OneEuroFilter, PointFilter, make_filter
@@ -53,9 +55,11 @@ _FEATURE_GROUPS = np.array([0 if name.startswith(("pupil", "brow")) else 3 if _M
                             else 1 if name.startswith("mouth") else 2
                             for i, name in enumerate(POINT_NAMES)], dtype=np.int64)
 _LIVE_OPTIONS = {"marker_min_cutoff", "motion_noise_sigmas", "ipd_tau_s",  # read from self.config every frame
-                 "mouth_min_cutoff", "mouth_open_min_cutoff", "brow_min_cutoff", "blink_gaze",
+                 "mouth_min_cutoff", "mouth_open_min_cutoff", "brow_min_cutoff", "blink_gaze", "closed_eyes",
                  "two_way_cutoff_scale", "mouth_despike", "brow_despike"}
 _PUPIL_L, _PUPIL_R = _INDEX["pupil_l"], _INDEX["pupil_r"]
+#: the features a closing eye's effective pupil is measured for (processing/closed_eyes.py)
+_PER_EYE_FEATURES = ("brow_l", "brow_r", "gaze_l", "gaze_r")
 
 
 class PostProcessor:
@@ -83,6 +87,7 @@ class PostProcessor:
         self.motion_source = "none"  # how the last frame's head motion was estimated
         self._ipd = PupilModel()  # opt-in (ipd_tau_s > 0): IPD following the face scale (server/tracking/pupil_model.py)
         self.blink = BlinkEstimator()  # eyelid apertures -> eye_blink_l/r (processing/blink.py)
+        self._closed = ClosedEyes()  # closing eyes' effective pupils for the channels (processing/closed_eyes.py)
         self._build()
 
     # ------------------------------------------------------------------ state
@@ -102,6 +107,7 @@ class PostProcessor:
         self._prev_face = None
         self._ipd.reset()
         self.blink.reset()
+        self._closed.reset()
         self._pix, self._relative, self.frame, self.features = {}, {}, None, {}
 
     @property
@@ -258,10 +264,22 @@ class PostProcessor:
             points = self._ipd.update(points, t)
             pix = {name: (p.x, p.y) for name, p in points.items()}
 
-        self.frame = face_frame(points)
+        self.frame = frame = face_frame(points)
         self._pix = pix
         self._relative = None
-        self.features = measure_features(pix, self.frame, raw.rois, face, raw.width, raw.height)
+        lids = raw.eyelids if isinstance(raw.eyelids, dict) else {}
+        blinks = self.blink.update(t, lids)
+        closure = {"l": blinks["eye_blink_l"], "r": blinks["eye_blink_r"]}
+        self.features = measure_features(pix, frame, raw.rois, face, raw.width, raw.height)
+        closed_eyes = self.config.closed_eyes
+        if closed_eyes:
+            eff = self._closed.pupils(pix, closure, t, motion, scale)
+            if eff is not None:
+                # closing eyes: their brow heights and gaze are measured from their effective
+                # pupils (the face frame, so roll, scale and the mouth, stays the detected one's)
+                per_eye = measure_features({**pix, **eff}, frame, raw.rois, face, raw.width, raw.height)
+                for key in _PER_EYE_FEATURES:
+                    self.features[key] = per_eye[key]
         neutral = self.neutral if self.neutral is not None else population_neutral()
         if neutral.head_size is None and self.features.get("head_size"):
             neutral.head_size = self.features["head_size"]  # first face seen sets the head-scale neutral
@@ -273,8 +291,9 @@ class PostProcessor:
                 self._calib = None
                 log.info("neutral calibrated from %d frames: %s", neutral.frames, neutral.to_dict())
         channels = channels_from_features(self.features, neutral)
-        lids = raw.eyelids if isinstance(raw.eyelids, dict) else {}
-        channels.update(self.blink.update(t, lids))
+        if closed_eyes:
+            conjugate_gaze(channels, closure)
+        channels.update(blinks)
         timings = dict(raw.timings)
         timings["processing"] = (time.perf_counter() - t0) * 1000.0
         return TrackResult(t=raw.t, width=raw.width, height=raw.height, face=face, points=points,
