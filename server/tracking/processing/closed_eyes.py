@@ -73,8 +73,8 @@ class ClosedEyes:
         self._open: dict[str, deque[tuple[float, float, float]]] = {"l": deque(), "r": deque()}
         #: per eye: the time its current closure began (None: open)
         self._since: dict[str, float | None] = {"l": None, "r": None}
-        #: per eye: how far (face widths) the head's motion has carried the anchor during the
-        #: current closure
+        #: per eye: how far (face widths) the head's motion has carried the anchor since the eye
+        #: last read open
         self._carried: dict[str, float] = {"l": 0.0, "r": 0.0}
 
     def reset(self) -> None:
@@ -109,7 +109,7 @@ class ClosedEyes:
                 m = motion
                 for k, (tk, x, y) in enumerate(q):
                     q[k] = (tk, m[0, 0] * x + m[0, 1] * y + m[0, 2], m[1, 0] * x + m[1, 1] * y + m[1, 2])
-                if self._since[side] is not None and face_w > 0.0:
+                if face_w > 0.0:
                     _, x, y = q[0]
                     x0, y0 = self._at(q[0], motion)
                     self._carried[side] += math.hypot(x - x0, y - y0) / face_w
@@ -119,12 +119,12 @@ class ClosedEyes:
                 continue
             if w <= 0.0:
                 self._since[side] = None
+                self._carried[side] = 0.0
                 self._learn(q, p, t)
                 continue
             since = self._since[side]
             if since is None:
                 self._since[side] = since = t
-                self._carried[side] = 0.0
             fade = 1.0 - (t - since - HOLD_S) / FADE_S
             if not q or fade <= 0.0 or self._carried[side] > CARRY_MAX:
                 continue
