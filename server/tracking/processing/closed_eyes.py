@@ -1,33 +1,35 @@
 """Closed eyes in the channels: where a closing eye's pupil is, and where a winking eye looks.
 
-A closing lid hides the pupil, and the pupil detector then finds the lash line.  On the
-development clips a blink moves the detected pupil down by about 0.05 IPD (lp_d18), which the
-channels read as:
+A closing lid hides the pupil, and the pupil detector then finds the lash line.  On lp_d18 a blink
+moved the detected pupil down by about 0.05 IPD, and on the synthetic actor (whose lash line lies
+above the pupil) up by 0.06.  The channels read that as:
 
-- a brow raise of +0.3 to +0.4 (the brow height is measured above the pupil);
-- a roll of 1-2 deg when one eye closes before the other;
-- a winking eye that looks anywhere (the "lazy eye when winking" of peer trackers).
+- a brow raise of about +0.4 (lp_d18) or a drop of about 0.75 (the synthetic actor), since the
+  brow height is measured above the pupil;
+- a winking eye that looks anywhere (the "lazy eye when winking" users report on peer trackers).
 
 The *points* stay what the detectors measured: the evaluation's reference, a landmark model,
-moves its pupils with the lids the same way.  The *channels* are measured from an effective
-pupil per eye:
+moves its pupils with the lids the same way.  The brow heights and gaze of a closing eye are
+measured from an *effective pupil* instead (the face frame, so roll, scale and the mouth
+channels, stays the detected pupils'):
 
-    p_eff = p + w * (p_model - p),   w = eye_blink_X (0 open .. 1 closed)
+    p_eff = p + w * (anchor - p),   w = min(1, eye_blink_X / FULL_AT) * fade
 
-``p_model`` is the pupil's offset from its eye corners, learnt on the frames where that eye reads
-fully open (``eye_blink_X`` = 0; an exponential average with time constant ``OFFSET_TAU_S``). The
-offset is kept in the corners' own axes (along the corner line, across it, in units of its
-length), so it moves, turns and scales with the corners.  The corners are head-fixed: the
-tracker models them from the face box and the long-term pupil position
-(``server/tracking/eyes.py``), or marker mode does the same.
+- ``anchor``: the pupil's average over the frames where that eye reads fully open (``eye_blink_X``
+  = 0; time constant ``OFFSET_TAU_S``), as it was ``DELAY_S`` earlier, carried by the head's
+  motion since (the post-processor's point-fitted similarity, ``motion.py``);
+- ``fade``: 1 for ``HOLD_S`` of closure, then down to 0 over ``FADE_S``: a longer closure is more
+  likely a squint or a false closure than a shut eye;
+- once the head's motion has carried the anchor more than ``CARRY_MAX`` face widths since the eye
+  last read open, the detected pupil is kept (a fast head's motion estimate is rough, and it comes
+  with false closures in warm light: lp_d12).
 
 A winking eye's gaze follows the open eye, since eyes move together:
 
     gaze_X += w_X * (1 - w_other) * (gaze_other - gaze_X)
 
 With both eyes shut, each keeps the gaze of its effective pupil, the one from before the blink.
-Without eye corners, or before an eye was seen open, nothing changes. Pure and I/O-free: one
-instance per stream.
+Before an eye was seen open nothing changes.  Pure and I/O-free: one instance per stream.
 """
 
 from __future__ import annotations
@@ -38,7 +40,7 @@ from typing import Mapping
 
 import numpy as np
 
-#: time constant (s) of the open eye's pupil offset average: a few frames, which calms the
+#: time constant (s) of the open eye's pupil average: a few frames, which calms the
 #: pupil's frame-to-frame noise but keeps up with a look up or down before the blink
 OFFSET_TAU_S = 0.2
 #: the anchor is that average as it was this long (s) before the frame: the lid starts to pull
@@ -69,7 +71,7 @@ class ClosedEyes:
     def __init__(self, tau_s: float = OFFSET_TAU_S) -> None:
         self.tau_s = float(tau_s)
         #: per eye: the open pupil's running average (image pixels, carried by the head's motion)
-        #: with its time, newest last, over the last HISTORY_S
+        #: with its time, newest last; the oldest is the newest one at least DELAY_S old (the anchor)
         self._open: dict[str, deque[tuple[float, float, float]]] = {"l": deque(), "r": deque()}
         #: per eye: the time its current closure began (None: open)
         self._since: dict[str, float | None] = {"l": None, "r": None}
@@ -109,10 +111,8 @@ class ClosedEyes:
                 m = motion
                 for k, (tk, x, y) in enumerate(q):
                     q[k] = (tk, m[0, 0] * x + m[0, 1] * y + m[0, 2], m[1, 0] * x + m[1, 1] * y + m[1, 2])
-                if face_w > 0.0:
-                    _, x, y = q[0]
-                    x0, y0 = self._at(q[0], motion)
-                    self._carried[side] += math.hypot(x - x0, y - y0) / face_w
+                    if k == 0 and face_w > 0.0:
+                        self._carried[side] += math.hypot(q[0][1] - x, q[0][2] - y) / face_w
             p = pix.get("pupil_" + side)
             w = closure.get(side)
             if p is None or w is None or not math.isfinite(w):
@@ -134,17 +134,6 @@ class ClosedEyes:
                 out = {}
             out["pupil_" + side] = (p[0] + w * (ax - p[0]), p[1] + w * (ay - p[1]))
         return out
-
-    @staticmethod
-    def _at(entry: tuple[float, float, float], m: np.ndarray) -> Pixel:
-        """Where ``entry`` (just carried by ``m``) was before: ``m`` inverted on its point."""
-        _, x, y = entry
-        a, b, c, d = m[0, 0], m[0, 1], m[1, 0], m[1, 1]
-        det = a * d - b * c
-        if abs(det) < 1e-12:
-            return x, y
-        x, y = x - m[0, 2], y - m[1, 2]
-        return (d * x - b * y) / det, (a * y - c * x) / det
 
     def _learn(self, q: deque[tuple[float, float, float]], p: Pixel, t: float) -> None:
         if q:

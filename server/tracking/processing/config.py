@@ -149,11 +149,11 @@ class ProcessingConfig(BaseModel):
                     "better)")
     closed_eyes: bool = Field(
         True,
-        description="channels of closing eyes: while an eye reads closed (eye_blink_X, 0..1), the channels "
-                    "measure its pupil where it was relative to its eye corners when last open, blended by "
-                    "the blink value, and a winking eye's gaze follows the open eye; so a blink no longer "
-                    "reads as a brow raise or a roll, and a wink no longer as a wandering eye.  The points "
-                    "stay the detectors' (server/tracking/processing/closed_eyes.py)")
+        description="channels of closing eyes: while an eye reads closed (eye_blink_X, 0..1), its brow height "
+                    "and gaze are measured from where its pupil was when last open (carried by the head's "
+                    "motion), blended by the blink value, and a winking eye's gaze follows the open eye; so a "
+                    "blink no longer reads as a brow raise, nor a wink as a wandering eye.  The points and the "
+                    "face frame (roll, scale) stay the detectors' (server/tracking/processing/closed_eyes.py)")
     two_way_cutoff_scale: float = Field(
         0.5, gt=0.0, le=1.0,
         description="factor on the rest cut-offs of the rows with a speed term (beta > 0: pupils, brows, eye "
