@@ -3,12 +3,13 @@ a wink not as a wandering eye; the points stay the detectors'."""
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
+from _scoring import read_frames
 
 from server.sources.synthetic import SyntheticActor
 from server.tracking.config import TrackerConfig
@@ -218,20 +219,11 @@ def test_the_synthetic_actors_blinks_leave_the_brows_alone() -> None:
     assert on_wink < 0.5 * off_wink and on_wink < 0.02
 
 
-def _blink_excursion(shared_data: Path, clip: str, closed_eyes: bool) -> float:
+def _blink_excursion(frames: list[np.ndarray], fps: float, closed_eyes: bool) -> float:
     """Largest brow channel change during a closure (eye_blink >= 0.5) against the mean of the 4 open
     frames either side of it, the median over the clip's closures and both brows (live tracking)."""
-    cap = cv2.VideoCapture(str(shared_data / "clips" / f"{clip}.mp4"))
-    fps = cap.get(cv2.CAP_PROP_FPS) or 25.0
     tracker = Tracker(TrackerConfig(processing={"closed_eyes": closed_eyes}))
-    rows = []
-    i = 0
-    while True:
-        ok, frame = cap.read()
-        if not ok:
-            break
-        rows.append(tracker.process(frame, i / fps).channels)
-        i += 1
+    rows = [tracker.process(frame, i / fps).channels for i, frame in enumerate(frames)]
     closed = [max(c["eye_blink_l"] or 0.0, c["eye_blink_r"] or 0.0) >= 0.5 for c in rows]
     out = []
     k = 0
@@ -248,15 +240,17 @@ def _blink_excursion(shared_data: Path, clip: str, closed_eyes: bool) -> float:
             base = float(np.mean([rows[n][name] for n in ctx]))
             out.append(max(abs(rows[n][name] - base) for n in range(k, j)))
         k = j
-    assert out, f"no closure found on {clip}"
+    assert out, "no closure found"
     return float(np.median(out))
 
 
 @pytest.mark.slow
 def test_real_blinks_leave_the_brows_alone(shared_data: Path) -> None:
     """lp_d18's two blinks (a still head, brows at rest): measured 0.36 -> 0.07 offline, live alike."""
-    on = _blink_excursion(shared_data, "lp_d18", True)
-    off = _blink_excursion(shared_data, "lp_d18", False)
+    frames = read_frames(shared_data / "clips" / "lp_d18.mp4")
+    fps = float(json.loads((shared_data / "reference" / "lp_d18.json").read_text())["fps"])
+    on = _blink_excursion(frames, fps, True)
+    off = _blink_excursion(frames, fps, False)
     assert off > 0.25
     assert on < 0.15 and on < 0.5 * off
 

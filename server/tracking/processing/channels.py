@@ -72,6 +72,22 @@ def measure_features(points: Mapping[str, tuple[float, float]], frame: FaceFrame
     ml, mr = get("mouth_l"), get("mouth_r")
     if ml is not None and mr is not None:
         f["mouth_width"] = math.dist(ml, mr) / ipd
+    f.update(eye_features(points, rois, frame))
+    return f
+
+
+def eye_features(points: Mapping[str, tuple[float, float]], rois: Mapping[str, tuple[int, int, int, int]],
+                 frame: FaceFrame) -> dict[str, float | None]:
+    """The features measured from each pupil: ``brow_l`` / ``brow_r`` (the brow's height above it, up
+    the face; absent without both points) and ``gaze_l`` / ``gaze_r``; the closed-eye channels measure
+    them again from a closing eye's effective pupil (``closed_eyes.py``)."""
+    ox, oy, ax, ay, ipd = frame.ox, frame.oy, frame.ax, frame.ay, frame.ipd
+
+    def v(p: tuple[float, float]) -> float:  # FaceFrame.to_face(*p)[1]
+        return (-(p[0] - ox) * ay + (p[1] - oy) * ax) / ipd
+
+    get = points.get
+    f: dict[str, float | None] = {}
     for side, brow_name, pupil_name, key in (("l", "brow_l_mid", "pupil_l", "brow_l"),
                                              ("r", "brow_r_mid", "pupil_r", "brow_r")):
         brow, pupil = get(brow_name), get(pupil_name)

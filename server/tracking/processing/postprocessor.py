@@ -19,7 +19,7 @@ from pydantic import ValidationError
 
 from protocol.names import CHANNEL_NAMES, EYE_CORNER_POINTS, POINT_NAMES
 from server.tracking.processing.blink import BlinkEstimator
-from server.tracking.processing.channels import channels_from_features, measure_features
+from server.tracking.processing.channels import channels_from_features, eye_features, measure_features
 from server.tracking.processing.closed_eyes import ClosedEyes, conjugate_gaze
 from server.tracking.processing.config import ProcessingConfig
 from server.tracking.processing.face_frame import FaceFrame, face_frame
@@ -58,8 +58,6 @@ _LIVE_OPTIONS = {"marker_min_cutoff", "motion_noise_sigmas", "ipd_tau_s",  # rea
                  "mouth_min_cutoff", "mouth_open_min_cutoff", "brow_min_cutoff", "blink_gaze", "closed_eyes",
                  "two_way_cutoff_scale", "mouth_despike", "brow_despike"}
 _PUPIL_L, _PUPIL_R = _INDEX["pupil_l"], _INDEX["pupil_r"]
-#: the features a closing eye's effective pupil is measured for (processing/closed_eyes.py)
-_PER_EYE_FEATURES = ("brow_l", "brow_r", "gaze_l", "gaze_r")
 
 
 class PostProcessor:
@@ -274,12 +272,10 @@ class PostProcessor:
         closed_eyes = self.config.closed_eyes
         if closed_eyes:
             eff = self._closed.pupils(pix, closure, t, motion, scale)
-            if eff is not None:
+            if eff is not None and frame is not None:
                 # closing eyes: their brow heights and gaze are measured from their effective
                 # pupils (the face frame, so roll, scale and the mouth, stays the detected one's)
-                per_eye = measure_features({**pix, **eff}, frame, raw.rois, face, raw.width, raw.height)
-                for key in _PER_EYE_FEATURES:
-                    self.features[key] = per_eye[key]
+                self.features.update(eye_features({**pix, **eff}, raw.rois, frame))
         neutral = self.neutral if self.neutral is not None else population_neutral()
         if neutral.head_size is None and self.features.get("head_size"):
             neutral.head_size = self.features["head_size"]  # first face seen sets the head-scale neutral
