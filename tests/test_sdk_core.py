@@ -439,3 +439,16 @@ def test_version_matches_pyproject() -> None:
     meta = tomllib.loads((Path(__file__).resolve().parent.parent / "clients" / "python_sdk" / "pyproject.toml").read_text())
     assert facerelay.__version__ == meta["project"]["version"]
     assert set(meta["project"]["dependencies"]) == {"websockets>=13", "msgpack>=1.0.5", "pydantic>=2.6"}
+
+
+def test_expire_control_ends_a_pending_request_once() -> None:
+    """What a client calls when no session ticks the request's timer (connecting, backing off)."""
+    conn = facerelay.ClientConnection("udp", control_timeout=0.5)
+    rid = conn.send_control("get_status", now=0.0)
+    assert conn.control_timeout_of(rid) == 0.5
+    answer = conn.expire_control(rid)
+    assert answer is not None and answer.request_id == rid and isinstance(answer.error, facerelay.ControlTimeout)
+    assert answer.error.timeout == 0.5 and conn.pending_controls == 0
+    assert conn.expire_control(rid) is None and conn.control_timeout_of(rid) is None
+    # the connection's own timer does not answer it a second time
+    assert not [e for e in conn.tick(now=10.0) if getattr(e, "request_id", None) == rid]

@@ -300,3 +300,83 @@ def test_async_close_wakes_waiting_readers(server: FakeServer) -> None:
             await client.get_status()
 
     asyncio.run(main())
+
+
+# ---- control requests while the client is not connected (QA, fifteenth session) -----------------
+
+@pytest.mark.parametrize("transport", ["ws", "udp"])
+def test_async_control_after_giving_up_raises_the_stopping_error_at_once(server: FakeServer, transport: str) -> None:
+    """Before: get_status() on a client that had given up never returned."""
+    async def main() -> None:
+        async with facerelay.connect(_url(server, transport), reconnect=False, stale_after=0.5) as client:
+            await client.recv(timeout=5)
+            await asyncio.to_thread(server.stop)
+            while client.error is None:
+                await asyncio.sleep(0.02)
+            with pytest.raises(facerelay.ConnectionLost) as err:
+                await asyncio.wait_for(client.get_status(), 10)  # bounded: a hang fails the test
+            assert err.value is client.error
+
+    asyncio.run(main())
+
+
+@pytest.mark.parametrize("transport", ["ws", "udp"])
+def test_sync_control_after_giving_up_raises_the_stopping_error(server: FakeServer, transport: str) -> None:
+    with facerelay.Client(_url(server, transport), reconnect=False, stale_after=0.5) as client:
+        _wait_until(lambda: client.latest() is not None)
+        server.stop()
+        _wait_until(lambda: client.error is not None)
+        with pytest.raises(facerelay.ConnectionLost) as err:
+            client.get_status()
+        assert err.value is client.error
+
+
+@pytest.mark.parametrize("transport", ["ws", "udp"])
+def test_control_while_reconnecting_times_out_as_control_timeout(server: FakeServer, transport: str) -> None:
+    """While the server is away the client's I/O loop is connecting or backing off, so no session
+    ticks the request's timer: the caller expires it (before: the sync client raised a bare
+    TimeoutError after timeout + 5 s, the asyncio one waited for ever over WebSocket)."""
+    slow = Backoff(initial=2.0, maximum=2.0, jitter=0.0)
+
+    async def run_async() -> facerelay.ControlTimeout:
+        async with facerelay.connect(_url(server, transport), backoff=slow, stale_after=0.3) as client:
+            await client.recv(timeout=5)
+            await asyncio.to_thread(server.stop)
+            while client.state is not ConnectionState.RECONNECTING:
+                await asyncio.sleep(0.02)
+            with pytest.raises(facerelay.ControlTimeout) as err:
+                await asyncio.wait_for(client.control("get_status", timeout=0.3), 10)
+            assert client._conn.pending_controls == 0
+            return err.value
+
+    exc = asyncio.run(run_async())
+    assert exc.op == "get_status" and exc.timeout == pytest.approx(0.3)
+    server.start()
+    with facerelay.Client(_url(server, transport), backoff=slow, stale_after=0.3) as client:
+        _wait_until(lambda: client.latest() is not None)
+        server.stop()
+        _wait_until(lambda: client.state is ConnectionState.RECONNECTING)
+        with pytest.raises(facerelay.ControlTimeout) as err:
+            client.control("get_status", timeout=0.3)
+        assert type(err.value) is facerelay.ControlTimeout and err.value.timeout == pytest.approx(0.3)
+        assert client._conn.pending_controls == 0
+
+
+def test_sync_control_from_the_client_thread_is_refused(server: FakeServer) -> None:
+    """A control request from on_frame would wait for an answer only that thread can read."""
+    errors: list[BaseException] = []
+
+    def on_frame(frame: facerelay.Frame) -> None:
+        if not errors:
+            try:
+                client.get_status()
+            except BaseException as exc:  # noqa: BLE001 - recorded for the assertion
+                errors.append(exc)
+
+    client = facerelay.Client(server.ws_url, on_frame=on_frame)
+    with client:
+        _wait_until(lambda: bool(errors))
+        n = client.stats.frames
+        _wait_until(lambda: client.stats.frames > n + 5)  # the thread was not blocked
+        assert client.get_status()["session"] == server.session  # fine from another thread
+    assert isinstance(errors[0], RuntimeError) and "own thread" in str(errors[0])

@@ -123,6 +123,9 @@ def test_buffer_is_bounded_and_ignores_duplicates() -> None:
     jb.push(frames[-1])
     jb.push(frames[0])  # older than everything kept
     assert len(jb) == 8 and jb.discarded == 2
+    jb.push(frames[13])  # a duplicate older than the newest four (before: inserted a second time)
+    assert len(jb) == 8 and jb.discarded == 3
+    assert [entry[2].seq for entry in jb._frames] == [f.seq for f in frames[12:]]
 
 
 # ---- record / read_recording ------------------------------------------------------------------

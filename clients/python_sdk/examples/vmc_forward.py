@@ -49,7 +49,10 @@ def make_sender(host: str, port: int) -> Sender:
         from pythonosc.udp_client import SimpleUDPClient
     except ImportError:
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        return lambda address, args: sock.sendto(osc_message(address, args), (host, port)) and None
+
+        def send(address: str, args: list[object]) -> None:
+            sock.sendto(osc_message(address, args), (host, port))
+        return send
     client = SimpleUDPClient(host, port)
     return lambda address, args: client.send_message(address, args)
 

@@ -14,7 +14,7 @@ from .connection import (
     ClientConnection, ConnectionState, ControlAnswered, Event, Fatal, FrameReceived, HelloReceived, Stale,
     StateReceived, Stats, ServerErrorReceived,
 )
-from .errors import ClientClosed, ConnectionLost, FaceRelayError
+from .errors import ClientClosed, ConnectionLost, ControlTimeout, FaceRelayError
 from .frame import Frame, Layout, ServerState
 from .url import ServerURL, parse_url
 
@@ -26,6 +26,10 @@ StateCallback = Callable[[ConnectionState], Any]
 POLL = 0.1
 #: a connection that lasted this long after its hello resets the back-off
 STABLE_AFTER = 1.0
+#: a control request's caller waits this much longer than the request's timeout before expiring it
+#: itself: in a session the I/O loop's timer ends it first (with its attempt count); while the client
+#: connects or waits to reconnect nothing else would
+CONTROL_GRACE = 0.05
 
 
 def _stable(hello_at: float | None) -> bool:
@@ -112,6 +116,23 @@ class ClientBase:
         else:
             fut.set_result(answer.result or {})
 
+    def _control_wait(self, rid: int, timeout: float | None) -> float:
+        """How long a caller waits for request ``rid`` before :meth:`_expire` (lock held)."""
+        t = self._conn.control_timeout_of(rid)
+        if t is None:
+            t = self.config.control_timeout if timeout is None else timeout
+        return t + CONTROL_GRACE
+
+    def _expire(self, rid: int, op: str, waited: float) -> ControlTimeout:
+        """Request ``rid`` got no answer in time (lock held): end it, resolve its waiter with the
+        timeout and return that error for the caller to raise."""
+        answer = self._conn.expire_control(rid)
+        if answer is not None:
+            self._resolve(answer)
+            if isinstance(answer.error, ControlTimeout):
+                return answer.error
+        return ControlTimeout(op, rid, waited - CONTROL_GRACE, 0)
+
     def _fail_waiters(self, exc: FaceRelayError) -> None:
         for fut in self._waiters.values():
             if not fut.done():
@@ -134,7 +155,11 @@ class ClientBase:
         """A connection ended (not by close): the new failure count for the back-off delay, or None
         when the client gave up (reconnect disabled, back-off exhausted; ``_stop`` was called)."""
         self._last_error = reason
-        log.warning("facerelay %s: connection lost: %s", self.url.url, reason)
+        # a lost connection and the first failed attempt are warnings; the retries that follow
+        # (one per back-off step while the server is away) are logged at INFO
+        level = logging.WARNING if was_connected or failures == 0 else logging.INFO
+        lost = self._state == ConnectionState.CONNECTED
+        log.log(level, "facerelay %s: %s%s", self.url.url, "connection lost: " if lost else "", reason)
         # a connection that got its hello and lasted resets the back-off; a flapping one does not
         failures = 0 if was_connected else failures + 1
         if not self.config.reconnect:

@@ -210,13 +210,13 @@ class ClientConnection:
             for p in self._pending.values():  # continue UDP retries on the new socket
                 self._send_pending(p, now)
 
-    def connection_lost(self) -> list[Event]:
+    def connection_lost(self) -> list[ControlAnswered]:
         """The transport closed.  Over WebSocket, requests already sent fail with ConnectionLost."""
         self._open = False
         self.current = None
         self._next_sub = None
         self._out.clear()
-        events: list[Event] = []
+        events: list[ControlAnswered] = []
         if self.transport == "ws":
             for rid, p in list(self._pending.items()):
                 if p.sent_on:
@@ -225,12 +225,12 @@ class ClientConnection:
                         f"{p.op}: the connection closed before the server answered (id {rid})")))
         return events
 
-    def close(self) -> list[Event]:
+    def close(self) -> list[ControlAnswered]:
         """The application closes the client: every waiting request fails with ClientClosed.
 
         Over UDP an ``unsubscribe`` is queued (send it before closing the socket).
         """
-        events: list[Event] = [
+        events: list[ControlAnswered] = [
             ControlAnswered(rid, p.op, error=ClientClosed(f"{p.op}: the client was closed (id {rid})"))
             for rid, p in self._pending.items()
         ]
@@ -328,7 +328,7 @@ class ClientConnection:
                         self._send_pending(p, now)
         else:
             self._next_sub = now + self._renew_interval()
-        if first_here or changed:
+        if (first_here or changed) and self.layout is not None:
             return [HelloReceived(self.layout, first=old is None, session_changed=session_changed,
                                   new_connection=first_here)]
         return []
@@ -385,6 +385,20 @@ class ClientConnection:
         if self._open and (self.transport == "udp" or self.current is not None):
             self._send_pending(p, now)
         return rid
+
+    def expire_control(self, request_id: int) -> ControlAnswered | None:
+        """End a still-pending request with its :class:`ControlTimeout` (as :meth:`tick` does at its
+        deadline): for a client whose I/O loop is not ticking (connecting, or waiting to reconnect).
+        None when the request is no longer pending."""
+        p = self._pending.pop(request_id, None)
+        if p is None:
+            return None
+        return ControlAnswered(request_id, p.op, error=ControlTimeout(p.op, request_id, p.timeout, p.attempts))
+
+    def control_timeout_of(self, request_id: int) -> float | None:
+        """The timeout (seconds) of a pending request, None when it is not pending."""
+        p = self._pending.get(request_id)
+        return None if p is None else p.timeout
 
     def cancel_control(self, request_id: int) -> None:
         """Stop waiting for (and retrying) a request."""

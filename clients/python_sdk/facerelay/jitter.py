@@ -12,10 +12,14 @@ The capture clock is mapped to the local clock by the smallest recent ``received
 from __future__ import annotations
 
 import time
-from bisect import insort
+from bisect import bisect_left, insort
 from collections import deque
 
 from .frame import Channels, Frame, Point
+
+
+def _key(f: tuple[int, int, Frame]) -> tuple[int, int]:
+    return f[0], f[1]
 
 
 def _lerp(a: float, b: float, w: float) -> float:
@@ -59,10 +63,11 @@ class JitterBuffer:
         if frames and (key[0] < frames[0][0] and len(frames) >= self.capacity):
             self.discarded += 1
             return
-        if any(f[0] == key[0] and f[1] == key[1] for f in frames[-4:]):
+        i = bisect_left(frames, key, key=_key)
+        if i < len(frames) and _key(frames[i]) == key:  # a duplicate, however old
             self.discarded += 1
             return
-        insort(frames, (key[0], key[1], frame), key=lambda f: (f[0], f[1]))
+        insort(frames, (key[0], key[1], frame), lo=i, key=_key)
         if len(frames) > self.capacity:
             del frames[0]
         if frame.received:

@@ -115,7 +115,10 @@ class FakeServer:
         return self
 
     def stop(self) -> None:
-        """Send ``closing`` to everyone, close all sockets, stop the thread."""
+        """Send ``closing`` to everyone, close all sockets, stop the thread.
+
+        Blocking (it waits for the server's thread): from a coroutine whose event loop also runs a
+        client, call it as ``await asyncio.to_thread(server.stop)``, or that loop stalls."""
         if self._thread is None or self._loop is None:
             return
         asyncio.run_coroutine_threadsafe(self._stop(), self._loop).result(10)
@@ -159,17 +162,17 @@ class FakeServer:
     def frame_bytes(self, seq: int, t_cap: int) -> bytes:
         t = seq / self.fps
         s = math.sin(2 * math.pi * 0.5 * t)
-        chans = []
+        chans: list[float | None] = []
         for spec in CHANNELS:
             mid, amp = (spec.lo + spec.hi) / 2, (spec.hi - spec.lo) / 4
             chans.append(mid + amp * s)
-        pts = [(300.0 + 5 * i + 10 * s, 200.0 + 3 * i, 0.9, True) for i in range(len(POINT_NAMES))]
+        pts: list[tuple[float, float, float, bool] | None] = [(300.0 + 5 * i + 10 * s, 200.0 + 3 * i, 0.9, True) for i in range(len(POINT_NAMES))]
         msg = messages.Frame(v=self.version, seq=seq % (1 << 32), t_cap=t_cap, t_send=codec.now_us(), t=t,
                              size=(640, 480), face=(220.0, 140.0, 200.0, 200.0), conf=0.9, points=pts,
                              channels=chans)
         return codec.encode(msg, max_size=codec.MAX_DATAGRAM)
 
-    def _state_bytes(self, state: str = "tracking", dropped: int = 0) -> bytes:
+    def _state_bytes(self, state: messages.State = "tracking", dropped: int = 0) -> bytes:
         return codec.encode(messages.StateMsg(v=self.version, seq=self.seq % (1 << 32), t_send=codec.now_us(),
                                               state=state, source="fake synthetic", fps=self.fps, dropped=dropped))
 

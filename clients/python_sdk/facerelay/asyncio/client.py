@@ -177,12 +177,23 @@ class AsyncClient(ClientBase):
         """
         if self._task is None or self._closing:
             raise ClientClosed("the client is not running")
+        if self.error is not None:  # the client gave up (reconnect disabled or exhausted, fatal error)
+            raise self.error
+        if self._task.done():
+            raise ClientClosed("the client's connection task has ended")
         rid = self._conn.send_control(op, args, timeout=timeout)
         fut: asyncio.Future[dict[str, Any]] = asyncio.get_running_loop().create_future()
         self._waiters[rid] = fut
-        await self._flush()
+        wait = self._control_wait(rid, timeout)
         try:
-            return await fut
+            await self._flush()
+            # asyncio.wait, not wait_for: a ControlTimeout set by the I/O loop is a TimeoutError too
+            await asyncio.wait({fut}, timeout=wait)
+            if not fut.done():  # not answered, and no session ticked its timer (connecting, backing off)
+                exc = self._expire(rid, op, wait)  # resolves fut with it
+                if not fut.done():
+                    raise exc
+            return fut.result()
         finally:
             self._waiters.pop(rid, None)
             self._conn.cancel_control(rid)

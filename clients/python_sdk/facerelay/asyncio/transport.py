@@ -5,7 +5,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import socket
-from typing import Protocol
+from typing import Protocol, cast
 
 from websockets.asyncio.client import ClientConnection, connect as ws_connect
 from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidURI
@@ -102,7 +102,9 @@ class UDPTransport:
         try:
             infos = await loop.getaddrinfo(url.host, url.port, type=socket.SOCK_DGRAM)
             family, _, _, _, addr = infos[0]
-            transport, proto = await loop.create_datagram_endpoint(_Datagrams, remote_addr=addr, family=family)
+            # (an IPv6 address is a 4-tuple with flow info and scope, which asyncio accepts too)
+            transport, proto = await loop.create_datagram_endpoint(
+                _Datagrams, remote_addr=cast("tuple[str, int]", addr), family=family)
         except OSError as exc:
             raise ConnectionLost(f"cannot open UDP socket to {url.host}:{url.port}: {exc}") from exc
         return cls(transport, proto)

@@ -7,6 +7,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future
+from concurrent.futures import wait as wait_futures
 from types import TracebackType
 from typing import Any
 
@@ -131,14 +132,29 @@ class Client(ClientBase):
         """
         if self._thread is None or self._stop_flag.is_set():
             raise ClientClosed("the client is not running")
+        if threading.current_thread() is self._thread:
+            raise RuntimeError("control requests cannot be made from the client's own thread (an on_frame or "
+                               "on_state callback): the answer is read by that thread; make them from another "
+                               "thread")
         fut: Future[dict[str, Any]] = Future()
         with self._rlock:
+            if self.error is not None:  # the client gave up (reconnect disabled or exhausted, fatal error)
+                raise self.error
+            if not self._thread.is_alive():
+                raise ClientClosed("the client's thread has ended")
             rid = self._conn.send_control(op, args, timeout=timeout)
             self._waiters[rid] = fut
+            wait = self._control_wait(rid, timeout)
             self._flush()
-        limit = (self.config.control_timeout if timeout is None else timeout) + 5.0  # the thread times out first
         try:
-            return fut.result(limit)
+            # futures.wait, not fut.result(timeout): a ControlTimeout set by the thread is a TimeoutError too
+            wait_futures([fut], timeout=wait)
+            if not fut.done():  # not answered, and no session ticked its timer (connecting, backing off)
+                with self._rlock:
+                    exc = self._expire(rid, op, wait)  # resolves fut with it (unless answered meanwhile)
+                if not fut.done():
+                    raise exc
+            return fut.result()
         finally:
             with self._rlock:
                 self._waiters.pop(rid, None)
