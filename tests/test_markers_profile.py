@@ -138,10 +138,10 @@ def test_profile_from_sample_on_a_marker(colour: str, tmp_path: Path) -> None:
 
 
 def test_profile_from_sample_wraps_red() -> None:
-    img = np.zeros((20, 20, 3), np.uint8)
-    img[:, :10] = (40, 20, 220)    # red, hue ~ 175
-    img[:, 10:] = (30, 10, 225)    # red, hue ~ 2
-    prof = profile_from_sample(img, 10, 10)
+    img = np.full((80, 80, 3), 128, np.uint8)  # a red sticker on grey
+    img[35:45, 35:40] = (40, 20, 220)    # red, hue ~ 175
+    img[35:45, 40:45] = (30, 10, 225)    # red, hue ~ 2
+    prof = profile_from_sample(img, 40, 40)
     (c,) = prof.colors
     assert c.wraps, (c.lo, c.hi)
 
@@ -157,3 +157,48 @@ def test_profile_from_sample_rejects_non_markers() -> None:
         profile_from_sample(frame, 10_000, 5)
     with pytest.raises(ProfileError):
         profile_from_sample(np.zeros((10, 10), np.uint8), 5, 5)
+
+
+def test_profile_from_sample_rejects_a_colour_that_fills_its_surroundings() -> None:
+    """A saturated colour is no sticker when it is not a small blob: a shirt, a wall, skin under
+    warm light (QA: skin on lp_d3 saturates past MIN_SAMPLE_SATURATION above the black level)."""
+    img = np.full((240, 320, 3), 128, np.uint8)
+    img[120:, :] = (200, 60, 20)             # a blue shirt across the frame's lower half
+    img[40:50, 60:70] = (200, 60, 20)        # a sticker of the same blue
+    with pytest.raises(ProfileError, match="no sticker"):
+        profile_from_sample(img, 160, 180)
+    (c,) = profile_from_sample(img, 65, 45).colors   # the sticker itself is fine
+    assert c.lo[0] <= 110 <= c.hi[0]
+
+
+def test_profile_from_sample_rejects_skin_and_accepts_painted_markers(shared_data: Path) -> None:
+    cv2 = pytest.importorskip("cv2")
+    cap = cv2.VideoCapture(str(shared_data / "clips" / "lp_d3.mp4"))
+    ok, frame = cap.read()
+    assert ok
+    for xy in ((256, 256), (256, 150), (200, 300)):   # nose bridge, forehead, cheek
+        with pytest.raises(ProfileError, match="no sticker"):
+            profile_from_sample(frame, *xy)
+    ref = json.loads((shared_data / "reference" / "lp_d3.json").read_text())
+    cap = cv2.VideoCapture(str(shared_data / "clips_markers" / "lp_d3_markers.mp4"))
+    ok, frame = cap.read()
+    assert ok
+    for name in ("brow_l_mid", "brow_r_inner", "mouth_l", "mouth_top"):
+        x, y = ref["frames"][0]["points"][name]
+        (c,) = profile_from_sample(frame, int(round(x)), int(round(y))).colors
+        assert c.lo[0] <= MARKER_PRESETS_HSV["blue"][0] <= c.hi[0]
+
+
+def test_a_new_profile_does_not_need_the_configured_one() -> None:
+    """set_marker_profile (the server's set_markers) on a tracker whose configured profile cannot
+    be loaded: the new profile is used, the old one is never loaded."""
+    from server.tracking.config import TrackerConfig
+    from server.tracking.pipeline import Tracker
+
+    tracker = Tracker(TrackerConfig(markers="nonexistent_preset"))
+    tracker.set_marker_profile(load_profile("blue"))
+    actor = SyntheticActor(markers="blue", seed=4)
+    frame, truth = actor.render(0)
+    res = tracker.process(frame, 0.0)
+    assert tracker.config.mode == "markers"
+    assert res.face is not None and "brow_l_mid" in res.points

@@ -205,3 +205,13 @@ def test_help_documents_every_option() -> None:
         assert "--" + name.replace("_", "-") in help_text, name
         assert f"env FACERELAY_{name.upper()}" in help_text, name
     assert "[default: 8765;" in help_text and "--no-realtime" in help_text
+
+
+def test_bad_marker_profile_exits_2_in_markerless_mode_too() -> None:
+    """QA: a bad --markers used to be accepted in marker-less mode, then made every later switch to
+    marker mode fail (even a set_markers with a good colour) until a restart."""
+    r = subprocess.run([sys.executable, "-m", "server", "--tracker", "pipeline", "--source", "synthetic",
+                        "--markers", "nonexistent_preset", "--ws-port", "0", "--udp-port", "0"],
+                       cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2, r.stderr
+    assert "--markers 'nonexistent_preset'" in r.stderr and "not a preset" in r.stderr

@@ -72,6 +72,13 @@ def make_tracker_factory(settings: "ServerSettings") -> tuple[TrackerFactory, st
                         "(--tracker none)", exc)
             return (lambda: NullTracker(settings.mode)), "none (pipeline missing)"
         raise RuntimeError(f"the tracking pipeline cannot be loaded: {exc}") from exc
+    # the marker profile is checked now, whatever the starting mode: a bad --markers found only by
+    # the first switch to marker mode (a control request) could not be fixed without a restart
+    from server.tracking.markers import ProfileError, load_profile
+    try:
+        load_profile(settings.markers)
+    except ProfileError as exc:
+        raise RuntimeError(f"--markers {settings.markers!r}: {exc}") from None
 
     def factory() -> TrackerLike:
         return Tracker(TrackerConfig(mode=settings.mode, markers=settings.markers))

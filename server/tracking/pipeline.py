@@ -58,10 +58,11 @@ def _line_angle(a: PointObs | None, b: PointObs | None) -> float | None:
 class _MarkerSeam:
     """Small seam to the colour-marker tracker (``server.tracking.markers``)."""
 
-    def __init__(self, spec: str) -> None:
+    def __init__(self, spec: Any) -> None:
+        """``spec``: a profile name or file (``load_profile``), or a ready MarkerProfile."""
         from .markers import MarkerTracker, load_profile
 
-        self.tracker = MarkerTracker(load_profile(spec))
+        self.tracker = MarkerTracker(load_profile(spec) if isinstance(spec, str) else spec)
 
     def set_profile(self, profile: Any) -> None:
         self.tracker.set_profile(profile)
@@ -146,8 +147,10 @@ class Tracker:
     def set_marker_profile(self, profile: Any) -> None:
         """Use a ready MarkerProfile (e.g. from ``profile_from_sample``); switches to markers."""
         if self._markers is None:
-            self._markers = _MarkerSeam(self.config.markers)
-        self._markers.set_profile(profile)
+            # the new profile itself, not the configured one first (that may be what is being fixed)
+            self._markers = _MarkerSeam(profile)
+        else:
+            self._markers.set_profile(profile)
         self.config.mode = "markers"
 
     def set_option(self, name: str, value: object) -> object:

@@ -173,6 +173,15 @@ def load_profile(spec: str) -> MarkerProfile:
 
 #: A sampled pixel must be at least this saturated to be a sticker (skin is ~60-150, stickers >150).
 MIN_SAMPLE_SATURATION = 110
+#: A sticker is a small blob of its colour: around the sample, in a window of this fraction of the
+#: frame's shorter side either way (at least ``SAMPLE_WINDOW_MIN_PX``), the sampled colour's blob
+#: may cover at most ``SAMPLE_MAX_AREA`` of the window and span at most ``SAMPLE_MAX_SPAN`` of its
+#: width or height.  Skin, hair or a shirt of the sampled colour fill the window; saturation alone
+#: cannot tell them from a sticker (warm light saturates skin past 150 above the black level).
+SAMPLE_WINDOW = 0.08
+SAMPLE_WINDOW_MIN_PX = 24
+SAMPLE_MAX_AREA = 0.25
+SAMPLE_MAX_SPAN = 0.6
 
 
 def profile_from_sample(frame_bgr: np.ndarray, x: int, y: int, name: str = "sample",
@@ -186,7 +195,8 @@ def profile_from_sample(frame_bgr: np.ndarray, x: int, y: int, name: str = "samp
     percentiles (shadows and dimmer light keep the hue and saturation but lose value), up to 255.
     Colours are measured above the frame's lifted black level, as the detection measures them
     (:func:`server.tracking.markers.colour.roi_hsv`).  Raises ProfileError when the pixel is
-    outside the frame or not a saturated colour.
+    outside the frame, not a saturated colour, or its colour is no sticker-sized blob (it fills
+    the area around the sample: skin, hair, clothing; ``SAMPLE_WINDOW``).
     """
     if not isinstance(frame_bgr, np.ndarray) or frame_bgr.ndim != 3 or frame_bgr.shape[2] != 3 \
             or frame_bgr.dtype != np.uint8:
@@ -216,5 +226,33 @@ def profile_from_sample(frame_bgr: np.ndarray, x: int, y: int, name: str = "samp
     s_lo = int(np.clip(0.6 * np.percentile(s, 10), 50, 255))
     v_lo = int(np.clip(0.35 * np.percentile(v, 10), 30, 255))
     color = MarkerColor(name=name, lo=(h_lo, s_lo, v_lo), hi=(h_hi, 255, 255))
+    _check_sticker_sized(frame_bgr, x, y, radius, color)
     log.info("marker colour %s from sample (%d, %d): lo %s hi %s", name, x, y, color.lo, color.hi)
     return MarkerProfile(name=name, colors=[color], layout=layout)
+
+
+def _check_sticker_sized(frame_bgr: np.ndarray, x: int, y: int, radius: int, color: MarkerColor) -> None:
+    """ProfileError unless ``color`` around (x, y) is a small blob (see ``SAMPLE_WINDOW``)."""
+    import cv2
+
+    from server.tracking.markers.blobs import color_mask
+
+    h, w = frame_bgr.shape[:2]
+    half = max(SAMPLE_WINDOW_MIN_PX, int(round(SAMPLE_WINDOW * min(h, w))))
+    x0, y0, x1, y1 = max(0, x - half), max(0, y - half), min(w, x + half + 1), min(h, y + half + 1)
+    hsv = roi_hsv(frame_bgr[y0:y1, x0:x1], black_level(frame_bgr))
+    mask = color_mask(hsv, color)
+    _, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    # the blob under the sample: the most common label in the sampled patch
+    cx, cy = x - x0, y - y0
+    patch = labels[max(0, cy - radius): cy + radius + 1, max(0, cx - radius): cx + radius + 1]
+    found = patch[patch > 0]
+    if found.size == 0:
+        return  # nothing of the colour right there (cannot happen for a profile from that patch)
+    lab = int(np.bincount(found).argmax())
+    ww, wh = x1 - x0, y1 - y0
+    area = float(stats[lab, cv2.CC_STAT_AREA]) / (ww * wh)
+    span = max(stats[lab, cv2.CC_STAT_WIDTH] / ww, stats[lab, cv2.CC_STAT_HEIGHT] / wh)
+    if area > SAMPLE_MAX_AREA or span > SAMPLE_MAX_SPAN:
+        raise ProfileError(f"the colour at ({x}, {y}) is no sticker: it covers {100 * area:.0f} % of the "
+                           f"{ww}x{wh} px around it (skin, hair or clothing?); click the middle of a sticker")
