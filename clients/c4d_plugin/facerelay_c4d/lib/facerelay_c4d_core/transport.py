@@ -28,10 +28,15 @@ class TransportError(Exception):
         self.fatal = fatal
 
 
-def _readable(sock: Optional[socket.socket], timeout: float) -> bool:
-    """Wait up to ``timeout`` s for ``sock`` to be readable; TransportError if it is closed or broken."""
+def _open(sock: Optional[socket.socket]) -> socket.socket:
+    """``sock`` itself; TransportError when the connection was closed (it is None then)."""
     if sock is None:
         raise TransportError("closed")
+    return sock
+
+
+def _readable(sock: socket.socket, timeout: float) -> bool:
+    """Wait up to ``timeout`` s for ``sock`` to be readable; TransportError if it is broken."""
     try:
         ready, _, _ = select.select([sock], [], [], max(0.0, timeout))
     except (OSError, ValueError) as exc:
@@ -80,12 +85,13 @@ class UdpConnection:
             raise TransportError("UDP send failed: %s" % exc, fatal=False) from None
 
     def poll(self, timeout: float) -> List[bytes]:
-        if not _readable(self.sock, timeout):
+        sock = _open(self.sock)
+        if not _readable(sock, timeout):
             return []
         out: List[bytes] = []
         for _ in range(_MAX_BATCH):
             try:
-                data = self.sock.recv(_RECV_SIZE)
+                data = sock.recv(_RECV_SIZE)
             except (BlockingIOError, InterruptedError):
                 break
             except ConnectionRefusedError:
@@ -200,10 +206,11 @@ class WsConnection:
         if self._pending:
             out, self._pending = self._pending, []
             return out
-        if not _readable(self.sock, timeout):
+        sock = _open(self.sock)
+        if not _readable(sock, timeout):
             return []
         try:
-            chunk = self.sock.recv(65536)
+            chunk = sock.recv(65536)
         except (BlockingIOError, InterruptedError):
             return []
         except OSError as exc:
