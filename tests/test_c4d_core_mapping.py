@@ -39,6 +39,7 @@ def test_names_come_from_hello_not_from_a_fixed_order():
     shuffled = list(reversed(NAMES)) + ["future_channel"]
     schema = make_schema(shuffled)
     values = {n: 0.01 * i for i, n in enumerate(NAMES)}
+    values["head_scale"] = 1.5  # within its documented range 0.25..4
     values["future_channel"] = 0.5
     f = make_frame(schema, 1, values)
     for n in NAMES:

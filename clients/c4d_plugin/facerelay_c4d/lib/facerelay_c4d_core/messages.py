@@ -115,6 +115,8 @@ class Error:
     id: Optional[int]
     fatal: bool
     type: str = "error"
+    #: made by this client, not sent by the server (a control request that timed out or lost its connection)
+    local: bool = False
 
 
 @dataclass(frozen=True)
@@ -367,15 +369,37 @@ def check_version(obj: Any) -> Tuple[int, int]:
 
 
 def parse_obj(obj: Any) -> Any:
-    """A decoded map -> a message dataclass; raises DecodeError (or IncompatibleVersion)."""
-    ver = check_version(obj)
+    """A decoded map -> a message dataclass; raises DecodeError (or IncompatibleVersion), with what the
+    rejected map said it was noted on the error (``message_type``, a frame's ``stream``/``seq``)."""
+    try:
+        ver = check_version(obj)
+        kind = obj.get("type")
+        if type(kind) is not str:
+            raise DecodeError("bad_message", "missing or invalid 'type'")
+        parser = _PARSERS.get(kind)
+        if parser is None:
+            raise DecodeError("unknown_type", "unknown message type %r" % kind[:32])
+        return parser(obj, ver)
+    except DecodeError as exc:
+        _note_origin(exc, obj)
+        raise
+
+
+def _note_origin(exc: DecodeError, obj: Any) -> None:
+    if type(obj) is not dict:
+        return
     kind = obj.get("type")
     if type(kind) is not str:
-        raise DecodeError("bad_message", "missing or invalid 'type'")
-    parser = _PARSERS.get(kind)
-    if parser is None:
-        raise DecodeError("unknown_type", "unknown message type %r" % kind[:32])
-    return parser(obj, ver)
+        return
+    exc.message_type = kind[:MAX_NAME]
+    if kind == "frame":
+        stream, seq = obj.get("stream", 0), obj.get("seq")
+        if type(stream) is int and 0 <= stream <= U8 and type(seq) is int and 0 <= seq <= U32:
+            exc.stream, exc.seq = stream, seq
+    elif kind == "error":
+        code = obj.get("code")
+        if type(code) is str:
+            exc.error_code = code[:MAX_NAME]
 
 
 def parse_message(data: Any, max_size: int = MAX_DATAGRAM) -> Any:

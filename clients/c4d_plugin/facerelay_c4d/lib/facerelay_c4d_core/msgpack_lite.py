@@ -12,7 +12,7 @@ another exception type, whatever the input.
 from __future__ import annotations
 
 import struct
-from typing import Any, Dict, List, Tuple, Union
+from typing import Any, Dict, List, Optional, Tuple, Union
 
 #: Largest UDP datagram in either direction (PROTOCOL.md section 3.2).
 MAX_DATAGRAM = 1200
@@ -35,12 +35,21 @@ _F64 = struct.Struct(">d")
 
 
 class DecodeError(ValueError):
-    """A message could not be decoded or accepted.  ``code`` is a protocol error code."""
+    """A message could not be decoded or accepted.  ``code`` is a protocol error code.
+
+    When the bytes decoded to a map, ``messages.parse_obj`` notes what the rejected message said it was:
+    ``message_type``, and for a frame its ``stream`` and ``seq`` (so the receiver can count it once, as
+    bad, and not again as a gap in the sequence), for an error its ``error_code``.
+    """
 
     def __init__(self, code: str, message: str) -> None:
         super().__init__(code + ": " + message)
         self.code = code
         self.message = message
+        self.message_type: Optional[str] = None
+        self.stream: Optional[int] = None
+        self.seq: Optional[int] = None
+        self.error_code: Optional[str] = None
 
 
 class _Reader:

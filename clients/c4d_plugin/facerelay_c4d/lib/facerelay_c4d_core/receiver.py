@@ -8,22 +8,36 @@ pending; the main thread calls ``ack_wake`` when it handles one.
 Reconnection: a failed connect or a lost WebSocket is retried with back-off; over UDP the
 subscription is renewed every ``udp_ttl / 3`` seconds and re-sent (with back-off) while the server
 is silent, so a restarted server picks the client up again by itself.
+
+Control requests (``request_control``) always end with an answer in ``control_answer``: the server's
+``ack`` or ``error``, or a local :class:`~facerelay_c4d_core.messages.Error` (``local`` True) with
+code ``timeout`` (no answer within ``CONTROL_TIMEOUT`` s; over UDP the request is re-sent with the
+same id until then, also on a new socket), ``connection_lost`` (the WebSocket it was sent on closed
+first) or ``stopped`` (the receiver stopped first) -- as the Python SDK's ControlTimeout and
+ConnectionLost.
+
+Protocol versions (PROTOCOL.md 1): a message with another major is dropped and counted as bad.  Only
+the server's handshake says the *server* is incompatible: a ``hello`` with another major (or the
+server's ``version_mismatch`` error) sets the "incompatible server" status, the next compatible
+``hello`` clears it.  A stray datagram tagged with another major does not change the status.
+
+Counting: every dropped message is counted once -- as a duplicate, out-of-order, lost (a gap in
+``seq``) or bad message; a rejected frame's ``seq`` is not counted again as a gap.
 """
 
 from __future__ import annotations
 
 import logging
-import queue
 import threading
 import time
 from collections import deque
 from dataclasses import dataclass, replace
-from typing import Any, Callable, Deque, Dict, List, Optional, Tuple
+from typing import Any, Callable, Deque, Dict, Optional, Tuple
 
 from . import CLIENT_NAME
 from .frames import FaceFrame, Schema
-from .messages import Ack, Error, Frame, Hello, IncompatibleVersion, State, encode_control, encode_subscribe, \
-    encode_unsubscribe, parse_message
+from .messages import PROTOCOL_VERSION, Ack, Error, Frame, Hello, IncompatibleVersion, State, encode_control, \
+    encode_subscribe, encode_unsubscribe, parse_message
 from .msgpack_lite import MAX_DATAGRAM, MAX_SERVER_MESSAGE, DecodeError
 from .seqnum import Backoff, SeqTracker
 from .status import CONNECTED, CONNECTING, INCOMPATIBLE, NO_DATA, RETRYING, STOPPED, WAITING, StatusInfo
@@ -34,6 +48,13 @@ log = logging.getLogger("facerelay_c4d")
 
 DEFAULT_UDP_PORT = 8766
 DEFAULT_WS_PORT = 8765
+
+#: codes of the local answers to control requests that got none from the server
+CONTROL_TIMEOUT_CODE = "timeout"
+CONTROL_LOST_CODE = "connection_lost"
+CONTROL_STOPPED_CODE = "stopped"
+#: answers kept for ``control_answer``
+MAX_ANSWERS = 64
 
 
 @dataclass(frozen=True)
@@ -71,9 +92,11 @@ class _Control:
     id: int
     op: str
     data: bytes
+    deadline: float
+    timeout: float
     sent_at: float = -1.0
+    sent_on: int = 0  # number of the connection it was last sent on (0 = not sent yet)
     tries: int = 0
-    answer: Any = None
 
 
 @dataclass(frozen=True)
@@ -86,9 +109,10 @@ class Snapshot:
 
 
 class Receiver:
-    #: seconds between re-sent control requests over UDP, and how often to try
+    #: seconds between re-sent control requests over UDP
     CONTROL_RETRY = 0.5
-    CONTROL_TRIES = 8
+    #: seconds a control request waits for its answer (the SDK's control_timeout default)
+    CONTROL_TIMEOUT = 5.0
     #: status refresh rate of the doorbell while nothing else rings it
     STATUS_TICK = 1.0
 
@@ -112,7 +136,7 @@ class Receiver:
         self._wake_pending = False
         self._thread: Optional[threading.Thread] = None
         self._stop = threading.Event()
-        self._controls: "queue.Queue[_Control]" = queue.Queue()
+        self._pending: Dict[int, _Control] = {}  # control requests waiting for an answer (under _lock)
         self._answers: Dict[int, Any] = {}
         self._next_id = 1
         self._arrivals: Deque[float] = deque(maxlen=64)
@@ -167,6 +191,7 @@ class Receiver:
             self.stop()
         self.config = config
         self.schema = None
+        self.incompatible = None  # another server now: its own hello tells
         self.tracker = SeqTracker()
         self.latest_frame.clear()
         if was_running:
@@ -199,6 +224,8 @@ class Receiver:
     def status(self) -> StatusInfo:
         now = self.clock()
         with self._lock:
+            for c in [c for c in self._pending.values() if now >= c.deadline]:
+                self._fail_control_locked(c, CONTROL_TIMEOUT_CODE)  # also while the thread waits to retry
             phase = self._phase
             since = None if self._last_rx is None else max(0.0, now - self._last_rx)
             st = self._last_state
@@ -223,19 +250,80 @@ class Receiver:
             return 0.0
         return (len(times) - 1) / (times[-1] - times[0])
 
-    def request_control(self, op: str, args: Optional[Dict[str, Any]] = None) -> int:
-        """Queue a control request; returns its id (see ``control_answer``)."""
+    def request_control(self, op: str, args: Optional[Dict[str, Any]] = None,
+                        timeout: Optional[float] = None) -> int:
+        """Queue a control request; returns its id (see ``control_answer``).
+
+        ``timeout`` (default ``CONTROL_TIMEOUT``) seconds from now it is answered locally with a
+        ``timeout`` error when the server has not answered.
+        """
+        wait = self.CONTROL_TIMEOUT if timeout is None else float(timeout)
+        if not wait > 0.0:
+            raise ValueError("control timeout must be > 0")
         with self._lock:
             rid = self._next_id
             self._next_id = (self._next_id + 1) & 0xFFFFFFFF or 1
         data = encode_control(rid, op, args, self.config.token)
-        self._controls.put(_Control(rid, op, data))
+        with self._lock:
+            self._pending[rid] = _Control(rid, op, data, deadline=self.clock() + wait, timeout=wait)
         return rid
 
     def control_answer(self, rid: int) -> Any:
-        """The Ack or Error answering request ``rid``, or None (not yet / never)."""
+        """The answer to request ``rid``: the server's Ack or Error, a local Error (``timeout``,
+        ``connection_lost``, ``stopped``; see the module doc), or None while it is still waiting
+        (and for an unknown id)."""
+        now = self.clock()
         with self._lock:
-            return self._answers.get(rid)
+            answer = self._answers.get(rid)
+            c = self._pending.get(rid)
+            if answer is not None or c is None or now < c.deadline:
+                return answer
+            # the receiver thread is not running or not ticking (connect back-off): expire it here
+            answer = self._fail_control_locked(c, CONTROL_TIMEOUT_CODE)
+        self._ring()
+        return answer
+
+    @property
+    def pending_controls(self) -> int:
+        """How many control requests wait for an answer."""
+        with self._lock:
+            return len(self._pending)
+
+    def _fail_control_locked(self, c: _Control, code: str) -> Error:
+        """End request ``c`` with a local error answer (caller holds ``_lock``)."""
+        if code == CONTROL_TIMEOUT_CODE:
+            text = "%s: no answer from the server within %g s (%d attempt(s), id %d)" % (
+                c.op, c.timeout, c.tries, c.id)
+            note = "%s: no answer within %g s" % (c.op, c.timeout)
+        elif code == CONTROL_LOST_CODE:
+            text = "%s: the connection closed before the server answered (id %d)" % (c.op, c.id)
+            note = "%s: connection lost before the answer" % c.op
+        else:
+            text = "%s: the receiver stopped before the server answered (id %d)" % (c.op, c.id)
+            note = "%s: receiver stopped before the answer" % c.op
+        answer = Error(version=PROTOCOL_VERSION, code=code, message=text, id=c.id, fatal=False, local=True)
+        self._pending.pop(c.id, None)
+        self._store_answer_locked(c.id, answer)
+        self._control_text = note
+        log.info("facerelay: %s", text)
+        return answer
+
+    def _store_answer_locked(self, rid: int, answer: Any) -> None:
+        self._answers[rid] = answer
+        if len(self._answers) > MAX_ANSWERS:
+            for old in sorted(self._answers)[:-MAX_ANSWERS]:
+                del self._answers[old]
+
+    def _fail_controls(self, code: str, connection: Optional[int] = None, now: Optional[float] = None) -> None:
+        """Fail pending requests: all of them, those sent on ``connection``, or (``now``) those past
+        their deadline."""
+        with self._lock:
+            doomed = [c for c in self._pending.values()
+                      if (connection is None or c.sent_on == connection) and (now is None or now >= c.deadline)]
+            for c in doomed:
+                self._fail_control_locked(c, code)
+        if doomed:
+            self._ring()
 
     # ---------------------------------------------------------------------------- the thread
 
@@ -253,6 +341,7 @@ class Receiver:
                     conn = self._connect(self.config)
                 except TransportError as exc:
                     self._set(RETRYING, str(exc))
+                    self._fail_controls(CONTROL_TIMEOUT_CODE, now=self.clock())
                     self._ring()
                     self._stop.wait(self.backoff.next_delay())
                     continue
@@ -269,12 +358,15 @@ class Receiver:
                         self._stop.wait(self.backoff.next_delay())
                 finally:
                     self._goodbye(conn)
+                    if conn.kind == "ws":  # requests sent on it will not be answered now
+                        self._fail_controls(CONTROL_LOST_CODE, connection=self.connections)
         except Exception as exc:  # never die silently: report, the tag shows it
             log.exception("facerelay: receiver failed")
             self._set(STOPPED, "receiver failed: %s" % exc)
         else:
             self._set(STOPPED, "")
         finally:
+            self._fail_controls(CONTROL_STOPPED_CODE)
             self._ring()
             log.info("facerelay: receiver stopped")
 
@@ -310,7 +402,6 @@ class Receiver:
         last_tick = opened
         self._set(WAITING, "")
         self._session_rx = None
-        pending: List[_Control] = []
         subscribed_ws = False
         while not stopping():
             now = self.clock()
@@ -335,23 +426,7 @@ class Receiver:
                 rx = self._session_rx if self._session_rx is not None else opened
                 if now - rx > 3.0 * heartbeat + 2.0:
                     raise TransportError("server silent for %.0f s" % (now - rx))
-            # control requests: send new ones; over UDP retry unanswered ones
-            while True:
-                try:
-                    pending.append(self._controls.get_nowait())
-                except queue.Empty:
-                    break
-            for c in list(pending):
-                if c.answer is not None:
-                    pending.remove(c)
-                elif c.tries == 0 or (udp and now - c.sent_at >= self.CONTROL_RETRY):
-                    if c.tries >= (self.CONTROL_TRIES if udp else 1):
-                        pending.remove(c)
-                        self._note_control("%s: no answer" % c.op)
-                        continue
-                    conn.send(c.data)
-                    c.tries += 1
-                    c.sent_at = now
+            self._service_controls(conn, udp, now)
             try:
                 messages = conn.poll(self.poll_interval)
             except TransportError as exc:
@@ -362,7 +437,7 @@ class Receiver:
                 messages = []
             now = self.clock()
             for data in messages:
-                self._handle(data, max_size, now, pending, conn)
+                self._handle(data, max_size, now)
             # phase from silence
             rx = self._session_rx
             if rx is not None:
@@ -372,24 +447,46 @@ class Receiver:
                 last_tick = now
                 self._ring()
 
+    def _service_controls(self, conn: Any, udp: bool, now: float) -> None:
+        """Expire overdue requests; send new ones (and, over UDP, re-send unanswered ones)."""
+        self._fail_controls(CONTROL_TIMEOUT_CODE, now=now)
+        number = self.connections
+        with self._lock:
+            due = [c for c in self._pending.values()
+                   if c.sent_on != number or (udp and now - c.sent_at >= self.CONTROL_RETRY)]
+        for c in due:
+            conn.send(c.data)
+            with self._lock:
+                c.tries += 1
+                c.sent_at = now
+                c.sent_on = number
+
     def _note_control(self, text: str) -> None:
         with self._lock:
             self._control_text = text
         self._ring()
 
-    def _handle(self, data: bytes, max_size: int, now: float, pending: List[_Control], conn: Any) -> None:
+    def _reject(self, exc: DecodeError) -> None:
+        """Count a message that could not be used, once (a rejected frame is no gap later)."""
+        with self._lock:
+            self._bad += 1
+            if exc.message_type == "frame" and exc.seq is not None and exc.stream == self.config.stream:
+                self.tracker.excuse(exc.seq)
+
+    def _handle(self, data: bytes, max_size: int, now: float) -> None:
         try:
             msg = parse_message(data, max_size=max_size)
         except IncompatibleVersion as exc:
-            self.incompatible = exc.message
-            with self._lock:
-                self._bad += 1
-            self._set(INCOMPATIBLE, exc.message)
-            self._ring()
+            self._reject(exc)
+            if exc.message_type == "hello" or (exc.message_type == "error" and exc.error_code == "version_mismatch"):
+                self.incompatible = exc.message  # the server's handshake: the server is incompatible
+                self._set(INCOMPATIBLE, exc.message)
+                self._ring()
+            else:  # one message tagged with another major says nothing about the server
+                log.debug("facerelay: dropped a %s message: %s", exc.message_type or "", exc)
             return
         except DecodeError as exc:
-            with self._lock:
-                self._bad += 1
+            self._reject(exc)
             log.debug("facerelay: dropped a message: %s", exc)
             return
         self._session_rx = now
@@ -408,7 +505,7 @@ class Receiver:
                     self._set(NO_DATA, "server is shutting down")
                 self._ring()
         elif kind in ("ack", "error"):
-            self._on_answer(msg, pending)
+            self._on_answer(msg)
 
     def _on_hello(self, hello: Hello) -> None:
         old = self.schema
@@ -429,15 +526,20 @@ class Receiver:
         if frame.stream != self.config.stream:
             return
         schema = self.schema
-        if schema is None:  # cannot name the arrays yet; a subscribe brings a hello
+        try:
+            if schema is None:  # cannot name the arrays yet; a subscribe brings a hello
+                raise DecodeError("bad_message", "frame before the server's hello")
+            ff = schema.named(frame, now)  # channels far outside their ranges reject the frame
+        except DecodeError as exc:
             with self._lock:
                 self._bad += 1
+                self.tracker.excuse(frame.seq)
+            log.debug("facerelay: dropped frame %d: %s", frame.seq, exc)
             return
         with self._lock:
             accepted = self.tracker.accept(frame.seq)
         if not accepted:
             return
-        ff = schema.named(frame, now)
         self.latest_frame.put(ff)
         with self._lock:
             self._arrivals.append(now)
@@ -448,7 +550,7 @@ class Receiver:
             self._set(CONNECTED, "")
         self._ring()
 
-    def _on_answer(self, msg: Any, pending: List[_Control]) -> None:
+    def _on_answer(self, msg: Any) -> None:
         rid = msg.id
         if rid is None:
             if isinstance(msg, Error):
@@ -457,19 +559,16 @@ class Receiver:
                     self._set(INCOMPATIBLE, msg.message)
                 self._note_control("server error %s: %s" % (msg.code, msg.message))
             return
-        for c in pending:
-            if c.id == rid:
-                c.answer = msg
-                with self._lock:
-                    self._answers[rid] = msg
-                    if len(self._answers) > 64:
-                        for old in sorted(self._answers)[:-64]:
-                            del self._answers[old]
-                if isinstance(msg, Ack):
-                    self._note_control("%s: ok" % c.op)
-                else:
-                    self._note_control("%s failed: %s %s" % (c.op, msg.code, msg.message))
-                return
+        with self._lock:
+            c = self._pending.pop(rid, None)
+            if c is not None:
+                self._store_answer_locked(rid, msg)
+        if c is None:  # a repeated answer to a UDP retry, or one after the request timed out
+            return
+        if isinstance(msg, Ack):
+            self._note_control("%s: ok" % c.op)
+        else:
+            self._note_control("%s failed: %s %s" % (c.op, msg.code, msg.message))
 
     # ------------------------------------------------------------- helpers for the adapter
 

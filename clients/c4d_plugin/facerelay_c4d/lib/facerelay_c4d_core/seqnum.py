@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Set
 
 MOD = 1 << 32
 HALF = 1 << 31
+#: at most this many rejected-but-seen sequence numbers are remembered ahead of the highest one
+MAX_EXCUSED = 1024
 
 
 def seq_newer(a: int, b: int) -> bool:
@@ -27,6 +30,10 @@ class SeqTracker:
     ``reset_after`` consecutive "old" frames far behind the highest one mean the server restarted
     without a new ``hello`` reaching us (its counter started again from 0): the tracker then
     follows the new numbering instead of dropping everything forever.
+
+    A frame that arrived but was rejected (malformed, another protocol major, a channel out of range)
+    is counted as a bad message by the receiver, which ``excuse``s its ``seq``: when the numbering
+    passes it, it is not counted again as lost.
     """
 
     highest: int = -1
@@ -37,19 +44,32 @@ class SeqTracker:
     resets: int = 0
     reset_after: int = 30
     _behind_run: int = 0
+    _excused: Set[int] = field(default_factory=set, repr=False)
+
+    def excuse(self, seq: int) -> None:
+        """A frame ``seq`` arrived but was rejected (and counted elsewhere): not a gap when passed."""
+        if self.highest >= 0 and not seq_newer(seq, self.highest):
+            return  # behind the numbering: no gap will be counted for it any more
+        if len(self._excused) < MAX_EXCUSED:
+            self._excused.add(seq)
 
     def accept(self, seq: int) -> bool:
         """True when a frame with ``seq`` should be used (it is newer than all before it)."""
         if self.highest < 0:
             self.highest = seq
             self.accepted += 1
+            self._drop_passed_excuses()
             return True
         d = seq_diff(seq, self.highest)
         if d > 0:
-            self.lost += d - 1
+            gap = d - 1
+            if self._excused:
+                gap -= sum(1 for s in self._excused if s != seq and 0 < seq_diff(s, self.highest) < d)
+            self.lost += gap
             self.highest = seq
             self.accepted += 1
             self._behind_run = 0
+            self._drop_passed_excuses()
             return True
         if d == 0:
             self.duplicates += 1
@@ -59,6 +79,7 @@ class SeqTracker:
             if self._behind_run >= self.reset_after and d < -1000:
                 self.resets += 1
                 self._behind_run = 0
+                self._excused.clear()
                 self.highest = seq
                 self.accepted += 1
                 return True
@@ -68,6 +89,11 @@ class SeqTracker:
         """Forget the numbering (a new server session); counters are kept."""
         self.highest = -1
         self._behind_run = 0
+        self._excused.clear()
+
+    def _drop_passed_excuses(self) -> None:
+        if self._excused:
+            self._excused = {s for s in self._excused if seq_newer(s, self.highest)}
 
 
 class Backoff:

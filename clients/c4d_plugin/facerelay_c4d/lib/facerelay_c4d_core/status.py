@@ -43,15 +43,26 @@ class StatusInfo:
 
 
 def format_status(s: StatusInfo) -> str:
-    """E.g. ``connected (udp 127.0.0.1:8766) | tracking | 29.9 fps | seq 1234 | dropped 3``."""
+    """E.g. ``connected (udp 127.0.0.1:8766) | tracking | 29.9 fps | seq 1234 | dropped 3``.
+
+    The first part is one of (``: detail`` only when there is one; the plugin README lists them)::
+
+        connected (T ADDR)
+        no data for N s (T ADDR)[: detail]        no data yet (T ADDR)[: detail]
+        connecting (T ADDR)[: detail]             waiting for server (T ADDR)[: detail]
+        retrying (T ADDR): reason                 incompatible server: detail
+        disconnected[: detail]
+    """
     if s.phase == STOPPED:
-        head = "disconnected"
+        head = "disconnected" + (": " + s.detail if s.detail else "")
     elif s.phase == INCOMPATIBLE:
         head = "incompatible server" + (": " + s.detail if s.detail else "")
     elif s.phase == NO_DATA:
         secs = s.seconds_since_data
         head = "no data for %d s" % int(secs) if secs is not None else "no data yet"
         head += " (%s %s)" % (s.transport, s.address)
+        if s.detail:
+            head += ": " + s.detail
     elif s.phase in (CONNECTING, WAITING, RETRYING):
         head = "%s (%s %s)" % (s.phase, s.transport, s.address)
         if s.detail:
