@@ -282,6 +282,27 @@ def test_record_and_bake_one_undo_step(plugin, server):
     assert len([t for t in s.pm.GetCTracks() if t.descid.key() == s.pm.GetMorphID(1).key()]) == 1
 
 
+def test_bake_source_time_of_a_looping_replay_follows_the_recording(plugin, server):
+    c4d, _ = plugin
+    s = connected_scene(c4d, server)
+    s.press(s.ids.FR_REC_ARM)
+    t0 = 1_765_000_000_000_000
+    for i in range(40):  # a 20-frame source played twice: t wraps back to 0 half way
+        send_and_wait(server, 100 + i, {"mouth_open": i / 39.0, "brow_l_raise": 0.0, "brow_r_raise": 0.0},
+                      t_cap=t0 + i * 33_333, t=(i % 20) / 30.0)
+    s.press(s.ids.FR_REC_STOP)
+    s.doc.fps = 30
+    s.tag[s.ids.FR_BAKE_TIME] = s.ids.FR_BAKE_TIME_SOURCE
+    s.press(s.ids.FR_BAKE)
+    info = s.tag[s.ids.FR_REC_INFO]
+    assert "source time jumped back 1 time (loop or restart): joined end to end" in info
+    jaw = [t for t in s.pm.GetCTracks() if t.descid.key() == s.pm.GetMorphID(1).key()][0]
+    keys = jaw.GetCurve().keys
+    assert [k.time.GetFrame(30) for k in keys] == list(range(40))  # both passes, one after the other
+    for k in keys:
+        assert k.value == pytest.approx(k.time.GetFrame(30) / 39.0, abs=1e-4)
+
+
 def test_point_nulls(plugin, server):
     c4d, _ = plugin
     s = connected_scene(c4d, server, morphs=[])

@@ -1,6 +1,6 @@
-"""C4D plugin core, QA findings: ARKit values equal to the SDK's, channel range checks, the
-"incompatible server" status, counting each dropped message once, control requests that always end
-(timeout / connection lost / stopped), and the UDP "nothing listens" status."""
+"""C4D plugin core, QA findings: looping source time in the bake, ARKit values equal to the SDK's,
+channel range checks, the "incompatible server" status, counting each dropped message once, control
+requests that always end (timeout / connection lost / stopped), and the UDP "nothing listens" status."""
 
 from __future__ import annotations
 
@@ -12,12 +12,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fake_c4d.fake_server import FakeUdpServer, frame_map, hello_map, pack, wait_for
+from fake_c4d.fake_server import T0, FakeUdpServer, frame_map, hello_map, pack, wait_for
 from fake_c4d.paths import core_on_path
 
 core_on_path()
 
-from facerelay_c4d_core import mapping as mp  # noqa: E402
+from facerelay_c4d_core import bake, mapping as mp  # noqa: E402
 from facerelay_c4d_core.frames import RANGE_SLACK, ArkitSpec, Schema  # noqa: E402
 from facerelay_c4d_core.messages import Error, parse_message, parse_obj  # noqa: E402
 from facerelay_c4d_core.msgpack_lite import DecodeError, packb  # noqa: E402
@@ -40,12 +40,66 @@ def server():
     yield s
     s.close()
 
+ROW = mp.MappingRow("mouth_open", mp.Target("userdata", "u"))
+
+
 def make_schema(channels=None) -> Schema:
     return Schema(parse_obj(hello_map(channels=channels)))
 
 
 def make_frame(schema: Schema, seq: int, ch: dict, t_cap=None, t=None, state="tracking"):
     return schema.named(parse_obj(frame_map(seq, ch, t_cap=t_cap, names=schema.channels, t=t, state=state)))
+
+
+# ------------------------------------------------------------------------ bake: source time loops
+
+
+def test_bake_source_time_loop_continues_the_timeline():
+    """120 recorded frames of a looping 2 s source (t wraps from 1.967 to 0): 120 keys, in recording order."""
+    schema = make_schema()
+    frames = [make_frame(schema, i, {"mouth_open": i / 119}, t_cap=T0 + i * 33_333, t=(i % 60) / 30)
+              for i in range(120)]
+    plan = bake.plan_bake(frames, [ROW], doc_fps=30, time_source="t")
+    keys = plan.tracks[ROW.target]
+    assert [f for f, _ in keys] == list(range(120))
+    for f, v in keys:  # each key holds its own frame's value: nothing from the other pass interleaved
+        assert v == pytest.approx(f / 119, abs=1e-6)
+    assert plan.discontinuities == 1 and plan.frames_used == 120 and plan.last_frame == 119
+    # match fps reads the rate over the joined timeline
+    matched = bake.plan_bake(frames, [ROW], doc_fps=24, time_source="t", match_fps=True)
+    assert matched.fps == 30 and matched.discontinuities == 1 and len(matched.tracks[ROW.target]) == 120
+
+
+def test_bake_source_restarts_join_segments_one_interval_apart():
+    schema = make_schema()
+    # three runs of the source: t = 5.0.., then restart at 0, then at 0.5 (each 10 frames at 10 fps)
+    starts = (5.0, 0.0, 0.5)
+    frames = []
+    for run, t_start in enumerate(starts):
+        for i in range(10):
+            n = run * 10 + i
+            frames.append(make_frame(schema, n, {"mouth_open": 0.1 * run}, t_cap=T0 + n * 100_000,
+                                     t=t_start + i / 10))
+    plan = bake.plan_bake(frames, [ROW], doc_fps=10, start_frame=3, time_source="t")
+    keys = plan.tracks[ROW.target]
+    assert plan.discontinuities == 2
+    assert [f for f, _ in keys] == list(range(3, 33))  # 30 frames, one frame interval between runs
+    assert [round(v, 6) for _, v in keys] == [0.0] * 10 + [0.1] * 10 + [0.2] * 10
+
+
+def test_bake_monotonic_source_time_has_no_discontinuity_and_capture_time_ignores_t():
+    schema = make_schema()
+    frames = [make_frame(schema, i, {"mouth_open": i / 30}, t_cap=T0 + i * 33_333, t=2.0 + i / 30)
+              for i in range(31)]
+    by_t = bake.plan_bake(frames, [ROW], doc_fps=30, time_source="t")
+    assert by_t.discontinuities == 0 and [f for f, _ in by_t.tracks[ROW.target]] == list(range(31))
+    # a repeated t (a held source frame) is no discontinuity either
+    held = frames[:10] + [make_frame(schema, 10, {"mouth_open": 0.3}, t_cap=T0 + 10 * 33_333, t=frames[9].t)]
+    assert bake.plan_bake(held, [ROW], doc_fps=30, time_source="t").discontinuities == 0
+    # capture time: the same looping recording is placed by t_cap, which loops do not reset
+    looped = [make_frame(schema, i, {"mouth_open": i / 59}, t_cap=T0 + i * 33_333, t=(i % 30) / 30) for i in range(60)]
+    by_cap = bake.plan_bake(looped, [ROW], doc_fps=30)
+    assert by_cap.discontinuities == 0 and len(by_cap.tracks[ROW.target]) == 60
 
 
 # --------------------------------------------------------------------------------- ARKit values

@@ -27,16 +27,20 @@ class BakeReport:
     keys: int = 0
     skipped: List[Target] = field(default_factory=list)
     fps: int = 0
+    discontinuities: int = 0  # source time jumped back (loop / restart): segments joined end to end
 
     def text(self) -> str:
         out = "baked %d keys on %d tracks at %d fps" % (self.keys, self.tracks_created + self.tracks_reused, self.fps)
+        if self.discontinuities:
+            out += "; source time jumped back %d time%s (loop or restart): joined end to end" % (
+                self.discontinuities, "" if self.discontinuities == 1 else "s")
         if self.skipped:
             out += "; %d targets not found (%s)" % (len(self.skipped), ", ".join(t.text() for t in self.skipped[:4]))
         return out
 
 
 def write_plan(doc: Any, host: Any, plan: BakePlan, sink: Sink, clear_existing: bool = True) -> BakeReport:
-    report = BakeReport(fps=plan.fps)
+    report = BakeReport(fps=plan.fps, discontinuities=plan.discontinuities)
     doc.StartUndo()
     try:
         if plan.set_document_fps:

@@ -1,7 +1,15 @@
 """The bake plan: recorded frames -> keys (document frame, value) per target, as plain data.
 
 Frames are placed on a timeline by their capture times (``t_cap``, µs; or the source time ``t``)
-relative to the first recorded frame.  The mapping runs over the frames in order with a fresh
+relative to the first recorded frame.  Capture times are the server's wall clock, which loops and
+source restarts do not reset, so frames are ordered by them.  Source time follows the recording
+order instead: where ``t`` goes backwards (a looping replay, ``serve --loop`` / ``replay --loop``,
+or a source or server restart), the later frames continue the timeline after the earlier ones --
+each such segment is shifted to start one source frame interval (the median step of ``t``) after the
+previous segment's end -- and ``BakePlan.discontinuities`` counts the jumps joined that way.  A
+recording whose ``t`` never goes backwards is placed exactly as before.
+
+The mapping runs over the frames in order with a fresh
 :class:`~facerelay_c4d_core.mapping.Mapper` (so smoothing matches what was seen live), then each
 target's samples are resampled by linear interpolation at every document frame from the first to
 the last sample.  Optional key reduction (Ramer-Douglas-Peucker within ``tolerance``) drops keys that
@@ -10,6 +18,7 @@ linear interpolation between the kept ones reproduces; baked keys are meant to b
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 from typing import Dict, List, Optional, Sequence, Tuple
@@ -18,6 +27,8 @@ from .calibration import Calibration
 from .frames import FaceFrame
 from .mapping import Mapper, MappingRow, PointsConfig, Target
 from .seqnum import seq_diff
+
+log = logging.getLogger("facerelay_c4d")
 
 Key = Tuple[int, float]
 FRAME_SLACK = 0.01
@@ -32,6 +43,8 @@ class BakePlan:
     tracks: Dict[Target, List[Key]]
     keys_before_reduction: int
     frames_used: int
+    #: times source time ``t`` went backwards in the recording (loops, restarts), joined end to end
+    discontinuities: int = 0
 
     @property
     def key_count(self) -> int:
@@ -45,9 +58,11 @@ def measured_fps(frames: Sequence[FaceFrame], time_source: str = "t_cap") -> flo
     server produced even where some were lost or arrived with jitter; the median interval is the
     fallback when the sequence numbers do not increase (e.g. mixed sessions).
     """
-    times = [_time(f, time_source) for f in frames]
-    if len(frames) >= 2 and times[-1] > times[0]:
-        seqs = [f.seq for f in frames]
+    return _rate([f.seq for f in frames], [_time(f, time_source) for f in frames])
+
+
+def _rate(seqs: Sequence[int], times: Sequence[float]) -> float:
+    if len(times) >= 2 and times[-1] > times[0]:
         steps = [seq_diff(b, a) for a, b in zip(seqs, seqs[1:])]
         if all(s > 0 for s in steps):
             return sum(steps) / (times[-1] - times[0])
@@ -59,6 +74,29 @@ def measured_fps(frames: Sequence[FaceFrame], time_source: str = "t_cap") -> flo
 
 def _time(frame: FaceFrame, time_source: str) -> float:
     return frame.t if time_source == "t" else frame.t_cap * 1e-6
+
+
+def _timeline(frames: Sequence[FaceFrame], time_source: str,
+              fallback_interval: float) -> Tuple[List[FaceFrame], List[float], int]:
+    """(frames in timeline order, their times in s, discontinuities joined); see the module doc."""
+    if time_source != "t":
+        ordered = sorted(frames, key=lambda f: _time(f, time_source))
+        return ordered, [_time(f, time_source) for f in ordered], 0
+    ordered = list(frames)  # the recording's order (the receiver records frames as it accepts them)
+    raw = [f.t for f in ordered]
+    steps = sorted(b - a for a, b in zip(raw, raw[1:]) if b > a)
+    interval = steps[len(steps) // 2] if steps else fallback_interval
+    times: List[float] = []
+    offset = 0.0
+    jumps = 0
+    for i, t in enumerate(raw):
+        if i and t < raw[i - 1]:  # source time went backwards: continue after the previous segment
+            jumps += 1
+            offset = times[-1] + interval - t
+        times.append(t + offset if jumps else t)
+    if jumps:
+        log.info("facerelay: bake: source time went backwards %d time(s); segments joined end to end", jumps)
+    return ordered, times, jumps
 
 
 def _interp(samples: List[Tuple[float, float]], t: float, start: int) -> Tuple[float, int]:
@@ -103,31 +141,30 @@ def plan_bake(frames: Sequence[FaceFrame], rows: Sequence[MappingRow], doc_fps: 
               calibration: Optional[Calibration] = None, points: Optional[PointsConfig] = None,
               start_frame: int = 0, time_source: str = "t_cap", tolerance: float = 0.0,
               match_fps: bool = False) -> BakePlan:
-    """Plan the keys for ``frames`` (a recording, in arrival order)."""
+    """Plan the keys for ``frames`` (a recording, in the order it was recorded)."""
     if doc_fps <= 0:
         raise ValueError("document fps must be positive")
     if time_source not in ("t_cap", "t"):
         raise ValueError("time_source is 't_cap' or 't'")
-    ordered = [f for f in frames]
-    ordered.sort(key=lambda f: _time(f, time_source))
+    ordered, times, jumps = _timeline(frames, time_source, 1.0 / doc_fps)
     fps = int(doc_fps)
     set_fps: Optional[int] = None
     if match_fps and len(ordered) >= 2:
-        rate = int(round(measured_fps(ordered, time_source)))
+        rate = int(round(_rate([f.seq for f in ordered], times)))
         if rate > 0:
             fps = rate
             set_fps = rate
     if not ordered:
         return BakePlan(fps, set_fps, start_frame, start_frame, {}, 0, 0)
-    t0 = _time(ordered[0], time_source)
+    t0 = times[0]
     mapper = Mapper(rows, calibration, points)
     samples: Dict[Target, List[Tuple[float, float]]] = {}
     used = 0
-    for f in ordered:
+    for f, tf in zip(ordered, times):
         if not f.tracking:
             continue
         used += 1
-        t = _time(f, time_source) - t0
+        t = tf - t0
         values = mapper.evaluate(f)
         present = _present_targets(mapper, f)
         for target, v in values.items():
@@ -153,7 +190,7 @@ def plan_bake(frames: Sequence[FaceFrame], rows: Sequence[MappingRow], doc_fps: 
         if keys:
             tracks[target] = keys
             last_frame = max(last_frame, keys[-1][0])
-    return BakePlan(fps, set_fps, start_frame, last_frame, tracks, before_reduction, used)
+    return BakePlan(fps, set_fps, start_frame, last_frame, tracks, before_reduction, used, jumps)
 
 
 def _present_targets(mapper: Mapper, frame: FaceFrame) -> set:
