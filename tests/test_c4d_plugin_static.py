@@ -164,3 +164,31 @@ def test_plugin_runs_on_a_real_python_3_9():
     assert out.stdout.startswith("OK (3, 9) "), out.stdout
     right, total, rows = (int(x) for x in out.stdout.split()[-3:])
     assert right == total > 0 and rows >= 5  # every invalid vector's code; default mapping rows
+
+
+def test_readme_status_list_matches_the_status_strings():
+    """Every status the receiver can show (first part of the status line) is listed in the README."""
+    from fake_c4d.paths import core_on_path
+
+    core_on_path()
+    from facerelay_c4d_core import status as S
+
+    readme = (PLUGIN_DIR.parent / "README.md").read_text(encoding="utf-8")
+    udp, ws = dict(transport="udp", address="127.0.0.1:8766"), dict(transport="ws", address="127.0.0.1:8765")
+    shown = [
+        S.StatusInfo(phase=S.CONNECTING, **udp),
+        S.StatusInfo(phase=S.WAITING, **udp),
+        S.StatusInfo(phase=S.WAITING, detail="nothing listens on the server's UDP port", **udp),
+        S.StatusInfo(phase=S.NO_DATA, seconds_since_data=4.2, **udp),
+        S.StatusInfo(phase=S.INCOMPATIBLE, detail="server speaks protocol 2.0, this plugin speaks 1.x", **udp),
+        S.StatusInfo(phase=S.STOPPED, **udp),
+    ]
+    for info in shown:
+        head = S.format_status(info).split(" | ")[0]
+        assert "`%s`" % head in readme, head
+    retry = S.format_status(S.StatusInfo(phase=S.RETRYING, detail="<reason>", **ws))
+    assert "`%s`" % retry in readme
+    connected = S.StatusInfo(phase=S.CONNECTED, tracking_state="tracking", fps=29.8, last_seq=1234, **udp)
+    assert "`%s`" % S.format_status(connected) in readme
+    src = (LIB_DIR / "facerelay_c4d_core" / "transport.py").read_text(encoding="utf-8")
+    assert "nothing listens on the server's UDP port" in src  # the text the UDP poll raises
