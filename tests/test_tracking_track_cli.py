@@ -95,3 +95,111 @@ def test_haar_every_option(tmp_path: Path, capsys) -> None:
     with pytest.raises(SystemExit):
         parser.parse_args([str(video), "--out", str(out), "--haar-every", "0"])
     assert "must be 1..16" in capsys.readouterr().err
+
+
+# ---- QA (fifteenth session): the command's contract around its outputs and options ------------
+
+def _marker_video(path: Path, n: int = 8, colour: str = "blue") -> Path:
+    actor = SyntheticActor(320, 240, 25.0, seed=2, markers=colour)
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 25.0, (320, 240))
+    assert writer.isOpened()
+    for i in range(n):
+        writer.write(actor.render(i)[0])
+    writer.release()
+    return path
+
+
+def _rows(path: Path) -> list[dict]:
+    return [json.loads(line) for line in path.read_text().splitlines()]
+
+
+def test_markers_option_implies_marker_mode(tmp_path: Path, capsys) -> None:
+    """Before: --markers without --mode markers silently tracked marker-less."""
+    video = _marker_video(tmp_path / "m.mp4")
+    assert main(["track", str(video), "--out", str(tmp_path / "m.jsonl"), "--quiet", "--markers", "blue"]) == 0
+    rows = _rows(tmp_path / "m.jsonl")
+    assert all(r["points"]["brow_l_mid"] is not None for r in rows if r["face"] is not None)
+    err = capsys.readouterr().err
+    assert "brow markers in" in err and "mouth markers in" in err and "warning" not in err
+
+
+def test_contradicting_marker_options_are_errors(tmp_path: Path, capsys) -> None:
+    video = _video(tmp_path / "a.mp4", 2)
+    out = str(tmp_path / "o.jsonl")
+    assert main(["track", str(video), "--out", out, "--markers", "blue", "--sample", "5,5"]) == 2
+    assert "--sample and --markers" in capsys.readouterr().err
+    assert main(["track", str(video), "--out", out, "--mode", "markerless", "--sample", "5,5"]) == 2
+    assert "--mode markerless" in capsys.readouterr().err
+    assert not Path(out).exists()
+
+
+def test_marker_mode_that_finds_no_markers_warns(tmp_path: Path, capsys) -> None:
+    """A wrong profile: the faces are found, the markers never; before, the run looked like a success."""
+    video = _marker_video(tmp_path / "y.mp4", colour="yellow")
+    assert main(["track", str(video), "--out", str(tmp_path / "y.jsonl"), "--quiet", "--markers", "blue"]) == 0
+    err = capsys.readouterr().err
+    assert "brow markers in 0 " in err and "warning: y.mp4: no markers were found in any frame" in err
+
+
+def test_unwritable_out_is_a_one_line_error(tmp_path: Path, capsys) -> None:
+    video = _video(tmp_path / "a.mp4", 2)
+    (tmp_path / "taken").write_text("a file where a folder is wanted")
+    assert main(["track", str(video), "--out", str(tmp_path / "taken"), "--quiet"]) == 1
+    err = capsys.readouterr().err
+    assert "error: cannot write" in err and "Traceback" not in err
+    (tmp_path / "a2").mkdir()
+    (tmp_path / "a2" / "a.jsonl").mkdir()
+    assert main(["track", str(video), "--out", str(tmp_path / "a2"), "--quiet"]) == 1
+    assert "it is a folder" in capsys.readouterr().err
+
+
+def test_outputs_that_would_collide_are_refused(tmp_path: Path, capsys) -> None:
+    (tmp_path / "x").mkdir()
+    (tmp_path / "y").mkdir()
+    a, b = _video(tmp_path / "x" / "clip.mp4", 2), _video(tmp_path / "y" / "clip.mp4", 2)
+    assert main(["track", str(a), str(b), "--out", str(tmp_path / "o"), "--quiet"]) == 2
+    assert "would both be written to" in capsys.readouterr().err
+    assert main(["track", str(a), str(a), "--out", str(tmp_path / "o"), "--quiet"]) == 2
+    assert main(["track", str(a), str(tmp_path / "nothing.mp4"), "--out", str(tmp_path / "two.jsonl")]) == 2
+    assert "names one .jsonl file, but there are 2 inputs" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists() and not (tmp_path / "two.jsonl").exists()
+
+
+def test_an_interrupted_run_leaves_no_output_that_looks_complete(tmp_path: Path, monkeypatch, capsys) -> None:
+    from server.cli import track
+
+    video = _video(tmp_path / "a.mp4", 6)
+    real = track.result_row
+
+    def interrupt_at_frame_3(index: int, result: object) -> dict:
+        if index == 3:
+            raise KeyboardInterrupt
+        return real(index, result)
+
+    monkeypatch.setattr(track, "result_row", interrupt_at_frame_3)
+    assert main(["track", str(video), "--out", str(tmp_path / "o"), "--quiet", "--causal", "--annotate",
+                 "--take"]) == 130
+    assert "interrupted" in capsys.readouterr().err
+    assert list((tmp_path / "o").iterdir()) == []  # no .jsonl, no .part, no video, no take
+
+
+def test_image_folder_with_an_unreadable_first_image(tmp_path: Path) -> None:
+    """One annotated video frame per row (a black one for an unreadable image), and --fps sets t."""
+    actor = SyntheticActor(320, 240, 25.0, seed=3)
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    (folder / "0000.png").write_bytes(b"not a png")
+    for i in range(1, 4):
+        cv2.imwrite(str(folder / f"{i:04d}.png"), actor.render(i)[0])
+    out = tmp_path / "o"
+    assert main(["track", str(folder), "--out", str(out), "--quiet", "--annotate", "--fps", "10"]) == 0
+    rows = _rows(out / "frames.jsonl")
+    assert [r["t"] for r in rows] == [0.0, 0.1, 0.2, 0.3] and rows[0]["face"] is None
+    cap = cv2.VideoCapture(str(out / "frames.annotated.mp4"))
+    frames = []
+    while True:
+        ok, img = cap.read()
+        if not ok:
+            break
+        frames.append(img)
+    assert len(frames) == len(rows) and frames[0].max() < 20 < frames[1].max()

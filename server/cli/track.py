@@ -39,6 +39,10 @@ log = logging.getLogger(__name__)
 
 IMAGE_EXTS = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp"}
 DEFAULT_FOLDER_FPS = 30.0
+_BROW_POINTS = tuple(n for n in POINT_NAMES if n.startswith("brow_"))
+_MOUTH_POINTS = ("mouth_l", "mouth_r", "mouth_top", "mouth_bottom")
+#: marker mode warns when a marker group is found on fewer of the face frames than this
+MARKERS_LOW = 0.5
 
 
 class InputError(Exception):
@@ -120,11 +124,33 @@ class Summary:
     stage_ms: dict[str, float] = field(default_factory=dict)
     #: what offline tracking did ("" = causal, as live)
     offline: str = ""
+    #: marker mode: frames with a face and any brow point / any mouth point (the markers' names)
+    markers: bool = False
+    brow_frames: int = 0
+    mouth_frames: int = 0
+    #: the marker groups the profile's layout has (a brows-only layout expects no mouth markers)
+    expect: tuple[str, ...] = ("brow", "mouth")
 
     def add(self, result: TrackResult) -> None:
         self.frames += 1
         self.faces += result.face is not None
+        if self.markers and result.face is not None:
+            self.brow_frames += any(n in result.points for n in _BROW_POINTS)
+            self.mouth_frames += any(n in result.points for n in _MOUTH_POINTS)
         for k, v in result.timings.items():
+            self.stage_ms[k] = self.stage_ms.get(k, 0.0) + v
+
+    def merge(self, other: Summary) -> None:
+        self.frames += other.frames
+        self.faces += other.faces
+        self.bad_frames += other.bad_frames
+        self.seconds += other.seconds
+        self.offline = self.offline or other.offline
+        self.markers = self.markers or other.markers
+        self.expect = other.expect
+        self.brow_frames += other.brow_frames
+        self.mouth_frames += other.mouth_frames
+        for k, v in other.stage_ms.items():
             self.stage_ms[k] = self.stage_ms.get(k, 0.0) + v
 
     def text(self, name: str) -> str:
@@ -132,8 +158,27 @@ class Summary:
         stages = ", ".join(f"{k} {v / n:.2f}" for k, v in self.stage_ms.items())
         fps = self.frames / self.seconds if self.seconds > 0 else 0.0
         passes = f" ({self.offline})" if self.offline else ""
-        return (f"{name}: {self.frames} frames, face in {self.faces} ({self.faces / n:.1%}), "
+        marks = ""
+        if self.markers:
+            f = max(self.faces, 1)
+            marks = "".join(f", {g} markers in {k} ({k / f:.1%} of face frames)" for g, k in
+                            (("brow", self.brow_frames), ("mouth", self.mouth_frames)) if g in self.expect)
+        return (f"{name}: {self.frames} frames, face in {self.faces} ({self.faces / n:.1%}){marks}, "
                 f"{self.bad_frames} unreadable, {fps:.0f} fps{passes}; ms/frame: {stages}")
+
+    def marker_warning(self) -> str | None:
+        """Marker mode: what is wrong when a marker group is (nearly) never found, else None."""
+        if not self.markers or self.faces == 0:
+            return None
+        low = [g for g, k in (("brow", self.brow_frames), ("mouth", self.mouth_frames))
+               if g in self.expect and k < MARKERS_LOW * self.faces]
+        if not low:
+            return None
+        none = self.brow_frames == 0 and self.mouth_frames == 0
+        what = "no markers were found in any frame" if none else \
+            f"{' and '.join(low)} markers were found in under {MARKERS_LOW:.0%} of the face frames"
+        return (f"{what}: the marker colour profile does not match the stickers (check --markers, or take "
+                f"the colour from a sticker with --sample X,Y)")
 
 
 class Progress:
@@ -180,7 +225,8 @@ def _positive_int(text: str) -> int:
 
 def tracker_config(args: argparse.Namespace) -> TrackerConfig:
     """The TrackerConfig the command line asks for (every tracker and post-processor of a run)."""
-    cfg = TrackerConfig(mode=args.mode, markers=args.markers or "blue")
+    mode = args.mode or ("markers" if args.markers is not None or args.sample is not None else "markerless")
+    cfg = TrackerConfig(mode=mode, markers=args.markers or "blue")
     haar_every = getattr(args, "haar_every", None)
     if haar_every is not None:
         cfg.face.haar_every = haar_every
@@ -221,8 +267,17 @@ def _results(inp: Path, src: FrameSource, args: argparse.Namespace, progress: bo
     first = next(src.frames, None)
     if first is None:
         return iter(()), ""
-    profile = _sample_profile(inp, args, first[2]) if args.sample is not None and first[2] is not None else None
-    frames = itertools.chain([first], src.frames)
+    head = [first]
+    profile = None
+    if args.sample is not None:
+        # sampled on the first readable frame (an image folder may start with an undecodable one)
+        while head[-1][2] is None:
+            nxt = next(src.frames, None)
+            if nxt is None:
+                raise InputError(f"{inp}: --sample: no readable frame to take the marker colour from")
+            head.append(nxt)
+        profile = _sample_profile(inp, args, head[-1][2])
+    frames = itertools.chain(head, src.frames)
     lookahead = int(getattr(args, "lookahead", 0) or 0)
     if causal(args) or lookahead:
         tracker = make_tracker(args)
@@ -251,29 +306,58 @@ def _results(inp: Path, src: FrameSource, args: argparse.Namespace, progress: bo
     return ((i, None, readable, result) for i, readable, result in run), what
 
 
-def track_one(inp: Path, dest: Path, args: argparse.Namespace, progress: bool) -> Summary:
+class OutputError(Exception):
+    """An output that cannot be written (a folder that cannot be made, a name taken by a folder...)."""
+
+
+def _part(path: Path) -> Path:
+    """Where ``path`` is written until it is complete (renamed on success, removed otherwise); the
+    suffix stays last, so a video writer still picks its container from it."""
+    return path.with_name(f"{path.stem}.part{path.suffix}")
+
+
+def track_one(inp: Path, dest: Path, args: argparse.Namespace, progress: bool, summary: Summary) -> None:
+    """Track ``inp`` into ``dest`` (and the annotated video / take beside it), filling ``summary``.
+
+    Every output is written under a ``.part`` name and renamed when the input is done, so an
+    interrupted or failed run leaves no file that looks complete.  InputError / OutputError with
+    a one-line reason."""
     t0 = time.perf_counter()
-    src = open_input(inp)
+    src = open_input(inp, getattr(args, "fps", None) or DEFAULT_FOLDER_FPS)
     results, offline = _results(inp, src, args, progress)
+    summary.offline = offline
     draw = None
     writer = None
+    writer_size = (0, 0)
+    blank = 0  # unreadable frames before the annotated video's size is known
     redecode = None  # offline results come without their frames: the input again, for drawing
     annotated = dest.with_name(dest.stem + ".annotated.mp4")
     if args.annotate:
         from server.tracking.draw import draw_annotations as draw
 
         if offline:
-            redecode = open_input(inp).frames
-    summary = Summary(offline=offline)
+            redecode = open_input(inp, getattr(args, "fps", None) or DEFAULT_FOLDER_FPS).frames
     bar = Progress(inp.name, src.count, progress)
-    dest.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        if dest.is_dir():
+            raise OutputError(f"cannot write {dest}: it is a folder")
+        fh = open(_part(dest), "w", encoding="utf-8")  # noqa: SIM115 - closed in finally
+    except OSError as exc:
+        raise OutputError(f"cannot write {dest}: {exc.strerror or exc}") from None
     take = None
-    if args.take:
-        from server.takes import SUFFIX, ResultTakeWriter
+    take_dest = dest
+    done = False
+    try:
+        if args.take:
+            from server.takes import SUFFIX, ResultTakeWriter, TakeError
 
-        take = ResultTakeWriter(dest.with_suffix(SUFFIX), fps=src.fps, source=str(inp),
-                                mode=args.mode, overwrite=True)
-    with open(dest, "w", encoding="utf-8") as fh:
+            take_dest = dest.with_suffix(SUFFIX)
+            try:
+                take = ResultTakeWriter(_part(take_dest), fps=src.fps, source=str(inp),
+                                        mode=args.mode, overwrite=True, name=take_dest.stem)
+            except TakeError as exc:
+                raise OutputError(str(exc)) from None
         for i, frame, readable, result in results:
             if not readable:
                 summary.bad_frames += 1
@@ -283,26 +367,57 @@ def track_one(inp: Path, dest: Path, args: argparse.Namespace, progress: bool) -
             fh.write(json.dumps(result_row(i, result), separators=(",", ":")) + "\n")
             if take is not None:
                 take.add(result)
-            if draw is not None and frame is not None:
-                if writer is None:
-                    h, w = frame.shape[:2]
-                    writer = cv2.VideoWriter(str(annotated), cv2.VideoWriter_fourcc(*"mp4v"), src.fps, (w, h))
-                    if not writer.isOpened():
-                        log.error("%s: cannot write the annotated video", annotated)
-                        draw = None
-                        continue
-                img = frame.copy()
-                draw(img, result)
-                writer.write(img)
+            if draw is not None:
+                if frame is None:
+                    # one video frame per row: an unreadable frame is a black one
+                    if writer is None:
+                        blank += 1
+                    else:
+                        writer.write(np.zeros((writer_size[1], writer_size[0], 3), np.uint8))
+                else:
+                    if writer is None:
+                        h, w = frame.shape[:2]
+                        writer_size = (w, h)
+                        writer = cv2.VideoWriter(str(_part(annotated)), cv2.VideoWriter_fourcc(*"mp4v"),
+                                                 src.fps, writer_size)
+                        if not writer.isOpened():
+                            log.error("%s: cannot write the annotated video", annotated)
+                            draw, writer = None, None
+                            continue
+                        for _ in range(blank):
+                            writer.write(np.zeros((h, w, 3), np.uint8))
+                    img = frame.copy()
+                    draw(img, result)
+                    writer.write(img)
             bar.update(i + 1)
+        done = True
+    finally:
+        fh.close()
+        if writer is not None:
+            writer.release()
+        if take is not None:
+            if done:
+                take.close()
+            else:
+                take.abort()
+        outputs = [(dest, _part(dest))]
+        if writer is not None:
+            outputs.append((annotated, _part(annotated)))
+        if take is not None:
+            outputs.append((take_dest, take.path))
+        for final, part in outputs:
+            try:
+                if done:
+                    part.replace(final)
+                else:
+                    part.unlink(missing_ok=True)
+            except OSError as exc:
+                if done:
+                    raise OutputError(f"cannot write {final}: {exc.strerror or exc}") from None
+        if done and take is not None:
+            log.info("wrote take %s", take_dest)
     summary.seconds = time.perf_counter() - t0
-    if take is not None:
-        take.close()
-        log.info("wrote take %s", take.path)
     bar.update(summary.frames, final=True)
-    if writer is not None:
-        writer.release()
-    return summary
 
 
 def _lookahead(text: str) -> int:
@@ -315,6 +430,16 @@ def _lookahead(text: str) -> int:
     if not 0 <= n <= MAX_LOOKAHEAD:
         raise argparse.ArgumentTypeError(f"expected 0..{MAX_LOOKAHEAD} frames, got {text!r}")
     return n
+
+
+def _fps(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        v = -1.0
+    if not (math.isfinite(v) and 1.0 <= v <= 1000.0):
+        raise argparse.ArgumentTypeError(f"expected 1..1000 frames per second, got {text!r}")
+    return v
 
 
 def _xy(text: str) -> tuple[int, int]:
@@ -331,12 +456,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, type=Path,
                         help="output folder (OUT/<stem>.jsonl per input), or a .jsonl file for one input")
     parser.add_argument("--annotate", action="store_true", help="also write an annotated video beside each jsonl")
-    parser.add_argument("--mode", choices=("markerless", "markers"), default="markerless",
-                        help="marker-less detectors, or colour stickers on brows and mouth (with --markers/--sample)")
+    parser.add_argument("--mode", choices=("markerless", "markers"), default=None,
+                        help="marker-less detectors, or colour stickers on brows and mouth (default: markers "
+                             "when --markers or --sample is given, else markerless)")
     parser.add_argument("--markers", default=None, metavar="PROFILE",
-                        help="marker profile: preset (blue/green/magenta/yellow) or a profile file")
+                        help="marker mode with this profile: preset (blue/green/magenta/yellow) or a profile "
+                             "file (marker mode without it or --sample: blue)")
     parser.add_argument("--sample", type=_xy, default=None, metavar="X,Y",
-                        help="marker mode: take the marker colour from this pixel of the first frame")
+                        help="marker mode with the colour of this pixel of the first (readable) frame")
+    parser.add_argument("--fps", type=_fps, default=None, metavar="FPS",
+                        help=f"frame rate of image-folder inputs (their 't'; default {DEFAULT_FOLDER_FPS:g}); "
+                             "videos use their own")
     parser.add_argument("--take", action="store_true",
                         help="also write the tracked frames as a take (<stem>.frtake beside the jsonl), "
                              "replayable with 'python -m server --source replay:TAKE'")
@@ -355,39 +485,77 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "measured shift in between (default 1: Haar on every frame)")
 
 
+def _resolve_mode(args: argparse.Namespace) -> str | None:
+    """Settle ``--mode`` against ``--markers`` / ``--sample`` (each implies marker mode); the
+    error text for a contradiction, else None."""
+    if args.sample is not None and args.markers is not None:
+        return "--sample and --markers both choose the marker colours: give one of them"
+    wants = "--sample" if args.sample is not None else "--markers" if args.markers is not None else None
+    if args.mode is None:
+        args.mode = "markers" if wants else "markerless"
+    elif args.mode == "markerless" and wants:
+        return f"{wants} is for marker mode, but --mode markerless was given"
+    return None
+
+
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     cv2.setNumThreads(1)
-    if args.sample is not None:
-        args.mode = "markers"
+    problem = _resolve_mode(args)
+    if problem is not None:
+        print(f"error: {problem}", file=sys.stderr)
+        return 2
     single = len(args.inputs) == 1
-    failed = 0
-    total = Summary()
+    if not single and args.out.suffix == ".jsonl" and not args.out.is_dir():
+        print(f"error: --out {args.out} names one .jsonl file, but there are {len(args.inputs)} inputs: "
+              f"give a folder", file=sys.stderr)
+        return 2
+    dests: dict[Path, Path] = {}
+    for inp in args.inputs:
+        dest = output_path(inp, args.out, single)
+        key = Path(dest).resolve()
+        if key in dests:
+            print(f"error: {dests[key]} and {inp} would both be written to {dest}: track them in separate "
+                  f"runs (or rename one)", file=sys.stderr)
+            return 2
+        dests[key] = inp
+    expect: tuple[str, ...] = ("brow", "mouth")
     try:
         TrackerConfig(mode=args.mode, markers=args.markers or "blue")
-        if args.mode == "markers" and args.sample is None:
-            from server.tracking.markers import load_profile
+        if args.mode == "markers":
+            from server.tracking.markers import ProfileError, load_profile, resolve_layout
 
-            load_profile(args.markers or "blue")
+            try:
+                points = (load_profile(args.markers or "blue").resolved_layout() if args.sample is None
+                          else resolve_layout("3+3+4")).points
+            except ProfileError as exc:
+                print(f"error: {exc}", file=sys.stderr)
+                return 2
+            expect = tuple(g for g, pre in (("brow", "brow_"), ("mouth", "mouth_"))
+                           if any(p.startswith(pre) for p in points))
     except (ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    progress = not args.quiet and sys.stderr.isatty()
+    failed = 0
+    total = Summary(markers=args.mode == "markers", expect=expect)
     for inp in args.inputs:
         dest = output_path(inp, args.out, single)
+        s = Summary(markers=args.mode == "markers", expect=expect)
         try:
-            s = track_one(inp, dest, args, progress=not args.quiet)
-        except InputError as exc:
+            track_one(inp, dest, args, progress, s)
+        except (InputError, OutputError) as exc:
             print(f"error: {exc}", file=sys.stderr)
             failed += 1
             continue
+        except KeyboardInterrupt:
+            print(f"\ninterrupted: {inp} not written ({s.frames} frames tracked)", file=sys.stderr)
+            return 130
         print(s.text(inp.name), file=sys.stderr)
-        total.frames += s.frames
-        total.faces += s.faces
-        total.bad_frames += s.bad_frames
-        total.seconds += s.seconds
-        total.offline = total.offline or s.offline
-        for k, v in s.stage_ms.items():
-            total.stage_ms[k] = total.stage_ms.get(k, 0.0) + v
+        warning = s.marker_warning()
+        if warning is not None:
+            print(f"warning: {inp.name}: {warning}", file=sys.stderr)
+        total.merge(s)
         print(f"wrote {dest}", file=sys.stderr)
     if len(args.inputs) > 1:
         print(total.text("total"), file=sys.stderr)

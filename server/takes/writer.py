@@ -194,7 +194,7 @@ class ResultTakeWriter:
 
     def __init__(self, path: str | os.PathLike[str], *, fps: float, source: str, width: int = 0,
                  height: int = 0, mode: str = "markerless", start_us: int | None = None,
-                 overwrite: bool = False, stream: int = 0) -> None:
+                 overwrite: bool = False, stream: int = 0, name: str = "") -> None:
         from server import __version__
 
         self.start_us = now_us() if start_us is None else int(start_us)
@@ -202,7 +202,7 @@ class ResultTakeWriter:
         self._header = TakeHeader(stream=stream, start_us=self.start_us, source=source[:512], mode=mode,
                                   width=max(0, min(65535, int(width))), height=max(0, min(65535, int(height))),
                                   fps=max(0.0, min(1000.0, float(fps))), server_version=__version__,
-                                  origin="track")
+                                  origin="track", name=name[:64])
         p = Path(path)
         try:
             p.parent.mkdir(parents=True, exist_ok=True)

@@ -106,14 +106,16 @@ class MarkerProfile(BaseModel):
             text = path.read_text(encoding="utf-8")
         except OSError as exc:
             raise ProfileError(f"cannot read marker profile {path}: {exc}") from exc
+        kind = "JSON" if path.suffix.lower() == ".json" else "TOML"
         try:
-            data = json.loads(text) if path.suffix.lower() == ".json" else tomllib.loads(text)
+            data = json.loads(text) if kind == "JSON" else tomllib.loads(text)
         except (json.JSONDecodeError, tomllib.TOMLDecodeError) as exc:
-            raise ProfileError(f"marker profile {path} is not valid {path.suffix[1:] or 'TOML'}: {exc}") from exc
+            other = "" if path.suffix.lower() in (".json", ".toml") else " (a profile is a .toml or .json file)"
+            raise ProfileError(f"marker profile {path} is not valid {kind}{other}: {exc}") from exc
         try:
             prof = cls.model_validate(data)
         except ValidationError as exc:
-            raise ProfileError(f"marker profile {path}: {exc}") from exc
+            raise ProfileError(f"marker profile {path}: {_first_problem(exc)}") from exc
         # a relative layout file is relative to the profile's folder
         if isinstance(prof.layout, str) and prof.layout.lower().endswith((".toml", ".json")):
             lp = Path(prof.layout)
@@ -121,6 +123,15 @@ class MarkerProfile(BaseModel):
                 prof = prof.model_copy(update={"layout": str((path.parent / lp).resolve())})
         prof.resolved_layout()
         return prof
+
+
+def _first_problem(exc: ValidationError) -> str:
+    """pydantic's first error in one line: ``colors.0.lo: lo must not exceed hi (and 1 more)``."""
+    errs = exc.errors()
+    where = ".".join(str(x) for x in errs[0].get("loc", ()))
+    msg = str(errs[0].get("msg", "invalid")).removeprefix("Value error, ")
+    more = f" (and {len(errs) - 1} more problem{'s' if len(errs) > 2 else ''})" if len(errs) > 1 else ""
+    return f"{where + ': ' if where else ''}{msg}{more}"
 
 
 def _toml_value(v: object) -> str:
