@@ -9,7 +9,10 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
+
+from server.cli import DefaultsHelpFormatter
 
 #: sub-command -> module in server.cli providing ``add_arguments(parser)`` and ``run(args) -> int``
 COMMANDS = {
@@ -19,9 +22,14 @@ COMMANDS = {
 }
 
 
+def _prog() -> str:
+    """How the user ran us: the ``facerelay`` console script or ``python -m server``."""
+    return "facerelay" if os.path.basename(sys.argv[0] or "") == "facerelay" else "python -m server"
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="python -m server",
+        prog=_prog(),
         description="FaceRelay: real-time facial motion capture from one webcam, "
         "served over WebSocket and UDP to any 3D application.",
         epilog="Run 'python -m server COMMAND --help' for a command's options. "
@@ -30,7 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (help_text, module_name) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text,
-                           formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                           formatter_class=DefaultsHelpFormatter)
         try:
             module = importlib.import_module(module_name)
         except ModuleNotFoundError as exc:

@@ -162,3 +162,23 @@ def test_f32str_is_shortest_and_exact() -> None:
         assert f32(float(s)) == f32(v)
         assert len(s) <= len(repr(f32(v)))
     assert f32str(0.1) == "0.1" and f32str(123.456) == "123.456"
+
+
+def test_export_to_a_folder_names_the_file_after_the_take(takes_dir: Path, tmp_path: Path,
+                                                          capsys: pytest.CaptureFixture[str]) -> None:
+    """QA: --out DIR failed with 'DIR.part: Is a directory'."""
+    code, _, err = run_cli(["export", str(takes_dir / "alpha.frtake"), "--format", "jsonl", "--out", str(tmp_path),
+                            "--no-progress"], capsys)
+    assert code == 0 and err == ""
+    assert len((tmp_path / "alpha.jsonl").read_text().splitlines()) == 40
+    assert not list(tmp_path.glob("*.part"))
+
+
+def test_help_shows_defaults_only_where_they_say_something(capsys: pytest.CaptureFixture[str]) -> None:
+    from server.__main__ import main
+
+    for cmd in (["track", "--help"], ["takes", "export", "--help"]):
+        with pytest.raises(SystemExit):
+            main(cmd)
+        text = capsys.readouterr().out
+        assert "(default: None)" not in text and "(default: False)" not in text and "(default: True)" not in text

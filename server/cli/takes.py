@@ -12,6 +12,7 @@ from typing import Any
 
 from protocol.codec import MAX_SERVER_MESSAGE, ProtocolError, decode
 from protocol.messages import Frame
+from server.cli import DefaultsHelpFormatter
 from server.takes.export import FORMATS, Progress, export
 from server.takes.format import KIND_FRAME, KIND_STATE, SUFFIX, TakeError
 from server.takes.reader import TakeReader
@@ -23,19 +24,20 @@ DEFAULT_DIR = os.environ.get("FACERELAY_TAKES", "takes")
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="takes_command", metavar="ACTION", required=True)
     p = sub.add_parser("list", help="list the takes in a directory",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                       formatter_class=DefaultsHelpFormatter)
     p.add_argument("dir", nargs="?", default=DEFAULT_DIR, help="directory of takes (env FACERELAY_TAKES)")
     p.add_argument("--json", action="store_true", help="one JSON object per take instead of a table")
     p = sub.add_parser("info", help="show a take's header and contents")
     p.add_argument("take", help=f"take file ({SUFFIX})")
     p.add_argument("--json", action="store_true", help="print JSON")
     p = sub.add_parser("export", help="export a take's frames as CSV or JSON Lines",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                       formatter_class=DefaultsHelpFormatter)
     p.add_argument("take", help=f"take file ({SUFFIX})")
     p.add_argument("--format", choices=FORMATS, required=True,
                    help="csv: one row per frame, one column per channel and point coordinate; "
                    "jsonl: the shape of the track command's output")
-    p.add_argument("--out", default="-", help="output file ('-' = standard output)")
+    p.add_argument("--out", default="-", help="output file, or a folder (then FOLDER/<take>.<format>); "
+                                              "'-' = standard output")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--progress", dest="progress", action="store_true", default=None,
                    help="show a progress bar on stderr (default: when stderr is a terminal)")
@@ -152,6 +154,8 @@ def _export(args: argparse.Namespace) -> int:
             n = _export_to(r, args.format, sys.stdout, progress)
         else:
             out = Path(args.out)
+            if out.is_dir():  # a folder: the take's name with the format's suffix in it
+                out = out / f"{path.stem}.{args.format}"
             part = out.with_name(out.name + ".part")
             try:
                 with open(part, "w", encoding="utf-8", newline="") as f:
