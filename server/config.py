@@ -3,7 +3,8 @@
 Values come from, highest priority first: the command line, the environment (``FACERELAY_*``,
 e.g. ``FACERELAY_WS_PORT=9000``), an optional TOML file (``--config FILE``, keys are the field
 names: ``ws_port = 9000``), and the defaults below.  Everything is validated at start-up;
-``settings_error_text`` turns a validation error into a message naming the option.
+``settings_error_text`` turns a validation error into a message naming the option and where its
+value came from (the command line, the environment variable, or the config file and key).
 
 The command-line options are generated from the model (``add_arguments``) so that ``--help``
 documents every field with its default, and there is one place to add an option.
@@ -13,9 +14,10 @@ from __future__ import annotations
 
 import argparse
 import ipaddress
+import os
 import tomllib
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Callable, Literal
 
 from pydantic import Field, SecretStr, ValidationError, field_validator, model_validator
 from pydantic_settings import (
@@ -199,16 +201,36 @@ def _option(name: str) -> str:
     return "--" + name.replace("_", "-")
 
 
-def settings_error_text(exc: ValidationError) -> str:
+def _env_name(field: str) -> str:
+    return f"{ENV_PREFIX}{field.upper()}"
+
+
+def value_origin(field: str, overrides: dict[str, Any], config_file: Path | None,
+                 config: dict[str, Any] | None) -> str:
+    """Where ``field``'s value came from, in the priority order of :func:`load_settings`."""
+    if field in overrides:
+        return f"{_option(field)} (command line)"
+    env = _env_name(field)
+    if any(key.upper() == env for key in os.environ):  # environment names are not case-sensitive
+        return f"{env} (environment variable for {_option(field)})"
+    if config is not None and field in config:
+        return f"config file {str(config_file)!r}, key {field!r}"
+    return f"{_option(field)} (env {env})"
+
+
+def settings_error_text(exc: ValidationError, origin: Callable[[str], str] | None = None) -> str:
+    """A readable message for ``exc``; ``origin(field)`` names where a field's bad value came from."""
     lines = []
     for err in exc.errors():
         loc = [str(p) for p in err.get("loc", ()) if p != "__root__"]
         msg = err.get("msg", "invalid").removeprefix("Value error, ")
         if loc:
             field = loc[0]
-            where = f"{_option(field)} (env {ENV_PREFIX}{field.upper()})"
+            where = origin(field) if origin is not None else f"{_option(field)} (env {_env_name(field)})"
             if err.get("type") == "extra_forbidden":
                 where = f"unknown setting {field!r}"
+                if origin is not None and origin(field).startswith("config file"):
+                    where += f" ({origin(field)})"
                 msg = "not an option of the server (check the config file for typos)"
             lines.append(f"{where}: {msg}")
         else:
@@ -223,13 +245,15 @@ def load_settings(overrides: dict[str, Any] | None = None, config_file: Path | s
     """
     overrides = dict(overrides or {})
     cls: type[ServerSettings] = ServerSettings
+    path: Path | None = None
+    config: dict[str, Any] | None = None
     if config_file is not None:
         path = Path(config_file)
         if not path.is_file():
             raise SettingsError(f"config file {str(path)!r} not found")
         try:
             with path.open("rb") as fh:
-                tomllib.load(fh)
+                config = tomllib.load(fh)
         except tomllib.TOMLDecodeError as exc:
             raise SettingsError(f"config file {str(path)!r} is not valid TOML: {exc}") from None
         cls = type(  # a subclass that also reads this TOML file
@@ -240,7 +264,8 @@ def load_settings(overrides: dict[str, Any] | None = None, config_file: Path | s
     try:
         return cls(**overrides)
     except ValidationError as exc:
-        raise SettingsError(settings_error_text(exc)) from None
+        raise SettingsError(settings_error_text(
+            exc, lambda field: value_origin(field, overrides, path, config))) from None
 
 
 # ---------------------------------------------------------------- command line

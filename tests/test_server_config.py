@@ -65,7 +65,7 @@ def test_clear_messages_for_bad_values(tmp_path: Path, monkeypatch: pytest.Monke
     with pytest.raises(SettingsError) as e:
         load_settings({"ws_port": 70000, "heartbeat": 0})
     text = str(e.value)
-    assert "--ws-port (env FACERELAY_WS_PORT)" in text and "--heartbeat" in text
+    assert "--ws-port (command line)" in text and "--heartbeat (command line)" in text
     monkeypatch.setenv("FACERELAY_UDP_TTL", "lots")
     with pytest.raises(SettingsError, match="--udp-ttl"):
         load_settings({})
@@ -81,3 +81,27 @@ def test_clear_messages_for_bad_values(tmp_path: Path, monkeypatch: pytest.Monke
         load_settings({}, tmp_path / "missing.toml")
     with pytest.raises(SystemExit):
         parse("--tracker", "magic")  # choices are enforced by the parser
+
+
+def test_a_bad_value_names_where_it_came_from(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Before: every bad value was reported as "--ws-port (env FACERELAY_WS_PORT)", also one from the
+    config file."""
+    cfg = tmp_path / "server.toml"
+    cfg.write_text('ws_port = "x"\nudp_port = 9002\n')
+    with pytest.raises(SettingsError) as e:
+        parse("--config", str(cfg))
+    text = str(e.value)
+    assert f"config file {str(cfg)!r}, key 'ws_port'" in text and "valid integer" in text
+    assert "FACERELAY_WS_PORT" not in text and "command line" not in text
+    with pytest.raises(SettingsError) as e:  # the command line wins over the file: its value is named
+        parse("--config", str(cfg), "--ws-port", "99999")
+    assert "--ws-port (command line)" in str(e.value) and "config file" not in str(e.value)
+    monkeypatch.setenv("FACERELAY_WS_PORT", "eighty")  # the environment wins over the file
+    with pytest.raises(SettingsError) as e:
+        parse("--config", str(cfg))
+    text = str(e.value)
+    assert "FACERELAY_WS_PORT (environment variable for --ws-port)" in text and "config file" not in text
+    monkeypatch.delenv("FACERELAY_WS_PORT")
+    cfg.write_text("ws_prot = 1\n")
+    with pytest.raises(SettingsError, match=r"unknown setting 'ws_prot' \(config file .*server.toml"):
+        parse("--config", str(cfg))

@@ -182,6 +182,16 @@ def test_bad_configuration_exits_2_with_clear_message(args: list[str], expect: s
     assert expect in r.stderr
 
 
+def test_bad_value_in_the_config_file_names_the_file_and_key(tmp_path: Path) -> None:
+    """Before: "--ws-port (env FACERELAY_WS_PORT): ..." for a value that came from the file."""
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text('ws_port = "x"\n')
+    r = subprocess.run([sys.executable, "-m", "server", "--config", str(cfg)], cwd=ROOT, env=_env(),
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2, r.stderr
+    assert f"config file {str(cfg)!r}, key 'ws_port'" in r.stderr and "FACERELAY_WS_PORT" not in r.stderr
+
+
 def test_port_in_use_exits_2() -> None:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
