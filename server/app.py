@@ -22,7 +22,7 @@ from typing import Any
 from server.capture import Captured, CaptureThread
 from server.config import ServerSettings
 from server.hub.engine import TrackerFactory, TrackingEngine, make_tracker_factory
-from server.hub.hub import Hub
+from server.hub.hub import Hub, status_counts_text
 from server.hub.preview import PreviewEncoder
 from server.hub.recorder import Recorder, StreamDescription, recorder_factory
 from server.sources.base import Source, SourceError
@@ -315,7 +315,7 @@ class Server:
         return (f"status: {s['source']} {s['fps']:.1f} fps | track {s['track_ms']:.1f} ms | {s['state']} | "
                 f"clients ws {s['clients']['ws']} udp {s['clients']['udp']} | dropped capture "
                 f"{s['dropped']['capture']} ws {s['dropped']['ws']} udp {s['dropped']['udp']} | "
-                f"errors {s['errors']}")
+                f"errors {s['errors']}" + status_counts_text(s))
 
     # ------------------------------------------------------------------ stop
     async def serve_until(self, stop: asyncio.Event) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import logging
 import time
 from typing import Any
 
@@ -263,3 +264,81 @@ def test_rate_tables_forget_idle_addresses() -> None:
         table.allow(("127.0.0.2", i), now=3.0)
     assert len(table) == 100
 
+
+
+# ---- reporting: refusals and invalid datagrams in the status and the log; answers too big ----
+
+def freeze_logs(server: Any, t: float = 1000.0) -> None:
+    """Every log limiter on one frozen clock (one window: what is summarised does not depend on timing)."""
+    for part in (server.hub, server.ws, server.udp):
+        part.log_clock = lambda: t
+
+
+def test_refusals_and_invalid_datagrams_are_in_the_status_and_logged(caplog: Any) -> None:
+    """Before: rejected / rate_limited / full / errors_suppressed were in no status, and the refusals
+    and invalid datagrams in no log."""
+    caplog.set_level(logging.INFO, logger="server")
+
+    async def main() -> None:
+        async with running_server(source=FakeSource(), tracker=FakeTracker(), udp_max_subscribers=1,
+                                  udp_subscribe_rate=1, udp_subscribe_burst=2) as server:
+            freeze_logs(server)
+            a, b = await client(server), await client(server)
+            for _ in range(4):
+                a.send(b"\xc1\xc1")  # not msgpack
+            a.send(pk({"v": V, "type": "subscribe", "client": 5}))  # a field of the wrong type
+            for _ in range(4):
+                await a.until(lambda m: m["type"] == "error" and m["code"] == "malformed")
+            await a.until(lambda m: m["type"] == "error" and m["code"] == "bad_message")
+            a.send(SUB)
+            await a.until(lambda m: m["type"] == "hello")
+            b.send(SUB)  # beyond --udp-max-subscribers
+            await b.until(lambda m: m["type"] == "error" and "maximum" in m["message"])
+            for _ in range(30):  # a subscribe flood
+                a.send(SUB)
+            await a.until(lambda m: m["type"] == "error" and m["code"] == "rate_limited")
+            await a.quiet(0.2)
+            stats = server.udp.stats
+            a.send({"v": V, "type": "control", "id": 5, "op": "get_status"})
+            ack = await a.until(lambda m: m["type"] == "ack" and m["id"] == 5)
+            for st in (ack["result"], server.hub.status()):
+                assert st["refused"]["udp_max_subscribers"] == 1
+                assert st["refused"]["udp_rate_limited"] == stats["rate_limited"] >= 20
+                assert st["client_errors"]["udp"] == {"malformed": 4, "bad_message": 1}
+                assert st["client_errors"]["udp_rejected"] == 5
+                assert st["dropped"]["udp_error_replies"] == stats["errors_suppressed"] > 0
+            line = server.status_line()
+            assert "refused udp_max_subscribers 1, udp_rate_limited" in line
+            assert "client errors udp (bad_message 1, malformed 4), udp_rejected 5" in line
+    run(main())
+    full = [m for m in caplog.messages if m.startswith("refused UDP subscriber")]
+    assert len(full) == 1 and "--udp-max-subscribers" in full[0]
+    limited = [m for m in caplog.messages if "rate-limited" in m]
+    assert len(limited) == 2 and limited[1].startswith("UDP subscribe datagrams rate-limited")  # + its count
+    invalid = [m for m in caplog.messages if m.startswith("invalid datagram from")]
+    assert len(invalid) == 5 and "malformed" in invalid[0] and "bad_message" in invalid[4]
+
+
+def test_answer_too_big_for_a_datagram_says_the_operation_ran() -> None:
+    """Before: get_status with 16 marker colours came back as ``failed`` although the operation ran."""
+    colors = [{"name": f"sticker_{i:02d}", "lo": [i * 10, 100, 100], "hi": [i * 10 + 5, 255, 255]} for i in range(16)]
+
+    async def main() -> None:
+        async with running_server(source=FakeSource(), tracker=FakeTracker()) as server:
+            c = await client(server)
+            c.send({"v": V, "type": "control", "id": 1, "op": "set_markers", "args": {"colors": colors}})
+            ack = await c.until(lambda m: m["type"] in ("ack", "error") and m["id"] == 1)
+            assert ack["type"] == "ack" and ack["result"] == {"colors": 16}
+            req = {"v": V, "type": "control", "id": 2, "op": "get_status"}
+            c.send(req)
+            err = await c.until(lambda m: m["type"] in ("ack", "error") and m["id"] == 2)
+            assert err["type"] == "error" and err["code"] == "too_large" and err["fatal"] is False
+            assert "get_status ran" in err["message"] and "1200-byte datagram" in err["message"]
+            assert "WebSocket" in err["message"]
+            c.send(req)  # a retry gets the same answer
+            again = await c.until(lambda m: m["type"] in ("ack", "error") and m["id"] == 2)
+            assert again == err
+            assert max(c.sizes) <= 1200
+            st = server.hub.status()
+            assert st["dropped"]["udp_answers_too_large"] == 1 and len(st["markers"]["colors"]) == 16
+    run(main())

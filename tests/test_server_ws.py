@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import logging
 import socket
 import time
 import urllib.request
@@ -12,7 +13,7 @@ import cv2
 import numpy as np
 import pytest
 import websockets
-from websockets.exceptions import ConnectionClosed
+from websockets.exceptions import ConnectionClosed, InvalidStatus
 
 from protocol.codec import decode
 from protocol.names import CHANNEL_NAMES, POINT_NAMES
@@ -410,4 +411,223 @@ def test_set_option_with_the_real_tracker() -> None:
             e = await ctl(2, "set_option", name="no_such_option", value=1)
             assert e["type"] == "error" and e["code"] == "bad_request" and "valid options" in e["message"]
             await ws.close()
+    run(main())
+
+
+# ---- reporting: every drop / refusal / client error is in the status and the log, without floods ----
+
+def freeze_logs(server: Any, t: float = 1000.0) -> None:
+    """Every log limiter of the server on one frozen clock: one window, so what is logged one by one
+    and what is summarised does not depend on timing (the summaries come at disconnect / shutdown)."""
+    for part in (server.hub, server.ws, server.udp):
+        part.log_clock = lambda: t
+
+
+async def control(ws: Any, i: int, op: str, **args: Any) -> dict[str, Any]:
+    await ws.send(pk({"v": V, "type": "control", "id": i, "op": op, "args": args}))
+    return await recv_until(ws, lambda m: m["type"] in ("ack", "error") and m.get("id") == i)
+
+
+async def status_json(server: Any) -> dict[str, Any]:
+    import json
+
+    def get() -> dict[str, Any]:
+        with urllib.request.urlopen(f"http://127.0.0.1:{server.ws_port}/status.json", timeout=5) as r:
+            return json.loads(r.read())
+    return await asyncio.get_running_loop().run_in_executor(None, get)
+
+
+def logged(caplog: Any, text: str) -> list[str]:
+    return [m for m in caplog.messages if text in m]
+
+
+def starting(caplog: Any, text: str) -> list[str]:
+    return [m for m in caplog.messages if m.startswith(text)]
+
+
+def test_refused_connections_are_in_the_status_and_logged_once_with_a_count(caplog: Any) -> None:
+    """Before: the 503 beyond --ws-max-clients was counted (``rejected``) but in no status and no log."""
+    caplog.set_level(logging.DEBUG, logger="server")
+
+    async def main() -> None:
+        async with running_server(source=FakeSource(), tracker=FakeTracker(), ws_max_clients=1) as server:
+            freeze_logs(server)
+            ws, _ = await subscribed(server)
+            assert " | refused" not in server.status_line()  # nothing refused yet: not mentioned
+            for _ in range(3):
+                with pytest.raises(InvalidStatus) as refused:
+                    await websockets.connect(url(server), open_timeout=5)
+                assert refused.value.response.status_code == 503
+            ack = await control(ws, 1, "get_status")
+            for st in (ack["result"], await status_json(server), server.hub.status()):
+                assert st["refused"]["ws_max_clients"] == 3
+                assert st["dropped"]["capture"] >= 0 and "ws" in st["dropped"]  # the old fields stay
+            assert "refused ws_max_clients 3" in server.status_line()
+            await ws.close()
+    run(main())
+    lines = logged(caplog, "refused a WebSocket connection")
+    assert len(lines) == 1 and "--ws-max-clients" in lines[0]
+    assert logged(caplog, "WebSocket connections refused (503, --ws-max-clients): 2 more")
+
+
+def test_client_protocol_errors_logged_first_then_counted(caplog: Any) -> None:
+    """Before: invalid messages left no log trace until the 100-in-a-row disconnect."""
+    caplog.set_level(logging.DEBUG, logger="server")
+
+    async def main() -> None:
+        async with running_server(source=FakeSource(), tracker=FakeTracker()) as server:
+            freeze_logs(server)
+            ws, _ = await subscribed(server, client="sloppy")
+            for data in ["text", b"\xc1", b"\xc1", pk({"v": V, "type": "dance"}), "more text"]:
+                await ws.send(data)
+                await recv_until(ws, lambda m: m["type"] == "error")
+            assert len(logged(caplog, "sent an invalid message")) == 1  # the first one, at once
+            other, _ = await subscribed(server, client="other")
+            await other.send(b"\xc1")
+            await recv_until(other, lambda m: m["type"] == "error")
+            st = server.hub.status()
+            assert st["client_errors"]["ws"] == {"malformed": 5, "unknown_type": 1}
+            assert (await status_json(server))["client_errors"]["ws"] == {"malformed": 5, "unknown_type": 1}
+            assert "client errors ws (malformed 5, unknown_type 1)" in server.status_line()
+            await ws.close()
+            await other.close()
+    run(main())
+    first = logged(caplog, "sent an invalid message")
+    assert len(first) == 2 and "(sloppy)" in first[0] and "malformed" in first[0] and "(other)" in first[1]
+    (later,) = logged(caplog, "invalid messages: ")  # the rest of the first client's, at its disconnect
+    assert "(sloppy)" in later and "4 more" in later and "malformed 3" in later and "unknown_type 1" in later
+
+
+def test_read_only_control_at_debug_state_changes_at_info_errors_counted(caplog: Any) -> None:
+    """Before: every get_status (the preview page polls every 2 s) was an INFO line."""
+    caplog.set_level(logging.DEBUG, logger="server")
+
+    async def main() -> None:
+        async with running_server(source=FakeSource(), tracker=FakeTracker()) as server:
+            freeze_logs(server)
+            ws, _ = await subscribed(server)
+            for i in range(3):
+                assert (await control(ws, i, "get_status"))["type"] == "ack"
+            assert (await control(ws, 10, "calibrate_neutral", frames=3))["type"] == "ack"
+            assert (await control(ws, 11, "teleport"))["code"] == "unknown_op"  # refused by the decoder
+            assert (await control(ws, 12, "set_mode", mode="telepathy"))["code"] == "bad_request"
+            assert (await control(ws, 13, "record_stop"))["code"] == "failed"
+            st = (await control(ws, 14, "get_status"))["result"]
+            assert st["client_errors"]["control"] == {"bad_request": 1, "failed": 1}
+            assert st["client_errors"]["ws"] == {"unknown_op": 1}
+            await ws.close()
+    run(main())
+    records = [r for r in caplog.records if r.getMessage().startswith("control ")]
+    status = [r for r in records if r.getMessage().startswith("control get_status")]
+    assert len(status) == 4 and {r.levelno for r in status} == {logging.DEBUG}
+    (calibrate,) = [r for r in records if r.getMessage().startswith("control calibrate_neutral")]
+    assert calibrate.levelno == logging.INFO
+    errors = [r.getMessage() for r in records if "-> error" in r.getMessage()]
+    assert len(errors) == 2 and "set_mode" in errors[0] and "bad_request" in errors[0] and "failed" in errors[1]
+    assert len(logged(caplog, "sent an invalid message: unknown_op")) == 1
+
+
+def test_connection_churn_is_summarised(caplog: Any) -> None:
+    """Before: every subscribe and unsubscribe was an INFO line (a 10-connection flood wrote 40,000)."""
+    caplog.set_level(logging.INFO, logger="server")
+
+    async def main() -> None:
+        async with running_server(source=FakeSource(), tracker=FakeTracker()) as server:
+            freeze_logs(server)
+            for _ in range(25):
+                ws, _ = await subscribed(server)
+                await recv_until(ws, lambda m: m["type"] == "state")
+                await ws.close()
+            await asyncio.wait_for(_until(lambda: server.hub.count("ws") == 0), 10)
+    run(main())
+    assert len(starting(caplog, "subscribed: ws:")) == 10
+    assert len(starting(caplog, "unsubscribed: ws:")) == 10
+    assert starting(caplog, "subscribed: 15 more") == ["subscribed: 15 more in the last 0 s (ws 15)"]
+    assert starting(caplog, "unsubscribed: 15 more") == ["unsubscribed: 15 more in the last 0 s (ws 15)"]
+
+
+async def _until(pred: Any) -> None:
+    while not pred():
+        await asyncio.sleep(0.02)
+
+
+async def _raw_http(port: int, request: bytes) -> bytes:
+    r, w = await asyncio.open_connection("127.0.0.1", port)
+    w.write(request)
+    await w.drain()
+    data = await asyncio.wait_for(r.read(), 10)  # the server closes after its answer
+    w.close()
+    return data
+
+
+def test_non_get_requests_get_405_with_allow(caplog: Any) -> None:
+    """Before: a POST (with a body) was closed without any response; a PUT got the page."""
+    caplog.set_level(logging.INFO, logger="server")
+
+    async def main() -> None:
+        async with running_server(source=FakeSource(), tracker=FakeTracker()) as server:
+            freeze_logs(server)
+            for request in (b"POST / HTTP/1.1\r\nHost: x\r\nContent-Length: 5\r\n\r\nhello",
+                            b"POST /status.json HTTP/1.1\r\nHost: x\r\nTransfer-Encoding: chunked\r\n\r\n0\r\n\r\n",
+                            b"PUT /index.html HTTP/1.1\r\nHost: x\r\nContent-Length: 0\r\n\r\n",
+                            b"DELETE / HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n\r\n"):
+                answer = await _raw_http(server.ws_port, request)
+                head = answer.split(b"\r\n\r\n", 1)[0].decode()
+                assert head.startswith("HTTP/1.1 405 Method Not Allowed"), (request, answer)
+                assert "\r\nAllow: GET" in head, head
+            assert (await status_json(server))["refused"]["http_method"] == 4  # GET still works
+            ws, _ = await subscribed(server)  # and so does the WebSocket
+            await recv_until(ws, lambda m: m["type"] == "frame")
+            await ws.close()
+    run(main())
+    assert len(logged(caplog, "refused an HTTP POST request")) == 1
+    assert logged(caplog, "HTTP requests refused (405, not GET): 3 more")
+
+
+def test_preview_and_frame_drops_of_gone_subscribers_counted_once() -> None:
+    """preview_dropped was in no status; a client that unsubscribed and subscribed again had its
+    skipped frames added to the totals twice."""
+    from server.hub.subscriber import Subscriber
+
+    class Quiet(Subscriber):
+        transport = "ws"
+
+        def offer_frame(self, data: bytes) -> None:
+            pass
+
+        def send(self, data: bytes) -> None:
+            pass
+
+    async def main() -> None:
+        async with running_server(source=FakeSource(), tracker=FakeTracker()) as server:
+            hub = server.hub
+            sub = Quiet("quiet")
+            hub.add(sub)
+            sub.dropped, sub.preview_dropped = 2, 3
+            assert (hub.status()["dropped"]["ws"], hub.status()["dropped"]["preview"]) == (2, 3)
+            hub.remove(sub)
+            assert (hub.status()["dropped"]["ws"], hub.status()["dropped"]["preview"]) == (2, 3)
+            hub.add(sub)  # the same client subscribes again
+            sub.dropped, sub.preview_dropped = 5, 4
+            assert (hub.status()["dropped"]["ws"], hub.status()["dropped"]["preview"]) == (5, 4)
+            hub.remove(sub)
+            assert (hub.status()["dropped"]["ws"], hub.status()["dropped"]["preview"]) == (5, 4)
+            hub.stats.udp_oversize = 2
+            st = await status_json(server)
+            assert st["dropped"]["udp_oversize"] == 2 and st["dropped"]["preview"] == 4
+            assert "also dropped udp_oversize 2, preview 4" in server.status_line()
+    run(main())
+
+
+def test_status_has_every_counter_even_when_zero() -> None:
+    async def main() -> None:
+        async with running_server(source=FakeSource(), tracker=FakeTracker()) as server:
+            st = await status_json(server)
+            assert {"capture", "ws", "udp", "udp_oversize", "preview", "ws_too_slow", "udp_error_replies",
+                    "udp_answers_too_large"} <= set(st["dropped"])
+            assert st["refused"] == {"ws_max_clients": 0, "ws_unauthorized": 0, "http_method": 0,
+                                     "udp_max_subscribers": 0, "udp_rate_limited": 0, "udp_unauthorized": 0}
+            assert st["client_errors"] == {"ws": {}, "udp": {}, "control": {}, "udp_rejected": 0,
+                                           "http_not_found": 0}
+            assert server.status_line().endswith(f"errors {st['errors']}")  # zeros are not mentioned
     run(main())

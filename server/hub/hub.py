@@ -26,6 +26,7 @@ from protocol.messages import Ack, Control, Error, Hello, Message, Preview, Stat
 from protocol.names import ARKIT_MAP, CHANNEL_NAMES, MODES, POINT_NAMES
 
 from server import __version__
+from server.logutil import LogLimiter
 from server.tracking.result import TrackResult
 
 from .convert import result_to_frame
@@ -44,6 +45,14 @@ U32 = 0xFFFFFFFF
 MAX_UDP = 1200
 #: source images kept for ``sample_marker {seq}`` (the last frames sent as previews)
 PREVIEW_IMAGES_KEPT = 8
+#: control operations that change nothing: logged at DEBUG (the preview page polls get_status)
+READ_ONLY_OPS = frozenset({"get_status", "sample_marker"})
+#: routine events (subscribe, unsubscribe, control errors) logged one by one per 10 s before the
+#: rest are summarised ("subscribed: 57 more in the last 10 s")
+LOG_INTERVAL = 10.0
+LOG_BURST = 10
+#: how often the transports' housekeeping (log summaries) runs from ``tick``
+HOUSEKEEPING_S = 1.0
 
 
 class BadRequest(ValueError):
@@ -65,6 +74,32 @@ def clip(text: str, max_bytes: int) -> str:
 def pack(wire: dict[str, Any]) -> bytes:
     """Encode a wire map exactly as protocol.codec.encode does."""
     return msgpack.packb(wire, use_bin_type=True, use_single_float=True)
+
+
+def status_counts_text(status: dict[str, Any]) -> str:
+    """The non-zero drop / refusal / client-error counters of ``status`` for the status log line.
+
+    E.g. `` | also dropped preview 12 | refused ws_max_clients 3 | client errors ws (malformed 2), udp_rejected 4``;
+    empty when all are zero.  (``dropped`` capture/ws/udp are in the status line already.)
+    """
+    parts = []
+    dropped = [f"{k} {v}" for k, v in status.get("dropped", {}).items() if k not in ("capture", "ws", "udp") and v]
+    if dropped:
+        parts.append("also dropped " + ", ".join(dropped))
+    refused = [f"{k} {v}" for k, v in status.get("refused", {}).items() if v]
+    if refused:
+        parts.append("refused " + ", ".join(refused))
+    errors: list[str] = []
+    for k, v in status.get("client_errors", {}).items():
+        if isinstance(v, dict):
+            counts = ", ".join(f"{code} {n}" for code, n in sorted(v.items()) if n)
+            if counts:
+                errors.append(f"{k} ({counts})")
+        elif v:
+            errors.append(f"{k} {v}")
+    if errors:
+        parts.append("client errors " + ", ".join(errors))
+    return "".join(" | " + p for p in parts)
 
 
 @dataclass
@@ -141,8 +176,13 @@ class HubStats:
     frames: int = 0
     encode_errors: int = 0
     track_errors: int = 0
+    #: frames too big for a datagram (sent to no UDP subscriber; each one's skip also counts in its ``dropped``)
     udp_oversize: int = 0
     previews: int = 0
+    #: preview images skipped by subscribers that are gone (the live ones count their own)
+    preview_dropped_gone: int = 0
+    #: control requests answered with an error, by code
+    control_errors: dict[str, int] = field(default_factory=dict)
     #: time to encode one frame and hand it to every subscriber (ms, smoothed) and the worst seen
     fanout_ms: float = 0.0
     fanout_max_ms: float = 0.0
@@ -197,6 +237,16 @@ class Hub:
         #: ``record_start`` are still published after it
         self._record_since_us = 0
         self._listeners: list[Callable[[str], None]] = []
+        #: transports add their counters to ``status()`` (each gets the status map to fill in)
+        self._status_providers: list[Callable[[dict[str, Any]], None]] = []
+        #: called from ``tick`` about once a second (the transports' log summaries)
+        self._housekeeping: list[Callable[[], None]] = []
+        self._last_housekeeping = 0.0
+        #: the log limiter's clock (tests replace it)
+        self.log_clock = time.monotonic
+        self._log = LogLimiter(log, interval=LOG_INTERVAL, burst=LOG_BURST, clock=lambda: self.log_clock(), labels={
+            "control_error": "control requests answered with an error",
+            "udp_oversize": "frames too big for a UDP datagram (not sent over UDP)"})
         self._ops: dict[str, Callable[[dict[str, Any], Peer], Awaitable[dict[str, Any]]]] = {
             "set_option": self._op_set_option,
             "calibrate_neutral": self._op_calibrate,
@@ -215,21 +265,30 @@ class Hub:
         if old is not None and old is not sub:
             self.remove(old)
         self.subscribers[sub.key] = sub
-        log.info("subscribed: %s (%d %s subscribers)", sub.describe(), self.count(sub.transport), sub.transport)
+        self._log.log("subscribed", "subscribed: %s (%d %s subscribers)", sub.describe(), self.count(sub.transport),
+                      sub.transport, detail=sub.transport)
         self.send_state(sub)
 
     def remove(self, sub: Subscriber) -> None:
         if self.subscribers.get(sub.key) is sub:
             del self.subscribers[sub.key]
-            self.stats.dropped_gone[sub.transport] = self.stats.dropped_gone.get(sub.transport, 0) + sub.dropped
-            log.info("unsubscribed: %s (skipped %d frames)", sub.describe(), sub.dropped)
+            st = self.stats
+            st.dropped_gone[sub.transport] = st.dropped_gone.get(sub.transport, 0) + sub.dropped - sub.dropped_banked
+            st.preview_dropped_gone += sub.preview_dropped - sub.preview_dropped_banked
+            sub.dropped_banked, sub.preview_dropped_banked = sub.dropped, sub.preview_dropped
+            self._log.log("unsubscribed", "unsubscribed: %s (skipped %d frames)", sub.describe(), sub.dropped,
+                          detail=sub.transport)
 
     def count(self, transport: str) -> int:
         return sum(1 for s in self.subscribers.values() if s.transport == transport)
 
     def dropped_total(self, transport: str) -> int:
-        live = sum(s.dropped for s in self.subscribers.values() if s.transport == transport)
+        live = sum(s.dropped - s.dropped_banked for s in self.subscribers.values() if s.transport == transport)
         return live + self.stats.dropped_gone.get(transport, 0)
+
+    def preview_dropped_total(self) -> int:
+        live = sum(s.preview_dropped - s.preview_dropped_banked for s in self.subscribers.values())
+        return live + self.stats.preview_dropped_gone
 
     # ------------------------------------------------------------------ hello / state
     def stream_info(self, max_source: int = 512) -> StreamInfo:
@@ -375,6 +434,9 @@ class Hub:
         fits_udp = len(data) <= MAX_UDP
         if not fits_udp:
             self.stats.udp_oversize += 1
+            self._log.log("udp_oversize", "frame %d encodes to %d bytes, more than a %d-byte datagram: "
+                          "not sent to UDP subscribers (counted in their dropped)", seq, len(data), MAX_UDP,
+                          level=logging.WARNING)
         for sub in self.subscribers.values():
             if sub.streams is not None and 0 not in sub.streams:
                 continue
@@ -465,11 +527,35 @@ class Hub:
                 if wire is None:
                     wire = self._state_wire()
                 self.send_state(sub, wire)
+        if now - self._last_housekeeping >= HOUSEKEEPING_S:
+            self._last_housekeeping = now
+            self.housekeeping()
+
+    def housekeeping(self) -> None:
+        """Write the log summaries that are due (the hub's and the transports')."""
+        self._log.flush()
+        for fn in self._housekeeping:
+            try:
+                fn()
+            except Exception:
+                log.exception("housekeeping failed")
+
+    def flush_logs(self) -> None:
+        """Write every count not logged yet (at shutdown)."""
+        self._log.flush(force=True)
+
+    def add_housekeeping(self, fn: Callable[[], None]) -> None:
+        self._housekeeping.append(fn)
+
+    def add_status_provider(self, fn: Callable[[dict[str, Any]], None]) -> None:
+        """``fn(status)`` fills in a transport's counters (``dropped``, ``refused``, ``client_errors``)."""
+        self._status_providers.append(fn)
 
     async def shutdown(self, text: str = "server shutting down") -> None:
         """Send the closing state to everyone (the last message); stop accepting control."""
         if self.closing:
             return
+        self.flush_logs()
         self._set_state("closing", text)
         self.closing = True
         for task in list(self._tasks):
@@ -482,8 +568,14 @@ class Hub:
 
     # ------------------------------------------------------------------ status
     def status(self) -> dict[str, Any]:
+        """The server status (``get_status``, ``/status.json``, the periodic status line).
+
+        ``dropped``: what was not sent (frames skipped per transport, previews, ...); ``refused``:
+        connections and subscriptions turned away (caps, rate limits, tokens); ``client_errors``:
+        invalid input from clients, by transport and error code (docs/server.md, "Status").
+        """
         capture = self.capture
-        return {
+        status: dict[str, Any] = {
             "server_version": __version__,
             "session": self.session,
             "uptime": round(time.monotonic() - self.started, 1),
@@ -504,12 +596,38 @@ class Hub:
                 "capture": capture.dropped if capture is not None else 0,
                 "ws": self.dropped_total("ws"),
                 "udp": self.dropped_total("udp"),
+                "udp_oversize": self.stats.udp_oversize,
+                "preview": self.preview_dropped_total(),
+                "ws_too_slow": 0,
+                "udp_error_replies": 0,
+                "udp_answers_too_large": 0,
+            },
+            "refused": {
+                "ws_max_clients": 0,
+                "ws_unauthorized": 0,
+                "http_method": 0,
+                "udp_max_subscribers": 0,
+                "udp_rate_limited": 0,
+                "udp_unauthorized": 0,
+            },
+            "client_errors": {
+                "ws": {},
+                "udp": {},
+                "control": dict(self.stats.control_errors),
+                "udp_rejected": 0,
+                "http_not_found": 0,
             },
             "errors": self.stats.track_errors + self.stats.encode_errors,
             "tasks": len(asyncio.all_tasks()),
             "recording": bool(self.recorder is not None and self.recorder.recording),
             "markers": self._markers_status(),
         }
+        for provide in self._status_providers:
+            try:
+                provide(status)
+            except Exception:
+                log.exception("a status provider failed")
+        return status
 
     def _current_profile(self) -> Any:
         """The active marker profile (loaded from ``--markers`` on first use); None if unavailable."""
@@ -540,7 +658,20 @@ class Hub:
         return token is not None and hmac.compare_digest(token.encode(), expected.encode())
 
     async def control(self, msg: Control, peer: Peer) -> Message:
-        """Answer one control request with an Ack or an Error (never raises)."""
+        """Answer one control request with an Ack or an Error (never raises).
+
+        Read-only operations are logged at DEBUG, the others at INFO; errors are counted by code
+        (status ``client_errors.control``) and logged, at most 10 lines per 10 s.
+        """
+        answer = await self._control(msg, peer)
+        if isinstance(answer, Error) and answer.code != "shutting_down":
+            errors = self.stats.control_errors
+            errors[answer.code] = errors.get(answer.code, 0) + 1
+            self._log.log("control_error", "control %s from %s:%s -> error %s: %s", msg.op[:32], peer.transport,
+                          peer.key, answer.code, answer.message, detail=answer.code)
+        return answer
+
+    async def _control(self, msg: Control, peer: Peer) -> Message:
         if self.closing:
             return Error(code="shutting_down", message="the server is shutting down", id=msg.id)
         if self.settings.control_token_required and not self.token_ok(msg.token):
@@ -561,7 +692,8 @@ class Hub:
         except Exception as exc:
             log.exception("control %s failed", msg.op)
             return Error(code="failed", message=f"{msg.op}: {type(exc).__name__}: {exc}"[:512], id=msg.id)
-        log.info("control %s from %s:%s -> %s", msg.op, peer.transport, peer.key, result if msg.op != "get_status" else "status")
+        log.log(logging.DEBUG if msg.op in READ_ONLY_OPS else logging.INFO, "control %s from %s:%s -> %s", msg.op,
+                peer.transport, peer.key, result if msg.op != "get_status" else "status")
         return Ack(id=msg.id, op=msg.op, result=result)
 
     async def _op_set_option(self, args: dict[str, Any], peer: Peer) -> dict[str, Any]:

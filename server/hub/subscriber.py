@@ -23,6 +23,12 @@ class Subscriber:
         self.streams = streams
         self.dropped = 0
         self.frames_sent = 0
+        #: preview images skipped because the client could not take them (WebSocket only)
+        self.preview_dropped = 0
+        #: the part of ``dropped`` / ``preview_dropped`` already added to the hub's totals of gone
+        #: subscribers (a WebSocket client may unsubscribe and subscribe again)
+        self.dropped_banked = 0
+        self.preview_dropped_banked = 0
         self.last_state = 0.0
         self.created = time.monotonic()
         # preview (WebSocket only)

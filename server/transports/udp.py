@@ -7,7 +7,10 @@
   and per IP; error replies are rate-limited too (no amplification); the subscriber count is
   capped; all per-address tables are bounded (LRU).
 - ``control`` is answered by datagram and idempotent per (address, id): a retry of a request
-  gets the first answer again (or nothing while the first is still running).
+  gets the first answer again (or nothing while the first is still running).  An answer too big
+  for a datagram is replaced by ``error too_large`` saying that the operation ran.
+- Everything refused or rejected is counted (``hub.status()``) and logged without flooding: at
+  most one line per 10 s per kind of refusal, invalid datagrams 10 lines per 10 s, with counts.
 """
 
 from __future__ import annotations
@@ -15,14 +18,15 @@ from __future__ import annotations
 import asyncio
 import logging
 import time
-from collections import OrderedDict
+from collections import Counter, OrderedDict
 from typing import TYPE_CHECKING, Any
 
 from protocol.codec import MAX_DATAGRAM, ProtocolError, VersionError, decode, encode
-from protocol.messages import Control, Error, Message, Subscribe, Unsubscribe
+from protocol.messages import Ack, Control, Error, Message, Subscribe, Unsubscribe
 
 from server.hub.hub import Hub, Peer
 from server.hub.subscriber import Subscriber
+from server.logutil import LogLimiter
 
 if TYPE_CHECKING:
     from server.config import ServerSettings
@@ -109,7 +113,8 @@ class UdpSubscriber(Subscriber):
 
     def poll(self, now: float) -> bool:
         if now >= self.expires:
-            log.info("UDP subscription %s expired (not renewed for %g s)", self.describe(), self.owner.settings.udp_ttl)
+            self.owner.event_log.log("expired", "UDP subscription %s expired (not renewed for %g s)", self.describe(),
+                                     self.owner.settings.udp_ttl)
             self.owner.subscribers.pop(self.addr, None)
             return False
         return True
@@ -128,8 +133,49 @@ class UdpTransport(asyncio.DatagramProtocol):
         self._control: OrderedDict[tuple[Addr, int], tuple[float, bytes | None]] = OrderedDict()
         self._tasks: set[asyncio.Task[Any]] = set()
         self.port = 0
-        self.stats = {"received": 0, "rejected": 0, "rate_limited": 0, "full": 0, "errors_suppressed": 0}
+        self.stats = {"received": 0, "rejected": 0, "rate_limited": 0, "full": 0, "errors_suppressed": 0,
+                      "unauthorized": 0, "answers_too_large": 0}
+        #: invalid datagrams, by the error code they got (or would have got: replies are rate-limited)
+        self.client_errors: Counter[str] = Counter()
         self._started = now
+        self.refusal_log = LogLimiter(log, level=logging.WARNING, labels={
+            "full": "UDP subscribers refused (--udp-max-subscribers)",
+            "rate_limited": "UDP subscribe datagrams rate-limited (--udp-subscribe-rate)",
+            "unauthorized": "UDP subscribers refused (no or wrong token)",
+            "answer_too_large": "UDP control answers too big for a datagram"})
+        self.error_log = LogLimiter(log, burst=10, labels={"invalid": "invalid UDP datagrams",
+                                                          "reported": "errors reported by UDP clients"})
+        self.event_log = LogLimiter(log, burst=10, labels={"expired": "UDP subscriptions expired"})
+        #: the log limiters' clock (tests replace it)
+        self.log_clock = time.monotonic
+        for limiter in self._limiters():
+            limiter.clock = lambda: self.log_clock()
+        hub.add_status_provider(self.fill_status)
+        hub.add_housekeeping(self.housekeeping)
+
+    # ---- counting and logging --------------------------------------------------------------------
+    def fill_status(self, status: dict[str, Any]) -> None:
+        st = self.stats
+        status["dropped"]["udp_error_replies"] = st["errors_suppressed"]
+        status["dropped"]["udp_answers_too_large"] = st["answers_too_large"]
+        refused = status["refused"]
+        refused["udp_max_subscribers"] = st["full"]
+        refused["udp_rate_limited"] = st["rate_limited"]
+        refused["udp_unauthorized"] = st["unauthorized"]
+        status["client_errors"]["udp"] = dict(self.client_errors)
+        status["client_errors"]["udp_rejected"] = st["rejected"]
+
+    def _limiters(self) -> tuple[LogLimiter, ...]:
+        return (self.refusal_log, self.error_log, self.event_log)
+
+    def housekeeping(self) -> None:
+        for limiter in self._limiters():
+            limiter.flush()
+
+    def _invalid(self, addr: Addr, code: str, message: str) -> None:
+        self.client_errors[code] += 1
+        self.error_log.log("invalid", "invalid datagram from %s:%s: %s: %s", addr[0], addr[1], code, message[:200],
+                           detail=f"{code} from {addr[0]}:{addr[1]}")
 
     # ---- lifecycle -----------------------------------------------------------------------------
     async def start(self) -> None:
@@ -148,6 +194,8 @@ class UdpTransport(asyncio.DatagramProtocol):
         log.debug("UDP error: %s", exc)
 
     async def close(self) -> None:
+        for limiter in self._limiters():
+            limiter.flush(force=True)
         for task in list(self._tasks):
             task.cancel()
         if self.transport is not None:
@@ -181,21 +229,26 @@ class UdpTransport(asyncio.DatagramProtocol):
             return
         if len(data) > MAX_DATAGRAM:
             self.stats["rejected"] += 1
-            self._error(addr, "too_large", f"{len(data)}-byte datagram exceeds the {MAX_DATAGRAM}-byte limit")
+            message = f"{len(data)}-byte datagram exceeds the {MAX_DATAGRAM}-byte limit"
+            self._invalid(addr, "too_large", message)
+            self._error(addr, "too_large", message)
             return
         try:
             msg = decode(data, max_size=MAX_DATAGRAM)
         except VersionError as exc:
             self.stats["rejected"] += 1
+            self._invalid(addr, "version_mismatch", exc.message)
             self._drop(addr)
             self._error(addr, "version_mismatch", exc.message, fatal=True)
             return
         except ProtocolError as exc:
             self.stats["rejected"] += 1
+            self._invalid(addr, exc.code, exc.message)
             self._error(addr, exc.code, exc.message, exc.request_id)
             return
         except Exception:  # decode promises ProtocolError only; never let a datagram kill us
             self.stats["rejected"] += 1
+            self.client_errors["internal"] += 1
             log.exception("unexpected failure decoding a datagram from %s", addr)
             return
         if isinstance(msg, Subscribe):
@@ -205,9 +258,12 @@ class UdpTransport(asyncio.DatagramProtocol):
         elif isinstance(msg, Control):
             self._on_control(msg, addr)
         elif isinstance(msg, Error):
-            log.info("UDP client %s:%s reported error %s: %s", addr[0], addr[1], msg.code, msg.message)
+            self.error_log.log("reported", "UDP client %s:%s reported error %s: %s", addr[0], addr[1], msg.code,
+                               msg.message, detail=msg.code)
         else:
-            self._error(addr, "bad_message", f"a client does not send {msg.type!r} messages")
+            message = f"a client does not send {msg.type!r} messages"
+            self._invalid(addr, "bad_message", message)
+            self._error(addr, "bad_message", message)
 
     def _drop(self, addr: Addr) -> None:
         sub = self.subscribers.pop(addr, None)
@@ -218,9 +274,15 @@ class UdpTransport(asyncio.DatagramProtocol):
         now = time.monotonic()
         if not (self._sub_rate.allow(addr, now) and self._ip_rate.allow(addr[0], now)):
             self.stats["rate_limited"] += 1
+            self.refusal_log.log("rate_limited", "UDP subscribe from %s:%s rate-limited (more than %g/s, burst %d; "
+                                 "--udp-subscribe-rate)", addr[0], addr[1], self.settings.udp_subscribe_rate,
+                                 self.settings.udp_subscribe_burst)
             self._error(addr, "rate_limited", "too many subscribe datagrams; renew every udp_ttl/3 seconds")
             return
         if self.settings.read_token_required and not self.hub.token_ok(msg.token):
+            self.stats["unauthorized"] += 1
+            self.refusal_log.log("unauthorized", "refused UDP subscriber %s:%s: %s token", addr[0], addr[1],
+                                 "no" if msg.token is None else "wrong")
             self._drop(addr)
             self._error(addr, "unauthorized", "this server requires a token to subscribe", fatal=True)
             return
@@ -228,6 +290,8 @@ class UdpTransport(asyncio.DatagramProtocol):
         if sub is None:
             if len(self.subscribers) >= self.settings.udp_max_subscribers:
                 self.stats["full"] += 1
+                self.refusal_log.log("full", "refused UDP subscriber %s:%s: %d subscribers is the maximum "
+                                     "(--udp-max-subscribers)", addr[0], addr[1], self.settings.udp_max_subscribers)
                 self._error(addr, "failed", f"the server has its maximum of {self.settings.udp_max_subscribers} "
                                             f"UDP subscribers")
                 return
@@ -259,9 +323,27 @@ class UdpTransport(asyncio.DatagramProtocol):
         answer: Message = await self.hub.control(msg, Peer("udp", f"{addr[0]}:{addr[1]}", self.subscribers.get(addr)))
         try:
             data = encode(answer, max_size=MAX_DATAGRAM)
-        except ProtocolError:
-            data = encode(Error(code="failed", message="the answer does not fit in a datagram; use WebSocket",
-                                id=msg.id))
+        except ProtocolError as exc:
+            data = self._unsendable_answer(msg, answer, exc, addr)
         if key in self._control:
             self._control[key] = (time.monotonic(), data)
         self.sendto(data, addr)
+
+    def _unsendable_answer(self, msg: Control, answer: Message, exc: ProtocolError, addr: Addr) -> bytes:
+        """The error that replaces an answer that cannot go in a datagram; the operation ran (or failed)."""
+        ran = isinstance(answer, Ack)
+        what = f"{msg.op[:32]} ran" if ran else f"{msg.op[:32]} failed"
+        if exc.code == "too_large":
+            self.stats["answers_too_large"] += 1
+            try:
+                size = f"({len(encode(answer))} bytes) "
+            except ProtocolError:
+                size = ""
+            code = "too_large"
+            message = (f"{what}, but its answer {size}does not fit a {MAX_DATAGRAM}-byte datagram: "
+                       f"send this request over the WebSocket to get the answer")
+        else:  # content msgpack cannot carry (does not happen with the hub's answers)
+            code, message = "failed", f"{what}, but its answer could not be encoded: {exc.message}"
+        self.refusal_log.log("answer_too_large", "control %s from %s:%s: %s", msg.op[:32], addr[0], addr[1],
+                             message, detail=msg.op[:32])
+        return encode(Error(code=code, message=message[:512], id=msg.id))

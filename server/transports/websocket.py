@@ -10,6 +10,11 @@ replaces the older, which is counted in ``dropped``) and is flushed when the buf
 A client whose buffer stays full for ``--ws-max-behind`` seconds gets ``error too_slow``
 (fatal) and is disconnected.  The kernel send buffer is made small (``--ws-sndbuf``) so a
 client that stops reading is noticed within a second or two instead of after megabytes.
+
+Everything refused or dropped is counted (``hub.status()`` ``dropped`` / ``refused`` /
+``client_errors``) and logged without flooding: refusals at most once per 10 s per kind with a
+count, a client's first invalid message at once and the later ones as counts (every 10 s and at
+disconnect).  A request that is not GET gets 405 (the library would close it without an answer).
 """
 
 from __future__ import annotations
@@ -17,9 +22,11 @@ from __future__ import annotations
 import asyncio
 import fcntl
 import logging
+import re
 import socket
 import sys
 import time
+from collections import Counter
 from typing import TYPE_CHECKING, Any
 
 from websockets.asyncio.server import ServerConnection, serve
@@ -31,6 +38,7 @@ from protocol.messages import Control, Error, Subscribe, Unsubscribe
 
 from server.hub.hub import Hub, Peer
 from server.hub.subscriber import Subscriber
+from server.logutil import LogLimiter
 
 from .http import StaticSite
 
@@ -52,6 +60,11 @@ HARD_LIMIT = 2 * 1024 * 1024
 LIBRARY_MAX_SIZE = 4 * MAX_CLIENT_MESSAGE
 #: protocol errors in a row before a client is dropped as abusive
 MAX_ERRORS_IN_A_ROW = 100
+
+#: a client's invalid messages after its first are logged as a count at most this often (s)
+ERROR_REPORT_S = 10.0
+#: first invalid messages of clients logged one by one per 10 s (then summarised)
+FIRST_ERRORS_LOGGED = 20
 
 CLOSE_PROTOCOL = 1002
 CLOSE_POLICY = 1008
@@ -86,19 +99,26 @@ def binary_frame(payload: bytes) -> bytes:
 class WsClient(Subscriber):
     transport = "ws"
 
-    def __init__(self, ws: ServerConnection, hub: Hub, settings: "ServerSettings") -> None:
+    def __init__(self, ws: ServerConnection, hub: Hub, settings: "ServerSettings",
+                 owner: "WebSocketTransport | None" = None) -> None:
         addr = ws.remote_address or ("?", 0)
         super().__init__(key=f"{addr[0]}:{addr[1]}#{id(ws):x}")
         self.ws = ws
         self.hub = hub
         self.settings = settings
+        #: the transport, which counts and logs refusals and errors for all clients
+        self.owner = owner
         self.preview_fps = settings.preview_fps
         self.preview_width = settings.preview_width
         self.subscribed = False
         self.pending: bytes | None = None
         self.behind_since: float | None = None
-        self.preview_dropped = 0
         self.errors_in_a_row = 0
+        #: invalid messages from this client, by code; after the first (logged by the transport)
+        #: they are logged as counts, at most every ERROR_REPORT_S and when the client goes
+        self.errors: Counter[str] = Counter()
+        self.error_log = LogLimiter(log, interval=ERROR_REPORT_S, burst=0,
+                                    clock=(lambda: owner.log_clock()) if owner is not None else time.monotonic)
         self.doomed = False
         self._close_task: asyncio.Future[None] | None = None
         self._fd: int | None = None
@@ -209,7 +229,10 @@ class WsClient(Subscriber):
                 log.debug("could not write the fatal error", exc_info=True)
         self.doomed = True
         self.pending = None
-        log.warning("dropping %s: %s (%s)", self.describe(), code, message)
+        if self.owner is not None:
+            self.owner.on_kill(self, code, message)
+        else:
+            log.warning("dropping %s: %s (%s)", self.describe(), code, message)
         self._close_task = asyncio.ensure_future(self._close(close_code, code))
 
     async def _close(self, close_code: int, reason: str) -> None:
@@ -226,9 +249,31 @@ class WsClient(Subscriber):
 
     def error(self, code: str, message: str, request_id: int | None = None) -> None:
         self.errors_in_a_row += 1
+        self.note_error(code, message)
         self.reply(encode(Error(code=code, message=message[:512], id=request_id, fatal=False)))
         if self.errors_in_a_row >= MAX_ERRORS_IN_A_ROW:
             self.kill("bad_message", f"{self.errors_in_a_row} invalid messages in a row", CLOSE_POLICY)
+
+    def note_error(self, code: str, message: str) -> None:
+        """Count an invalid message; log the client's first one, the later ones as counts."""
+        self.errors[code] += 1
+        if self.owner is not None:
+            self.owner.client_errors[code] += 1
+        if sum(self.errors.values()) == 1:
+            text = ("client %s sent an invalid message: %s: %s (its further ones are counted, "
+                    "logged at most every %g s)")
+            args = (self.describe(), code, message[:200], ERROR_REPORT_S)
+            if self.owner is not None:  # bounded for all clients together (a flood of new clients)
+                self.owner.first_error_log.log("first", text, *args, detail=code)
+            else:
+                log.info(text, *args)
+            return
+        self.error_log.labels["invalid"] = f"client {self.describe()}: invalid messages"
+        self.error_log.log("invalid", "", detail=code)
+
+    def report_errors(self, force: bool = False) -> None:
+        """Log the invalid messages not reported yet, if ERROR_REPORT_S have passed (or ``force``)."""
+        self.error_log.flush(force=force)
 
     async def handle(self, message: Any) -> None:
         if self.doomed:
@@ -253,14 +298,24 @@ class WsClient(Subscriber):
         elif isinstance(msg, Control):
             answer = await self.hub.control(msg, Peer("ws", self.key, self if self.subscribed else None))
             if not self.doomed:
-                self.reply(encode(answer))
+                try:
+                    data = encode(answer)
+                except ProtocolError as exc:  # e.g. a value msgpack cannot carry: still answer
+                    log.warning("control %s: the answer could not be encoded: %s", msg.op, exc.message)
+                    data = encode(Error(code="failed", id=msg.id, message=f"{msg.op} ran, but its answer "
+                                        f"could not be encoded: {exc.message}"[:512]))
+                self.reply(data)
         elif isinstance(msg, Unsubscribe):
             if self.subscribed:
                 self.subscribed = False
                 self.preview_on = False
                 self.hub.remove(self)
         elif isinstance(msg, Error):
-            log.info("client %s reported error %s: %s", self.describe(), msg.code, msg.message)
+            text, args = "client %s reported error %s: %s", (self.describe(), msg.code, msg.message)
+            if self.owner is not None:
+                self.owner.reported_log.log("reported", text, *args, detail=msg.code)
+            else:
+                log.info(text, *args)
         else:
             self.error("bad_message", f"a client does not send {msg.type!r} messages")
 
@@ -278,6 +333,52 @@ class WsClient(Subscriber):
             self.hub.send_state(self)
 
 
+_METHOD = re.compile(rb"^[A-Z][A-Z_-]{0,19} ")
+
+
+class _HttpConnection(ServerConnection):
+    """A connection that answers a request that is not GET with 405 Method Not Allowed.
+
+    The library parses the request line itself and closes requests with a body (a POST) without
+    any response; this looks at the first bytes before the library does.  ``owner`` is the
+    transport (set on a subclass per transport).
+    """
+
+    owner: "WebSocketTransport"
+    _sniffed = False
+    _head = b""
+
+    def data_received(self, data: bytes) -> None:
+        if self._sniffed:
+            super().data_received(data)
+            return
+        head = self._head + data
+        if b" " not in head[:21] and len(head) < 21:  # not yet the whole method name
+            self._head = head
+            return
+        self._sniffed, self._head = True, b""
+        if _METHOD.match(head) and not head.startswith(b"GET "):
+            self._refuse_method(head.split(b" ", 1)[0].decode("ascii"))
+            return  # the rest (a body) is discarded by the protocol after its response
+        super().data_received(head)
+
+    def eof_received(self) -> bool | None:
+        if not self._sniffed and self._head:
+            self._sniffed, head, self._head = True, self._head, b""
+            super().data_received(head)
+        return super().eof_received()
+
+    def _refuse_method(self, method: str) -> None:
+        response = self.protocol.reject(405, f"{method} is not allowed here: this port answers GET "
+                                             f"(the preview page, /status.json, WebSocket)\n")
+        response.headers["Allow"] = "GET"
+        response.headers["Server"] = "facerelay"
+        self.protocol.send_response(response)
+        self.send_data()
+        addr = self.transport.get_extra_info("peername") if self.transport is not None else None
+        self.owner.on_refused_method(method, addr)
+
+
 class WebSocketTransport:
     """The WebSocket server; also answers plain HTTP on the same port (the preview page)."""
 
@@ -288,7 +389,60 @@ class WebSocketTransport:
         self.server: Any = None
         self.clients: set[WsClient] = set()
         self.port = 0
+        #: the log limiters' clock (this transport's and its clients'; tests replace it)
+        self.log_clock = time.monotonic
+        #: connections refused with 503 (``--ws-max-clients``)
         self.rejected = 0
+        #: requests refused with 405 (not GET); subscribers refused for want of the token;
+        #: clients dropped as too slow; invalid messages from clients, by error code
+        self.refused_method = 0
+        self.unauthorized = 0
+        self.too_slow = 0
+        self.client_errors: Counter[str] = Counter()
+        self.refusal_log = LogLimiter(log, level=logging.WARNING, labels={
+            "ws_max_clients": "WebSocket connections refused (503, --ws-max-clients)",
+            "http_method": "HTTP requests refused (405, not GET)"})
+        self.drop_log = LogLimiter(log, level=logging.WARNING, burst=10,
+                                   labels={"dropped": "WebSocket clients dropped"})
+        self.first_error_log = LogLimiter(log, burst=FIRST_ERRORS_LOGGED, labels={
+            "first": "WebSocket clients that sent a first invalid message (not logged one by one)"})
+        self.reported_log = LogLimiter(log, burst=10, labels={"reported": "errors reported by WebSocket clients"})
+        for limiter in (self.refusal_log, self.drop_log, self.first_error_log, self.reported_log):
+            limiter.clock = lambda: self.log_clock()
+        hub.add_status_provider(self.fill_status)
+        hub.add_housekeeping(self.housekeeping)
+
+    # ---- counting and logging --------------------------------------------------------------------
+    def fill_status(self, status: dict[str, Any]) -> None:
+        status["dropped"]["ws_too_slow"] = self.too_slow
+        refused = status["refused"]
+        refused["ws_max_clients"] = self.rejected
+        refused["ws_unauthorized"] = self.unauthorized
+        refused["http_method"] = self.refused_method
+        errors = status["client_errors"]
+        errors["ws"] = dict(self.client_errors)
+        errors["http_not_found"] = self.site.refused
+
+    def housekeeping(self) -> None:
+        for limiter in (self.refusal_log, self.drop_log, self.first_error_log, self.reported_log):
+            limiter.flush()
+        for client in list(self.clients):
+            client.report_errors()
+
+    def on_kill(self, client: WsClient, code: str, message: str) -> None:
+        if code == "too_slow":
+            self.too_slow += 1
+        elif code == "unauthorized":
+            self.unauthorized += 1
+        elif code != "shutting_down":
+            self.client_errors[code] += 1  # a fatal protocol error (too_large, version_mismatch, ...)
+        self.drop_log.log("dropped", "dropping %s: %s (%s)", client.describe(), code, message, detail=code)
+
+    def on_refused_method(self, method: str, addr: Any) -> None:
+        self.refused_method += 1
+        where = f"{addr[0]}:{addr[1]}" if isinstance(addr, tuple) and len(addr) >= 2 else "?"
+        self.refusal_log.log("http_method", "refused an HTTP %s request from %s with 405 (only GET is served)",
+                             method[:20], where, detail=method[:20])
 
     async def start(self) -> None:
         self.server = await serve(
@@ -296,6 +450,7 @@ class WebSocketTransport:
             self.settings.host,
             self.settings.ws_port,
             process_request=self._process_request,
+            create_connection=type("FaceRelayConnection", (_HttpConnection,), {"owner": self}),
             max_size=LIBRARY_MAX_SIZE,
             max_queue=16,
             write_limit=FRAME_HIGH_WATER,
@@ -313,12 +468,16 @@ class WebSocketTransport:
         if upgrade.lower() == "websocket":
             if len(self.clients) >= self.settings.ws_max_clients:
                 self.rejected += 1
+                addr = connection.remote_address or ("?", 0)
+                self.refusal_log.log("ws_max_clients", "refused a WebSocket connection from %s:%s with 503: "
+                                     "%d clients is the maximum (--ws-max-clients)", addr[0], addr[1],
+                                     self.settings.ws_max_clients)
                 return connection.respond(503, "too many clients\n")
             return None
         return self.site.respond(connection, request, self.hub)
 
     async def _handler(self, ws: ServerConnection) -> None:
-        client = WsClient(ws, self.hub, self.settings)
+        client = WsClient(ws, self.hub, self.settings, owner=self)
         self.clients.add(client)
         try:
             sock = ws.transport.get_extra_info("socket") if ws.transport is not None else None
@@ -343,6 +502,7 @@ class WebSocketTransport:
             log.exception("websocket handler failed for %s", client.describe())
         finally:
             self.clients.discard(client)
+            client.report_errors(force=True)
             if client.subscribed:
                 self.hub.remove(client)
             if client.doomed:
@@ -354,15 +514,18 @@ class WebSocketTransport:
 
     async def close(self) -> None:
         """After the hub sent the closing state: close every connection (1001), then the server."""
-        if self.server is None:
-            return
-        clients = list(self.clients)
-        await asyncio.gather(*(self._close_one(c) for c in clients), return_exceptions=True)
-        self.server.close()
-        try:
-            await asyncio.wait_for(self.server.wait_closed(), timeout=3.0)
-        except asyncio.TimeoutError:
-            log.warning("websocket server did not close in time")
+        if self.server is not None:
+            clients = list(self.clients)
+            await asyncio.gather(*(self._close_one(c) for c in clients), return_exceptions=True)
+            self.server.close()
+            try:
+                await asyncio.wait_for(self.server.wait_closed(), timeout=3.0)
+            except asyncio.TimeoutError:
+                log.warning("websocket server did not close in time")
+        # the counts not logged yet (the last clients' "unsubscribed" lines too)
+        for limiter in (self.refusal_log, self.drop_log, self.first_error_log, self.reported_log):
+            limiter.flush(force=True)
+        self.hub.flush_logs()
 
     async def _close_one(self, client: WsClient) -> None:
         try:
