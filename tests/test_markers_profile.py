@@ -169,6 +169,9 @@ def test_profile_from_sample_rejects_a_colour_that_fills_its_surroundings() -> N
         profile_from_sample(img, 160, 180)
     (c,) = profile_from_sample(img, 65, 45).colors   # the sticker itself is fine
     assert c.lo[0] <= 110 <= c.hi[0]
+    img[80:88, :] = (200, 60, 20)            # a thin stripe across the frame: small, but no blob
+    with pytest.raises(ProfileError, match="no sticker"):
+        profile_from_sample(img, 160, 84)
 
 
 def test_profile_from_sample_rejects_skin_and_accepts_painted_markers(shared_data: Path) -> None:

@@ -187,12 +187,13 @@ MIN_SAMPLE_SATURATION = 110
 #: A sticker is a small blob of its colour: around the sample, in a window of this fraction of the
 #: frame's shorter side either way (at least ``SAMPLE_WINDOW_MIN_PX``), the sampled colour's blob
 #: may cover at most ``SAMPLE_MAX_AREA`` of the window and span at most ``SAMPLE_MAX_SPAN`` of its
-#: width or height.  Skin, hair or a shirt of the sampled colour fill the window; saturation alone
-#: cannot tell them from a sticker (warm light saturates skin past 150 above the black level).
+#: width or height.  Skin, hair or a shirt of the sampled colour fill the window, a collar or a
+#: hairline crosses it; saturation alone cannot tell them from a sticker (warm light saturates skin
+#: past 150 above the black level).  (Lips pass: about 11 % and 0.65 of the window at 640 x 480.)
 SAMPLE_WINDOW = 0.08
 SAMPLE_WINDOW_MIN_PX = 24
 SAMPLE_MAX_AREA = 0.25
-SAMPLE_MAX_SPAN = 0.6
+SAMPLE_MAX_SPAN = 0.9
 
 
 def profile_from_sample(frame_bgr: np.ndarray, x: int, y: int, name: str = "sample",
