@@ -178,6 +178,15 @@ class ServerSettings(BaseSettings):
     def read_token_required(self) -> bool:
         return self.token is not None and not self.allow_anonymous_read
 
+    @property
+    def udp_read_token_required(self) -> bool:
+        """UDP subscribers must present the token: when every reader must, and whenever the server
+        is open beyond this machine.  UDP has no handshake, so a ``subscribe`` with a forged source
+        address would make the server stream frames (~4000x the datagram's size over a TTL) to a
+        third party; the token proves the subscriber was given access.  WebSocket readers may stay
+        anonymous (TCP's handshake proves their address)."""
+        return self.token is not None and (not self.allow_anonymous_read or not self.is_loopback)
+
     @classmethod
     def settings_customise_sources(
         cls,

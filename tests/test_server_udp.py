@@ -342,3 +342,45 @@ def test_answer_too_big_for_a_datagram_says_the_operation_ran() -> None:
             st = server.hub.status()
             assert st["dropped"]["udp_answers_too_large"] == 1 and len(st["markers"]["colors"]) == 16
     run(main())
+
+
+def test_open_to_the_network_udp_subscribers_need_the_token() -> None:
+    """QA: with --host beyond loopback, one 21-byte anonymous subscribe made the server stream ~80 kB
+    over 5 s to the datagram's source address, which UDP cannot verify (a forged address floods a
+    third party). Open to the network, a UDP subscriber must present the token; the refusal is one
+    small datagram. WebSocket readers may stay anonymous (TCP's handshake proves the address)."""
+    async def main() -> None:
+        async with running_server(source=FakeSource(), tracker=FakeTracker(), token="tok",
+                                  host="0.0.0.0") as server:
+            c = await client(server)
+            c.send(SUB)
+            got = await c.quiet(0.5)
+            assert [m["type"] for m in got] == ["error"]
+            assert got[0]["code"] == "unauthorized" and "open to the network" in got[0]["message"]
+            assert max(c.sizes) <= 2 * len(pk(SUB)) + 200  # a refusal, not a stream
+            assert server.hub.count("udp") == 0
+            c.send(dict(SUB, token="tok"))
+            await c.until(lambda m: m["type"] == "frame")
+            assert server.hub.status()["refused"]["udp_unauthorized"] == 1
+    run(main())
+
+
+def test_a_reused_request_id_with_another_request_is_run() -> None:
+    """QA: the (address, id) answer cache returned the first answer to a different request that
+    reused the id within 60 s (set_mode markerless acked as {"mode": "markers"})."""
+    async def main() -> None:
+        tracker = FakeTracker()
+        async with running_server(source=FakeSource(), tracker=tracker) as server:
+            c = await client(server)
+            base = {"v": V, "type": "control", "id": 3}
+            c.send(dict(base, op="set_mode", args={"mode": "markers"}))
+            first = await c.until(lambda m: m["type"] in ("ack", "error"))
+            c.send(dict(base, op="set_mode", args={"mode": "markers"}))  # a retry: the same answer, not re-run
+            again = await c.until(lambda m: m["type"] in ("ack", "error"))
+            assert again == first
+            c.send(dict(base, op="set_mode", args={"mode": "markerless"}))  # same id, another request
+            second = await c.until(lambda m: m["type"] in ("ack", "error"))
+            assert second["type"] == "ack" and second["result"] == {"mode": "markerless"}
+            assert [call for call in tracker.calls if call[0] == "set_mode"] == \
+                [("set_mode", ("markers",)), ("set_mode", ("markerless",))]
+    run(main())

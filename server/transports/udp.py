@@ -16,6 +16,7 @@
 from __future__ import annotations
 
 import asyncio
+import hashlib
 import logging
 import time
 from collections import Counter, OrderedDict
@@ -41,6 +42,11 @@ UDP_HIGH_WATER = 256 * 1024
 MAX_TRACKED_ADDRESSES = 4096
 MAX_CONTROL_CACHE = 1024
 CONTROL_CACHE_TTL = 60.0
+
+
+def _request_digest(msg: Control) -> bytes:
+    """What a retry repeats: the op and its args (a reused id with another request is no retry)."""
+    return hashlib.blake2b(repr((msg.op, msg.args)).encode(), digest_size=8).digest()
 
 
 class TokenBucket:
@@ -130,7 +136,8 @@ class UdpTransport(asyncio.DatagramProtocol):
         self._sub_rate = BucketTable(settings.udp_subscribe_rate, settings.udp_subscribe_burst)
         self._ip_rate = BucketTable(settings.udp_subscribe_rate * 20, settings.udp_subscribe_burst * 20)
         self._err_rate = BucketTable(5.0, 10.0)
-        self._control: OrderedDict[tuple[Addr, int], tuple[float, bytes | None]] = OrderedDict()
+        #: (address, id) -> (time, answer or None while running, the request's digest)
+        self._control: OrderedDict[tuple[Addr, int], tuple[float, bytes | None, bytes]] = OrderedDict()
         self._tasks: set[asyncio.Task[Any]] = set()
         self.port = 0
         self.stats = {"received": 0, "rejected": 0, "rate_limited": 0, "full": 0, "errors_suppressed": 0,
@@ -279,12 +286,15 @@ class UdpTransport(asyncio.DatagramProtocol):
                                  self.settings.udp_subscribe_burst)
             self._error(addr, "rate_limited", "too many subscribe datagrams; renew every udp_ttl/3 seconds")
             return
-        if self.settings.read_token_required and not self.hub.token_ok(msg.token):
+        if self.settings.udp_read_token_required and not self.hub.token_ok(msg.token):
             self.stats["unauthorized"] += 1
             self.refusal_log.log("unauthorized", "refused UDP subscriber %s:%s: %s token", addr[0], addr[1],
                                  "no" if msg.token is None else "wrong")
             self._drop(addr)
-            self._error(addr, "unauthorized", "this server requires a token to subscribe", fatal=True)
+            why = ("this server requires a token to subscribe" if self.settings.read_token_required else
+                   "this server is open to the network: UDP subscribers must present its token (or use the "
+                   "WebSocket)")
+            self._error(addr, "unauthorized", why, fatal=True)
             return
         sub = self.subscribers.get(addr)
         if sub is None:
@@ -306,12 +316,14 @@ class UdpTransport(asyncio.DatagramProtocol):
     def _on_control(self, msg: Control, addr: Addr) -> None:
         now = time.monotonic()
         key = (addr, msg.id)
+        what = _request_digest(msg)
         cached = self._control.get(key)
-        if cached is not None and now - cached[0] < CONTROL_CACHE_TTL:
+        if cached is not None and now - cached[0] < CONTROL_CACHE_TTL and cached[2] == what:
             if cached[1] is not None:  # a retry: the same answer again
                 self.sendto(cached[1], addr)
             return  # still running: the answer will come
-        self._control[key] = (now, None)
+        # (the same id with another op or args is a new request, not a retry: run it)
+        self._control[key] = (now, None, what)
         self._control.move_to_end(key)
         while len(self._control) > MAX_CONTROL_CACHE:
             self._control.popitem(last=False)
@@ -325,8 +337,9 @@ class UdpTransport(asyncio.DatagramProtocol):
             data = encode(answer, max_size=MAX_DATAGRAM)
         except ProtocolError as exc:
             data = self._unsendable_answer(msg, answer, exc, addr)
-        if key in self._control:
-            self._control[key] = (time.monotonic(), data)
+        entry = self._control.get(key)
+        if entry is not None and entry[2] == _request_digest(msg):  # (not since replaced by another request)
+            self._control[key] = (time.monotonic(), data, entry[2])
         self.sendto(data, addr)
 
     def _unsendable_answer(self, msg: Control, answer: Message, exc: ProtocolError, addr: Addr) -> bytes:
