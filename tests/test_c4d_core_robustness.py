@@ -181,6 +181,21 @@ def test_a_huge_channel_never_reaches_a_position_target(server):
         rx.stop()
 
 
+def test_a_point_or_box_a_frame_size_off_the_frame_rejects_the_frame():
+    """Points drive nulls: a 1e30 point would throw a null that far (QA follow-up to the channel
+    ranges). Up to a frame's size off the frame passes (a held point, a face half out of view)."""
+    for points, face in (({"pupil_l": (1e30, 200.0)}, None), ({"mouth_l": (300.0, -5000.0)}, None),
+                         ({}, [220.0, 140.0, 1e9, 200.0])):
+        m = frame_map(1, {"mouth_open": 0.5}, points=points)
+        if face is not None:
+            m["face"] = face
+        with pytest.raises(DecodeError) as info:
+            parse_obj(m)
+        assert info.value.code == "bad_message" and ("points" in info.value.message or "face" in info.value.message)
+    ok = parse_obj(frame_map(1, {"mouth_open": 0.5}, points={"pupil_l": (-600.0, 900.0)}))
+    assert ok is not None
+
+
 # ------------------------------------------------------------------ status and counting once
 
 

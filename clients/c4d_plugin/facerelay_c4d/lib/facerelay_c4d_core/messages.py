@@ -240,11 +240,15 @@ def _frame(m: Dict[str, Any], ver: Tuple[int, int]) -> Frame:
     for s in size[:2]:
         if type(s) is not int or not 0 <= s <= U16:
             raise _bad(k, "size", "expected [u16, u16]")
+    # positions are source pixels: a point or box a frame's size or more off the frame is garbage
+    # (it would throw the points' nulls that far), not an off-frame feature
+    lim = 2.0 * float(max(size[0], size[1]) or U16)
     face_raw = m.get("face")
     face = None
     if face_raw is not None:
         f = _tuple(face_raw, 4, k, "face")
-        face = (_num(f[0], k, "face"), _num(f[1], k, "face"), _num(f[2], k, "face"), _num(f[3], k, "face"))
+        face = (_num(f[0], k, "face", -lim, lim), _num(f[1], k, "face", -lim, lim),
+                _num(f[2], k, "face", 0.0, lim), _num(f[3], k, "face", 0.0, lim))
     points: List[Optional[Tuple[float, float, float, bool]]] = []
     for p in _list(m, k, "points", default=[]) or []:
         if p is None:
@@ -253,7 +257,8 @@ def _frame(m: Dict[str, Any], ver: Tuple[int, int]) -> Frame:
         p = _tuple(p, 4, k, "points")
         if type(p[3]) is not bool:
             raise _bad(k, "points", "valid flag must be a bool")
-        points.append((_num(p[0], k, "points"), _num(p[1], k, "points"), _num(p[2], k, "points", 0.0, 1.0), p[3]))
+        points.append((_num(p[0], k, "points", -lim, lim), _num(p[1], k, "points", -lim, lim),
+                       _num(p[2], k, "points", 0.0, 1.0), p[3]))
     channels: List[Optional[float]] = []
     for c in _list(m, k, "channels", default=[]) or []:
         channels.append(None if c is None else _num(c, k, "channels"))
