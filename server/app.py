@@ -17,6 +17,7 @@ import logging
 import signal
 import sys
 import time
+from collections import deque
 from typing import Any
 
 from server.capture import Captured, CaptureThread
@@ -98,8 +99,11 @@ class Server:
         self.ws_port = 0
         self.udp_port = 0
         self._frame_event = asyncio.Event()
-        #: the source ended or was lost: publish what a look-ahead holds back
-        self._flush_pending = False
+        #: source states from the capture thread, each with the number of frames captured before
+        #: it: the track loop hands one to the hub once those frames are tracked and published
+        #: (after an end or a loss, with what the look-ahead holds back), so that no frame
+        #: follows a ``source_ended`` and none captured after ``ok`` precedes it
+        self._source_states: deque[tuple[int, str, str]] = deque()
         #: tracking + publishing one frame, and publishing the held-back ones, one at a time (a
         #: ``record_stop`` flushes from a control request: the frames must stay in order)
         self._publish_lock = asyncio.Lock()
@@ -197,9 +201,10 @@ class Server:
         hub = self.hub
 
         def on_state(state: str, text: str) -> None:
-            loop.call_soon_threadsafe(hub.on_source_state, state, text)
-            if state in ("source_ended", "source_lost"):
-                loop.call_soon_threadsafe(self._request_flush)
+            # on the capture thread, in order with its frames: ``captured`` counts those before it
+            capture = self.capture
+            after = capture.captured if capture is not None else 0
+            loop.call_soon_threadsafe(self._queue_source_state, after, state, text)
 
         def on_frame() -> None:
             loop.call_soon_threadsafe(self._frame_event.set)
@@ -209,6 +214,7 @@ class Server:
             retry_max=settings.camera_retry_max, opened=opened,
         )
         hub.capture = self.capture
+        hub.add_status_provider(self._fill_source_status)
         if recorder is not None and settings.record is not None:
             try:
                 take = recorder.start(None)
@@ -229,25 +235,32 @@ class Server:
                  "required" if settings.control_token_required else "not required")
 
     # ------------------------------------------------------------------ loops
-    def _request_flush(self) -> None:
-        self._flush_pending = True
+    def _queue_source_state(self, after: int, state: str, text: str) -> None:
+        self._source_states.append((after, state, text))
         self._frame_event.set()
 
     async def _track_loop(self) -> None:
         assert self.capture is not None and self.engine is not None and self.hub is not None
-        capture = self.capture
+        capture, hub, states = self.capture, self.hub, self._source_states
+        item: Captured | None = None
         while True:
             await self._frame_event.wait()
             self._frame_event.clear()
-            item = capture.slot.take()
-            while item is not None:
-                await self._track_item(item)
-                item = capture.slot.take()  # a frame that came in meanwhile (the source's last one?)
-            # the source ended or was lost, and its last frame is tracked (the capture thread puts
-            # a frame before it reports the end): publish what the look-ahead holds back
-            if self._flush_pending:
-                self._flush_pending = False
-                await self._publish_held()
+            while True:
+                if item is None:
+                    item = capture.slot.take()  # the newest frame (older ones were dropped)
+                # a state whose frames are all out (the slot holds none captured before it): the
+                # capture thread puts a frame before it reports what follows it
+                if states and (item is None or item.index >= states[0][0]):
+                    _, state, text = states.popleft()
+                    if state in ("source_ended", "source_lost"):
+                        await self._publish_held()  # what the look-ahead holds back, first
+                    hub.on_source_state(state, text)
+                    continue
+                if item is None:
+                    break
+                current, item = item, None
+                await self._track_item(current)
 
     async def _track_item(self, item: Captured) -> None:
         async with self._publish_lock:
@@ -309,10 +322,20 @@ class Server:
             await asyncio.sleep(self.settings.status_interval)
             log.info("%s", self.status_line())
 
+    def _fill_source_status(self, status: dict[str, Any]) -> None:
+        """The source's part of the status: frames it lost (``dropped.source``), how it ended."""
+        capture = self.capture
+        status["dropped"]["source"] = capture.lost if capture is not None else 0
+        # None while the source runs (or loops), "complete" / "incomplete" once it ended
+        status["source_end"] = capture.end if capture is not None else None
+
     def status_line(self) -> str:
         assert self.hub is not None
         s = self.hub.status()
-        return (f"status: {s['source']} {s['fps']:.1f} fps | track {s['track_ms']:.1f} ms | {s['state']} | "
+        state = s["state"]
+        if state == "source_ended" and s.get("source_end") == "incomplete":
+            state += " (incomplete)"  # a damaged file: dropped.source says how many frames it lost
+        return (f"status: {s['source']} {s['fps']:.1f} fps | track {s['track_ms']:.1f} ms | {state} | "
                 f"clients ws {s['clients']['ws']} udp {s['clients']['udp']} | dropped capture "
                 f"{s['dropped']['capture']} ws {s['dropped']['ws']} udp {s['dropped']['udp']} | "
                 f"errors {s['errors']}" + status_counts_text(s))

@@ -7,8 +7,13 @@ A slow tracker never builds a queue of stale frames: the thread writes into a on
 - a source that fails to open or throws while reading is reported (``source_lost``) and
   re-opened with exponential back-off (``searching`` before each attempt), whatever its kind;
 - a finite source (file, folder) that ends is rewound when looping, else reported
-  (``source_ended``) and the thread idles until stopped;
-- non-self-paced sources are paced at their own frame rate when ``realtime`` is set.
+  (``source_ended``) and the thread idles until stopped; a pass that lost frames (a damaged
+  video: the source's ``end_problem``) is logged as a warning and ends as ``source_ended`` with
+  the text "... ended incomplete: ..." (``end`` = "incomplete"; ``lost`` counts the frames);
+- non-self-paced sources are paced at their own frame rate when ``realtime`` is set, across
+  loop wraps too (the timeline goes on: a one-image folder at 5 fps gives 5 fps);
+- a state is reported before the first frame after it is put, and after the last frame before
+  it (``captured`` at the time of the callback tells which frames came before it).
 
 Callbacks run ON THIS THREAD; the server wraps them with ``loop.call_soon_threadsafe``.
 """
@@ -109,6 +114,7 @@ class CaptureThread(threading.Thread):
         retry_min: float = 0.25,
         retry_max: float = 5.0,
         opened: bool = False,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
         super().__init__(name=f"capture[{source.description}]", daemon=True)
         self.source = source
@@ -120,11 +126,18 @@ class CaptureThread(threading.Thread):
         self._retry_min = retry_min
         self._retry_max = retry_max
         self._opened = opened
+        #: the pacing clock (seconds; tests inject a fake one)
+        self._clock = clock
         self._stop_event = threading.Event()
         self.meter = RateMeter()
         self.captured = 0
         self.failures = 0
         self.state = "searching"
+        #: how the source's last pass ended: None (not ended, or looping), "complete", "incomplete"
+        self.end: str | None = None
+        #: times a looping source was rewound
+        self.loops = 0
+        self._problem_logged = False
 
     # ---- control -----------------------------------------------------------------------------
     def stop(self) -> None:
@@ -137,6 +150,14 @@ class CaptureThread(threading.Thread):
     @property
     def dropped(self) -> int:
         return self.slot.dropped
+
+    @property
+    def lost(self) -> int:
+        """Frames the source lost (a damaged video's undecodable frames, unreadable images)."""
+        try:
+            return int(getattr(self.source, "frames_lost", 0) or 0)
+        except (TypeError, ValueError):
+            return 0
 
     def fps(self) -> float:
         return self.meter.rate()
@@ -189,6 +210,8 @@ class CaptureThread(threading.Thread):
         pace_wall: float | None = None
         pace_t = 0.0
         first = True
+        pass_frames = 0
+        self.end = None
         while not self.stopping:
             try:
                 frame = source.read()
@@ -202,18 +225,37 @@ class CaptureThread(threading.Thread):
                     log.debug("close after failure failed", exc_info=True)
                 return "failed"
             if frame is None:
-                if self._loop and source.rewind():
+                problem = str(getattr(source, "end_problem", "") or "")
+                if self._loop and pass_frames > 0 and source.rewind():
+                    if problem:
+                        self._log_problem(f"source {source.description}: pass {self.loops + 1} incomplete: "
+                                          f"{problem} ({self.lost} frames lost so far); looping")
                     period = 1.0 / source.fps if source.fps > 0 else 0.0
+                    # the timeline goes on: the next frame is due one period after the last one,
+                    # on the same pacing reference (a new reference would serve it unpaced)
                     offset = last_t + period
-                    pace_wall = None
-                    log.info("source %s: looping", source.description)
+                    pass_frames = 0
+                    self.loops += 1
+                    if self.loops == 1:
+                        log.info("source %s: looping (further wraps are logged at DEBUG)", source.description)
+                    else:
+                        log.debug("source %s: looping (wrap %d)", source.description, self.loops)
                     continue
-                log.info("source %s ended", source.description)
-                self._set_state("source_ended", f"{source.description} ended")
+                if self._loop and pass_frames == 0:
+                    log.warning("source %s: no frame since %s: not looping", source.description,
+                                "the last rewind" if self.loops else "it opened")
+                if problem:
+                    self.end = "incomplete"
+                    log.warning("source %s ended incomplete: %s", source.description, problem)
+                    self._set_state("source_ended", f"{source.description} ended incomplete: {problem}")
+                else:
+                    self.end = "complete"
+                    log.info("source %s ended", source.description)
+                    self._set_state("source_ended", f"{source.description} ended")
                 return "ended"
             t = offset + frame.t
             if not source.self_paced and self._realtime:
-                now = time.monotonic()
+                now = self._clock()
                 if pace_wall is None or t < pace_t:
                     pace_wall, pace_t = now, t
                 else:
@@ -224,16 +266,25 @@ class CaptureThread(threading.Thread):
                     elif delay < -1.0:  # far behind: re-anchor instead of racing
                         pace_wall, pace_t = now, t
             last_t = t
+            pass_frames += 1
+            if first:  # before the frame is put: the frame comes after "ok" (see the module doc)
+                self._set_state("ok", "")
+                first = False
             item = Captured(frame.image, t, now_us(), self.captured,
                             getattr(frame, "frame", None) if pretracked else None)
             self.captured += 1
             self.meter.tick(time.monotonic())
             self.slot.put(item)
-            if first:
-                self._set_state("ok", "")
-                first = False
             try:
                 self._on_frame()
             except Exception:
                 log.debug("frame callback failed", exc_info=True)
         return "stopped"
+
+    def _log_problem(self, text: str) -> None:
+        """A looping source's incomplete pass: a warning the first time, then DEBUG (status counts)."""
+        if self._problem_logged:
+            log.debug("%s", text)
+        else:
+            self._problem_logged = True
+            log.warning("%s (later passes are logged at DEBUG; status 'dropped.source' counts the frames)", text)

@@ -68,6 +68,45 @@ def test_every_frame_of_an_ending_source_is_published_in_order() -> None:
     asyncio.run(main())
 
 
+def test_source_ended_comes_after_the_frames_the_look_ahead_held_back() -> None:
+    """The end state is published once the held-back frames are out, not before them."""
+    import threading
+
+    class Gated(FakeSource):  # delivers nothing until the client is subscribed
+        gate = threading.Event()
+
+        def read(self) -> Any:
+            self.gate.wait(10)
+            return super().read()
+
+    async def main() -> None:
+        src = Gated(n_frames=20, fps=30.0, live=False)
+        async with running_server(source=src, lookahead=3) as server:
+            ws = await _subscribe(server)
+            await asyncio.sleep(0.1)
+            src.gate.set()
+            seqs: list[int] = []
+            while True:
+                m = await recv_until(ws, lambda m: m["type"] == "frame" or
+                                     (m["type"] == "state" and m["state"] == "source_ended"), 20.0)
+                if m["type"] == "state":
+                    ended = m
+                    break
+                seqs.append(m["seq"])
+            late: list[int] = []
+            try:
+                while True:
+                    late.append((await recv_until(ws, lambda m: m["type"] == "frame", 0.8))["seq"])
+            except (asyncio.TimeoutError, AssertionError):
+                pass
+            assert late == []                                           # no frame after the end
+            assert server.engine.pending == 0
+            assert seqs == list(range(len(seqs))) and len(seqs) == server.engine.frames
+            assert ended["seq"] == seqs[-1]                             # the end carries the last frame's seq
+            await ws.close()
+    asyncio.run(main())
+
+
 def test_a_lost_camera_flushes_the_held_frames() -> None:
     async def main() -> None:
         src = FakeSource(fps=30.0, live=True)

@@ -328,3 +328,372 @@ def test_pretracked_source_is_broadcast_without_tracking() -> None:
             assert tracker.frames == 0  # the tracker never ran
             await ws.close()
     asyncio.run(main())
+
+
+# ---- damaged videos ---------------------------------------------------------------------------
+
+def _write_clip(path: Path, fourcc: str, n: int = 100, fps: float = 25.0, size: tuple[int, int] = (160, 120)) -> None:
+    """``n`` frames of seeded noise (incompressible: the file's middle is the middle frames)."""
+    rng = np.random.default_rng(7)
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), fps, size)
+    if not vw.isOpened():
+        pytest.skip(f"OpenCV cannot write {fourcc} {path.suffix} here")
+    for i in range(n):
+        img = rng.integers(0, 256, (size[1], size[0], 3), dtype=np.uint8)
+        cv2.putText(img, str(i), (10, size[1] // 2), cv2.FONT_HERSHEY_SIMPLEX, 1.5, (255, 255, 255), 3)
+        vw.write(img)
+    vw.release()
+
+
+def _corrupt_middle(src: Path, dst: Path, lo: float = 0.4, hi: float = 0.6) -> None:
+    data = bytearray(src.read_bytes())
+    a, b = int(len(data) * lo), int(len(data) * hi)
+    data[a:b] = np.random.default_rng(1).integers(0, 256, b - a, dtype=np.uint8).tobytes()
+    dst.write_bytes(bytes(data))
+
+
+def _read_all(src: VideoSource) -> list[float]:
+    times = []
+    while (frame := src.read()) is not None:
+        times.append(frame.t)
+    return times
+
+
+def _plain_read_count(path: Path) -> int:
+    """What a loop that stops at the first failed ``cap.read()`` gets (the old VideoSource)."""
+    cap = cv2.VideoCapture(str(path))
+    n = 0
+    while cap.read()[0]:
+        n += 1
+    cap.release()
+    return n
+
+
+def test_a_damaged_video_is_read_past_the_bad_spot_and_its_lost_frames_counted(tmp_path: Path) -> None:
+    clip, bad = tmp_path / "clip.mp4", tmp_path / "bad.mp4"
+    _write_clip(clip, "mp4v")
+    _corrupt_middle(clip, bad)
+
+    intact = VideoSource(clip)
+    intact.open()
+    assert len(_read_all(intact)) == 100
+    assert intact.frames_lost == 0 and intact.end_problem == "" and intact.read_errors == 0
+
+    plain = _plain_read_count(bad)
+    assert plain < 100, "the corruption no longer makes OpenCV's reads fail: corrupt differently"
+    src = VideoSource(bad)
+    src.open()
+    assert src.frame_count == 100
+    times = _read_all(src)
+    decoded, lost = len(times), src.frames_lost
+    assert decoded > plain                                   # it got past the bad spot
+    assert lost > 0 and src.read_errors > 0
+    assert abs(decoded + lost + src.stale_frames - 100) <= src.tolerance  # every frame accounted for
+    assert f"{lost} of 100 frames lost" in src.end_problem or "decoding stopped" in src.end_problem
+    assert all(b > a for a, b in zip(times, times[1:]))      # t follows the media position
+    assert max(round(t * 25) for t in times) >= 100 - src.tolerance - 1
+    # another pass (--loop) loses the same frames again: the count goes on
+    assert src.rewind()
+    assert len(_read_all(src)) == decoded and src.frames_lost == 2 * lost
+
+
+def test_a_truncated_video_ends_early_with_its_missing_frames_counted(tmp_path: Path) -> None:
+    clip, cut = tmp_path / "clip.avi", tmp_path / "cut.avi"
+    _write_clip(clip, "MJPG", n=60, size=(96, 64))
+    data = clip.read_bytes()
+    cut.write_bytes(data[: len(data) * 6 // 10])             # the index says 60 frames
+    src = VideoSource(cut)
+    src.open()
+    decoded = len(_read_all(src))
+    assert 0 < decoded < 60 - src.tolerance
+    assert src.frames_lost == 60 - decoded
+    assert src.end_problem.startswith(f"decoding stopped at frame {decoded} of 60")
+
+
+class ScriptedCapture:
+    """A cv2.VideoCapture stand-in: ``n`` frames at ``fps``; reads of frames in ``bad`` fail
+    (and do not move on); seeking works except into ``bad``; ``count`` = the container's count."""
+
+    def __init__(self, n: int, fps: float = 25.0, bad: range = range(0), count: int | None = None,
+                 pts: bool = True) -> None:
+        self.n, self.fps, self.bad, self.pts = n, fps, bad, pts
+        self.count = n if count is None else count
+        self.pos = 0
+        self.last = -1
+        self.failed_reads = 0
+        self.seeks: list[int] = []
+
+    def isOpened(self) -> bool:
+        return True
+
+    def release(self) -> None:
+        pass
+
+    def get(self, prop: int) -> float:
+        return {cv2.CAP_PROP_FPS: self.fps, cv2.CAP_PROP_FRAME_WIDTH: 8.0, cv2.CAP_PROP_FRAME_HEIGHT: 6.0,
+                cv2.CAP_PROP_FRAME_COUNT: float(self.count),
+                cv2.CAP_PROP_POS_MSEC: 1000.0 * self.last / self.fps if self.pts and self.last >= 0 else 0.0,
+                cv2.CAP_PROP_POS_FRAMES: float(self.pos)}.get(prop, 0.0)
+
+    def set(self, prop: int, value: float) -> bool:
+        if prop != cv2.CAP_PROP_POS_FRAMES or not 0 <= value < self.n:
+            return False
+        self.seeks.append(int(value))
+        self.pos = int(value)
+        return True
+
+    def read(self) -> tuple[bool, Any]:
+        if self.pos >= self.n or self.pos in self.bad:
+            self.failed_reads += 1
+            return False, None
+        self.last = self.pos
+        self.pos += 1
+        return True, np.full((6, 8, 3), self.last % 256, np.uint8)
+
+
+def _scripted(cap: ScriptedCapture) -> VideoSource:
+    class Scripted(VideoSource):
+        def _open_capture(self) -> Any:
+            return cap
+
+    src = Scripted("scripted.mp4")
+    src.open()
+    return src
+
+
+def test_an_intact_video_ends_as_before() -> None:
+    cap = ScriptedCapture(50)
+    src = _scripted(cap)
+    times = _read_all(src)
+    assert times == pytest.approx([i / 25 for i in range(50)])
+    assert cap.failed_reads == 1 and cap.seeks == []         # one failed read at the end, no retry
+    assert src.frames_lost == 0 and src.end_problem == ""
+    # a container that over-counts by a frame or two: a normal end (no retries, nothing lost)
+    cap = ScriptedCapture(50, count=52)
+    src = _scripted(cap)
+    assert len(_read_all(src)) == 50
+    assert cap.failed_reads == 1 and src.frames_lost == 0 and src.end_problem == ""
+
+
+def test_a_bad_spot_that_reads_cannot_pass_is_skipped_by_seeking() -> None:
+    for pts in (True, False):                                # with and without frame timestamps
+        cap = ScriptedCapture(100, bad=range(40, 50), pts=pts)
+        src = _scripted(cap)
+        times = _read_all(src)
+        decoded = len(times)
+        assert cap.seeks and max(cap.seeks) >= 50            # it sought past the bad spot
+        assert src.frames_lost == 100 - decoded > 0
+        after = times[40]                                    # the first frame past the bad spot
+        assert after >= 50 / 25 and round(after * 25) == 100 - len(times[40:])
+        assert src.end_problem == f"{src.frames_lost} of 100 frames lost to decoding errors ({decoded} decoded)"
+    # nothing decodes after frame 60 and nothing can be sought to: give up, count the rest
+    cap = ScriptedCapture(100, bad=range(60, 100))
+    src = _scripted(cap)
+    assert len(_read_all(src)) == 60
+    assert src.frames_lost == 40
+    assert src.end_problem == "decoding stopped at frame 60 of 100 (60 frames decoded, 40 lost)"
+    assert cap.failed_reads <= 64                            # bounded retries
+
+
+class DamagedFake(FakeSource):
+    """A file-like fake source whose every pass loses ``lost`` frames (a damaged video)."""
+
+    def __init__(self, lost: int, **kwargs: Any) -> None:
+        super().__init__(live=False, **kwargs)
+        self.lost_per_pass = lost
+        self.frames_lost = 0
+        self.end_problem = ""
+
+    def read(self) -> Any:
+        frame = super().read()
+        if frame is None:
+            self.frames_lost += self.lost_per_pass
+            self.end_problem = f"{self.lost_per_pass} of {self.n_frames} frames lost to decoding errors"
+        return frame
+
+    def rewind(self) -> bool:
+        self.end_problem = ""
+        return super().rewind()
+
+
+def test_capture_reports_an_incomplete_end_apart_from_a_normal_one(caplog: Any) -> None:
+    caplog.set_level("INFO", logger="server.capture")
+    rec = Recorder()
+    cap = CaptureThread(DamagedFake(7, n_frames=5, fps=1000), on_frame=rec.on_frame, on_state=rec.on_state,
+                        realtime=False)
+    cap.start()
+    rec.wait(lambda r: "source_ended" in r.names())
+    cap.stop()
+    cap.join(2)
+    assert rec.states[-1] == ("source_ended", "fake ended incomplete: 7 of 5 frames lost to decoding errors")
+    assert cap.end == "incomplete" and cap.lost == 7
+    assert [r.levelname for r in caplog.records if "ended" in r.getMessage()] == ["WARNING"]
+
+    caplog.clear()
+    rec = Recorder()
+    cap = CaptureThread(FakeSource(n_frames=5, fps=1000, live=False), on_frame=rec.on_frame,
+                        on_state=rec.on_state, realtime=False)
+    cap.start()
+    rec.wait(lambda r: "source_ended" in r.names())
+    cap.stop()
+    cap.join(2)
+    assert rec.states[-1] == ("source_ended", "fake ended") and cap.end == "complete" and cap.lost == 0
+    assert [r.levelname for r in caplog.records if "ended" in r.getMessage()] == ["INFO"]
+
+
+def test_a_damaged_video_shows_in_the_status_and_the_end_state(tmp_path: Path) -> None:
+    clip, bad = tmp_path / "clip.mp4", tmp_path / "bad.mp4"
+    _write_clip(clip, "mp4v")
+    _corrupt_middle(clip, bad)
+
+    async def run(path: Path) -> tuple[dict[str, Any], dict[str, Any], str, int]:
+        """(source_ended state, status, status line, frames the source lost)."""
+        async with running_server(source=str(path), tracker=FakeTracker(), realtime=False) as server:
+            ws = await websockets.connect(f"ws://127.0.0.1:{server.ws_port}/", close_timeout=0.5)
+            await ws.recv()
+            await ws.send(msgpack.packb({"v": [1, 0], "type": "subscribe", "client": "t"}))
+            while True:
+                m = msgpack.unpackb(await asyncio.wait_for(ws.recv(), 10))
+                if m["type"] == "state" and m["state"] == "source_ended":
+                    break
+            await ws.send(msgpack.packb({"v": [1, 0], "type": "control", "id": 1, "op": "get_status"}))
+            while (a := msgpack.unpackb(await asyncio.wait_for(ws.recv(), 5)))["type"] != "ack":
+                pass
+            await ws.close()
+            return m, a["result"], server.status_line(), server.source.frames_lost
+
+    ended, status, line, lost = asyncio.run(run(bad))
+    assert lost > 0
+    assert ended["text"].startswith("video:bad.mp4 ended incomplete: ") and str(lost) in ended["text"]
+    assert status["dropped"]["source"] == lost and status["source_end"] == "incomplete"
+    assert "| source_ended (incomplete) |" in line and f"also dropped source {lost}" in line
+
+    ended, status, line, lost = asyncio.run(run(clip))       # the intact file: a plain end
+    assert lost == 0 and ended["text"] == "video:clip.mp4 ended"
+    assert status["dropped"]["source"] == 0 and status["source_end"] == "complete"
+    assert "| source_ended |" in line and "also dropped source" not in line
+
+
+# ---- looping ----------------------------------------------------------------------------------
+
+class FakeClock:
+    """The pacing clock: time moves only when the capture thread waits (no wall-clock asserts)."""
+
+    def __init__(self) -> None:
+        self.now = 100.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def _paced_handover_times(src: Any, frames: int, *, loop: bool = True) -> tuple[list[float], CaptureThread]:
+    """The fake-clock instants at which the capture thread handed over its first ``frames`` frames."""
+    clock = FakeClock()
+    times: list[float] = []
+    holder: dict[str, CaptureThread] = {}
+
+    def on_frame() -> None:
+        times.append(clock.now)
+        if len(times) >= frames:
+            holder["cap"].stop()
+
+    cap = CaptureThread(src, on_frame=on_frame, on_state=lambda s, t: None, loop=loop, realtime=True, clock=clock)
+    holder["cap"] = cap
+    real_event = cap._stop_event
+
+    class AdvancingEvent:
+        def wait(self, timeout: float | None = None) -> bool:
+            if timeout is None:
+                return real_event.wait()
+            clock.now += timeout
+            return real_event.is_set()
+
+        def is_set(self) -> bool:
+            return real_event.is_set()
+
+        def set(self) -> None:
+            real_event.set()
+
+    cap._stop_event = AdvancingEvent()  # type: ignore[assignment]
+    cap.start()
+    cap.join(10)
+    assert not cap.is_alive()
+    return times, cap
+
+
+@pytest.mark.parametrize("n_frames", [1, 2, 5])
+def test_looping_sources_keep_their_frame_rate_across_wraps(n_frames: int, caplog: Any) -> None:
+    caplog.set_level("DEBUG", logger="server.capture")
+    times, cap = _paced_handover_times(FakeSource(fps=5, n_frames=n_frames, live=False), 16)
+    assert len(times) == 16 and cap.loops >= 15 // n_frames
+    gaps = [b - a for a, b in zip(times, times[1:])]
+    assert gaps == pytest.approx([0.2] * 15, abs=1e-6)       # every frame, wrap or not, 1/5 s apart
+    looping = [r for r in caplog.records if "looping" in r.getMessage()]
+    assert len(looping) == cap.loops
+    assert [r.levelname for r in looping].count("INFO") == 1  # the first wrap; the rest at DEBUG
+
+
+def test_a_looping_folder_of_one_image_is_paced(tmp_path: Path) -> None:
+    folder = tmp_path / "one"
+    folder.mkdir()
+    cv2.imwrite(str(folder / "a.png"), np.zeros((8, 8, 3), np.uint8))
+    times, cap = _paced_handover_times(FolderSource(folder, fps=5), 10)
+    assert [b - a for a, b in zip(times, times[1:])] == pytest.approx([0.2] * 9, abs=1e-6)
+
+
+def test_a_looping_source_without_frames_ends_instead_of_spinning() -> None:
+    rec = Recorder()
+    cap = CaptureThread(FakeSource(n_frames=0, live=False), on_frame=rec.on_frame, on_state=rec.on_state,
+                        loop=True, realtime=False)
+    cap.start()
+    rec.wait(lambda r: "source_ended" in r.names())
+    cap.stop()
+    cap.join(2)
+    assert cap.loops == 0 and rec.frames == 0
+
+
+# ---- the end state after the last frame -------------------------------------------------------
+
+class GatedSource(FakeSource):
+    """A file-like fake source that delivers nothing until ``gate`` is set (the client is ready)."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(live=False, **kwargs)
+        self.gate = threading.Event()
+
+    def read(self) -> Any:
+        self.gate.wait(10)
+        return super().read()
+
+
+def test_source_ended_comes_after_the_last_frame() -> None:
+    """A slow tracker is still busy when the source ends: the end state waits for its frames."""
+    async def main() -> None:
+        src = GatedSource(n_frames=6, fps=100)
+        async with running_server(source=src, tracker=FakeTracker(delay=0.15)) as server:
+            ws = await websockets.connect(f"ws://127.0.0.1:{server.ws_port}/", close_timeout=0.5)
+            await ws.recv()
+            await ws.send(msgpack.packb({"v": [1, 0], "type": "subscribe", "client": "t"}))
+            await asyncio.sleep(0.1)
+            src.gate.set()
+            seqs: list[int] = []
+            while True:
+                m = msgpack.unpackb(await asyncio.wait_for(ws.recv(), 10))
+                if m["type"] == "frame":
+                    seqs.append(m["seq"])
+                elif m["type"] == "state" and m["state"] == "source_ended":
+                    ended = m
+                    break
+            late: list[int] = []
+            try:
+                while True:
+                    m = msgpack.unpackb(await asyncio.wait_for(ws.recv(), 0.6))
+                    if m["type"] == "frame":
+                        late.append(m["seq"])
+            except asyncio.TimeoutError:
+                pass
+            assert late == []                                # nothing after source_ended
+            assert seqs and ended["seq"] == seqs[-1] == server.hub.stats.frames - 1
+            assert server.capture.captured == 6 and server.capture.dropped > 0  # the slow tracker skipped some
+            await ws.close()
+    asyncio.run(main())

@@ -50,6 +50,11 @@ class FolderSource(SourceBase):
             return SourceFrame(image, t)
         return None
 
+    @property
+    def frames_lost(self) -> int:
+        """Frames lost: the unreadable images skipped (the capture thread's ``lost``, status ``dropped.source``)."""
+        return self.skipped
+
     def close(self) -> None:
         pass
 
