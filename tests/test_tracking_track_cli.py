@@ -12,8 +12,8 @@ from server.__main__ import main
 from server.sources.synthetic import SyntheticActor
 
 
-def _video(path: Path, n: int = 12) -> Path:
-    actor = SyntheticActor(320, 240, 25.0, seed=2)
+def _video(path: Path, n: int = 12, markers: str | None = None) -> Path:
+    actor = SyntheticActor(320, 240, 25.0, seed=2, markers=markers)
     writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 25.0, (320, 240))
     assert writer.isOpened()
     for i in range(n):
@@ -100,13 +100,7 @@ def test_haar_every_option(tmp_path: Path, capsys) -> None:
 # ---- QA (fifteenth session): the command's contract around its outputs and options ------------
 
 def _marker_video(path: Path, n: int = 8, colour: str = "blue") -> Path:
-    actor = SyntheticActor(320, 240, 25.0, seed=2, markers=colour)
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 25.0, (320, 240))
-    assert writer.isOpened()
-    for i in range(n):
-        writer.write(actor.render(i)[0])
-    writer.release()
-    return path
+    return _video(path, n, markers=colour)
 
 
 def _rows(path: Path) -> list[dict]:
