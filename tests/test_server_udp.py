@@ -384,3 +384,17 @@ def test_a_reused_request_id_with_another_request_is_run() -> None:
             assert [call for call in tracker.calls if call[0] == "set_mode"] == \
                 [("set_mode", ("markers",)), ("set_mode", ("markerless",))]
     run(main())
+
+
+def test_a_subscription_to_a_stream_the_server_does_not_send_is_told_so() -> None:
+    """QA: subscribe streams [5] got hello and heartbeats, no frames and no word why."""
+    async def main() -> None:
+        async with running_server(source=FakeSource(), tracker=FakeTracker()) as server:
+            c = await client(server)
+            c.send(dict(SUB, streams=[5]))
+            err = await c.until(lambda m: m["type"] == "error")
+            assert err["code"] == "bad_message" and not err.get("fatal") and "no stream 5" in err["message"]
+            assert not [m for m in await c.quiet(0.4) if m["type"] == "frame"]
+            c.send(dict(SUB, streams=[0]))
+            await c.until(lambda m: m["type"] == "frame")
+    run(main())

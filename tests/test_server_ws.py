@@ -385,14 +385,16 @@ def test_subscriber_to_other_streams_gets_state_but_no_frames() -> None:
     async def main() -> None:
         async with running_server(source=FakeSource(fps=60), tracker=FakeTracker(), heartbeat=0.2) as server:
             ws, _ = await subscribed(server, streams=[3])
-            types = set()
+            msgs = []
             deadline = time.monotonic() + 0.8
             while time.monotonic() < deadline:
                 try:
-                    types.add(up(await asyncio.wait_for(ws.recv(), 0.5))["type"])
+                    msgs.append(up(await asyncio.wait_for(ws.recv(), 0.5)))
                 except asyncio.TimeoutError:
                     break
-            assert types == {"state"}
+            assert {m["type"] for m in msgs} == {"state", "error"}  # heartbeats, and one word why no frames
+            errors = [m for m in msgs if m["type"] == "error"]
+            assert len(errors) == 1 and "no stream 3" in errors[0]["message"] and not errors[0].get("fatal")
             await ws.close()
     run(main())
 

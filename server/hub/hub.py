@@ -39,6 +39,8 @@ if TYPE_CHECKING:
     from server.capture import Captured, CaptureThread
     from server.config import ServerSettings
 
+#: the one stream this server sends (multi-face streams are a protocol provision, PROTOCOL.md 4.1)
+SERVED_STREAM = 0
 log = logging.getLogger(__name__)
 
 U32 = 0xFFFFFFFF
@@ -268,6 +270,12 @@ class Hub:
         self._log.log("subscribed", "subscribed: %s (%d %s subscribers)", sub.describe(), self.count(sub.transport),
                       sub.transport, detail=sub.transport)
         self.send_state(sub)
+        if sub.streams is not None and SERVED_STREAM not in sub.streams:
+            # subscribed, but to nothing this server sends: say so rather than stay silent
+            sub.send(encode(Error(code="bad_message", fatal=False,
+                                  message=f"no stream {', '.join(str(s) for s in sub.streams[:8]) or '(none)'} "
+                                          f"on this server (it sends stream {SERVED_STREAM}, see hello.streams): "
+                                          f"you will get state heartbeats but no frames")))
 
     def remove(self, sub: Subscriber) -> None:
         if self.subscribers.get(sub.key) is sub:
@@ -438,7 +446,7 @@ class Hub:
                           "not sent to UDP subscribers (counted in their dropped)", seq, len(data), MAX_UDP,
                           level=logging.WARNING)
         for sub in self.subscribers.values():
-            if sub.streams is not None and 0 not in sub.streams:
+            if sub.streams is not None and SERVED_STREAM not in sub.streams:
                 continue
             if sub.transport == "udp" and not fits_udp:
                 sub.dropped += 1
