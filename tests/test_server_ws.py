@@ -633,3 +633,30 @@ def test_status_has_every_counter_even_when_zero() -> None:
                                            "http_not_found": 0}
             assert server.status_line().endswith(f"errors {st['errors']}")  # zeros are not mentioned
     run(main())
+
+
+def test_status_json_needs_the_token_when_readers_do() -> None:
+    """QA: /status.json (source path, session, marker profile) was served to anyone even with
+    --no-allow-anonymous-read."""
+    async def main() -> None:
+        async with running_server(source=FakeSource(), tracker=FakeTracker(), token="tok",
+                                  allow_anonymous_read=False) as server:
+            base = f"http://127.0.0.1:{server.ws_port}/status.json"
+
+            def get(url: str, headers: dict[str, str] | None = None) -> tuple[int, bytes]:
+                try:
+                    with urllib.request.urlopen(urllib.request.Request(url, headers=headers or {}), timeout=5) as r:
+                        return r.status, r.read()
+                except urllib.error.HTTPError as e:
+                    return e.code, e.read()
+
+            loop = asyncio.get_running_loop()
+            code, body = await loop.run_in_executor(None, get, base)
+            assert code == 401 and b"unauthorized" in body and b"clients" not in body
+            code, _ = await loop.run_in_executor(None, get, base + "?token=wrong")
+            assert code == 401
+            code, body = await loop.run_in_executor(None, get, base + "?token=tok")
+            assert code == 200 and b'"clients"' in body
+            code, body = await loop.run_in_executor(None, lambda: get(base, {"Authorization": "Bearer tok"}))
+            assert code == 200 and b'"clients"' in body
+    run(main())

@@ -9,6 +9,7 @@ server status (the same map as the ``get_status`` control).
 from __future__ import annotations
 
 import json
+import urllib.parse
 import mimetypes
 import re
 from importlib import resources
@@ -47,6 +48,16 @@ def _response(status: int, reason: str, body: bytes, content_type: str) -> Respo
     return Response(status, reason, headers, body)
 
 
+def _request_token(request: Any) -> str | None:
+    """The token a request carries: ``Authorization: Bearer T`` or the query's ``token=T``."""
+    auth = request.headers.get("Authorization", "")
+    if auth.lower().startswith("bearer "):
+        return auth[7:].strip()
+    query = request.path.split("?", 1)[1] if "?" in request.path else ""
+    values = urllib.parse.parse_qs(query.split("#", 1)[0]).get("token")
+    return values[0] if values else None
+
+
 def not_found() -> Response:
     return _response(404, "Not Found", b"not found\n", "text/plain; charset=utf-8")
 
@@ -79,6 +90,11 @@ class StaticSite:
     def respond(self, connection: Any, request: Any, hub: "Hub | None" = None) -> Response:
         path = request.path.split("?", 1)[0]
         if path == "/status.json" and hub is not None:
+            if hub.settings.read_token_required and not hub.token_ok(_request_token(request)):
+                # (the status names the source, e.g. a file path, and the marker profile)
+                self.refused += 1
+                return _response(401, "Unauthorized", b'{"error": "unauthorized: this server requires its token '
+                                 b'(?token=... or Authorization: Bearer ...)"}\n', "application/json")
             body = json.dumps(hub.status()).encode()
             return _response(200, "OK", body, "application/json")
         file = self.resolve(request.path)
