@@ -307,6 +307,28 @@ class FaceTracker:
         #: roll the face was found at (what the detectors' upright frame should use)
         self.search_roll = 0.0
         self._acq_k = 0  # fruitless whole-range searches so far (every 4th also tries a turn)
+        #: the tracker's own clock (:meth:`_clock`): last time, its offset from the frames' t and
+        #: the last forward step
+        self._clock_t: float | None = None
+        self._clock_off = 0.0
+        self._clock_dt = 1.0 / 30.0
+
+    def _clock(self, t: float) -> float:
+        """The time this tracker runs on: the frames' ``t`` while it moves forward; when it repeats
+        or goes back (a looping file, a broken camera clock, ``t`` = 0 on every frame), one step of
+        the last forward interval on from the previous frame, and the frames' intervals from there.
+        So a hold or a search interval still expires after its time's worth of frames (before, a
+        face that had left was held as tracking for as long as ``t`` did not advance)."""
+        prev = self._clock_t
+        ti = t + self._clock_off
+        if prev is not None:
+            if ti <= prev:
+                ti = prev + self._clock_dt
+                self._clock_off = ti - t
+            else:
+                self._clock_dt = min(max(ti - prev, 1.0 / 240.0), 0.5)
+        self._clock_t = ti
+        return ti
 
     def reset(self) -> None:
         """Forget the face (e.g. a new source): the next search covers every size at once."""
@@ -316,6 +338,7 @@ class FaceTracker:
         self._idle_t = -math.inf
         self._idle_thumb = None
         self._acq_k = 0
+        self._clock_t, self._clock_off = None, 0.0
 
     def _drop(self) -> None:
         """The face is lost: forget the box and its motion (its last size stays a search hint)."""
@@ -683,6 +706,7 @@ class FaceTracker:
         full = False
         det: Box | None = None
         self.search_roll = float(roll)
+        t = self._clock(t)
         pred = self._predicted(t)
         moved = self._flow_step(gray) if pred is not None and self.haar_every > 1 else None
         if moved is not None:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import math
+import numbers
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -104,6 +105,14 @@ class FrameDetection:
     timings: dict[str, float] = field(default_factory=dict)
 
 
+def _timestamp(t: object) -> float | None:
+    """``t`` as seconds: any real number (numpy scalars too), finite; else None."""
+    if isinstance(t, bool) or not isinstance(t, numbers.Real):
+        return None
+    v = float(t)
+    return v if math.isfinite(v) else None
+
+
 class Tracker:
     """Camera-free tracking core (see module docstring).  One instance per video stream."""
 
@@ -123,7 +132,10 @@ class Tracker:
         self._turned = 0.0  # the roll the last detection frame was turned by
         self._markers: _MarkerSeam | None = None
         self.frames = 0
-        self.dropped: dict[str, int] = {"bad_frames": 0, "no_face": 0}
+        self.dropped: dict[str, int] = {"bad_frames": 0, "no_face": 0, "bad_timestamps": 0}
+        #: the last good timestamp and frame size (a new size resets the tracking state)
+        self._last_t = 0.0
+        self._size: tuple[int, int] | None = None
         if self.config.mode == "markers":
             self._markers = _MarkerSeam(self.config.markers)
 
@@ -136,16 +148,27 @@ class Tracker:
         """Switch between "markerless" and "markers" (optionally with a new marker profile)."""
         if mode not in ("markerless", "markers"):
             raise ValueError(f"unknown tracking mode {mode!r} (markerless|markers)")
+        if mode == "markers" and (self._markers is None or markers is not None):
+            # the new profile first: a bad name raises with the old configuration untouched
+            self._markers = _MarkerSeam(self.config.markers if markers is None else markers)
         if markers is not None:
             self.config.markers = markers
-        if mode == "markers" and (self._markers is None or markers is not None):
-            self._markers = _MarkerSeam(self.config.markers)
         self.config.mode = mode  # type: ignore[assignment]
         if self.post is not None:
             self.post.reset()
 
     def set_marker_profile(self, profile: Any) -> None:
-        """Use a ready MarkerProfile (e.g. from ``profile_from_sample``); switches to markers."""
+        """Use a MarkerProfile (e.g. from ``profile_from_sample``; a preset name or profile file is
+        loaded first); switches to markers.  ValueError (ProfileError) for anything else, with the
+        tracker as it was."""
+        from .markers import MarkerProfile, load_profile
+
+        if isinstance(profile, str):
+            profile = load_profile(profile)
+        if not isinstance(profile, MarkerProfile):
+            raise ValueError(f"set_marker_profile needs a MarkerProfile, a preset name or a profile file, "
+                             f"not {type(profile).__name__}")
+        profile.resolved_layout()  # (ProfileError for a layout that cannot be used, before anything changes)
         if self._markers is None:
             # the new profile itself, not the configured one first (that may be what is being fixed)
             self._markers = _MarkerSeam(profile)
@@ -179,7 +202,9 @@ class Tracker:
         self.post.calibrate_neutral(frames)
 
     def reset(self) -> None:
-        """Forget the tracked face and all temporal state (e.g. on a new source)."""
+        """Forget the tracked face and all temporal state (e.g. on a new source; :meth:`detect`
+        calls it when the frame size changes).  The actor's neutral, and a calibration in progress,
+        are kept: they belong to the actor, not to the frames."""
         self.face.reset()
         self.pupils.reset()
         self.roll.reset()
@@ -204,14 +229,27 @@ class Tracker:
         markers.  Its state never depends on :meth:`finish`'s, so detections can be finished later
         (offline tracking primes the marker pupil prior on them first, ``server.tracking.offline``)."""
         self.frames += 1
-        t = float(t) if isinstance(t, (int, float)) else 0.0
+        ts = _timestamp(t)
         problem = frame_problem(frame, self.config.min_frame_px)
         if problem is not None:
             self.dropped["bad_frames"] += 1
             shape = getattr(frame, "shape", (0, 0))
-            h, w = (int(shape[0]), int(shape[1])) if len(shape) >= 2 else (0, 0)
-            return FrameDetection(t, w, h, lost=problem)
+            h, w = (int(shape[0]), int(shape[1])) if len(shape) in (2, 3) else (0, 0)
+            return FrameDetection(self._last_t if ts is None else ts, w, h, lost=problem)
         h, w = frame.shape[:2]
+        if ts is None:
+            # nothing is measured on a frame without a usable time (a NaN would poison every
+            # filter and the face tracker's motion model for good): face lost, counted
+            self.dropped["bad_timestamps"] += 1
+            return FrameDetection(self._last_t, w, h, lost=f"bad timestamp {t!r:.40} (a finite number of "
+                                                            f"seconds is needed)")
+        t = self._last_t = ts
+        if self._size != (w, h):
+            if self._size is not None:
+                # another camera mode or source: boxes, ROIs and motion of the old size mean nothing
+                log.info("frame size changed from %dx%d to %dx%d: tracking state reset", *self._size, w, h)
+                self.reset()
+            self._size = (w, h)
         timings: dict[str, float] = {}
         t0 = time.perf_counter()
         gray = cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)

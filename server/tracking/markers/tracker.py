@@ -56,9 +56,11 @@ class MarkerTracker:
         self.set_profile(profile)
 
     def set_profile(self, profile: MarkerProfile) -> None:
-        """Switch colours/layout; forgets identities (they belong to the old layout)."""
+        """Switch colours/layout; forgets identities (they belong to the old layout).  A profile
+        whose layout cannot be resolved raises ProfileError with the tracker unchanged."""
+        layout = profile.resolved_layout()
         self.profile = profile
-        self.layout = profile.resolved_layout()
+        self.layout = layout
         self._ids = {n: i for i, n in enumerate(self.layout.points)}
         self._namer = MarkerNamer(self.layout)
         self._last_brows: dict[str, tuple[float, float]] = {}

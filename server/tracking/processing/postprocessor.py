@@ -132,7 +132,7 @@ class PostProcessor:
         out["duplicate_t"] = self._filter_events.duplicate_t + e.duplicate_t
         out["backwards_t"] = self._filter_events.backwards_t + e.backwards_t
         out["time_gaps"] = self._filter_events.gaps + e.gaps
-        return out
+        return {k: int(v) for k, v in out.items()}  # (some counters are numpy integers: JSON-safe)
 
     def set_option(self, name: str, value: object) -> None:
         """Change one :class:`ProcessingConfig` field, validated; unknown name or bad value -> ValueError."""
