@@ -222,9 +222,15 @@ def test_token_required_for_control_and_optionally_read() -> None:
             ws, hello = await subscribed(server)  # anonymous read allowed by default
             assert hello["control_token_required"] is True
             await recv_until(ws, lambda m: m["type"] == "frame")
-            await ws.send(pk({"v": V, "type": "control", "id": 1, "op": "get_status", "args": {}}))
+            await ws.send(pk({"v": V, "type": "control", "id": 1, "op": "calibrate_neutral", "args": {}}))
             e = await recv_until(ws, lambda m: m["type"] == "error")
             assert e["code"] == "unauthorized" and e["id"] == 1
+            # read-only ops need the token only when reading does (the status; the caller's own images)
+            await ws.send(pk({"v": V, "type": "control", "id": 11, "op": "get_status", "args": {}}))
+            assert (await recv_until(ws, lambda m: m["type"] in ("ack", "error")))["type"] == "ack"
+            await ws.send(pk({"v": V, "type": "control", "id": 12, "op": "preview", "args": {"on": False}}))
+            answer = await recv_until(ws, lambda m: m["type"] in ("ack", "error") and m.get("id") == 12)
+            assert answer["type"] == "ack" or answer["code"] != "unauthorized", answer
             await ws.send(pk({"v": V, "type": "control", "id": 2, "op": "get_status", "args": {}, "token": "nope"}))
             e = await recv_until(ws, lambda m: m["type"] == "error")
             assert e["code"] == "unauthorized"

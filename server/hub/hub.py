@@ -39,6 +39,8 @@ if TYPE_CHECKING:
     from server.capture import Captured, CaptureThread
     from server.config import ServerSettings
 
+#: control ops that change nothing but the caller's own view: allowed to anonymous readers
+ANONYMOUS_READ_OPS = frozenset({"get_status", "preview"})
 #: the one stream this server sends (multi-face streams are a protocol provision, PROTOCOL.md 4.1)
 SERVED_STREAM = 0
 log = logging.getLogger(__name__)
@@ -682,7 +684,10 @@ class Hub:
     async def _control(self, msg: Control, peer: Peer) -> Message:
         if self.closing:
             return Error(code="shutting_down", message="the server is shutting down", id=msg.id)
-        if self.settings.control_token_required and not self.token_ok(msg.token):
+        # read-only ops (the status; the caller's own preview images) need the token only when
+        # reading does: a page without it could not even switch its images off (QA)
+        needs = self.settings.read_token_required if msg.op in ANONYMOUS_READ_OPS else self.settings.control_token_required
+        if (needs or msg.token is not None) and not self.token_ok(msg.token):  # (a wrong token is always wrong)
             return Error(code="unauthorized",
                          message="control requests need the server's token" if msg.token is None
                          else "wrong token", id=msg.id)
