@@ -43,7 +43,8 @@ class Captured:
     """A frame as handed to the tracker."""
 
     image: np.ndarray
-    #: source time (s), monotonic within the stream (looping adds the loop offset)
+    #: source time (s), monotonic within the stream (looping: a pass's first frame is one period
+    #: after the previous pass's last one, whatever t the source starts at)
     t: float
     #: capture wall-clock time, µs since the epoch
     t_cap: int
@@ -207,6 +208,8 @@ class CaptureThread(threading.Thread):
         pretracked = bool(getattr(source, "pretracked", False))
         offset = 0.0
         last_t = 0.0
+        #: after a wrap: the t the next pass's first frame gets (one period after the last frame)
+        wrap_t: float | None = None
         pace_wall: float | None = None
         pace_t = 0.0
         first = True
@@ -232,8 +235,10 @@ class CaptureThread(threading.Thread):
                                           f"{problem} ({self.lost} frames lost so far); looping")
                     period = 1.0 / source.fps if source.fps > 0 else 0.0
                     # the timeline goes on: the next frame is due one period after the last one,
-                    # on the same pacing reference (a new reference would serve it unpaced)
-                    offset = last_t + period
+                    # on the same pacing reference (a new reference would serve it unpaced).  The
+                    # offset is set from that pass's first t: a source's t need not start at 0
+                    # (a take recorded mid-run starts where its recording did)
+                    wrap_t = last_t + period
                     pass_frames = 0
                     self.loops += 1
                     if self.loops == 1:
@@ -253,6 +258,8 @@ class CaptureThread(threading.Thread):
                     log.info("source %s ended", source.description)
                     self._set_state("source_ended", f"{source.description} ended")
                 return "ended"
+            if wrap_t is not None:
+                offset, wrap_t = wrap_t - frame.t, None
             t = offset + frame.t
             if not source.self_paced and self._realtime:
                 now = self._clock()

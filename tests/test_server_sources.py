@@ -652,6 +652,39 @@ def test_a_looping_source_without_frames_ends_instead_of_spinning() -> None:
     assert cap.loops == 0 and rec.frames == 0
 
 
+class LateStartSource(FakeSource):
+    """A file-like source whose t starts at 3.0 (a take recorded mid-run, a clip cut from a longer one)."""
+
+    def read(self) -> Any:
+        frame = super().read()
+        if frame is not None:
+            frame.t += 3.0
+        return frame
+
+
+def test_a_looping_source_whose_t_does_not_start_at_0_steps_one_period_at_the_wrap() -> None:
+    times: list[float] = []
+    holder: dict[str, CaptureThread] = {}
+
+    def on_frame() -> None:
+        item = holder["cap"].slot.take()
+        if item is not None:
+            times.append(item.t)
+        if len(times) >= 12:
+            holder["cap"].stop()
+
+    cap = CaptureThread(LateStartSource(fps=5, n_frames=4, live=False), on_frame=on_frame,
+                        on_state=lambda s, t: None, loop=True, realtime=False)
+    holder["cap"] = cap
+    cap.start()
+    cap.join(10)
+    assert not cap.is_alive() and len(times) == 12 and cap.loops >= 2
+    assert times == pytest.approx([3.0 + i / 5 for i in range(12)], abs=1e-9)  # was +3.0 at each wrap
+    # and paced at its rate across the wraps (the pacing follows t)
+    handed, _ = _paced_handover_times(LateStartSource(fps=5, n_frames=4, live=False), 12)
+    assert [b - a for a, b in zip(handed, handed[1:])] == pytest.approx([0.2] * 11, abs=1e-6)
+
+
 # ---- the end state after the last frame -------------------------------------------------------
 
 class GatedSource(FakeSource):

@@ -223,3 +223,71 @@ def test_take_with_other_name_order_is_remapped(tmp_path: Path) -> None:
     assert f.channels[0] is None
     for j, name in enumerate(CHANNEL_NAMES[1:], start=1):
         assert f.channels[j] == float(channels.index(name))
+
+
+def _capture(src: ReplaySource, frames: int, *, loop: bool) -> tuple[list[float], list[tuple[str, str]], object]:
+    """Run the server's capture thread over ``src`` (unpaced): the t of each frame, the states."""
+    import threading
+
+    from server.capture import CaptureThread
+
+    times: list[float] = []
+    states: list[tuple[str, str]] = []
+    ended = threading.Event()
+    holder: dict[str, CaptureThread] = {}
+
+    def on_frame() -> None:
+        item = holder["cap"].slot.take()
+        if item is not None:
+            times.append(item.t)
+        if len(times) >= frames:
+            holder["cap"].stop()
+
+    def on_state(state: str, text: str) -> None:
+        states.append((state, text))
+        if state == "source_ended":
+            ended.set()
+
+    cap = CaptureThread(src, on_frame=on_frame, on_state=on_state, loop=loop, realtime=False)
+    holder["cap"] = cap
+    cap.start()
+    if loop:  # on_frame stops it after ``frames``
+        cap.join(10)
+    else:
+        ended.wait(10)
+    cap.stop()
+    cap.join(10)
+    assert not cap.is_alive()
+    return times, states, cap
+
+
+def test_looped_replay_of_a_take_not_starting_at_0_steps_one_interval_at_the_wrap(tmp_path: Path) -> None:
+    """A take recorded mid-run (t 3.0 .. 3.3): the next pass starts 1/30 s after the last frame."""
+    p = tmp_path / "late.frtake"
+    w = TakeWriter.create_at(p, TakeHeader(fps=30.0))
+    for i in range(10):
+        w.write_frame(encode(Frame(seq=i, t_cap=1, t_send=1, t=3.0 + i / 30, size=(8, 8))))
+    w.close()
+    times, _, _ = _capture(ReplaySource(p, pace=False), 25, loop=True)
+    assert len(times) == 25 and times[0] == pytest.approx(3.0, abs=1e-5)
+    steps = [b - a for a, b in zip(times, times[1:])]
+    assert steps == pytest.approx([1 / 30] * 24, abs=1e-4)  # was 3.0 + 1/30 at each wrap
+
+
+def test_a_corrupt_take_ends_the_replay_incomplete(demo: Path, tmp_path: Path) -> None:
+    raw = bytearray(demo.read_bytes())
+    with TakeReader(demo) as r:
+        offset = [rec.offset for rec in r.records()][12]
+    raw[offset + 30] ^= 0xFF
+    bad = tmp_path / "bad.frtake"
+    bad.write_bytes(raw)
+    times, states, cap = _capture(ReplaySource(bad, pace=False), 1000, loop=False)
+    assert len(times) == 12
+    (text,) = [t for s, t in states if s == "source_ended"]
+    assert "ended incomplete" in text and "corrupt record #12" in text and "checksum" in text
+    assert cap.end == "incomplete"  # type: ignore[attr-defined]
+    # an intact take still ends complete
+    times, states, cap = _capture(ReplaySource(demo, pace=False), 1000, loop=False)
+    assert len(times) == 30 and cap.end == "complete"  # type: ignore[attr-defined]
+    description = cap.source.description  # type: ignore[attr-defined]
+    assert [t for s, t in states if s == "source_ended"] == [f"{description} ended"]

@@ -179,7 +179,8 @@ class ReplaySource:
     Paces itself (``self_paced``: ``read`` waits until the next frame is due, at ``speed``);
     ``rewind`` (for ``--loop``) restarts the take one nominal frame interval after its last frame.
     ``pretracked`` tells the hub to re-broadcast ``ReplayFrame.frame`` instead of tracking the image.
-    A corrupt record ends the replay there (logged); a truncated take plays its whole records.
+    A corrupt record ends the replay there (logged; ``end_problem`` says why, so the end is
+    ``source_ended`` "... ended incomplete: ..."); a truncated take plays its whole records.
     """
 
     pretracked = True
@@ -207,6 +208,9 @@ class ReplaySource:
         self._canvas: np.ndarray | None = None
         #: the take turned out corrupt at this point (message), else ""
         self.error = ""
+        #: why the last pass ended early ("" = the take played to its end), which the capture
+        #: thread reports (``source_ended`` "... ended incomplete: ...", as for a damaged video)
+        self.end_problem = ""
 
     @property
     def fps(self) -> float:
@@ -225,6 +229,7 @@ class ReplaySource:
         self._start = None
         self._base = 0.0
         self._last_due = 0.0
+        self.end_problem = ""
 
     def close(self) -> None:
         self._wake.set()  # interrupts a pending wait
@@ -236,6 +241,7 @@ class ReplaySource:
             return False
         self._base = self._last_due + self._take.nominal / self.speed
         self._it = self._take.planned()
+        self.end_problem = ""
         return True
 
     def _image(self, frame: Frame) -> np.ndarray:
@@ -254,8 +260,9 @@ class ReplaySource:
         except StopIteration:
             return None
         except TakeError as exc:
-            self.error = str(exc)
-            log.error("replay stopped: %s", exc)
+            # with --loop every pass stops there again: logged once (the capture thread counts passes)
+            log.log(logging.DEBUG if self.error else logging.ERROR, "replay stopped: %s", exc)
+            self.error = self.end_problem = str(exc)
             return None
         due += self._base
         self._last_due = due
