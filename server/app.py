@@ -229,7 +229,9 @@ class Server:
         if settings.status_interval > 0:
             self._tasks.append(asyncio.create_task(self._status_loop(), name="status"))
         host = settings.host if ":" not in settings.host else f"[{settings.host}]"
-        log.info("FaceRelay %s serving %s (tracker: %s)", hub.session, source.description, tracker_name)
+        log.info("FaceRelay %s serving %s (tracker: %s)", hub.session, source.description,
+                 f"{tracker_name}, not used: the source replays a take's tracked frames"
+                 if getattr(source, "pretracked", False) else tracker_name)
         log.info("  WebSocket: ws://%s:%d/   preview page: http://%s:%d/", host, self.ws_port, host, self.ws_port)
         log.info("  UDP:       %s:%d   (control token %s)", host, self.udp_port,
                  "required" if settings.control_token_required else "not required")
@@ -338,7 +340,7 @@ class Server:
         return (f"status: {s['source']} {s['fps']:.1f} fps | track {s['track_ms']:.1f} ms | {state} | "
                 f"clients ws {s['clients']['ws']} udp {s['clients']['udp']} | dropped capture "
                 f"{s['dropped']['capture']} ws {s['dropped']['ws']} udp {s['dropped']['udp']} | "
-                f"errors {s['errors']}" + status_counts_text(s))
+                f"errors {s['errors']}" + status_counts_text(s) + record_status_text(s))
 
     # ------------------------------------------------------------------ stop
     async def serve_until(self, stop: asyncio.Event) -> None:
@@ -370,7 +372,9 @@ class Server:
             self.engine.shutdown()
         if self.hub is not None and self.hub.preview is not None:
             self.hub.preview.shutdown()
-        if self.capture is not None:
+        # a start-up that failed after building the capture thread (e.g. --record into a read-only
+        # folder) never started it: there is nothing to join
+        if self.capture is not None and self.capture.ident is not None:
             await asyncio.get_running_loop().run_in_executor(None, self.capture.join, 3.0)
             if self.capture.is_alive():
                 log.warning("the capture thread did not stop in time (a blocking camera read?)")
@@ -387,6 +391,22 @@ class Server:
             if not pending:
                 return
             await asyncio.sleep(0.02)
+
+
+def record_status_text(status: dict[str, Any]) -> str:
+    """The take being recorded, for the status line: `` | recording NAME: 381 frames written, 398
+    dropped, FAILED: writing ... failed: [Errno 28] No space left on device``; empty when not recording."""
+    rec = status.get("record")
+    if not isinstance(rec, dict):
+        return ""
+    name = str(rec.get("take", "")) or "a take"
+    written = rec.get("written", rec.get("frames", 0))
+    text = f" | recording {name}: {written} frames written, {rec.get('dropped', 0)} dropped"
+    if rec.get("error"):
+        text += f", FAILED: {rec['error']}"
+    elif rec.get("video_error"):
+        text += f", source video FAILED: {rec['video_error']}"
+    return text
 
 
 async def serve(settings: ServerSettings, stop: asyncio.Event | None = None, **kwargs: Any) -> int:

@@ -206,3 +206,85 @@ def test_hub_recorder_factory(tmp_path: Path) -> None:
     rec.close()
     with TakeReader(path) as r:
         assert r.header.source == "camera:0" and list(r.frames()) == [frame]
+
+
+def test_stop_wakes_the_writer_at_once(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``stop`` does not wait out the writer's flush interval (it was ~0.27 s, on the event loop)."""
+    import queue as queue_mod
+
+    from server.takes import recorder as recorder_mod
+
+    waiting = threading.Event()
+
+    class TimerNeverFires(queue_mod.Queue):  # type: ignore[type-arg]
+        """The writer's idle wait (timeout = flush interval) lasts until something is queued."""
+
+        def get(self, block: bool = True, timeout: float | None = None) -> object:
+            if timeout is not None and timeout >= 0.25:
+                waiting.set()
+                timeout = None
+            return super().get(block, timeout)
+
+    monkeypatch.setattr(recorder_mod._Session, "queue_class", TimerNeverFires)
+    rec = TakeRecorder(tmp_path, flush_interval=0.25)
+    path = rec.start("quick")
+    session = rec._session
+    assert session is not None
+    assert waiting.wait(10)  # the writer sits in its idle wait
+    try:
+        out = rec.stop(timeout=5.0)
+        assert out["complete"] and out["frames"] == 0
+    finally:
+        session.q.put(recorder_mod._STOP)  # frees a writer that was never woken (the old code)
+    with TakeReader(path) as r:
+        assert list(r.frames()) == [] and r.complete
+
+
+def _wait_for(pred: object, timeout: float = 10.0) -> None:
+    import time
+
+    deadline = time.monotonic() + timeout
+    while not pred():  # type: ignore[operator]
+        assert time.monotonic() < deadline, "condition not reached"
+        time.sleep(0.01)
+
+
+def test_a_disk_that_fills_mid_take(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                    caplog: pytest.LogCaptureFixture) -> None:
+    """The stats say so while recording; the stop's frames are what the file holds; one ERROR line."""
+    from _full_disk import patch_open_new_take
+
+    caplog.set_level("INFO", logger="server.takes")
+    patch_open_new_take(monkeypatch, room=20_000)  # the header and ~35 frames
+    frames = actor_frames(4)
+    rec = TakeRecorder(tmp_path)
+    path = rec.start("full")
+    n = 200
+    for i in range(n):
+        rec.write(*frames[i % 4])
+    _wait_for(lambda: rec.stats()["error"] and rec.stats()["backlog"] == 0)
+    st = rec.stats()
+    assert "No space left on device" in st["error"] and st["dropped"] > 0 and rec.recording
+    out = rec.stop()
+    with TakeReader(path) as r:
+        kept = list(r.frames())
+        assert not r.complete  # no end record after a failed write: it reads as truncated
+    assert 20 < len(kept) < 40
+    assert out["frames"] == len(kept) and out["frames"] + out["dropped"] == n
+    assert out["duration"] == pytest.approx(kept[-1].t - kept[0].t, abs=1e-6)
+    assert "No space left on device" in out["error"]
+    errors = [r for r in caplog.records if r.levelname == "ERROR"]
+    assert len(errors) == 1 and "No space left on device" in errors[0].getMessage()
+    rec.close()
+
+
+def test_a_full_disk_at_start_is_a_clear_error_and_leaves_no_file(tmp_path: Path,
+                                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    from _full_disk import patch_open_new_take
+
+    made = patch_open_new_take(monkeypatch, room=0)
+    rec = TakeRecorder(tmp_path)
+    with pytest.raises(TakeError, match=r"cannot create take .*full\.frtake: No space left on device"):
+        rec.start("full")
+    assert not rec.recording and made and made[0].closed
+    assert list(tmp_path.iterdir()) == []

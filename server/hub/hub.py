@@ -57,6 +57,10 @@ LOG_INTERVAL = 10.0
 LOG_BURST = 10
 #: how often the transports' housekeeping (log summaries) runs from ``tick``
 HOUSEKEEPING_S = 1.0
+#: the answer to the tracker's control ops while the source is a replayed take (``pretracked``)
+PRETRACKED_REFUSAL = "the source is a replay of a take: its frames are already tracked"
+#: ``status()["tracker"]`` while the source is pretracked (the tracker does not run)
+PRETRACKED_TRACKER = "replay"
 
 
 class BadRequest(ValueError):
@@ -240,6 +244,8 @@ class Hub:
         #: capture time (µs) from which a take records: with a look-ahead, frames captured before
         #: ``record_start`` are still published after it
         self._record_since_us = 0
+        #: what the state text last said about the take being recorded ("" = nothing wrong)
+        self._record_problem_seen = ""
         self._listeners: list[Callable[[str], None]] = []
         #: transports add their counters to ``status()`` (each gets the status map to fill in)
         self._status_providers: list[Callable[[dict[str, Any]], None]] = []
@@ -358,9 +364,16 @@ class Hub:
             fps=max(0.0, min(1000.0, capture.fps() if capture is not None else 0.0)),
             track_ms=max(0.0, min(1e6, self.engine.track_ms)),
             recording=bool(self.recorder is not None and self.recorder.recording),
-            text=clip(self.state_text, 600),
+            text=clip(self._state_text(), 600),
         )
         return to_wire(msg)
+
+    def _state_text(self) -> str:
+        """The state's text, and what went wrong with the take being recorded (a full disk)."""
+        problem = self._record_problem()
+        if not problem:
+            return self.state_text
+        return f"{self.state_text}; {problem}" if self.state_text else problem
 
     def send_state(self, sub: Subscriber, wire: dict[str, Any] | None = None) -> None:
         wire = dict(self._state_wire() if wire is None else wire)
@@ -526,8 +539,14 @@ class Hub:
 
     # ------------------------------------------------------------------ periodic
     def tick(self) -> None:
-        """A few times a second: subscriber polls (flush / watchdog / expiry) and heartbeats."""
+        """A few times a second: subscriber polls (flush / watchdog / expiry), heartbeats, and a
+        ``state`` to everyone at once when the take being recorded fails (its writer thread)."""
         now = time.monotonic()
+        problem = self._record_problem()
+        if problem != self._record_problem_seen:
+            self._record_problem_seen = problem
+            if problem:
+                self.broadcast_state()
         wire: dict[str, Any] | None = None
         for sub in list(self.subscribers.values()):
             if not sub.poll(now):
@@ -592,7 +611,7 @@ class Hub:
             "source": self.source_desc[:128],
             "state": self.state,
             "mode": self.mode,
-            "tracker": self.tracker_name,
+            "tracker": PRETRACKED_TRACKER if self.pretracked else self.tracker_name,
             "size": [self.width, self.height],
             "fps": round(capture.fps(), 2) if capture is not None else 0.0,
             "track_ms": round(self.engine.track_ms, 2),
@@ -630,7 +649,8 @@ class Hub:
             "errors": self.stats.track_errors + self.stats.encode_errors,
             "tasks": len(asyncio.all_tasks()),
             "recording": bool(self.recorder is not None and self.recorder.recording),
-            "markers": self._markers_status(),
+            "record": self._record_stats(),
+            "markers": None if self.pretracked else self._markers_status(),
         }
         for provide in self._status_providers:
             try:
@@ -638,6 +658,54 @@ class Hub:
             except Exception:
                 log.exception("a status provider failed")
         return status
+
+    @property
+    def pretracked(self) -> bool:
+        """The source replays a take: its frames are broadcast as recorded, the tracker does not run."""
+        capture = self.capture
+        return bool(capture is not None and getattr(capture.source, "pretracked", False))
+
+    def _refuse_if_pretracked(self) -> None:
+        """The tracker's control ops would be acked and change nothing: say so instead."""
+        if self.pretracked:
+            raise OpFailed(PRETRACKED_REFUSAL)
+
+    def _record_stats(self) -> dict[str, Any] | None:
+        """The recorder's counters for the take being recorded (None when not recording):
+        ``take`` (file name), ``frames`` (queued), ``written``, ``dropped``, ``backlog``, ``error``, ...
+        (short enough for a ``get_status`` answer to fit a datagram)."""
+        rec = self.recorder
+        if rec is None or not rec.recording:
+            return None
+        stats = getattr(rec, "stats", None)
+        if not callable(stats):
+            return {}
+        try:
+            raw = dict(stats())
+        except Exception:
+            log.debug("recorder.stats failed", exc_info=True)
+            return {}
+        out: dict[str, Any] = {}
+        for key, value in raw.items():
+            if key == "take" and isinstance(value, str):
+                value = clip(value.replace("\\", "/").rsplit("/", 1)[-1], 128)  # record_start told the path
+            elif isinstance(value, str):
+                value = clip(value, 200)
+            if isinstance(value, (bool, int, float, str)) or value is None:
+                out[str(key)] = value
+        return out
+
+    def _record_problem(self) -> str:
+        """What went wrong with the take being recorded, for the state text ("" = nothing)."""
+        st = self._record_stats()
+        if not st:
+            return ""
+        if st.get("error"):
+            # no counts here: the text must not change while the failure lasts (tick compares it)
+            return f"recording failed: {st['error']} (the take's frames are dropped until record_stop)"
+        if st.get("video_error"):
+            return f"recording the source video failed: {st['video_error']} (the take itself goes on)"
+        return ""
 
     def _current_profile(self) -> Any:
         """The active marker profile (loaded from ``--markers`` on first use); None if unavailable."""
@@ -719,6 +787,7 @@ class Hub:
 
     async def _op_calibrate(self, args: dict[str, Any], peer: Peer) -> dict[str, Any]:
         a = _args(_Calibrate, args)
+        self._refuse_if_pretracked()
         if self.engine.accepts_args("calibrate_neutral"):
             await self.engine.call("calibrate_neutral", a.frames)
         else:
@@ -729,6 +798,7 @@ class Hub:
         a = _args(_SetMode, args)
         if a.mode not in MODES:
             raise BadRequest(f"mode must be one of {', '.join(MODES)}, got {a.mode[:32]!r}")
+        self._refuse_if_pretracked()
         await self.engine.call("set_mode", a.mode)
         self.mode = a.mode
         self._invalidate_hello()
@@ -753,6 +823,7 @@ class Hub:
             first = exc.errors()[0]
             where = ".".join(str(p) for p in first.get("loc", ())) or "colors"
             raise BadRequest(f"{where}: {first.get('msg', 'invalid')}") from None
+        self._refuse_if_pretracked()
         await self.engine.call("set_marker_profile", profile)
         self._marker_profile = profile
         if self.mode != "markers":  # the tracker switches itself to marker mode
@@ -800,7 +871,9 @@ class Hub:
             raise OpFailed("recording is not available in this build (no takes engine is installed)")
         if self.flush_held is not None and self.engine.lookahead and self.recorder.recording:
             await self.flush_held()  # the frames captured up to now, held by the look-ahead, into the take
-        out = dict(self.recorder.stop())
+        # the writer drains and closes the file on its thread: waiting for it here would freeze
+        # every client's stream (up to the recorder's stop timeout on a slow disk)
+        out = dict(await asyncio.to_thread(self.recorder.stop))
         self.broadcast_state()
         return {"take": str(out.get("take", ""))[:512], "frames": int(out.get("frames", 0)),
                 **{k: v for k, v in out.items() if k not in ("take", "frames") and isinstance(v, (int, float, str, bool))}}

@@ -59,6 +59,11 @@ class HubRecorder:
         except TakeError as exc:
             raise _recorder_error(exc) from None
 
+    def stats(self) -> dict[str, Any]:
+        """The take being recorded: ``take``, ``frames`` (queued), ``written``, ``dropped``,
+        ``backlog``, ``error`` ("" until a write fails), ...; empty when not recording."""
+        return self.takes.stats()
+
     def write(self, frame_bytes: bytes, frame: Frame | None = None) -> None:
         self.takes.write(frame_bytes, frame)
 

@@ -27,6 +27,7 @@ from .writer import TakeWriter
 
 log = logging.getLogger(__name__)
 
+#: put into the queue by ``stop``: wakes the writer at once (it would sit out its flush interval)
 _STOP = object()
 
 
@@ -55,6 +56,8 @@ class _Counters:
     video_failed: int = 0
     error: str = ""
     video_error: str = ""
+    #: the file may hold part of a record (a write or flush failed): no end record after it
+    broken: bool = False
     extra: dict[str, Any] = field(default_factory=dict)
 
 
@@ -99,18 +102,21 @@ class _VideoSink:
 class _Session:
     """One take being recorded: its file, queue(s) and writer thread(s)."""
 
+    #: the queues' type (tests put one in that never times out, to see that ``stop`` wakes the writer)
+    queue_class: type[queue.Queue[Any]] = queue.Queue
+
     def __init__(self, writer: TakeWriter, *, queue_size: int, flush_interval: float, fsync_interval: float,
                  video: _VideoSink | None, video_queue_size: int) -> None:
         self.writer = writer
         self.path = writer.path
-        self.q: queue.Queue[Any] = queue.Queue(maxsize=queue_size)
+        self.q: queue.Queue[Any] = self.queue_class(maxsize=queue_size)
         self.flush_interval = flush_interval
         self.fsync_interval = fsync_interval
         self.stopping = threading.Event()
         self.c = _Counters()
         self.summary: dict[str, Any] = {}
         self.video = video
-        self.vq: queue.Queue[Any] | None = queue.Queue(maxsize=video_queue_size) if video else None
+        self.vq: queue.Queue[Any] | None = self.queue_class(maxsize=video_queue_size) if video else None
         self.thread = threading.Thread(target=self._run, name=f"take-writer:{self.path.name}", daemon=True)
         self.vthread = (threading.Thread(target=self._run_video, name=f"take-video:{self.path.name}", daemon=True)
                         if video else None)
@@ -131,10 +137,13 @@ class _Session:
                 item = None
                 if stopping:
                     break
+            if item is _STOP:  # stopping is set: drain what is left, then end
+                item = None
             if item is not None:
                 kind, payload, t = item
                 if self.c.error:
-                    self.c.failed += 1
+                    if kind == KIND_FRAME:
+                        self.c.failed += 1
                 else:
                     try:
                         if kind == KIND_FRAME:
@@ -144,9 +153,11 @@ class _Session:
                             w.write_state(payload)
                         dirty = True
                     except (OSError, TakeError) as exc:
+                        self.c.broken = self.c.broken or isinstance(exc, OSError)
                         self.c.error = f"writing {self.path} failed: {exc}"
                         log.error("%s; further frames of this take are dropped", self.c.error)
-                        self.c.failed += 1
+                        if kind == KIND_FRAME:
+                            self.c.failed += 1
             now = time.monotonic()
             if dirty and not self.c.error and now - last_flush >= self.flush_interval:
                 try:
@@ -155,8 +166,9 @@ class _Session:
                     if sync:
                         last_sync = now
                 except OSError as exc:
+                    self.c.broken = True
                     self.c.error = f"flushing {self.path} failed: {exc}"
-                    log.error("%s", self.c.error)
+                    log.error("%s; further frames of this take are dropped", self.c.error)
                 last_flush = now
                 dirty = False
         self._finish()
@@ -170,13 +182,22 @@ class _Session:
                          video_dropped=self.c.video_dropped + self.c.video_failed)
         if self.c.error:
             extra["error"] = self.c.error[:500]
-        try:
-            self.summary = self.writer.close(**extra)
-        except OSError as exc:
-            log.error("closing take %s failed: %s", self.path, exc)
-            self.writer.abort()
-            self.summary = {"frames": self.writer.frames, "duration": self.writer.duration, **extra,
-                            "error": f"closing failed: {exc}"}
+        if not self.c.broken:
+            try:
+                self.summary = self.writer.close(**extra)
+                return
+            except OSError as exc:  # the first failure of this take (else it would be broken)
+                self.c.error = f"closing {self.path} failed: {exc}"
+                log.error("%s", self.c.error)
+                extra["error"] = self.c.error[:500]
+        # the file may end inside a record: an end record after it would read as corrupt, so the
+        # take is left without one (it reads as truncated).  Count what the file really holds:
+        # frames the OS refused (still in the buffer) are dropped ones
+        self.writer.abort()
+        frames, duration = self.writer.in_file()
+        lost = max(0, self.c.written - frames)
+        extra["dropped"] += lost
+        self.summary = {"frames": frames, "duration": duration, **extra}
 
     def _run_video(self) -> None:
         assert self.vq is not None and self.video is not None
@@ -187,6 +208,8 @@ class _Session:
             except queue.Empty:
                 if self.stopping.is_set():
                     break
+                continue
+            if item is _STOP:  # stopping is set: drain what is left, then end
                 continue
             img, t = item
             if self.c.video_error:
@@ -338,7 +361,8 @@ class TakeRecorder:
             return {}
         return {"take": str(s.path), "frames": s.c.queued, "written": s.c.written,
                 "dropped": s.c.dropped + s.c.failed, "backlog": s.q.qsize(), "video_frames": s.c.video_written,
-                "video_dropped": s.c.video_dropped + s.c.video_failed, "error": s.c.error}
+                "video_dropped": s.c.video_dropped + s.c.video_failed, "error": s.c.error,
+                "video_error": s.c.video_error}
 
     def stop(self, timeout: float = 5.0) -> dict[str, Any]:
         """End the take; waits up to ``timeout`` s for the queue to drain.
@@ -353,6 +377,12 @@ class TakeRecorder:
                 raise TakeError("not recording")
             self._session = None
             s.stopping.set()
+        for q in (s.q, s.vq):
+            if q is not None:
+                try:
+                    q.put_nowait(_STOP)  # wake the writer now (a full queue keeps it busy anyway)
+                except queue.Full:
+                    pass
         s.thread.join(timeout)
         if s.thread.is_alive():
             self._old.append(s)
@@ -360,14 +390,20 @@ class TakeRecorder:
             return {"take": str(s.path), "frames": s.c.queued, "duration": s.writer.duration,
                     "dropped": s.c.dropped + s.c.failed, "complete": False}
         out = {"take": str(s.path), "frames": s.summary.get("frames", s.c.written),
-               "duration": float(s.summary.get("duration", 0.0)), "dropped": s.c.dropped + s.c.failed,
-               "complete": True}
+               "duration": float(s.summary.get("duration", 0.0)),
+               "dropped": s.summary.get("dropped", s.c.dropped + s.c.failed), "complete": True}
         for key in ("video", "video_frames", "video_dropped", "error"):
             if key in s.summary:
                 out[key] = s.summary[key]
         if "video" in out:
             out["video"] = str(s.path.with_name(out["video"]))
-        log.info("take %s: %d frames, %.1f s, %d dropped", s.path, out["frames"], out["duration"], out["dropped"])
+        if "error" in out:  # the failure itself was logged (ERROR) when it happened
+            log.warning("take %s: %d frames, %.1f s, %d dropped, after a failure%s", s.path, out["frames"],
+                        out["duration"], out["dropped"],
+                        " (no end record: it reads as truncated)" if s.c.broken else "")
+        else:
+            log.info("take %s: %d frames, %.1f s, %d dropped", s.path, out["frames"], out["duration"],
+                     out["dropped"])
         return out
 
     def close(self, timeout: float = 10.0) -> None:

@@ -83,12 +83,27 @@ class TakeWriter:
         self.first_t: float | None = None
         self.last_t: float | None = None
         self.closed = False
+        #: frames known to be in the file (handed to the OS by a flush that succeeded), their last t
+        self._flushed_frames = 0
+        self._flushed_last_t: float | None = None
+        #: (end offset, t) of the frames written since that flush (still in the buffer, or not)
+        self._unflushed: list[tuple[int, float | None]] = []
         try:
             self._write(encode_prelude(header))
             self._f.flush()  # the header is always on disk, so even a take killed at once opens
         except OSError as exc:
-            self._f.close()
-            raise TakeError(f"cannot write take {path}: {exc.strerror or exc}") from None
+            # a full disk fails the flush, and the close's own flush again: a take without its
+            # header is no take, so it goes
+            self.closed = True
+            try:
+                self._f.close()
+            except OSError:
+                pass
+            try:
+                path.unlink()
+            except OSError:
+                pass
+            raise TakeError(f"cannot create take {path}: {exc.strerror or exc}") from None
 
     @classmethod
     def create(cls, directory: str | os.PathLike[str], name: str | None, header: TakeHeader, *,
@@ -128,6 +143,7 @@ class TakeWriter:
             if self.first_t is None:
                 self.first_t = t
             self.last_t = t
+        self._unflushed.append((self.bytes, t))
 
     def write_state(self, data: bytes) -> None:
         """Append one encoded protocol ``state`` message (a state change)."""
@@ -143,8 +159,35 @@ class TakeWriter:
     def flush(self, *, fsync: bool = False) -> None:
         """Hand buffered records to the OS (survives a killed process); ``fsync``: to the disk."""
         self._f.flush()
+        self._flushed(self.frames, self.last_t)
         if fsync:
             os.fsync(self._f.fileno())
+
+    def _flushed(self, frames: int, last_t: float | None) -> None:
+        self._flushed_frames, self._flushed_last_t = frames, last_t
+        self._unflushed.clear()
+
+    def in_file(self) -> tuple[int, float]:
+        """``(frames, duration)`` of the whole frame records in the file, for a take whose writing
+        failed (disk full): the frames written to a buffer the OS then refused are not counted.
+
+        Call it after ``abort`` (or ``close``): the file's size then says what the OS took.
+        """
+        frames, last_t = self._flushed_frames, self._flushed_last_t
+        if self._unflushed:
+            try:
+                size = os.fstat(self._f.fileno()).st_size if not self._f.closed else self.path.stat().st_size
+            except (OSError, ValueError):
+                size = -1
+            for end, t in self._unflushed:
+                if end > size:
+                    break
+                frames += 1
+                if t is not None:
+                    last_t = t
+        if self.first_t is None or last_t is None or frames == 0:
+            return frames, 0.0
+        return frames, max(0.0, last_t - self.first_t)
 
     def close(self, **extra: Any) -> dict[str, Any]:
         """Write the ``end`` summary record, flush, sync and close; returns the summary."""
@@ -156,6 +199,7 @@ class TakeWriter:
         try:
             self._write(encode_end(summary))
             self._f.flush()
+            self._flushed(self.frames, self.last_t)
             os.fsync(self._f.fileno())
         finally:
             self._f.close()
