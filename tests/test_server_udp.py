@@ -320,7 +320,10 @@ def test_refusals_and_invalid_datagrams_are_in_the_status_and_logged(caplog: Any
 
 
 def test_answer_too_big_for_a_datagram_says_the_operation_ran() -> None:
-    """Before: get_status with 16 marker colours came back as ``failed`` although the operation ran."""
+    """Before: an answer too big for a datagram came back as ``failed`` although the operation ran.
+    get_status is cut to fit instead (``truncated``); any other answer is a ``too_large`` error."""
+    from protocol.messages import Ack
+
     colors = [{"name": f"sticker_{i:02d}", "lo": [i * 10, 100, 100], "hi": [i * 10 + 5, 255, 255]} for i in range(16)]
 
     async def main() -> None:
@@ -329,18 +332,32 @@ def test_answer_too_big_for_a_datagram_says_the_operation_ran() -> None:
             c.send({"v": V, "type": "control", "id": 1, "op": "set_markers", "args": {"colors": colors}})
             ack = await c.until(lambda m: m["type"] in ("ack", "error") and m["id"] == 1)
             assert ack["type"] == "ack" and ack["result"] == {"colors": 16}
-            req = {"v": V, "type": "control", "id": 2, "op": "get_status"}
+            c.send({"v": V, "type": "control", "id": 2, "op": "get_status"})
+            st = await c.until(lambda m: m["type"] in ("ack", "error") and m["id"] == 2)
+            assert st["type"] == "ack" and st["result"]["truncated"] is True
+            assert st["result"]["session"] == server.hub.session and "state" in st["result"]
+            assert st["result"]["markers"]["name"] == "custom"  # (colours too, when they fit)
+            real = server.hub.control
+
+            async def huge(msg, peer):  # an answer no compaction is for
+                if msg.op == "calibrate_neutral":
+                    await real(msg, peer)
+                    return Ack(id=msg.id, op=msg.op, result={"blob": "x" * 3000})
+                return await real(msg, peer)
+
+            server.hub.control = huge
+            req = {"v": V, "type": "control", "id": 3, "op": "calibrate_neutral", "args": {}}
             c.send(req)
-            err = await c.until(lambda m: m["type"] in ("ack", "error") and m["id"] == 2)
+            err = await c.until(lambda m: m["type"] in ("ack", "error") and m["id"] == 3)
             assert err["type"] == "error" and err["code"] == "too_large" and err["fatal"] is False
-            assert "get_status ran" in err["message"] and "1200-byte datagram" in err["message"]
+            assert "calibrate_neutral ran" in err["message"] and "1200-byte datagram" in err["message"]
             assert "WebSocket" in err["message"]
             c.send(req)  # a retry gets the same answer
-            again = await c.until(lambda m: m["type"] in ("ack", "error") and m["id"] == 2)
+            again = await c.until(lambda m: m["type"] in ("ack", "error") and m["id"] == 3)
             assert again == err
             assert max(c.sizes) <= 1200
-            st = server.hub.status()
-            assert st["dropped"]["udp_answers_too_large"] == 1 and len(st["markers"]["colors"]) == 16
+            full = server.hub.status()
+            assert full["dropped"]["udp_answers_too_large"] == 1 and len(full["markers"]["colors"]) == 16
     run(main())
 
 

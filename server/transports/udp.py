@@ -44,6 +44,41 @@ MAX_CONTROL_CACHE = 1024
 CONTROL_CACHE_TTL = 60.0
 
 
+#: status keys a compacted UDP status keeps even when zero or empty
+_STATUS_KEEP = frozenset({"state", "session", "server_version", "mode", "recording", "clients", "fps", "frames",
+                          "seq", "tracker", "source"})
+
+
+def _prune(value: Any) -> Any:
+    """Maps without their zero / empty / None entries (recursively)."""
+    if isinstance(value, dict):
+        out = {k: _prune(v) for k, v in value.items()}
+        return {k: v for k, v in out.items() if v not in (0, 0.0, None, "", {}, [])}
+    return value
+
+
+def _compact_status(answer: Ack) -> bytes | None:
+    """A ``get_status`` answer too big for a datagram (long source path, many marker colours, a
+    take being recorded), made to fit: zero counters and empty maps left out, then the marker
+    colours and long texts cut; ``truncated: true`` says so (the whole map: WebSocket or
+    /status.json).  None when even that does not fit."""
+    full = dict(answer.result or {})
+    result = {k: v for k, v in _prune(full).items()}
+    for k in _STATUS_KEEP & full.keys():
+        result.setdefault(k, full[k])
+    result["truncated"] = True
+    for step in range(3):
+        try:
+            return encode(answer.model_copy(update={"result": result}), max_size=MAX_DATAGRAM)
+        except ProtocolError:
+            if step == 0 and isinstance(result.get("markers"), dict):
+                result["markers"] = {"name": str(result["markers"].get("name", ""))[:64]}
+            elif step == 1:
+                result = {k: (v[:120] if isinstance(v, str) else v) for k, v in result.items()
+                          if k in _STATUS_KEEP or k in ("truncated", "dropped", "record")}
+    return None
+
+
 def _request_digest(msg: Control) -> bytes:
     """What a retry repeats: the op and its args (a reused id with another request is no retry)."""
     return hashlib.blake2b(repr((msg.op, msg.args)).encode(), digest_size=8).digest()
@@ -336,7 +371,8 @@ class UdpTransport(asyncio.DatagramProtocol):
         try:
             data = encode(answer, max_size=MAX_DATAGRAM)
         except ProtocolError as exc:
-            data = self._unsendable_answer(msg, answer, exc, addr)
+            compact = _compact_status(answer) if msg.op == "get_status" and isinstance(answer, Ack) else None
+            data = compact if compact is not None else self._unsendable_answer(msg, answer, exc, addr)
         entry = self._control.get(key)
         if entry is not None and entry[2] == _request_digest(msg):  # (not since replaced by another request)
             self._control[key] = (time.monotonic(), data, entry[2])
