@@ -139,7 +139,8 @@ def test_tracker_controls_fail_while_replaying_a_take(tmp_path: Path) -> None:
             await recv_until(ws, lambda m: m["type"] == "frame")
             for op, args in [("calibrate_neutral", {"frames": 5}), ("set_mode", {"mode": "markers"}),
                              ("set_markers", {"colors": [{"name": "blue", "lo": [96, 130, 50],
-                                                          "hi": [124, 255, 255], "role": "all"}]})]:
+                                                          "hi": [124, 255, 255], "role": "all"}]}),
+                             ("set_option", {"name": "smoothing", "value": "none"})]:
                 e = await ctl(op, **args)
                 assert e["type"] == "error" and e["code"] == "failed", (op, e)
                 assert e["message"] == f"{op}: the source is a replay of a take: its frames are already tracked"

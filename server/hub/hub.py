@@ -779,6 +779,7 @@ class Hub:
 
     async def _op_set_option(self, args: dict[str, Any], peer: Peer) -> dict[str, Any]:
         a = _args(_SetOption, args)
+        self._refuse_if_pretracked()
         applied = await self.engine.call("set_option", a.name, a.value)
         value = a.value if applied is None else applied
         if not isinstance(value, (type(None), bool, int, float, str)):
