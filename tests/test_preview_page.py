@@ -6,14 +6,21 @@ the mouth_open bar when the synthetic actor's scripted mouth opens (5.6-6.8 s in
 show the server's acknowledgement of "Set neutral", get an HSV slider change applied (acked) and
 validated (refused when min > max) by the server, show clients per transport, switch the mode,
 and -- against a second server in marker mode -- sample a marker's colour by clicking it in the
-image and show the marker mask.  Screenshots go to test-artifacts/ (gitignored).
+image and show the marker mask.  Some tests route the page's WebSocket through the test
+(``Relay``) to inject, refuse or drop messages and connections: the mode display after a switch,
+refused image settings, the status while disconnected, the reconnect back-off and the result
+lines after reconnecting.  Others use a second client: marker colours changed by another client.
+A --token server covers the image controls without the token, a --no-allow-anonymous-read one
+the page that stops and asks for the token.  Screenshots go to test-artifacts/ (gitignored).
 
 Skips when /usr/bin/chromium, the playwright package or server/cli/serve.py is missing.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
+import re
 import signal
 import socket
 import subprocess
@@ -127,6 +134,130 @@ def live(browser: Any, tmp_path_factory: pytest.TempPathFactory) -> Iterator[tup
 
 def _wait(page: Any, js: str, arg: Any = None, timeout: int = WAIT_MS) -> Any:
     return page.wait_for_function(js, arg=arg, timeout=timeout).json_value()
+
+
+def _unpack(data: Any) -> dict[str, Any] | None:
+    if not isinstance(data, (bytes, bytearray)):
+        return None
+    try:
+        msg = msgpack.unpackb(bytes(data), raw=False)
+    except Exception:
+        return None
+    return msg if isinstance(msg, dict) else None
+
+
+def _error(code: str, message: str, request_id: int | None = None, fatal: bool = False) -> bytes:
+    msg: dict[str, Any] = {"v": [1, 0], "type": "error", "code": code, "message": message, "fatal": fatal}
+    if request_id is not None:
+        msg["id"] = request_id
+    return msgpack.packb(msg)
+
+
+class Relay:
+    """The page's WebSocket routed through the test (Playwright ``route_web_socket``) to the server.
+
+    ``refuse``: new connections are accepted and closed at once, after a fatal error, without
+    reaching the server (a server turning the page away).  ``refuse_preview``: ``(code, message)``
+    answers the page's ``preview`` controls with that error instead of passing them on.
+    ``watch(raw) -> [raw, ...]``: what to pass to the page for each server message (else all of
+    them, untouched).  ``sent`` holds the page's messages, decoded.  Handlers run while the test
+    waits in a Playwright call (``page.wait_for_*``), not during ``time.sleep``.
+    """
+
+    def __init__(self, page: Any, watch: Any = None) -> None:
+        self.refuse = False
+        self.refuse_preview: tuple[str, str] | None = None
+        self.watch = watch
+        self.connections = 0
+        self.refused = 0
+        self.sent: list[dict[str, Any]] = []
+        self.current: Any = None
+        page.route_web_socket(re.compile(r"^wss?://"), self._route)
+
+    def _route(self, ws: Any) -> None:
+        self.connections += 1
+        if self.refuse:
+            self.refused += 1
+            ws.send(_error("failed", "test: turned away", fatal=True))
+            ws.close(code=1008, reason="failed")
+            return
+        server = ws.connect_to_server()
+        self.current = ws
+
+        def from_page(data: Any) -> None:
+            msg = _unpack(data)
+            if msg is not None:
+                self.sent.append(msg)
+                if self.refuse_preview and msg.get("type") == "control" and msg.get("op") == "preview":
+                    ws.send(_error(*self.refuse_preview, request_id=msg.get("id")))
+                    return
+            server.send(data)
+
+        ws.on_message(from_page)
+        if self.watch is not None:
+            def from_server(data: Any) -> None:
+                for out in self.watch(data):
+                    ws.send(out)
+
+            server.on_message(from_server)
+
+    def drop(self) -> None:
+        """Close the page's current connection (as a network failure would)."""
+        if self.current is not None:
+            self.current.close(code=1011, reason="test: dropped")
+            self.current = None
+
+    def controls(self, op: str) -> list[dict[str, Any]]:
+        return [m for m in self.sent if m.get("type") == "control" and m.get("op") == op]
+
+    def subscribes(self) -> list[dict[str, Any]]:
+        return [m for m in self.sent if m.get("type") == "subscribe"]
+
+
+def _relayed_page(browser: Any, server: Server, watch: Any = None) -> tuple[Any, Relay, list[str]]:
+    page = browser.new_page(viewport={"width": 1366, "height": 900})
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+    page.set_default_timeout(WAIT_MS)
+    relay = Relay(page, watch)
+    page.goto(server.url)
+    page.wait_for_selector("#conn[data-state=live]")
+    return page, relay, errors
+
+
+class WsClient:
+    """Another client of the server (websockets, not subscribed): control requests only."""
+
+    def __init__(self, ws: Any) -> None:
+        self.ws, self.next_id = ws, 1
+
+    def control(self, op: str, **args: Any) -> dict[str, Any]:
+        rid, self.next_id = self.next_id, self.next_id + 1
+        msg: dict[str, Any] = {"v": [1, 0], "type": "control", "id": rid, "op": op, "args": args}
+        self.ws.send(msgpack.packb(msg))
+        deadline = time.monotonic() + 10
+        while True:
+            answer = msgpack.unpackb(self.ws.recv(timeout=max(0.1, deadline - time.monotonic())), raw=False)
+            if answer.get("type") in ("ack", "error") and answer.get("id") == rid:
+                return answer
+
+
+@contextlib.contextmanager
+def _other_client(server: Server) -> Iterator[WsClient]:
+    from websockets.sync.client import connect
+
+    with connect(f"ws://127.0.0.1:{server.ws_port}/", max_size=2**21) as ws:
+        ws.recv(timeout=5)  # hello
+        yield WsClient(ws)
+
+
+def _record_text(page: Any, selector: str, name: str) -> None:
+    """Collect every text the element shows from now on in window[name] (a MutationObserver)."""
+    page.evaluate("""([sel, name]) => { const el = document.querySelector(sel); window[name] = [el.textContent];
+        new MutationObserver(() => { const t = el.textContent; const a = window[name];
+          if (a[a.length - 1] !== t) a.push(t); }).observe(el, { childList: true, characterData: true, subtree: true }); }""",
+                  [selector, name])
 
 
 # ---------------------------------------------------------------------------------- markerless
@@ -249,6 +380,98 @@ class TestMarkerless:
         _wait(page, "() => document.getElementById('st-mode').textContent === 'markerless'")
         assert page.is_checked("input[name=mode][value=markerless]")
 
+    def test_mode_display_ignores_frames_sent_before_the_switch(self, live: tuple[Any, Server], browser: Any) -> None:
+        """A frame still on its way when set_mode's ack arrives reports the old mode: the display must
+        not flip back to it.  The relay sends the page such a frame right after the ack (and holds
+        the next real frames back a moment, so that the old one is what the page has to show)."""
+        _, server = live
+        st: dict[str, Any] = {"old": None, "armed": False, "injected": 0, "hold_until": 0.0}
+
+        def watch(data: Any) -> list[Any]:
+            msg = _unpack(data)
+            kind = msg.get("type") if msg else None
+            if kind == "frame":
+                if time.monotonic() < st["hold_until"]:
+                    return []
+                if msg.get("mode") == "markerless":
+                    st["old"] = data
+                return [data]
+            if kind == "ack" and msg.get("op") == "set_mode" and st["armed"] and st["old"] is not None:
+                st["armed"], st["injected"], st["hold_until"] = False, st["injected"] + 1, time.monotonic() + 0.3
+                return [data, st["old"]]
+            return [data]
+
+        page, _, errors = _relayed_page(browser, server, watch)
+        try:
+            _wait(page, "() => document.getElementById('st-mode').textContent === 'markerless' && FRPage.state.frames > 5")
+            _record_text(page, "#st-mode", "__modes")
+            st["armed"] = True
+            page.click("input[name=mode][value=markers]")
+            _wait(page, "() => document.getElementById('mode-result').textContent === 'Mode: markers'")
+            start = page.evaluate("() => FRPage.state.frames")
+            _wait(page, """(n) => FRPage.state.frames > n + 10 && FRPage.state.lastFrame
+                && FRPage.state.lastFrame.mode === 'markers'""", start)
+            assert st["injected"] == 1
+            assert page.evaluate("() => window.__modes") == ["markerless", "markers"]
+            assert page.inner_text("#st-mode") == "markers"
+            assert "tracking mode is now markerless" not in page.inner_text("#log")
+            page.click("input[name=mode][value=markerless]")
+            _wait(page, "() => document.getElementById('mode-result').textContent === 'Mode: markerless'")
+            _wait(page, "() => document.getElementById('st-mode').textContent === 'markerless'")
+        finally:
+            page.close()
+        assert not errors, errors
+
+    def test_a_refused_preview_change_is_undone_and_explained(self, live: tuple[Any, Server], browser: Any) -> None:
+        """The relay answers the page's "preview" controls with an error.  A refused size change or
+        "Live image" untick is undone in the controls, with the reason, and images keep coming; when
+        the refusal is "unauthorized", on/off goes through the subscription's own preview flag (a
+        subscribe again, which needed no token), so the server really stops sending images."""
+        _, server = live
+        page, relay, errors = _relayed_page(browser, server)
+        count = "() => +document.getElementById('preview').dataset.count || 0"
+        try:
+            _wait(page, "() => document.getElementById('preview').dataset.live === 'yes' && "
+                        "+document.getElementById('preview').dataset.count >= 2")
+            relay.refuse_preview = ("failed", "preview is disabled on this server (test)")
+            page.select_option("#preview-width", "320")
+            _wait(page, "() => document.getElementById('preview-result').dataset.kind === 'error'")
+            assert page.input_value("#preview-width") == "480"  # the selector shows what the server does
+            assert "failed: preview is disabled" in page.inner_text("#preview-result")
+            page.click("#preview-on")  # untick (click: the page ticks it again, which page.uncheck would refuse)
+            _wait(page, "() => document.getElementById('preview-on').checked && "
+                        "document.getElementById('log').textContent.split('preview request refused').length > 2")
+            assert page.get_attribute("#preview", "data-live") == "yes"
+            assert "Not changed — failed" in page.inner_text("#preview-result")
+            n = page.evaluate(count)
+            _wait(page, "(n) => +document.getElementById('preview').dataset.count > n + 2", n)  # still coming
+
+            relay.refuse_preview = ("unauthorized", "control requests need the server's token")
+            subs = len(relay.subscribes())
+            page.click("#preview-on")  # untick
+            _wait(page, "() => document.getElementById('preview').dataset.live === 'no'")
+            assert not page.is_checked("#preview-on")
+            assert len(relay.subscribes()) == subs + 1 and relay.subscribes()[-1]["preview"] is False
+            assert "Live image off" in page.inner_text("#preview-info")
+            n = page.evaluate(count)
+            page.wait_for_timeout(1500)
+            assert page.evaluate(count) <= n + 1  # (one may have been on its way)
+            page.select_option("#preview-width", "320")
+            _wait(page, "() => document.getElementById('preview-result').textContent.includes('unauthorized')")
+            assert page.input_value("#preview-width") == "480"
+            assert "token" in page.inner_text("#preview-result")
+            asked = len(relay.controls("preview"))
+            page.click("#preview-on")  # tick: through the subscription, no request bound to be refused
+            _wait(page, "(n) => document.getElementById('preview').dataset.live === 'yes'"
+                        " && +document.getElementById('preview').dataset.count > n + 2", n)
+            assert relay.subscribes()[-1]["preview"] is True
+            assert len(relay.controls("preview")) == asked
+            assert page.is_checked("#preview-on")
+        finally:
+            relay.refuse_preview = None
+            page.close()
+        assert not errors, errors
+
 
 # ---------------------------------------------------------------------------------- marker mode
 
@@ -267,6 +490,18 @@ def markers_live(browser: Any, tmp_path_factory: pytest.TempPathFactory) -> Iter
 
 class TestMarkerMode:
     """A second server whose synthetic actor wears blue markers, tracked in marker mode."""
+
+    def test_full_status_lists_the_marker_colours_readably(self, markers_live: tuple[Any, Server]) -> None:
+        page, _ = markers_live
+        page.click("#raw-status-box summary")
+        _wait(page, "() => document.getElementById('raw-status').textContent.includes('markers.colors[0]')")
+        rows = page.evaluate("""() => Object.fromEntries(Array.from(document.querySelectorAll('#raw-status dt'),
+            (dt) => [dt.textContent, dt.nextElementSibling.textContent]))""")
+        assert rows["markers.colors[0]"] == "name blue · lo [96, 130, 50] · hi [124, 255, 255] · role all", rows
+        assert rows["markers.name"] == "blue" and rows["size"] == "640 × 480"
+        assert rows["client_errors.ws"] == "(none)"  # an empty map
+        assert not [k for k, v in rows.items() if "[object" in v], rows
+        page.click("#raw-status-box summary")
 
     def test_hsv_slider_reaches_the_server(self, markers_live: tuple[Any, Server]) -> None:
         page, _ = markers_live
@@ -442,6 +677,93 @@ class TestMarkerMode:
         _wait(page, "() => document.getElementById('profile-result').dataset.kind === 'error'")
         assert "H 0-179" in page.inner_text("#profile-result")
 
+    def test_disconnected_back_off_and_results_after_reconnecting(self, markers_live: tuple[Any, Server],
+                                                                  browser: Any) -> None:
+        """The relay drops the page's connection and then turns every new one away at once (accepted,
+        a fatal error, closed).  Meanwhile the status shows no stale live values, requests fail with
+        "disconnected", and the page waits 1, 2, 4 s between tries (an accepted connection does not
+        reset the back-off).  Once connections pass again, the result lines of the lost connection
+        are cleared and the sliders, back on the server's colours, say so."""
+        _, server = markers_live
+        page, relay, errors = _relayed_page(browser, server)
+        try:
+            page.wait_for_selector("#markers-group[data-source=server]")
+            _wait(page, "() => +document.getElementById('st-fps').dataset.value > 0")
+            server_colors = page.evaluate("() => FRPage.state.colors")
+            _record_text(page, "#conn", "__conn")
+            relay.refuse = True
+            relay.drop()
+            _wait(page, "() => document.getElementById('st-state').textContent === 'disconnected'")
+            assert page.get_attribute("#status", "data-stale") == "yes"
+            for sel in ("#st-fps", "#st-track", "#st-frames"):
+                assert page.inner_text(sel) == "—", sel
+            assert page.eval_on_selector_all(".bar-value", "els => els.length > 0 && els.every((e) => e.textContent === '—')")
+            assert page.inner_text("#preview-info").startswith("disconnected")
+            page.click("#neutral")
+            _wait(page, "() => document.getElementById('neutral-result').dataset.kind === 'error'")
+            assert "disconnected" in page.inner_text("#neutral-result")
+            page.focus("#c0-lo1")
+            page.keyboard.press("ArrowRight")
+            _wait(page, "() => document.getElementById('markers-result').textContent.startsWith('Not applied — disconnected')")
+            _wait(page, "() => window.__conn.some((t) => t.includes('retrying in 4 s'))", timeout=30_000)
+            relay.refuse = False
+            retries = [re.search(r"retrying in (\d+) s", t).group(1)
+                       for t in page.evaluate("() => window.__conn") if "retrying in" in t]
+            assert retries == ["1", "2", "4"], retries
+            assert relay.refused == 2
+            page.wait_for_selector("#conn[data-state=live]", timeout=30_000)
+            _wait(page, "() => document.getElementById('markers-result').textContent.startsWith('Reconnected')")
+            assert "was not applied" in page.inner_text("#markers-result")
+            assert page.evaluate("() => FRPage.state.colors") == server_colors
+            assert page.inner_text("#neutral-result") == ""
+            assert page.get_attribute("#status", "data-stale") == "no"
+            _wait(page, "() => +document.getElementById('st-fps').dataset.value > 0 && "
+                        "document.getElementById('st-state').textContent !== 'disconnected'")
+        finally:
+            page.close()
+        assert not errors, errors
+
+    def test_another_clients_colours_show_in_the_sliders(self, markers_live: tuple[Any, Server]) -> None:
+        page, server = markers_live
+        theirs = [{"name": "their-blue", "lo": [98, 120, 50], "hi": [122, 255, 255], "role": "all"},
+                  {"name": "their-green", "lo": [42, 110, 50], "hi": [85, 255, 255], "role": "mouth"}]
+        with _other_client(server) as other:
+            assert other.control("set_markers", colors=theirs)["type"] == "ack"
+        _wait(page, "() => document.getElementById('markers-result').textContent.startsWith('Another client changed')")
+        assert page.evaluate("() => FRPage.state.colors") == theirs
+        assert page.eval_on_selector_all("#colors fieldset.color", "els => els.length") == 2
+        assert "their-green" in page.inner_text("#markers-result")
+
+    def test_an_edit_of_a_stale_colour_list_is_not_applied(self, markers_live: tuple[Any, Server]) -> None:
+        """This page stops polling (so it holds a stale list, as between two polls); another client
+        sets its colours; a slider move here must not replace them: it is refused, the sliders take
+        the server's colours, and the same move again then applies to them."""
+        page, server = markers_live
+        page.evaluate("() => clearInterval(FRPage.state.statusTimer)")
+        theirs = [{"name": "other-page", "lo": [100, 140, 60], "hi": [124, 255, 255], "role": "all"}]
+        with _other_client(server) as other:
+            assert other.control("set_markers", colors=theirs)["type"] == "ack"
+            page.focus("#c0-lo1")
+            page.keyboard.press("ArrowRight")
+            page.wait_for_selector("#markers-result[data-conflict=yes]")
+            assert "another client changed the marker colours" in page.inner_text("#markers-result")
+            assert page.evaluate("() => FRPage.state.colors") == theirs
+            assert page.input_value("#c0-lo1") == "140"
+            assert other.control("get_status")["result"]["markers"]["colors"] == theirs  # not overwritten
+            page.focus("#c0-lo1")
+            page.keyboard.press("ArrowRight")
+            _wait(page, """() => { const a = JSON.parse(document.getElementById('markers-result').dataset.acked || 'null');
+                return a && a.length === 1 && a[0].name === 'other-page' && a[0].lo[1] === 141; }""")
+            assert other.control("get_status")["result"]["markers"]["colors"][0]["lo"] == [100, 141, 60]
+            # a preset replaces the whole list: applied, and the result line names what it replaced
+            assert other.control("set_markers", colors=theirs)["type"] == "ack"
+            page.select_option("#preset", "green")
+            _wait(page, """() => { const a = JSON.parse(document.getElementById('markers-result').dataset.acked || 'null');
+                return a && a.length === 1 && a[0].name === 'green'; }""")
+            text = page.inner_text("#markers-result")
+            assert "replaced colours another client had set" in text and "other-page" in text, text
+            assert other.control("get_status")["result"]["markers"]["colors"][0]["name"] == "green"
+
 
 # ---------------------------------------------------------------------------------- token
 
@@ -461,6 +783,46 @@ def token_live(browser: Any, tmp_path_factory: pytest.TempPathFactory) -> Iterat
 class TestToken:
     """A server that requires a token for control (hello.control_token_required)."""
 
+    def test_image_controls_without_the_token(self, token_live: tuple[Any, Server]) -> None:
+        """No token in the page.  "Live image" off must stop the images (the subscription's own
+        preview flag needs no token; a server may also let the preview control through without
+        it); a size change is either applied or, refused, undone with the reason."""
+        page, _ = token_live
+        prev = "document.getElementById('preview')"
+        _wait(page, f"() => {prev}.dataset.live === 'yes' && +{prev}.dataset.count >= 2")
+        page.click("#preview-on")  # untick
+        _wait(page, f"() => {prev}.dataset.live === 'no'")
+        assert not page.is_checked("#preview-on")
+        n = int(page.get_attribute("#preview", "data-count"))
+        page.wait_for_timeout(1500)
+        assert int(page.get_attribute("#preview", "data-count")) <= n + 1  # (one may have been on its way)
+        page.click("#preview-on")
+        _wait(page, f"(n) => {prev}.dataset.live === 'yes' && +{prev}.dataset.count > n + 2", n)
+        # a hidden tab (another tab in front): no images either
+        hide = """(hidden) => { Object.defineProperty(document, 'hidden', { configurable: true, get: () => hidden });
+            document.dispatchEvent(new Event('visibilitychange')); }"""
+        page.evaluate(hide, True)
+        _wait(page, f"() => {prev}.dataset.live === 'no'")
+        assert page.is_checked("#preview-on")  # the user's choice stands
+        n = int(page.get_attribute("#preview", "data-count"))
+        page.wait_for_timeout(1500)
+        assert int(page.get_attribute("#preview", "data-count")) <= n + 1
+        page.evaluate(hide, False)
+        _wait(page, f"(n) => {prev}.dataset.live === 'yes' && +{prev}.dataset.count > n + 2", n)
+        page.select_option("#preview-width", "320")
+        outcome = _wait(page, f"""() => {{ const w = document.getElementById('preview-width').value;
+            const r = document.getElementById('preview-result').textContent;
+            if (w === '480' && r.includes('unauthorized') && r.includes('token')) return 'refused';
+            if (w === '320' && {prev}.width === 320) return 'applied';
+            return null; }}""")
+        if outcome == "refused":  # the images keep the size the selector shows
+            n = int(page.get_attribute("#preview", "data-count"))
+            _wait(page, f"(n) => +{prev}.dataset.count > n + 2", n)
+            assert page.evaluate(f"() => {prev}.width") == 480
+        else:
+            page.select_option("#preview-width", "480")
+            _wait(page, f"() => {prev}.width === 480")
+
     def test_controls_need_the_token(self, token_live: tuple[Any, Server]) -> None:
         page, _ = token_live
         assert page.get_attribute("#token-form", "data-required") == "yes"
@@ -469,9 +831,9 @@ class TestToken:
         _wait(page, "() => document.getElementById('neutral-result').dataset.kind === 'error'")
         assert "unauthorized" in page.inner_text("#neutral-result")
         page.fill("#token", "s3cret-token")
-        page.press("#token", "Enter")  # submits: reconnects with the token
-        _wait(page, "() => document.getElementById('conn').dataset.state !== 'live'")
-        page.wait_for_selector("#conn[data-state=live]")
+        hellos = page.evaluate("() => FRPage.state.hellos")
+        page.press("#token", "Enter")  # submits: reconnects with the token (at once)
+        _wait(page, "(n) => FRPage.state.hellos > n && document.getElementById('conn').dataset.state === 'live'", hellos)
         page.click("#neutral")
         _wait(page, "() => document.getElementById('neutral-result').dataset.kind !== 'busy'")
         # --tracker none has no neutral calibration: the token passed, the operation itself is refused
@@ -479,3 +841,63 @@ class TestToken:
         assert "unauthorized" not in text and ("failed" in text or "Neutral set" in text), text
         _wait(page, "() => !document.getElementById('st-clients').textContent.includes('token')")
         _wait(page, "() => /ws 1/.test(document.getElementById('st-clients').textContent)")
+
+
+# ---------------------------------------------------------------------------------- token to watch
+
+TOKEN = "w4tch-token"
+
+
+@pytest.fixture(scope="class")
+def noanon_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+    server = Server(tmp_path_factory.mktemp("preview-noanon"), "--token", TOKEN, "--no-allow-anonymous-read",
+                    "--tracker", "none")
+    try:
+        yield server
+    finally:
+        server.stop()
+
+
+def _ws_refused(server: Server) -> int:
+    with urllib.request.urlopen(f"{server.url}status.json?token={TOKEN}", timeout=5) as r:
+        return int(json.load(r)["refused"]["ws_unauthorized"])
+
+
+class TestTokenToWatch:
+    """--no-allow-anonymous-read: the server refuses a subscription without the token (fatal
+    unauthorized, then it closes)."""
+
+    def test_page_stops_retrying_and_asks_for_the_token(self, browser: Any, noanon_server: Server) -> None:
+        server = noanon_server
+        page = browser.new_page(viewport={"width": 1366, "height": 900})
+        errors: list[str] = []
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+        page.set_default_timeout(WAIT_MS)
+        try:
+            page.goto(server.url)
+            page.wait_for_selector("#conn[data-state=auth]")
+            assert "needs its token" in page.inner_text("#conn")
+            assert page.evaluate("() => document.activeElement.id") == "token"
+            assert page.get_attribute("#token-form", "data-attention") == "yes"
+            assert page.get_attribute("#token", "aria-invalid") == "true"
+            page.wait_for_timeout(3500)  # the page used to reconnect about once a second
+            assert page.get_attribute("#conn", "data-state") == "auth"
+            assert _ws_refused(server) == 1
+            assert page.inner_text("#log").count("not retrying") == 1
+            page.fill("#token", "wrong")
+            page.press("#token", "Enter")
+            _wait(page, "() => document.getElementById('conn').textContent.includes('refused this token')")
+            assert page.get_attribute("#conn", "data-state") == "auth"
+            assert "refused this token" in page.inner_text("#token-hint")
+            assert _ws_refused(server) == 2
+            page.fill("#token", TOKEN)
+            page.press("#token", "Enter")
+            page.wait_for_selector("#conn[data-state=live]")
+            _wait(page, "() => document.getElementById('st-frames').textContent.startsWith('#') && "
+                        "+document.getElementById('preview').dataset.count >= 2")
+            assert page.get_attribute("#token-form", "data-attention") is None
+            assert _ws_refused(server) == 2
+        finally:
+            page.close()
+        assert not [e for e in errors if "unauthorized" not in e and "1008" not in e], errors

@@ -5,6 +5,9 @@
  * get_status, and sends control requests (calibrate_neutral, set_mode, set_markers, preview,
  * get_status) with the token when one is entered.  Preview images are switched off while the page
  * is hidden (control "preview" on: false), so an unwatched page costs the server nothing.
+ * The controls show what the server does: a refused change is undone, with the reason; a refused
+ * subscription (the server needs the token to watch) stops the reconnecting until a token is
+ * entered; marker colours another client changed are not silently overwritten (docs/preview.md).
  *
  * Marker colour sampling and the mask view are computed here, from the preview image's pixels
  * (see docs/preview.md); a server that adds a "mask" bin (JPEG/PNG) to its preview messages gets
@@ -20,6 +23,13 @@
   var MAX_SERVER_MESSAGE = 1024 * 1024 + 4096;
   var CONTROL_TIMEOUT_MS = 5000;
   var STATUS_POLL_MS = 2000;
+  /** Reconnect back-off: 1, 2, 4, then 5 s; it starts again from 1 s only after a connection that
+   *  got its hello and subscription and then stayed up for STABLE_MS. */
+  var RETRY_MAX_MS = 5000;
+  var STABLE_MS = 5000;
+  /** After a set_mode ack, frames still reporting the old mode (sent before the switch) are ignored
+   *  until a frame reports the new one, for at most this long. */
+  var MODE_HOLD_MS = 2000;
   var RECENT = 64;
 
   /** PROTOCOL.md 5.2: [lo, hi, neutral, unit]; names the page does not know get -1..1. */
@@ -58,8 +68,15 @@
     ws: null,
     hello: null,
     connected: false,
+    subscribed: false,
     fatal: null,
     retry: 0,
+    retryTimer: null,
+    stableTimer: null,
+    reconnectNow: false,
+    attempts: 0,
+    hellos: 0,
+    session: null,
     nextId: 1,
     pending: {},
     frames: 0,
@@ -77,12 +94,23 @@
     serverMask: false,
     bars: {},
     mode: "markerless",
+    modeHold: null,
     colors: [clone(PRESETS.blue)],
     profileName: "blue",
     layout: "3+3+4",
     markersTimer: null,
     colorsDirty: false,
     colorsFromServer: false,
+    serverColorsKey: null,
+    badColorsKey: null,
+    markersBusy: false,
+    markersGen: 0,
+    markersReplace: false,
+    markersAgain: false,
+    pv: null,
+    pvOn: false,
+    pvReq: 0,
+    pvViaSubscribe: false,
     modePending: false,
     sampling: -1,
     cursor: null,
@@ -110,6 +138,7 @@
     var el = $(id);
     el.textContent = text;
     el.dataset.kind = kind || "ok";
+    delete el.dataset.conflict;
   }
 
   // ------------------------------------------------------------------------------ connection
@@ -137,6 +166,9 @@
   }
 
   function connect() {
+    clearTimeout(S.retryTimer);
+    S.retryTimer = null;
+    if (S.ws) return; // already connecting or connected
     var url = wsUrl();
     setConn("connecting", "Connecting to " + url + " …");
     var ws;
@@ -146,9 +178,12 @@
       setConn("closed", "Cannot connect: " + err.message);
       return;
     }
+    S.attempts += 1;
     ws.binaryType = "arraybuffer";
     S.ws = ws;
-    ws.onopen = function () { S.retry = 0; setConn("open", "Connected, waiting for hello…"); };
+    // (no back-off reset here: a server that accepts and then closes at once must not make the
+    // page reconnect every second; see onSubscribed)
+    ws.onopen = function () { if (S.ws === ws) setConn("open", "Connected, waiting for hello…"); };
     ws.onmessage = function (ev) { if (S.ws === ws) onMessage(ev.data); };
     ws.onclose = function (ev) { if (S.ws === ws) onClose(ev); };
     ws.onerror = function () { /* onclose follows with the details */ };
@@ -157,23 +192,83 @@
   function onClose(ev) {
     S.ws = null;
     S.connected = false;
+    S.subscribed = false;
     clearInterval(S.statusTimer);
+    clearTimeout(S.stableTimer);
     Object.keys(S.pending).forEach(function (id) {
       var p = S.pending[id];
       clearTimeout(p.timer);
       p.reject({ code: "disconnected", message: "the connection closed" });
     });
     S.pending = {};
-    if (S.fatal && S.fatal.code === "version_mismatch") {
-      setConn("closed", "Disconnected: " + S.fatal.message + " (reload the page after updating)");
+    markDisconnected();
+    var fatal = S.fatal;
+    S.fatal = null;
+    if (fatal && fatal.code === "version_mismatch") {
+      setConn("closed", "Disconnected: " + fatal.message + " (reload the page after updating)");
       return;
     }
-    var delay = Math.min(5000, 1000 * Math.pow(2, S.retry));
+    if (S.reconnectNow) { // "Use token": reconnect at once with the new token
+      S.reconnectNow = false;
+      S.retry = 0;
+      connect();
+      return;
+    }
+    if (fatal && fatal.code === "unauthorized") {
+      // the server will refuse every retry the same way: wait for the user's token instead
+      askForToken(fatal);
+      return;
+    }
+    var delay = Math.min(RETRY_MAX_MS, 1000 * Math.pow(2, S.retry));
     S.retry += 1;
-    var why = S.fatal ? S.fatal.code + ": " + S.fatal.message : "connection closed (code " + ev.code + ")";
+    var why = fatal ? fatal.code + ": " + fatal.message : "connection closed (code " + ev.code + ")";
     setConn("closed", "Disconnected — " + why + "; retrying in " + Math.round(delay / 1000) + " s");
-    S.fatal = null;
-    setTimeout(connect, delay);
+    S.retryTimer = setTimeout(connect, delay);
+  }
+
+  /** The server refused this page's subscription (no token, or a wrong one): stop reconnecting,
+   *  point at the token field; "Use token" connects again. */
+  function askForToken(fatal) {
+    S.retry = 0;
+    var had = !!token();
+    setConn("auth", had
+      ? "Not connected: the server refused this token — enter the right one and press Use token"
+      : "Not connected: this server needs its token even to watch — enter it and press Use token");
+    var form = $("token-form");
+    form.dataset.required = "yes";
+    form.dataset.attention = "yes";
+    $("token-hint").textContent = had ? "the server refused this token" : "required to connect: enter the server's token";
+    log("the server refused the connection (" + errText(fatal) + "): not retrying until a token is entered", "error");
+    var input = $("token");
+    input.setAttribute("aria-invalid", "true");
+    input.focus();
+    if (input.select) input.select();
+  }
+
+  /** Everything on the page that describes the live server is stale now: say so. */
+  function markDisconnected() {
+    $("status").dataset.stale = "yes";
+    $("channels").dataset.stale = "yes";
+    $("st-state").textContent = "disconnected";
+    $("st-state").dataset.state = "disconnected";
+    ["st-fps", "st-track", "st-frames"].forEach(function (id) {
+      $(id).textContent = "—";
+      delete $(id).dataset.value;
+    });
+    Object.keys(S.bars).forEach(function (name) {
+      var b = S.bars[name];
+      b.track.dataset.value = "";
+      b.track.removeAttribute("aria-valuenow");
+      b.track.setAttribute("aria-valuetext", "disconnected");
+      b.fill.style.width = "0";
+      b.value.textContent = "—";
+      b.track.classList.add("na");
+    });
+    S.lastFrame = null;
+    S.previewNext = null;
+    S.modeHold = null;
+    $("preview").dataset.live = "no";
+    $("preview-info").textContent = "disconnected" + (S.bitmap ? " — the image is the last one received" : "");
   }
 
   function send(msg) {
@@ -225,11 +320,17 @@
   // ------------------------------------------------------------------------------ hello / subscribe
 
   function onHello(msg) {
+    var reconnected = S.hellos > 0;
+    var sameServer = S.session !== null && msg.session === S.session;
+    S.hellos += 1;
+    S.session = msg.session === undefined ? null : msg.session;
     S.hello = msg;
     S.connected = true;
+    S.subscribed = false;
     S.colorsFromServer = false;
+    S.pvViaSubscribe = false;
     var st = (msg.streams && msg.streams[0]) || {};
-    setConn("live", "Connected to " + (msg.server || "server") + " " + (msg.server_version || ""));
+    setConn("open", "Connected to " + (msg.server || "server") + ", subscribing…");
     $("st-server").textContent = (msg.server || "?") + " " + (msg.server_version || "") + " · session " + (msg.session || "?");
     if (st.source) $("st-source").textContent = st.source;
     if (st.mode) showMode(st.mode);
@@ -239,16 +340,59 @@
       ? (token() ? "required — will be sent with every control request" : "required for calibration controls: enter the server's token")
       : "not needed on this server";
     buildBars(msg.channels || []);
+    if (reconnected) clearResults();
     var watching = !document.hidden && $("preview-on").checked;
+    S.pvOn = watching;
+    S.pv = previewUi();
     send({ type: "subscribe", client: CLIENT, streams: null, preview: watching, token: token() });
-    control("preview", previewArgs(watching)).then(function (r) {
+    log((reconnected ? "reconnected: " : "connected: ") + (msg.server || "server") + " " + (msg.server_version || "")
+      + ", " + (msg.channels || []).length + " channels" + (needed ? ", control needs a token" : "")
+      + (reconnected && !sameServer ? " (a new server session)" : ""));
+  }
+
+  /** The server answers subscribe with a state message: subscribed (a server that refuses the
+   *  subscription sends a fatal unauthorized error instead and closes). */
+  function onSubscribed() {
+    S.subscribed = true;
+    var form = $("token-form");
+    delete form.dataset.attention;
+    $("token").removeAttribute("aria-invalid");
+    $("status").dataset.stale = "no";
+    $("channels").dataset.stale = "no";
+    var msg = S.hello || {};
+    setConn("live", "Connected to " + (msg.server || "server") + " " + (msg.server_version || ""));
+    clearTimeout(S.stableTimer);
+    S.stableTimer = setTimeout(function () { S.retry = 0; }, STABLE_MS); // a connection that lasted
+    $("preview").dataset.live = S.pvOn ? "yes" : "no"; // as subscribed; the preview control follows
+    var args = previewArgs(S.pvOn);
+    var req = ++S.pvReq;
+    control("preview", args).then(function (r) {
+      if (req !== S.pvReq) return;
+      previewApplied(r);
       log("preview " + (r.on ? "on" : "off") + " at " + fmt(r.fps, 1) + " /s, " + r.width + " px");
-    }, function (e) { log("preview request failed: " + errText(e), "warn"); });
+    }, function (e) {
+      if (req !== S.pvReq) return;
+      if (e.code === "unauthorized") S.pvViaSubscribe = true;
+      setResult("preview-result", "Image size and rate not set — " + errText(e)
+        + ": the server sends its default size and rate" + (e.code === "unauthorized" ? " (enter the control token to change them)" : ""), "error");
+      log("preview request failed: " + errText(e), "warn");
+    });
     pollStatus();
     clearInterval(S.statusTimer);
     S.statusTimer = setInterval(pollStatus, STATUS_POLL_MS);
-    log("connected: " + (msg.server || "server") + " " + (msg.server_version || "") + ", " + (msg.channels || []).length
-      + " channels" + (needed ? ", control needs a token" : ""));
+  }
+
+  /** On reconnecting: the result lines are about requests of the previous connection (or its
+   *  loss): cleared.  The marker colours' line is renewed when the sliders are set from the
+   *  server's colours again (adoptServerColors). */
+  function clearResults() {
+    ["neutral-result", "mode-result", "preview-result", "profile-result"].forEach(function (id) {
+      var el = $(id);
+      el.textContent = "";
+      delete el.dataset.kind;
+    });
+    var mr = $("markers-result");
+    if (mr.dataset.kind === "busy" || mr.dataset.kind === "error") mr.dataset.stale = "yes";
   }
 
   function previewArgs(on) {
@@ -256,12 +400,80 @@
     return { on: !!on, fps: +$("preview-fps").value, width: +$("preview-width").value, mask: $("show-mask").checked };
   }
 
+  /** The image controls as they stand: {checked, width, fps} (strings as in the selects). */
+  function previewUi() {
+    return { checked: $("preview-on").checked, width: $("preview-width").value, fps: $("preview-fps").value };
+  }
+
+  function showPreviewUi(v) {
+    $("preview-on").checked = v.checked;
+    $("preview-width").value = v.width;
+    $("preview-fps").value = v.fps;
+  }
+
+  function previewApplied(r) {
+    S.pvOn = !!r.on;
+    S.pv = previewUi();
+    $("preview").dataset.live = r.on ? "yes" : "no";
+    if (!r.on) $("preview-info").textContent = document.hidden ? "paused while the page is hidden" : "Live image off: the server sends no images";
+  }
+
+  /** Switch images on or off with the subscription's own preview flag (a subscribe again): the
+   *  way when the server wants the control token for "preview" but lets this page subscribe. */
+  function previewBySubscribe(on) {
+    if (!send({ type: "subscribe", client: CLIENT, streams: null, preview: on, token: token() })) return false;
+    S.pvOn = on;
+    $("preview").dataset.live = on ? "yes" : "no";
+    if (!on) $("preview-info").textContent = document.hidden ? "paused while the page is hidden" : "Live image off: the server sends no images";
+    return true;
+  }
+
   function setPreview() {
+    if (!S.subscribed) return;
     var on = !document.hidden && $("preview-on").checked;
-    if (!S.connected) return;
+    var ui = previewUi();
+    var before = S.pv || ui;
+    var req = ++S.pvReq;
+    if (S.pvViaSubscribe && ui.width === before.width && ui.fps === before.fps) {
+      // only on/off changed, and "preview" needs the token here: no request bound to be refused
+      if (on !== S.pvOn) previewBySubscribe(on);
+      S.pv = ui;
+      return;
+    }
+    setResult("preview-result", "", "ok");
     control("preview", previewArgs(on)).then(function (r) {
-      $("preview").dataset.live = r.on ? "yes" : "no";
-    }, function (e) { log("preview request failed: " + errText(e), "warn"); });
+      if (req !== S.pvReq) return;
+      previewApplied(r);
+    }, function (e) {
+      if (req !== S.pvReq) return;
+      previewRefused(e, on, ui, before);
+    });
+  }
+
+  /** The server refused a change of the image controls: show what it is really doing. */
+  function previewRefused(e, on, ui, before) {
+    var why = errText(e);
+    var kept = { checked: before.checked, width: before.width, fps: before.fps };
+    var text;
+    if (e.code === "unauthorized" && on !== S.pvOn && previewBySubscribe(on)) {
+      // on/off still works through the subscription (which needed no token); size and rate do not
+      S.pvViaSubscribe = true;
+      kept.checked = ui.checked;
+      text = (ui.width !== before.width || ui.fps !== before.fps)
+        ? "Image size and rate not changed — " + why + " (enter the control token); the live image was switched "
+          + (on ? "on" : "off") + " through the subscription"
+        : "";
+    } else if (e.code === "disconnected") {
+      text = "Not changed — " + why;
+    } else {
+      if (e.code === "unauthorized") S.pvViaSubscribe = true;
+      text = "Not changed — " + why + (e.code === "unauthorized" ? " (enter the control token)" : "");
+    }
+    showPreviewUi(kept);
+    S.pv = kept;
+    if (text) setResult("preview-result", text, "error");
+    else setResult("preview-result", "", "ok");
+    log("preview request refused: " + why, "warn");
   }
 
   // ------------------------------------------------------------------------------ frames & bars
@@ -362,13 +574,22 @@
     });
     $("st-state").textContent = msg.state + (msg.state === "tracking" ? " · confidence " + fmt(msg.conf, 2) : "");
     $("st-state").dataset.state = msg.state;
-    if (msg.mode) showMode(msg.mode);
+    if (msg.mode) showMode(msg.mode, true);
     var markers = msg.markers || [];
     $("st-frames").textContent = "#" + msg.seq + " · " + fmt(S.frameRate, 1) + " /s received"
       + (msg.mode === "markers" ? " · " + markers.length + " marker(s)" : "");
   }
 
-  function showMode(mode) {
+  /** Show the tracking mode. From a frame (fromFrame): after a set_mode ack, frames that still
+   *  report the old mode were sent before the switch took effect, so they are ignored until the
+   *  first frame in the new mode (or MODE_HOLD_MS, should the server have switched back itself). */
+  function showMode(mode, fromFrame) {
+    var hold = S.modeHold;
+    if (hold) {
+      if (mode === hold.mode) S.modeHold = null;
+      else if (fromFrame && Date.now() < hold.until) return;
+      else S.modeHold = null;
+    }
     if (S.mode !== mode && S.hello) log("tracking mode is now " + mode);
     S.mode = mode;
     $("st-mode").textContent = mode;
@@ -381,6 +602,7 @@
   // ------------------------------------------------------------------------------ state & status
 
   function onState(msg) {
+    if (!S.subscribed && S.connected) onSubscribed();
     $("st-source").textContent = msg.source || "—";
     $("st-state").textContent = msg.state + (msg.text ? " — " + msg.text : "");
     $("st-state").dataset.state = msg.state;
@@ -394,34 +616,75 @@
   }
 
   function pollStatus() {
+    var gen = S.markersGen;
     control("get_status", {}).then(function (st) {
       S.status = st;
       renderStatus(st);
-      adoptServerColors(st.markers);
+      // (an answer to a request sent before this page's own set_markers may predate it)
+      if (gen === S.markersGen) adoptServerColors(st.markers);
     }, function (e) {
-      if (e.code === "unauthorized") $("st-clients").textContent = "(needs the control token)";
+      if (e.code === "unauthorized") {
+        $("st-clients").textContent = token() ? "(the server refused this token)" : "(needs the control token)";
+      }
     });
   }
 
-  /** Once per connection, start the sliders from the server's active marker profile (get_status
-   *  "markers"), unless colours edited in the page are waiting to be sent. */
+  /** The colours of a set_markers list or get_status "markers", as one comparable string. */
+  function colorsKey(colors) {
+    if (!Array.isArray(colors)) return null;
+    return JSON.stringify(colors.map(function (c) {
+      c = c || {};
+      return [c.name, c.lo, c.hi, c.role === undefined ? "all" : c.role];
+    }));
+  }
+
+  /** True while the page holds colour edits not yet on the server (or is sending them). */
+  function colorsBusy() {
+    return S.colorsDirty || !!S.markersTimer || S.sampling >= 0 || S.markersBusy;
+  }
+
+  /** The server's active marker profile (get_status "markers"): the sliders start from it once per
+   *  connection, and follow it when another client changes it, unless colour edits made in this
+   *  page are waiting (then sendMarkers finds the change and says so).  S.serverColorsKey is the
+   *  server's colour list this page's sliders were taken from (or last had acknowledged). */
   function adoptServerColors(m) {
-    if (S.colorsFromServer || !m || !Array.isArray(m.colors) || !m.colors.length) return;
-    S.colorsFromServer = true;
-    if (S.colorsDirty || S.markersTimer || S.sampling >= 0) return;
+    if (!m || !Array.isArray(m.colors) || !m.colors.length) return;
+    var key = colorsKey(m.colors);
+    var changed = S.serverColorsKey !== null && key !== S.serverColorsKey;
+    if (S.colorsFromServer && !changed) return;
+    if (colorsBusy()) return;
     var colors;
     try {
       colors = validProfile({ colors: m.colors });
     } catch (err) {
-      log("the server's marker colours were not understood: " + err.message, "warn");
+      if (S.badColorsKey !== key) log("the server's marker colours were not understood: " + err.message, "warn");
+      S.badColorsKey = key;
       return;
     }
+    var first = !S.colorsFromServer;
+    var same = colorsKey(markerColors()) === key;
+    S.colorsFromServer = true;
+    S.serverColorsKey = key;
     S.colors = colors;
     if (typeof m.name === "string") S.profileName = m.name;
     if (typeof m.layout === "string" || Array.isArray(m.layout)) S.layout = m.layout;
     renderColors();
     if (!$("mask-figure").hidden) drawMask(null);
     $("markers-group").dataset.source = "server";
+    var mr = $("markers-result");
+    if (!first) {
+      setResult("markers-result", "Another client changed the marker colours: the sliders show the server's "
+        + colors.length + " colour(s) now (" + colorNames(colors) + ").", "pending");
+      log("another client changed the marker colours (" + colorNames(colors) + ")", "warn");
+    } else if (mr.dataset.stale === "yes" || (S.hellos > 1 && !same)) {
+      setResult("markers-result", "Reconnected: the sliders show the server's " + colors.length + " colour(s) again ("
+        + colorNames(colors) + ")" + (mr.dataset.stale === "yes" ? "; the change shown before was not applied." : "."), "pending");
+    }
+    delete mr.dataset.stale;
+  }
+
+  function colorNames(colors) {
+    return colors.map(function (c) { return "“" + c.name + "”"; }).join(", ");
   }
 
   function renderDrops() {
@@ -460,15 +723,36 @@
     });
   }
 
+  function isScalar(v) { return v === null || v === undefined || typeof v !== "object"; }
+
+  /** A value as readable text: [1, 2, 3] and {a: 1, b: [2, 3]} as "a 1 · b [2, 3]". */
+  function brief(v) {
+    if (v === null || v === undefined) return "—";
+    if (v instanceof Uint8Array) return v.length + " bytes";
+    if (Array.isArray(v)) return "[" + v.map(brief).join(", ") + "]";
+    if (typeof v === "object") {
+      var keys = Object.keys(v);
+      return keys.length ? keys.map(function (k) { return k + " " + brief(v[k]); }).join(" · ") : "(none)";
+    }
+    return String(v);
+  }
+
+  /** The status map as [key, text] rows: nested maps as dotted keys, a list of maps (e.g.
+   *  markers.colors) as one row per item, key[i]. */
   function flatten(obj, prefix) {
     var out = [];
     Object.keys(obj).forEach(function (k) {
       var v = obj[k];
       var key = prefix ? prefix + "." + k : k;
       if (v && typeof v === "object" && !Array.isArray(v) && !(v instanceof Uint8Array)) {
-        out = out.concat(flatten(v, key));
+        if (Object.keys(v).length) out = out.concat(flatten(v, key));
+        else out.push([key, "(none)"]);
+      } else if (Array.isArray(v) && !v.every(isScalar)) {
+        v.forEach(function (item, i) { out.push([key + "[" + i + "]", brief(item)]); });
+      } else if (Array.isArray(v)) {
+        out.push([key, v.length ? v.map(brief).join(" × ") : "(none)"]);
       } else {
-        out.push([key, Array.isArray(v) ? v.join(" × ") : String(v)]);
+        out.push([key, brief(v)]);
       }
     });
     return out;
@@ -534,7 +818,10 @@
     S.previews += 1;
     c.dataset.count = String(S.previews);
     c.dataset.seq = String(msg.seq);
-    $("preview-info").textContent = bmp.width + "×" + bmp.height + " · frame #" + msg.seq + " · "
+    // (an image decoded after the connection closed, or after images were switched off, is the last one)
+    var prefix = !S.connected ? "disconnected — the image is the last one received · "
+      : S.subscribed && !S.pvOn ? "Live image off — the image is the last one received · " : "";
+    $("preview-info").textContent = prefix + bmp.width + "×" + bmp.height + " · frame #" + msg.seq + " · "
       + fmt(S.previewRate, 1) + " images/s · " + Math.round(msg.jpeg.length / 1024) + " KiB";
     if (!$("mask-figure").hidden) drawMask(maskBmp);
     else if (maskBmp && maskBmp.close) maskBmp.close();
@@ -680,6 +967,8 @@
 
   function renderColors() {
     var box = $("colors");
+    // a re-render (e.g. the server's colours taken over) keeps the keyboard focus where it was
+    var focused = document.activeElement && box.contains(document.activeElement) ? document.activeElement.id : "";
     box.textContent = "";
     var tpl = $("color-template");
     S.colors.forEach(function (col, index) {
@@ -718,6 +1007,7 @@
       updateSwatch(node, col);
       box.appendChild(node);
     });
+    if (focused && $(focused)) $(focused).focus();
   }
 
   /** One HSV channel: its name, then the min and the max slider with their values. */
@@ -770,7 +1060,7 @@
 
   function sendMarkersSoon() {
     clearTimeout(S.markersTimer);
-    S.markersTimer = setTimeout(sendMarkers, 150);
+    S.markersTimer = setTimeout(function () { sendMarkers(); }, 150);
   }
 
   function markerColors() {
@@ -779,11 +1069,17 @@
     });
   }
 
-  function sendMarkers() {
+  /** Send the page's colours (set_markers).  replace: the whole list was replaced (a preset or a
+   *  loaded file), so it does not build on the server's list; every other edit (sliders, names,
+   *  roles, sampling, add/remove) changes the list this page read from the server.  Before
+   *  sending, the server's profile is read again (get_status): if another client changed it
+   *  since this page read it, an edit is not applied; the sliders take the server's colours and
+   *  the result line says so (a replacement is applied, and the line names what it replaced). */
+  function sendMarkers(replace) {
     clearTimeout(S.markersTimer);
     S.markersTimer = null;
+    if (replace === true) S.markersReplace = true;
     if (!$("mask-figure").hidden) drawMask(null);
-    var colors = markerColors();
     if (S.mode !== "markers") {
       // the tracker switches itself to marker mode when it gets colours: keep them here until
       // the user chooses colour-marker mode (the mask view works meanwhile)
@@ -791,17 +1087,77 @@
       setResult("markers-result", "Kept in the page: sent to the server when you switch to colour markers.", "pending");
       return;
     }
+    if (S.markersBusy) { S.markersAgain = true; return; } // one at a time: sent again after this one
     S.colorsDirty = false;
+    S.markersBusy = true;
+    var wholesale = !!S.markersReplace;
+    S.markersReplace = false;
+    var colors = markerColors();
+    var base = S.serverColorsKey;
     setResult("markers-result", "sending " + colors.length + " colour(s)…", "busy");
-    control("set_markers", { colors: colors }).then(function (r) {
+    var replaced = null;
+    control("get_status", {}).then(function (st) {
+      var m = st && st.markers;
+      var now = m && Array.isArray(m.colors) ? colorsKey(m.colors) : null;
+      if (now !== null && base !== null && now !== base) {
+        if (!wholesale) throw { code: "conflict", server: m };
+        replaced = m.colors;
+      }
+    }, function (e) {
+      if (e.code === "disconnected") throw e;
+      // no profile to compare with (e.g. an older server): set_markers answers for itself
+    }).then(function () {
+      S.markersGen += 1;
+      return control("set_markers", { colors: colors });
+    }).then(function (r) {
+      S.serverColorsKey = colorsKey(colors);
+      S.colorsFromServer = true;
       var text = "Server applied " + r.colors + " colour(s): " + colors.map(function (c) {
         return c.name + " H " + c.lo[0] + "–" + c.hi[0] + " S " + c.lo[1] + "–" + c.hi[1] + " V " + c.lo[2] + "–" + c.hi[2];
       }).join("; ");
+      if (replaced) text += " (this replaced colours another client had set: " + colorNames(replaced) + ")";
       setResult("markers-result", text, "ok");
       $("markers-result").dataset.acked = JSON.stringify(colors);
     }, function (e) {
+      if (e && e.code === "conflict") {
+        markersConflict(e.server);
+        return;
+      }
       setResult("markers-result", "Not applied — " + errText(e), "error");
+    }).then(function () {
+      S.markersBusy = false;
+      if (S.markersAgain) {
+        S.markersAgain = false;
+        sendMarkers();
+      }
     });
+  }
+
+  /** Another client changed the server's colours after this page read them: this page's edit was
+   *  made on the old list, so it is not applied; the sliders take the server's colours. */
+  function markersConflict(m) {
+    S.markersAgain = false;
+    S.markersReplace = false;
+    clearTimeout(S.markersTimer);
+    S.markersTimer = null;
+    var colors;
+    try {
+      colors = validProfile({ colors: m.colors });
+    } catch (err) {
+      setResult("markers-result", "Not applied: another client changed the marker colours since this page read them "
+        + "(and they were not understood here: " + err.message + ")", "error");
+      return;
+    }
+    if (S.sampling >= 0) stopSampling("");
+    S.colors = colors;
+    S.serverColorsKey = colorsKey(m.colors);
+    if (typeof m.name === "string") S.profileName = m.name;
+    renderColors();
+    if (!$("mask-figure").hidden) drawMask(null);
+    setResult("markers-result", "Not applied: another client changed the marker colours since this page read them. "
+      + "The sliders now show the server's " + colors.length + " colour(s) (" + colorNames(colors) + "): make your change again to apply it.", "error");
+    $("markers-result").dataset.conflict = "yes";
+    log("marker colours changed by another client: this page's edit was not applied", "warn");
   }
 
   // ------------------------------------------------------------------------------ profiles
@@ -853,7 +1209,7 @@
       if (S.sampling >= 0) stopSampling("");
       renderColors();
       setResult("profile-result", "Loaded " + file.name + " (" + S.colors.length + " colour(s)); sending to the server…", "ok");
-      sendMarkers();
+      sendMarkers(true);
     };
     reader.onerror = function () { setResult("profile-result", "Could not read " + file.name, "error"); };
     reader.readAsText(file);
@@ -866,7 +1222,15 @@
       ev.preventDefault();
       try { sessionStorage.setItem("facerelay-token", $("token").value); } catch (e) { /* storage off */ }
       $("token-hint").textContent = token() ? "will be sent with every control request" : "no token";
-      if (S.ws) S.ws.close(1000, "new token"); // reconnect so that subscribe carries it too
+      delete $("token-form").dataset.attention;
+      $("token").removeAttribute("aria-invalid");
+      S.retry = 0;
+      if (S.ws) { // reconnect at once, so that subscribe carries it too
+        S.reconnectNow = true;
+        S.ws.close(1000, "new token");
+      } else {
+        connect(); // waiting for a token, or for the next retry: now
+      }
     });
     try { $("token").value = sessionStorage.getItem("facerelay-token") || ""; } catch (e) { /* storage off */ }
 
@@ -895,6 +1259,7 @@
         control("set_mode", { mode: r.value }).then(function (res) {
           S.modePending = false;
           showMode(res.mode);
+          S.modeHold = { mode: res.mode, until: Date.now() + MODE_HOLD_MS };
           setResult("mode-result", "Mode: " + res.mode, "ok");
           if (res.mode === "markers" && S.colorsDirty) sendMarkers();
         }, function (e) {
@@ -912,7 +1277,7 @@
       S.profileName = p.name;
       if (S.sampling >= 0) stopSampling("");
       renderColors();
-      sendMarkers();
+      sendMarkers(true);
     });
     $("add-color").addEventListener("click", function () {
       if (S.colors.length >= 16) return;
