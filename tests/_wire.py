@@ -29,3 +29,13 @@ async def recv_until(ws: Any, pred: Any, timeout: float = 5.0) -> dict[str, Any]
         msg = up(await asyncio.wait_for(ws.recv(), left))
         if pred(msg):
             return msg
+
+
+async def subscribe_ws(server: Any, **sub: Any) -> Any:
+    """A WebSocket to ``server``, past its hello, subscribed (``sub``: extra subscribe keys)."""
+    import websockets
+
+    ws = await websockets.connect(f"ws://127.0.0.1:{server.ws_port}/", max_size=2 << 20, close_timeout=0.5)
+    up(await ws.recv())  # hello
+    await ws.send(pk({"v": V, "type": "subscribe", "client": "test", **sub}))
+    return ws

@@ -12,21 +12,17 @@ import logging
 from typing import Any
 
 import pytest
-import websockets
 
 from server.hub.testing import FakeTracker, running_server
 from server.sources.fake import FakeSource
 
-from _wire import V, pk, recv_until, up
+from _wire import V, pk, recv_until, subscribe_ws
 
 pytestmark = pytest.mark.timeout(60)
 
 
 async def _subscribe(server: Any) -> Any:
-    ws = await websockets.connect(f"ws://127.0.0.1:{server.ws_port}/", max_size=2 << 20, close_timeout=0.5)
-    up(await ws.recv())  # hello
-    await ws.send(pk({"v": V, "type": "subscribe", "client": "test"}))
-    return ws
+    return await subscribe_ws(server)
 
 
 async def _status(ws: Any, rid: int) -> dict[str, Any]:

@@ -11,7 +11,6 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-import websockets
 
 from server.hub.testing import FakeRecorder, FakeTracker, running_server
 from server.sources.fake import FakeSource
@@ -20,16 +19,13 @@ from server.takes.demo import write_demo_take
 from server.takes.integration import HubRecorder
 
 from _full_disk import patch_open_new_take
-from _wire import V, pk, recv_until, up
+from _wire import V, pk, recv_until, subscribe_ws
 
 pytestmark = pytest.mark.timeout(60)
 
 
 async def subscribed(server: Any) -> Any:
-    ws = await websockets.connect(f"ws://127.0.0.1:{server.ws_port}/", max_size=2 << 20, close_timeout=0.5)
-    up(await ws.recv())  # hello
-    await ws.send(pk({"v": V, "type": "subscribe", "client": "test"}))
-    return ws
+    return await subscribe_ws(server)
 
 
 def controller(ws: Any) -> Any:

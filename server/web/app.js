@@ -255,15 +255,7 @@
       $(id).textContent = "—";
       delete $(id).dataset.value;
     });
-    Object.keys(S.bars).forEach(function (name) {
-      var b = S.bars[name];
-      b.track.dataset.value = "";
-      b.track.removeAttribute("aria-valuenow");
-      b.track.setAttribute("aria-valuetext", "disconnected");
-      b.fill.style.width = "0";
-      b.value.textContent = "—";
-      b.track.classList.add("na");
-    });
+    Object.keys(S.bars).forEach(function (name) { blankBar(S.bars[name], "disconnected"); });
     S.lastFrame = null;
     S.previewNext = null;
     S.modeHold = null;
@@ -521,6 +513,16 @@
   }
 
   /** Position of value v along the bar, 0..1 (log scale for ratios like head_scale). */
+  /** A channel bar with no value to show ("disconnected", "not available"). */
+  function blankBar(b, why) {
+    b.track.dataset.value = "";
+    b.track.removeAttribute("aria-valuenow");
+    b.track.setAttribute("aria-valuetext", why);
+    b.fill.style.width = "0";
+    b.value.textContent = "—";
+    b.track.classList.add("na");
+  }
+
   function frac(spec, v) {
     var f;
     if (spec[3] === "×") f = (Math.log(Math.max(v, 1e-6)) - Math.log(spec[0])) / (Math.log(spec[1]) - Math.log(spec[0]));
@@ -552,12 +554,7 @@
       if (!b) return;
       var v = values[i];
       if (typeof v !== "number" || !isFinite(v)) {
-        b.track.dataset.value = "";
-        b.track.removeAttribute("aria-valuenow");
-        b.track.setAttribute("aria-valuetext", "not available");
-        b.fill.style.width = "0";
-        b.value.textContent = "—";
-        b.track.classList.add("na");
+        blankBar(b, "not available");
         return;
       }
       b.track.classList.remove("na");
