@@ -323,12 +323,13 @@ def track_one(inp: Path, dest: Path, args: argparse.Namespace, progress: bool, s
     interrupted or failed run leaves no file that looks complete.  InputError / OutputError with
     a one-line reason."""
     t0 = time.perf_counter()
-    src = open_input(inp, getattr(args, "fps", None) or DEFAULT_FOLDER_FPS)
+    folder_fps = getattr(args, "fps", None) or DEFAULT_FOLDER_FPS
+    src = open_input(inp, folder_fps)
     results, offline = _results(inp, src, args, progress)
     summary.offline = offline
     draw = None
     writer = None
-    writer_size = (0, 0)
+    black: np.ndarray | None = None  # the annotated video's frame for an unreadable input frame
     blank = 0  # unreadable frames before the annotated video's size is known
     redecode = None  # offline results come without their frames: the input again, for drawing
     annotated = dest.with_name(dest.stem + ".annotated.mp4")
@@ -336,7 +337,7 @@ def track_one(inp: Path, dest: Path, args: argparse.Namespace, progress: bool, s
         from server.tracking.draw import draw_annotations as draw
 
         if offline:
-            redecode = open_input(inp, getattr(args, "fps", None) or DEFAULT_FOLDER_FPS).frames
+            redecode = open_input(inp, folder_fps).frames
     bar = Progress(inp.name, src.count, progress)
     try:
         dest.parent.mkdir(parents=True, exist_ok=True)
@@ -373,19 +374,19 @@ def track_one(inp: Path, dest: Path, args: argparse.Namespace, progress: bool, s
                     if writer is None:
                         blank += 1
                     else:
-                        writer.write(np.zeros((writer_size[1], writer_size[0], 3), np.uint8))
+                        writer.write(black)
                 else:
                     if writer is None:
                         h, w = frame.shape[:2]
-                        writer_size = (w, h)
                         writer = cv2.VideoWriter(str(_part(annotated)), cv2.VideoWriter_fourcc(*"mp4v"),
-                                                 src.fps, writer_size)
+                                                 src.fps, (w, h))
                         if not writer.isOpened():
                             log.error("%s: cannot write the annotated video", annotated)
                             draw, writer = None, None
                             continue
+                        black = np.zeros((h, w, 3), np.uint8)
                         for _ in range(blank):
-                            writer.write(np.zeros((h, w, 3), np.uint8))
+                            writer.write(black)
                     img = frame.copy()
                     draw(img, result)
                     writer.write(img)

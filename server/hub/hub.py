@@ -49,8 +49,9 @@ U32 = 0xFFFFFFFF
 MAX_UDP = 1200
 #: source images kept for ``sample_marker {seq}`` (the last frames sent as previews)
 PREVIEW_IMAGES_KEPT = 8
-#: control operations that change nothing: logged at DEBUG (the preview page polls get_status)
-READ_ONLY_OPS = frozenset({"get_status", "sample_marker"})
+#: control operations that change nothing, logged at DEBUG (the preview page polls get_status);
+#: not the same set as ANONYMOUS_READ_OPS (sample_marker reads a frame but needs the token)
+QUIET_OPS = frozenset({"get_status", "sample_marker"})
 #: routine events (subscribe, unsubscribe, control errors) logged one by one per 10 s before the
 #: rest are summarised ("subscribed: 57 more in the last 10 s")
 LOG_INTERVAL = 10.0
@@ -773,7 +774,7 @@ class Hub:
         except Exception as exc:
             log.exception("control %s failed", msg.op)
             return Error(code="failed", message=f"{msg.op}: {type(exc).__name__}: {exc}"[:512], id=msg.id)
-        log.log(logging.DEBUG if msg.op in READ_ONLY_OPS else logging.INFO, "control %s from %s:%s -> %s", msg.op,
+        log.log(logging.DEBUG if msg.op in QUIET_OPS else logging.INFO, "control %s from %s:%s -> %s", msg.op,
                 peer.transport, peer.key, result if msg.op != "get_status" else "status")
         return Ack(id=msg.id, op=msg.op, result=result)
 

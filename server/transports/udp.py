@@ -7,8 +7,9 @@
   and per IP; error replies are rate-limited too (no amplification); the subscriber count is
   capped; all per-address tables are bounded (LRU).
 - ``control`` is answered by datagram and idempotent per (address, id): a retry of a request
-  gets the first answer again (or nothing while the first is still running).  An answer too big
-  for a datagram is replaced by ``error too_large`` saying that the operation ran.
+  gets the first answer again (or nothing while the first is still running); the same id with
+  another op or args is a new request.  A ``get_status`` answer too big for a datagram is cut to
+  fit (``truncated``); any other is replaced by ``error too_large`` saying that the operation ran.
 - Everything refused or rejected is counted (``hub.status()``) and logged without flooding: at
   most one line per 10 s per kind of refusal, invalid datagrams 10 lines per 10 s, with counts.
 """
@@ -63,7 +64,7 @@ def _compact_status(answer: Ack) -> bytes | None:
     colours and long texts cut; ``truncated: true`` says so (the whole map: WebSocket or
     /status.json).  None when even that does not fit."""
     full = dict(answer.result or {})
-    result = {k: v for k, v in _prune(full).items()}
+    result = _prune(full)
     for k in _STATUS_KEEP & full.keys():
         result.setdefault(k, full[k])
     result["truncated"] = True
@@ -362,11 +363,11 @@ class UdpTransport(asyncio.DatagramProtocol):
         self._control.move_to_end(key)
         while len(self._control) > MAX_CONTROL_CACHE:
             self._control.popitem(last=False)
-        task = asyncio.ensure_future(self._run_control(msg, addr, key))
+        task = asyncio.ensure_future(self._run_control(msg, addr, key, what))
         self._tasks.add(task)
         task.add_done_callback(self._tasks.discard)
 
-    async def _run_control(self, msg: Control, addr: Addr, key: tuple[Addr, int]) -> None:
+    async def _run_control(self, msg: Control, addr: Addr, key: tuple[Addr, int], what: bytes) -> None:
         answer: Message = await self.hub.control(msg, Peer("udp", f"{addr[0]}:{addr[1]}", self.subscribers.get(addr)))
         try:
             data = encode(answer, max_size=MAX_DATAGRAM)
@@ -374,8 +375,8 @@ class UdpTransport(asyncio.DatagramProtocol):
             compact = _compact_status(answer) if msg.op == "get_status" and isinstance(answer, Ack) else None
             data = compact if compact is not None else self._unsendable_answer(msg, answer, exc, addr)
         entry = self._control.get(key)
-        if entry is not None and entry[2] == _request_digest(msg):  # (not since replaced by another request)
-            self._control[key] = (time.monotonic(), data, entry[2])
+        if entry is not None and entry[2] == what:  # (not since replaced by another request)
+            self._control[key] = (time.monotonic(), data, what)
         self.sendto(data, addr)
 
     def _unsendable_answer(self, msg: Control, answer: Message, exc: ProtocolError, addr: Addr) -> bytes:

@@ -407,7 +407,8 @@ class WebSocketTransport:
         self.first_error_log = LogLimiter(log, burst=FIRST_ERRORS_LOGGED, labels={
             "first": "WebSocket clients that sent a first invalid message (not logged one by one)"})
         self.reported_log = LogLimiter(log, burst=10, labels={"reported": "errors reported by WebSocket clients"})
-        for limiter in (self.refusal_log, self.drop_log, self.first_error_log, self.reported_log):
+        self._limiters = (self.refusal_log, self.drop_log, self.first_error_log, self.reported_log)
+        for limiter in self._limiters:
             limiter.clock = lambda: self.log_clock()
         hub.add_status_provider(self.fill_status)
         hub.add_housekeeping(self.housekeeping)
@@ -424,7 +425,7 @@ class WebSocketTransport:
         errors["http_not_found"] = self.site.refused
 
     def housekeeping(self) -> None:
-        for limiter in (self.refusal_log, self.drop_log, self.first_error_log, self.reported_log):
+        for limiter in self._limiters:
             limiter.flush()
         for client in list(self.clients):
             client.report_errors()
@@ -523,7 +524,7 @@ class WebSocketTransport:
             except asyncio.TimeoutError:
                 log.warning("websocket server did not close in time")
         # the counts not logged yet (the last clients' "unsubscribed" lines too)
-        for limiter in (self.refusal_log, self.drop_log, self.first_error_log, self.reported_log):
+        for limiter in self._limiters:
             limiter.flush(force=True)
         self.hub.flush_logs()
 
