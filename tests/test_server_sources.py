@@ -249,6 +249,21 @@ def test_registry_specs(tmp_path: Path) -> None:
     assert make_source("fakecam:xyz", settings).description == "fakecam:xyz"
 
 
+def test_synthetic_spec_takes_the_logged_size_and_rate_or_refuses_junk() -> None:
+    settings = load_settings({"source": "synthetic"})
+    # the form the server logs can be pasted back as a --source
+    src = make_source("synthetic:320x240@15", settings)
+    assert src.description == "synthetic:320x240@15"
+    assert src.size == (320, 240) and src.fps == 15.0
+    assert make_source("synthetic:800x600", settings).description == "synthetic:800x600@30"
+    assert make_source("synthetic:", settings).description == "synthetic:640x480@30"
+    for bad, words in (("synthetic:xyz", "WIDTHxHEIGHT"), ("synthetic:8x8", "outside"),
+                       ("synthetic:640x480@0", "outside"), ("synthetic:640x480@999", "outside"),
+                       ("synthetic:640x480@", "WIDTHxHEIGHT")):
+        with pytest.raises(SourceError, match=words):
+            make_source(bad, settings)
+
+
 def test_clients_stay_connected_through_source_loss() -> None:
     """End to end: a camera vanishes; the client sees source_lost/searching, then frames again."""
     async def main() -> None:

@@ -49,10 +49,32 @@ def _camera(arg: str, settings: "ServerSettings") -> Source:
                         fps=settings.fps)
 
 
+_SYNTHETIC_ARG_RE = re.compile(r"^(\d{1,5})x(\d{1,5})(?:@(\d+(?:\.\d+)?))?$", re.IGNORECASE)
+
+
 def _synthetic(arg: str, settings: "ServerSettings") -> Source:
+    """``synthetic`` (size and rate from --width/--height/--fps) or ``synthetic:WxH[@FPS]``,
+    the form the server logs, so a logged source spec can be pasted back."""
     from .synthetic_source import SyntheticSource
 
-    return SyntheticSource(settings.width, settings.height, settings.fps, settings.seed,
+    width, height, fps = settings.width, settings.height, settings.fps
+    arg = arg.strip()
+    if arg:
+        m = _SYNTHETIC_ARG_RE.match(arg)
+        if m is None:
+            raise SourceError(
+                f"synthetic source: {arg!r} is not WIDTHxHEIGHT or WIDTHxHEIGHT@FPS "
+                f"(e.g. synthetic:640x480@30)"
+            )
+        width, height = int(m.group(1)), int(m.group(2))
+        if m.group(3) is not None:
+            fps = float(m.group(3))
+        if not (16 <= width <= 7680 and 16 <= height <= 4320):
+            raise SourceError(
+                f"synthetic source: size {width}x{height} is outside 16..7680 x 16..4320 px")
+        if not 0.0 < fps <= 240.0:
+            raise SourceError(f"synthetic source: rate {fps:g} fps is outside (0, 240]")
+    return SyntheticSource(width, height, fps, settings.seed,
                            markers=settings.mode == "markers")
 
 
