@@ -54,6 +54,37 @@ class SlowStop(FakeRecorder):
         return super().stop()
 
 
+class SlowStart(FakeRecorder):
+    """A recorder whose start takes until the test says so (creating a take on a slow disk)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.gate = threading.Event()
+        self.start_thread: int | None = None
+        self.released: bool | None = None
+
+    def start(self, name: str | None = None) -> str:
+        self.start_thread = threading.get_ident()
+        self.released = self.gate.wait(5)
+        return super().start(name)
+
+
+def test_record_start_does_not_freeze_the_stream() -> None:
+    async def main() -> None:
+        recorder = SlowStart()
+        async with running_server(source=FakeSource(fps=60), tracker=FakeTracker(), recorder=recorder) as server:
+            ws = await subscribed(server)
+            await ws.send(pk({"v": V, "type": "control", "id": 98, "op": "record_start", "args": {}}))
+            for _ in range(5):  # frames keep coming while the take is created
+                await recv_until(ws, lambda m: m["type"] == "frame")
+            recorder.gate.set()
+            ack = await recv_until(ws, lambda m: m.get("id") == 98)
+            assert ack["type"] == "ack" and ack["result"]["take"] == "take1"
+            assert recorder.released is True and recorder.start_thread != threading.get_ident()
+            await ws.close()
+    asyncio.run(main())
+
+
 def test_record_stop_does_not_freeze_the_stream() -> None:
     async def main() -> None:
         recorder = SlowStop()

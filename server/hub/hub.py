@@ -862,7 +862,8 @@ class Hub:
         a = _args(_RecordStart, args)
         if self.recorder is None:
             raise OpFailed("recording is not available in this build (no takes engine is installed)")
-        take = self.recorder.start(a.name or None)
+        # creating the take's files touches the disk (a slow or network disk stalls): off the loop
+        take = await asyncio.to_thread(self.recorder.start, a.name or None)
         # with a look-ahead the frames published next were captured before this moment
         self._record_since_us = now_us() if self.engine.lookahead else 0
         self.broadcast_state()

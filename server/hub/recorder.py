@@ -43,7 +43,14 @@ class StreamDescription:
 
 
 class Recorder(Protocol):
-    """Records the broadcast frame stream as takes."""
+    """Records the broadcast frame stream as takes.
+
+    ``start`` and ``stop`` are called on a worker thread (they touch the disk), ``write`` on the
+    event loop while recording: an implementation must publish a new take atomically.  Optional
+    methods the hub uses when present: ``stats() -> dict`` (counters of the take being recorded,
+    shown in ``get_status``), ``update_source(source=, width=, height=, fps=, mode=)`` and
+    ``write_video(frame_bgr, t)`` (``server.takes.recorder.TakeRecorder`` has all three).
+    """
 
     @property
     def recording(self) -> bool:
