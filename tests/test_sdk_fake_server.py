@@ -380,3 +380,69 @@ def test_sync_control_from_the_client_thread_is_refused(server: FakeServer) -> N
         _wait_until(lambda: client.stats.frames > n + 5)  # the thread was not blocked
         assert client.get_status()["session"] == server.session  # fine from another thread
     assert isinstance(errors[0], RuntimeError) and "own thread" in str(errors[0])
+
+
+@pytest.mark.parametrize("transport", ["ws", "udp"])
+def test_a_cancel_as_the_hello_arrives_is_not_swallowed(server: FakeServer, transport: str) -> None:
+    """Ctrl-C under asyncio.run cancels the main task; landing while start() completes, it was lost
+    (wait_for in Python 3.11) and the program ran on as if never interrupted."""
+
+    async def attempt(depth: int) -> str:
+        me = asyncio.current_task()
+        assert me is not None
+        loop = asyncio.get_running_loop()
+
+        def later(n: int) -> None:
+            if n == 0:
+                me.cancel()
+            else:
+                loop.call_soon(later, n - 1)
+
+        def on_state(state: ConnectionState) -> None:
+            if state == ConnectionState.CONNECTED:
+                later(depth)
+
+        try:
+            async with facerelay.connect(_url(server, transport), on_state=on_state) as client:
+                n = 0
+                async for _ in client.frames():
+                    n += 1
+                    if n == 30:
+                        break
+        except asyncio.CancelledError:
+            return "cancelled"
+        return "ran on"
+
+    async def main() -> list[str]:
+        return [await asyncio.create_task(attempt(d)) for d in range(5)]
+
+    assert asyncio.run(main()) == ["cancelled"] * 5
+
+
+def test_sync_client_misuse_says_what_is_wrong(server: FakeServer) -> None:
+    client = facerelay.Client(server.ws_url)
+    with pytest.raises(RuntimeError, match="not started"):  # used to block forever
+        client.recv(timeout=5)
+    with client:
+        assert client.recv(timeout=5).seq >= 0
+    with pytest.raises(RuntimeError, match="was closed"):  # used to say "already started"
+        client.start()
+    with pytest.raises(RuntimeError, match="was closed"):  # used to give a dead client silently
+        with client:
+            pass
+
+
+def test_async_client_misuse_says_what_is_wrong(server: FakeServer) -> None:
+    async def main() -> None:
+        client = facerelay.AsyncClient(server.ws_url)
+        with pytest.raises(RuntimeError, match="not started"):
+            await client.recv(timeout=5)
+        async with client:
+            assert (await client.recv(timeout=5)).seq >= 0
+        with pytest.raises(RuntimeError, match="was closed"):
+            await client.start()
+        with pytest.raises(RuntimeError, match="was closed"):
+            async with client:
+                pass
+
+    asyncio.run(main())

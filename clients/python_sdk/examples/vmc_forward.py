@@ -9,19 +9,28 @@ every VRM avatar has: ``A`` (mouth open), ``Blink_L`` / ``Blink_R`` (and ``Blink
 ``Joy`` (smile), ``Sorrow`` (frown), ``LookLeft`` / ``LookRight`` (see :func:`vrm_clips`).
 
 ``python vmc_forward.py [--url ws://127.0.0.1:8765] [--to 127.0.0.1:39539] [--rate 60] [--vrm]``
+
+While no frames arrive (the server is down or restarting), nothing is sent, so the receiver's
+own "no data" handling sees it; the stream resumes with the frames.  An error that stops the
+client for good (an incompatible server version) ends the program with a one-line message.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import logging
+import math
 import socket
 import struct
+import sys
+import time
 from collections.abc import Callable
 
 import facerelay
 
 Sender = Callable[[str, list[object]], None]
+log = logging.getLogger("vmc_forward")
 
 
 def _osc_string(s: str) -> bytes:
@@ -45,16 +54,43 @@ def osc_message(address: str, args: list[object]) -> bytes:
 
 
 def make_sender(host: str, port: int) -> Sender:
+    """A function sending one OSC message to ``host:port`` (IPv4 or IPv6, resolved once)."""
     try:
-        from pythonosc.udp_client import SimpleUDPClient
+        family, _, _, _, addr = socket.getaddrinfo(host, port, type=socket.SOCK_DGRAM)[0]
+    except (socket.gaierror, UnicodeError) as exc:
+        raise ValueError(f"cannot resolve the VMC receiver {host!r}: {exc}") from None
+    try:
+        from pythonosc.udp_client import SimpleUDPClient  # type: ignore[import-not-found, unused-ignore]
     except ImportError:
-        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock = socket.socket(family, socket.SOCK_DGRAM)
 
         def send(address: str, args: list[object]) -> None:
-            sock.sendto(osc_message(address, args), (host, port))
+            try:
+                sock.sendto(osc_message(address, args), addr)
+            except ConnectionRefusedError:  # the receiver is not up (yet): like any UDP loss
+                pass
         return send
-    client = SimpleUDPClient(host, port)
-    return lambda address, args: client.send_message(address, args)
+    client = SimpleUDPClient(str(addr[0]), int(addr[1]))
+
+    def send_osc(address: str, args: list[object]) -> None:
+        try:
+            client.send_message(address, args)
+        except (ConnectionRefusedError, BlockingIOError):  # receiver not up, or a full socket buffer
+            pass
+    return send_osc
+
+
+def parse_target(text: str) -> tuple[str, int]:
+    """``HOST:PORT`` or ``[IPv6]:PORT`` -> (host, port); ValueError with a readable message."""
+    host, sep, port = text.strip().rpartition(":")
+    if not sep or not port.isdigit():
+        raise ValueError(f"--to must be HOST:PORT (e.g. 127.0.0.1:39539), got {text!r}")
+    if host.startswith("[") and host.endswith("]"):
+        host = host[1:-1]
+    number = int(port)
+    if not 1 <= number <= 65535:
+        raise ValueError(f"--to port must be 1..65535, got {number}")
+    return host or "127.0.0.1", number
 
 
 def vrm_clips(channels: dict[str, float | None]) -> dict[str, float]:
@@ -89,18 +125,49 @@ def vrm_clips(channels: dict[str, float | None]) -> dict[str, float]:
     return out
 
 
+#: the newest frame older than this (the server or the network is gone) stops the stream: a VMC
+#: receiver holds its last pose, and a frozen pose re-sent at full rate would look live
+STALE_SECONDS = 0.5
+
+
 async def main(url: str, host: str, port: int, rate: float, vrm: bool = False) -> None:
+    """Forward until cancelled; raises the error that stopped the client (e.g. VersionMismatch)."""
+    if not (math.isfinite(rate) and 0.0 < rate <= 1000.0):
+        raise ValueError(f"rate must be a number of frames per second in (0, 1000], got {rate!r}")
     send = make_sender(host, port)
     jitter = facerelay.JitterBuffer()
+    period = 1.0 / rate
     async with facerelay.connect(url, buffer=16) as client:
+        newest = [time.monotonic()]
+
         async def pump() -> None:
             async for frame in client.frames():
                 jitter.push(frame)
+                newest[0] = time.monotonic()
 
         task = asyncio.create_task(pump())
+        stale = False
         try:
+            deadline = time.monotonic()
             while True:
-                await asyncio.sleep(1.0 / rate)
+                # a fixed schedule: the work and the sleep's overshoot do not lower the rate
+                deadline += period
+                delay = deadline - time.monotonic()
+                if delay < -period:  # fell far behind (a stalled machine): restart the schedule
+                    deadline, delay = time.monotonic(), 0.0
+                await asyncio.sleep(max(0.0, delay))
+                if task.done():  # the client stopped for good (VersionMismatch, gave up reconnecting)
+                    task.result()
+                    return
+                if time.monotonic() - newest[0] > STALE_SECONDS:
+                    if not stale:
+                        log.warning("no frames from %s: pausing the VMC stream (the receiver holds its pose)",
+                                    url)
+                        stale = True
+                    continue
+                if stale:
+                    log.warning("frames again from %s: VMC stream resumed", url)
+                    stale = False
                 frame = jitter.sample()
                 if frame is None or not frame.tracking:
                     continue  # hold the last pose while the face is lost
@@ -112,16 +179,38 @@ async def main(url: str, host: str, port: int, rate: float, vrm: bool = False) -
             task.cancel()
 
 
+def _target(text: str) -> tuple[str, int]:
+    try:
+        return parse_target(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _rate(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (math.isfinite(value) and 0.0 < value <= 1000.0):
+        raise argparse.ArgumentTypeError(f"must be in (0, 1000] frames per second, got {text}")
+    return value
+
+
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--url", default="ws://127.0.0.1:8765")
-    parser.add_argument("--to", default="127.0.0.1:39539", help="VMC receiver HOST:PORT (VSeeFace default 39539)")
-    parser.add_argument("--rate", type=float, default=60.0, help="messages per second")
+    parser.add_argument("--url", default="ws://127.0.0.1:8765", help="FaceRelay server (ws://... or udp://...)")
+    parser.add_argument("--to", type=_target, default="127.0.0.1:39539",
+                        help="VMC receiver HOST:PORT or [IPv6]:PORT (VSeeFace default 39539)")
+    parser.add_argument("--rate", type=_rate, default=60.0,
+                        help="frames per second sent to the receiver (each: the Val messages, then Apply)")
     parser.add_argument("--vrm", action="store_true",
                         help="send VRM 0.x preset clips (A, Blink, Joy, ...) instead of ARKit names")
     a = parser.parse_args()
-    h, _, p = a.to.rpartition(":")
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(message)s")
     try:
-        asyncio.run(main(a.url, h or "127.0.0.1", int(p), a.rate, a.vrm))
+        asyncio.run(main(a.url, a.to[0], a.to[1], a.rate, a.vrm))
     except KeyboardInterrupt:
-        pass
+        sys.exit(130)
+    except (ValueError, facerelay.FaceRelayError) as exc:
+        print(f"vmc_forward: {exc}", file=sys.stderr)
+        sys.exit(1)

@@ -109,7 +109,7 @@ class Layout:
                 if raw is None:
                     continue
                 value = gain * raw
-            out[name] = 1.0 if value > 1.0 else (0.0 if value < 0.0 else value)
+            out[name] = 1.0 if value > 1.0 else (0.0 if value <= 0.0 else value)  # <=: no -0.0
         return out
 
 

@@ -42,6 +42,8 @@ class AsyncClient(ClientBase):
         Raises :class:`VersionMismatch` for an incompatible server, :class:`ConnectionLost` when no
         connection could be made in time (or at all, with ``reconnect=False``).
         """
+        if self._closing:
+            raise RuntimeError("this client was closed: create a new client to connect again")
         if self._task is not None:
             raise RuntimeError("client already started")
         loop = asyncio.get_running_loop()
@@ -49,12 +51,15 @@ class AsyncClient(ClientBase):
         self._frame_event = asyncio.Event()
         self._set_state(ConnectionState.CONNECTING)
         self._task = asyncio.create_task(self._run(), name=f"facerelay {self.url.url}")
+        ready = self._ready
         try:
-            await asyncio.wait_for(asyncio.shield(self._ready), self.config.open_timeout)
-        except asyncio.TimeoutError:
-            await self.close()
-            raise ConnectionLost(f"could not connect to {self.url.url} within {self.config.open_timeout:g} s"
-                                 + (f" (last error: {self._last_error})" if self._last_error else "")) from None
+            # asyncio.wait, not wait_for(shield(...)): in Python 3.11 wait_for swallows a cancellation
+            # (Ctrl-C under asyncio.run) that lands as the hello arrives, and start() returned normally
+            await asyncio.wait({ready}, timeout=self.config.open_timeout)
+            if not ready.done():
+                raise ConnectionLost(f"could not connect to {self.url.url} within {self.config.open_timeout:g} s"
+                                     + (f" (last error: {self._last_error})" if self._last_error else ""))
+            ready.result()  # VersionMismatch, Unauthorized, ConnectionLost (reconnect off)
         except BaseException:
             await self.close()
             raise
@@ -88,6 +93,8 @@ class AsyncClient(ClientBase):
             self._frame_event.set()
 
     async def __aenter__(self) -> AsyncClient:
+        if self._closing:
+            raise RuntimeError("this client was closed: create a new client to connect again")
         if self._task is None:
             await self.start()
         return self
@@ -119,7 +126,15 @@ class AsyncClient(ClientBase):
             if timeout is None:
                 await event.wait()
             else:
-                await asyncio.wait_for(event.wait(), timeout)
+                # asyncio.wait: wait_for (3.11) can swallow a cancellation landing as a frame arrives
+                waiter = asyncio.ensure_future(event.wait())
+                try:
+                    await asyncio.wait({waiter}, timeout=timeout)
+                finally:
+                    if not waiter.done():
+                        waiter.cancel()
+                if not waiter.done() or waiter.cancelled():
+                    raise TimeoutError(f"no frame within {timeout:g} s")
 
     async def frames(self) -> AsyncIterator[Frame]:
         """Iterate over frames as they arrive until the client is closed.

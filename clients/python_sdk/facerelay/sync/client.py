@@ -52,6 +52,8 @@ class Client(ClientBase):
         Raises VersionMismatch for an incompatible server, ConnectionLost if no connection was made
         in time (the client is then closed).
         """
+        if self._stop_flag.is_set():
+            raise RuntimeError("this client was closed: create a new Client to connect again")
         if self._thread is not None:
             raise RuntimeError("client already started")
         self._set_state(ConnectionState.CONNECTING)
@@ -85,6 +87,8 @@ class Client(ClientBase):
             self._cond.notify_all()
 
     def __enter__(self) -> Client:
+        if self._stop_flag.is_set():
+            raise RuntimeError("this client was closed: create a new Client to connect again")
         if self._thread is None:
             self.start()
         return self
@@ -104,6 +108,8 @@ class Client(ClientBase):
 
         Raises TimeoutError, ClientClosed, or the error that stopped the client.
         """
+        if self._thread is None:
+            raise RuntimeError("client not started: use 'with facerelay.Client(url) as client' or client.start()")
         end = None if timeout is None else time.monotonic() + timeout
         with self._cond:
             while True:

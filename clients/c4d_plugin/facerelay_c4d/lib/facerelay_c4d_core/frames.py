@@ -29,7 +29,7 @@ UNKNOWN_CHANNEL_LIMIT = 1e4
 
 
 def clamp01(x: float) -> float:
-    return 0.0 if x < 0.0 else 1.0 if x > 1.0 else x
+    return 0.0 if x <= 0.0 else 1.0 if x > 1.0 else x
 
 
 def channel_value(name: str, value: float) -> float:
