@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import random
 from pathlib import Path
 
 import pytest
@@ -148,6 +149,28 @@ def test_garbage_records_give_clear_errors(tmp_path: Path) -> None:
     # garbage appended after whole records (not all zeros): corrupt, not a silent truncation
     p.write_bytes(bytes(raw) + b"\xff\xff\xff\x7f\x09garbage" * 10)
     with TakeReader(p) as r, pytest.raises(TakeError, match="corrupt record #6"):
+        list(r.frames())
+
+
+def test_skip_corrupt_plays_past_damaged_spots(tmp_path: Path) -> None:
+    """What a replay uses: the reader resyncs on the next intact record and notes each span."""
+    p = tmp_path / "d.frtake"
+    frames = make_frames(40)
+    write_take(p, frames)
+    raw = bytearray(p.read_bytes())
+    with TakeReader(p) as r:
+        offsets = [rec.offset for rec in r.records()]
+    raw[offsets[5] + 20] ^= 0x55                           # a flipped payload byte
+    span = offsets[23] + 7 - (offsets[20] + 2)
+    raw[offsets[20] + 2: offsets[23] + 7] = random.Random(3).randbytes(span)  # records 20-23 overwritten
+    p.write_bytes(bytes(raw[:offsets[30]]) + b"\x01junk\x02\x03" + bytes(raw[offsets[30]:]))  # garbage inserted
+    with TakeReader(p) as r:
+        got = [f.seq for f in r.frames(skip_corrupt=True)]
+        assert r.complete and r.resumed and len(r.damaged) == 3
+        assert [d[0] for d in r.damaged] == [offsets[5], offsets[20], offsets[30]]
+    want = [f.seq for i, f in enumerate(frames) if i != 5 and not 20 <= i <= 23]
+    assert got == want
+    with TakeReader(p) as r, pytest.raises(TakeError, match="record #5"):  # strict by default
         list(r.frames())
 
 

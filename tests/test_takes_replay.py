@@ -168,7 +168,9 @@ def test_truncated_and_corrupt_takes_on_replay(demo: Path, tmp_path: Path) -> No
     frames = []
     while (item := rs.read()) is not None:
         frames.append(item)
-    assert len(frames) == 12 and "checksum" in rs.error  # the replay ends there, no exception
+    # the replay plays past the damaged record (no exception) and counts the frame it held
+    assert len(frames) == 29 and "checksum" in rs.error and rs.frames_lost == 1
+    assert [f.frame.seq for f in frames][11:13] == [recorded(demo)[11].seq, recorded(demo)[13].seq]
 
 
 def test_open_replay_source_specs(demo: Path, tmp_path: Path) -> None:
@@ -282,10 +284,23 @@ def test_a_corrupt_take_ends_the_replay_incomplete(demo: Path, tmp_path: Path) -
     bad = tmp_path / "bad.frtake"
     bad.write_bytes(raw)
     times, states, cap = _capture(ReplaySource(bad, pace=False), 1000, loop=False)
-    assert len(times) == 12
+    assert len(times) == 29  # played past the damaged record: it used to stop there, 18 frames uncounted
     (text,) = [t for s, t in states if s == "source_ended"]
     assert "ended incomplete" in text and "corrupt record #12" in text and "checksum" in text
-    assert cap.end == "incomplete"  # type: ignore[attr-defined]
+    assert "1 frames lost" in text
+    assert cap.end == "incomplete" and cap.lost == 1  # type: ignore[attr-defined]
+    # the damage runs to the end of the take: the rest is estimated from the mean record size
+    cut = bytearray(raw)
+    cut[offset + 30:] = bytes(b ^ 0x5A for b in cut[offset + 30:])
+    tail = tmp_path / "tail.frtake"
+    tail.write_bytes(cut)
+    times, states, cap = _capture(ReplaySource(tail, pace=False), 1000, loop=False)
+    (text,) = [t for s, t in states if s == "source_ended"]
+    assert len(times) == 12 and "about" in text and "runs to the end" in text
+    assert 15 <= cap.lost <= 21  # type: ignore[attr-defined]  # 18 frames (and the end record) were there
+    # with --loop every pass counts its loss again (status dropped.source grows)
+    times, states, cap = _capture(ReplaySource(bad, pace=False), 29 * 3, loop=True)
+    assert len(times) == 87 and cap.lost >= 2  # type: ignore[attr-defined]
     # an intact take still ends complete
     times, states, cap = _capture(ReplaySource(demo, pace=False), 1000, loop=False)
     assert len(times) == 30 and cap.end == "complete"  # type: ignore[attr-defined]

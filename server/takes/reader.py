@@ -116,8 +116,14 @@ class TakeReader:
         return self.end is not None
 
     # ---- records --------------------------------------------------------------------------------
-    def records(self, *, progress: Any = None) -> Iterator[Record]:
-        """Every whole record from the start; ``progress(bytes_done)`` is called now and then."""
+    def records(self, *, progress: Any = None, skip_corrupt: bool = False) -> Iterator[Record]:
+        """Every whole record from the start; ``progress(bytes_done)`` is called now and then.
+
+        ``skip_corrupt``: instead of raising at a corrupt record, skip to the next record whose
+        framing and checksum are intact (a replay plays past a damaged spot) and note the damaged
+        span in ``damaged`` as ``(offset, reason, bytes_skipped)``; a span that reaches the end of
+        the file has ``resumed`` False.
+        """
         f = self._file
         f.seek(self.data_offset)
         offset = self.data_offset
@@ -125,6 +131,10 @@ class TakeReader:
         self.truncated = False
         self.end = None
         self.trailing = 0
+        #: damaged spans skipped by the last iteration with ``skip_corrupt``
+        self.damaged: list[tuple[int, str, int]] = []
+        #: the last damaged span was followed by intact records
+        self.resumed = True
         hsize = REC_HEAD.size
         while True:
             head = f.read(hsize)
@@ -133,23 +143,38 @@ class TakeReader:
                     self._mark_truncated(offset, head)
                 break
             length, kind = REC_HEAD.unpack(head)
+            problem = ""
             if kind not in KIND_NAMES or length > MAX_RECORD:
+                problem = f"unknown record kind {kind}" if kind not in KIND_NAMES else f"impossible length {length}"
+            else:
+                body = f.read(length + U32.size)
+                if len(body) < length + U32.size:
+                    if not skip_corrupt or self._zero_tail(offset):
+                        self._mark_truncated(offset, body)
+                        break
+                    problem = f"record length {length} runs past the end of the file"
+                else:
+                    payload = body[:length]
+                    (crc,) = U32.unpack_from(body, length)
+                    if crc != crc32(kind, payload):
+                        problem = "checksum mismatch"
+            if problem:
                 if self._zero_tail(offset):
                     self._mark_truncated(offset, b"")
                     break
-                what = f"unknown record kind {kind}" if kind not in KIND_NAMES else f"impossible length {length}"
-                raise TakeError(f"{self._where}: corrupt record #{index} at byte {offset}: {what}")
-            body = f.read(length + U32.size)
-            if len(body) < length + U32.size:
-                self._mark_truncated(offset, body)
-                break
-            payload = body[:length]
-            (crc,) = U32.unpack_from(body, length)
-            if crc != crc32(kind, payload):
-                if self._zero_tail(offset):
-                    self._mark_truncated(offset, b"")
+                where = f"{self._where}: corrupt record #{index} at byte {offset}: {problem}"
+                if not skip_corrupt:
+                    raise TakeError(where)
+                nxt = self._next_intact(offset + 1)
+                self.damaged.append((offset, where, (nxt if nxt is not None else self.size) - offset))
+                if nxt is None:
+                    self.resumed = False
                     break
-                raise TakeError(f"{self._where}: corrupt record #{index} at byte {offset}: checksum mismatch")
+                log.debug("%s: skipped %d damaged bytes", where, nxt - offset)
+                offset = nxt
+                f.seek(offset)
+                index += 1
+                continue
             start = offset
             offset += hsize + length + U32.size
             self.valid_size = offset
@@ -170,6 +195,36 @@ class TakeReader:
                 progress(offset)
         if progress is not None:
             progress(self.size)
+
+    def _next_intact(self, start: int) -> int | None:
+        """The offset of the first record at or after ``start`` whose kind, length and checksum
+        hold (a CRC-32 match makes a false resync about 1 in 4 billion), else None."""
+        f = self._file
+        hsize = REC_HEAD.size
+        kinds = [bytes((k,)) for k in KIND_NAMES]
+        chunk_size = 1 << 16
+        pos = start
+        while pos + hsize + U32.size <= self.size:
+            f.seek(pos)
+            chunk = f.read(chunk_size + hsize)
+            i = 0  # candidate record start within the chunk; its kind byte is at i + 4
+            while i < chunk_size and i + hsize <= len(chunk):
+                found = [j for j in (chunk.find(k, i + 4) for k in kinds) if j >= 0]
+                if not found:
+                    break
+                i = min(found) - 4
+                if i >= chunk_size:
+                    break
+                length, kind = REC_HEAD.unpack_from(chunk, i)
+                at = pos + i
+                if length <= MAX_RECORD and at + hsize + length + U32.size <= self.size:
+                    f.seek(at + hsize)
+                    body = f.read(length + U32.size)
+                    if len(body) == length + U32.size and U32.unpack_from(body, length)[0] == crc32(kind, body[:length]):
+                        return at
+                i += 1
+            pos += chunk_size
+        return None
 
     def _mark_truncated(self, offset: int, _partial: bytes) -> None:
         self.truncated = True
@@ -222,11 +277,17 @@ class TakeReader:
             if rec.kind in (KIND_FRAME, KIND_STATE):
                 yield self._decode(rec)
 
-    def frames(self, *, progress: Any = None) -> Iterator[Frame]:
-        """Decoded frames in file order (state records skipped)."""
-        for rec in self.records(progress=progress):
+    def frames(self, *, progress: Any = None, skip_corrupt: bool = False) -> Iterator[Frame]:
+        """Decoded frames in file order (state records skipped); ``skip_corrupt`` as for :meth:`records`."""
+        for rec in self.records(progress=progress, skip_corrupt=skip_corrupt):
             if rec.kind == KIND_FRAME:
-                msg = self._decode(rec)
+                try:
+                    msg = self._decode(rec)
+                except TakeError as exc:
+                    if not skip_corrupt:
+                        raise
+                    self.damaged.append((rec.offset, str(exc), 0))
+                    continue
                 assert isinstance(msg, Frame)
                 yield msg
 

@@ -49,7 +49,7 @@ class TakeSource:
     pretracked = True
 
     def __init__(self, path: str | os.PathLike[str], *, speed: float = 1.0, loop: bool = False,
-                 max_gap: float = 10.0, max_lag: float = 0.25,
+                 max_gap: float = 10.0, max_lag: float = 0.25, skip_corrupt: bool = False,
                  clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], None] = time.sleep) -> None:
         if not (isinstance(speed, (int, float)) and math.isfinite(speed) and 0.01 <= speed <= 100.0):
             raise TakeError(f"replay speed must be within 0.01..100, got {speed!r}")
@@ -71,6 +71,12 @@ class TakeSource:
         self.count = 0
         #: the take ended inside a record (known after the first pass)
         self.truncated = False
+        #: play past corrupt records (skipping to the next intact one) instead of raising TakeError
+        self.skip_corrupt = skip_corrupt
+        #: frames lost to corrupt records so far (all passes; from the recorded seq numbers)
+        self.frames_lost = 0
+        #: what the last pass skipped ("" = nothing), for the source's ``end_problem``
+        self.pass_damage = ""
         self._closed = False
 
     # ---- facts for the hub's hello / state ------------------------------------------------------
@@ -101,14 +107,39 @@ class TakeSource:
 
     # ---- schedule -------------------------------------------------------------------------------
     def _pass(self) -> Iterator[Frame]:
+        self.pass_damage = ""
+        lost = 0
         with TakeReader(self.path) as r:
-            for f in r.frames():
+            seen_damage = 0
+            last_seq: int | None = None
+            frames = 0
+            for f in r.frames(skip_corrupt=self.skip_corrupt):
                 if self._closed:
                     return
+                if self.skip_corrupt and len(r.damaged) > seen_damage:
+                    seen_damage = len(r.damaged)
+                    if last_seq is not None:  # the recorded seq numbers tell how many frames the spot held
+                        gap = (f.seq - last_seq - 1) % (1 << 32)
+                        lost += gap if gap < (1 << 31) else 0
+                last_seq = f.seq
+                frames += 1
                 yield remap_frame(f, self.header.points, self.header.channels) if self._remap else f
             if r.truncated and not self.truncated:
                 log.warning("%s: take is truncated (recording was killed); replaying its whole frames", self.path)
             self.truncated = r.truncated
+            if r.damaged:
+                estimated = ""
+                if not r.resumed and frames:
+                    # the damage ran to the end of the file: estimate its frames by the mean record size
+                    tail = r.damaged[-1][2]
+                    per = max(1.0, (r.valid_size - r.data_offset) / frames)
+                    lost += int(round(tail / per))
+                    estimated = "about "
+                self.frames_lost += lost
+                first = r.damaged[0][1]
+                more = f" and {len(r.damaged) - 1} more" if len(r.damaged) > 1 else ""
+                self.pass_damage = (f"{first}{more}: skipped, {estimated}{lost} frames lost"
+                                    + ("" if r.resumed else " (the damage runs to the end of the take)"))
 
     def planned(self) -> Iterator[tuple[float, Frame]]:
         """``(due, frame)`` pairs: ``due`` is seconds after the replay start, at ``speed``."""
@@ -179,8 +210,9 @@ class ReplaySource:
     Paces itself (``self_paced``: ``read`` waits until the next frame is due, at ``speed``);
     ``rewind`` (for ``--loop``) restarts the take one nominal frame interval after its last frame.
     ``pretracked`` tells the hub to re-broadcast ``ReplayFrame.frame`` instead of tracking the image.
-    A corrupt record ends the replay there (logged; ``end_problem`` says why, so the end is
-    ``source_ended`` "... ended incomplete: ..."); a truncated take plays its whole records.
+    A corrupt record is skipped to the next intact one (its frames are counted in ``frames_lost``
+    from the recorded seq numbers; logged once; ``end_problem`` says what was skipped, so the end
+    is ``source_ended`` "... ended incomplete: ..."); a truncated take plays its whole records.
     """
 
     pretracked = True
@@ -190,7 +222,7 @@ class ReplaySource:
     def __init__(self, path: str | os.PathLike[str], *, speed: float = 1.0, pace: bool = True,
                  max_lag: float = 0.25, clock: Callable[[], float] = time.monotonic,
                  wait: Callable[[float], bool] | None = None) -> None:
-        self._take = TakeSource(path, speed=speed, loop=False, max_lag=max_lag)
+        self._take = TakeSource(path, speed=speed, loop=False, max_lag=max_lag, skip_corrupt=True)
         self.path = self._take.path
         self.header = self._take.header
         self.description = self._take.description
@@ -219,6 +251,11 @@ class ReplaySource:
     @property
     def size(self) -> tuple[int, int]:
         return self.header.width, self.header.height
+
+    @property
+    def frames_lost(self) -> int:
+        """Frames lost to corrupt records, all passes (the capture thread's ``lost``, status ``dropped.source``)."""
+        return self._take.frames_lost
 
     def open(self) -> None:
         if not self.path.is_file():
@@ -258,6 +295,11 @@ class ReplaySource:
         try:
             due, frame = next(self._it)
         except StopIteration:
+            damage = self._take.pass_damage
+            if damage:
+                # with --loop every pass skips it again: logged once (the capture thread counts passes)
+                log.log(logging.DEBUG if self.error else logging.WARNING, "replay: %s", damage)
+                self.error = self.end_problem = damage
             return None
         except TakeError as exc:
             # with --loop every pass stops there again: logged once (the capture thread counts passes)
