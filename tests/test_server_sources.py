@@ -235,6 +235,50 @@ def test_video_and_folder_sources(tmp_path: Path) -> None:
         FolderSource(empty).open()
 
 
+def test_a_folder_with_unreadable_images_ends_incomplete_and_warns_once_per_file(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    folder = tmp_path / "mixed"
+    folder.mkdir()
+    for i in range(3):
+        cv2.imwrite(str(folder / f"{i}.png"), np.full((40, 60, 3), 50 * i, np.uint8))
+    (folder / "1b.png").write_bytes(b"\x89PNG but not really")
+    (folder / "2b.jpg").write_bytes(b"")
+    caplog.set_level("DEBUG", logger="server.sources.folder")
+    # through the capture thread with --loop: each pass is incomplete, every loss counted
+    cap = None
+    ended = threading.Event()
+    seen: list[float] = []
+
+    def on_frame() -> None:
+        item = cap.slot.take()  # type: ignore[union-attr]
+        if item is not None:
+            seen.append(item.t)
+        if len(seen) >= 9:
+            cap.stop()  # type: ignore[union-attr]
+
+    cap = CaptureThread(FolderSource(folder, fps=10), on_frame=on_frame, on_state=lambda s, t: None,
+                        loop=True, realtime=False)
+    cap.start()
+    cap.join(10)
+    assert len(seen) >= 9 and cap.lost >= 5  # 2 a pass; the third stopped at its last good image
+    warnings = [r for r in caplog.records if r.levelname == "WARNING" and r.getMessage().startswith("skipping")]
+    assert sorted(r.getMessage() for r in warnings) == ["skipping unreadable image 1b.png",
+                                                       "skipping unreadable image 2b.jpg"]
+    # one pass, no loop: source_ended "incomplete", naming what was skipped
+    src = FolderSource(folder, fps=10)
+    src.open()
+    while src.read() is not None:
+        pass
+    assert src.end_problem == "2 of 5 images unreadable (skipped)"
+    assert src.rewind() and src.end_problem == ""
+    # nothing readable at all: an error at start, not a silent empty run
+    junk = tmp_path / "junk"
+    junk.mkdir()
+    (junk / "x.jpg").write_bytes(b"")
+    with pytest.raises(SourceError, match="none of its 1 images can be read"):
+        FolderSource(junk).open()
+
+
 def test_registry_specs(tmp_path: Path) -> None:
     settings = load_settings({"source": "synthetic"})
     assert make_source("synthetic", settings).description.startswith("synthetic")

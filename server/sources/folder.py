@@ -25,8 +25,13 @@ class FolderSource(SourceBase):
         self._files: list[Path] = []
         self._index = 0
         self._size = (0, 0)
-        #: unreadable images skipped so far
+        #: unreadable images skipped so far (all passes)
         self.skipped = 0
+        self._pass_skipped = 0
+        self._bad: set[Path] = set()
+        #: why the last pass was incomplete ("" = every image read), which the capture thread
+        #: reports (``source_ended`` "... ended incomplete: ...", as for a damaged video)
+        self.end_problem = ""
 
     def open(self) -> None:
         if not self.path.is_dir():
@@ -35,6 +40,9 @@ class FolderSource(SourceBase):
         if not self._files:
             raise SourceError(f"image folder {str(self.path)!r} holds no images ({', '.join(sorted(IMAGE_SUFFIXES))})")
         self._index = 0
+        self._pass_skipped = 0
+        if not any(p not in self._bad and cv2.haveImageReader(str(p)) for p in self._files):
+            raise SourceError(f"image folder {str(self.path)!r}: none of its {len(self._files)} images can be read")
 
     def read(self) -> SourceFrame | None:
         while self._index < len(self._files):
@@ -44,10 +52,16 @@ class FolderSource(SourceBase):
             image = cv2.imread(str(path), cv2.IMREAD_COLOR)
             if image is None:
                 self.skipped += 1
-                log.warning("skipping unreadable image %s", path.name)
+                self._pass_skipped += 1
+                # once per file: a looping folder meets the same file on every pass
+                log.log(logging.DEBUG if path in self._bad else logging.WARNING, "skipping unreadable image %s",
+                        path.name)
+                self._bad.add(path)
                 continue
             self._size = (image.shape[1], image.shape[0])
             return SourceFrame(image, t)
+        if self._pass_skipped:
+            self.end_problem = f"{self._pass_skipped} of {len(self._files)} images unreadable (skipped)"
         return None
 
     @property
@@ -60,4 +74,6 @@ class FolderSource(SourceBase):
 
     def rewind(self) -> bool:
         self._index = 0
+        self._pass_skipped = 0
+        self.end_problem = ""
         return True

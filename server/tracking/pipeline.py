@@ -34,6 +34,8 @@ from .rois import select_rois
 from .upright import RollTracker, Turn, UprightCanvas, face_centre
 
 log = logging.getLogger(__name__)
+#: frame size changes logged at INFO; the rest at DEBUG (a folder of mixed-size images changes every frame)
+SIZE_CHANGE_LOGS = 3
 
 
 def _post_processor(config: TrackerConfig) -> Any | None:
@@ -136,6 +138,8 @@ class Tracker:
         #: the last good timestamp and frame size (a new size resets the tracking state)
         self._last_t = 0.0
         self._size: tuple[int, int] | None = None
+        #: frame size changes seen (each resets the tracking state; the first SIZE_CHANGE_LOGS are logged at INFO)
+        self._size_changes = 0
         if self.config.mode == "markers":
             self._markers = _MarkerSeam(self.config.markers)
 
@@ -247,7 +251,11 @@ class Tracker:
         if self._size != (w, h):
             if self._size is not None:
                 # another camera mode or source: boxes, ROIs and motion of the old size mean nothing
-                log.info("frame size changed from %dx%d to %dx%d: tracking state reset", *self._size, w, h)
+                # a folder of mixed-size images changes size on every frame: tell the first few
+                self._size_changes += 1
+                level = logging.INFO if self._size_changes <= SIZE_CHANGE_LOGS else logging.DEBUG
+                log.log(level, "frame size changed from %dx%d to %dx%d: tracking state reset%s", *self._size, w, h,
+                        " (further size changes are logged at DEBUG)" if self._size_changes == SIZE_CHANGE_LOGS else "")
                 self.reset()
             self._size = (w, h)
         timings: dict[str, float] = {}
