@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import asyncio
+import os
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -454,6 +457,26 @@ def test_a_damaged_video_is_read_past_the_bad_spot_and_its_lost_frames_counted(t
     # another pass (--loop) loses the same frames again: the count goes on
     assert src.rewind()
     assert len(_read_all(src)) == decoded and src.frames_lost == 2 * lost
+
+
+def test_ffmpeg_is_quiet_about_a_damaged_video(tmp_path: Path) -> None:
+    """FFmpeg wrote each decoding error straight to stderr (a looping damaged file: thousands of
+    lines, and a blocked decoder when nobody read the pipe); the server's sources report it."""
+    clip, bad = tmp_path / "clip.mp4", tmp_path / "bad.mp4"
+    _write_clip(clip, "mp4v")
+    _corrupt_middle(clip, bad)
+    code = ("import server, server.sources.video as v\n"
+            f"s = v.VideoSource({str(bad)!r}); s.open()\n"
+            "n = 0\n"
+            "while s.read() is not None: n += 1\n"
+            "print(n, s.frames_lost)\n")
+    env = {k: v for k, v in os.environ.items() if k != "OPENCV_FFMPEG_LOGLEVEL"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, env=env,
+                         cwd=str(Path(__file__).resolve().parent.parent))
+    assert out.returncode == 0, out.stderr
+    decoded, lost = map(int, out.stdout.split())
+    assert lost > 0  # it was damaged, and the source counted it
+    assert "@ 0x" not in out.stderr and "[mpeg4" not in out.stderr and "[h264" not in out.stderr, out.stderr[:500]
 
 
 def test_a_truncated_video_ends_early_with_its_missing_frames_counted(tmp_path: Path) -> None:
