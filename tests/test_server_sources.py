@@ -311,6 +311,19 @@ def test_synthetic_spec_takes_the_logged_size_and_rate_or_refuses_junk() -> None
             make_source(bad, settings)
 
 
+def test_camera_spec_arguments_are_checked(tmp_path: Path) -> None:
+    settings = load_settings({"source": "synthetic"})
+    for ok, desc in (("camera:", "camera:0"), ("camera:2", "camera:2"), ("camera:/dev/video9", "camera:/dev/video9"),
+                     ("camera:rtsp://10.0.0.5/stream", "camera:rtsp://10.0.0.5/stream")):
+        assert make_source(ok, settings).description == desc  # an unplugged /dev/videoN is reopened later
+    clip = tmp_path / "clip.mp4"
+    clip.write_bytes(b"x")
+    for bad, words in (("camera:foo", "not a camera index"), ("camera:-1", "not a camera index"),
+                       (f"camera:{clip}", "is a file"), ("camera:/dev/no_such_cam", "does not exist")):
+        with pytest.raises(SourceError, match=words):  # these retried "source_lost" forever
+            make_source(bad, settings)
+
+
 def test_clients_stay_connected_through_source_loss() -> None:
     """End to end: a camera vanishes; the client sees source_lost/searching, then frames again."""
     async def main() -> None:

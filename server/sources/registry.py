@@ -42,9 +42,25 @@ def _camera(arg: str, settings: "ServerSettings") -> Source:
     from .camera import CameraSource
 
     arg = arg.strip()
-    device: int | str = int(arg) if arg.isdigit() else arg
+    device: int | str
     if arg == "":
         device = 0
+    elif arg.isdigit():
+        device = int(arg)
+    elif re.fullmatch(r"/dev/video\d+", arg):
+        device = arg  # may be unplugged now: the capture thread reopens it with back-off
+    elif re.match(r"^[a-z][a-z0-9+.-]*://", arg, re.IGNORECASE):
+        device = arg  # a network camera (rtsp://, http://): OpenCV opens the stream
+    else:
+        path = Path(arg).expanduser()
+        if path.is_file():
+            raise SourceError(f"camera:{arg} is a file: for a video file give its path alone (--source {arg})")
+        if not path.exists():
+            if arg.startswith("/") or arg.startswith("."):
+                raise SourceError(f"camera device {arg!r} does not exist")
+            raise SourceError(f"camera:{arg!r} is not a camera index (camera:0), a device path "
+                              f"(camera:/dev/video0) or a stream URL (camera:rtsp://...)")
+        device = str(path)
     return CameraSource(device, width=settings.width, height=settings.height,
                         fps=settings.fps)
 
