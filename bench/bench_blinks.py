@@ -3,6 +3,10 @@
     python bench/bench_blinks.py [--mode markerless|markers] [--transforms baseline,mirror,...|all]
                                  [--jobs N] [--json OUT] [CLIPS...]   (default clips: lp_d0 lp_d3 lp_d12 lp_d18)
 
+A clip is a stem of ``tests/data/mediapipe_lids.json`` (``lp_d0``) or a clip's path (its stem is
+taken; ``_markers`` dropped); the videos are read from the shared folder's ``data/clips`` (or
+``data/clips_markers``), the shared folder being ``$FACERELAY_SHARED``, else ``../shared``.
+
 ``../shared/eval/score.py`` knows no eyelids, so this scores ``eye_blink_l/r`` itself, against
 ``tests/data/mediapipe_lids.json`` (MediaPipe FaceMesh's lid gap per frame, made by
 ``bench/make_lid_reference.py``).  Per clip and eye, with ``q`` = the frame's lid gap / the
@@ -37,9 +41,10 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
+from _shared import shared_dir  # noqa: E402
 from robustness.transforms import TRANSFORMS, parse_names  # noqa: E402
 
-SHARED = ROOT.parent / "shared" / "data"
+SHARED = shared_dir() / "data"
 LIDS = ROOT / "tests" / "data" / "mediapipe_lids.json"
 CLIPS = ("lp_d0", "lp_d3", "lp_d12", "lp_d18")
 METRICS = ("hit", "false", "auc", "r")
@@ -65,14 +70,29 @@ def eye_scores(channel: np.ndarray, gap: np.ndarray) -> dict[str, float]:
     return out
 
 
+def video(mode: str, clip: str) -> Path:
+    folder, suffix = ("clips", "") if mode == "markerless" else ("clips_markers", "_markers")
+    return SHARED / folder / f"{clip}{suffix}.mp4"
+
+
+def clip_name(arg: str) -> str:
+    """A clip stem, from a stem or a path (``.../lp_d0_markers.mp4`` -> ``lp_d0``)."""
+    stem = Path(arg).stem if arg.endswith(".mp4") or "/" in arg else arg
+    return stem[:-len("_markers")] if stem.endswith("_markers") else stem
+
+
+def _fail(msg: str, code: int) -> int:
+    print(f"bench_blinks.py: error: {msg}", file=sys.stderr)
+    return code
+
+
 def run(mode: str, tname: str, clip: str) -> dict:
     from server.tracking.config import TrackerConfig
     from server.tracking.pipeline import Tracker
 
     cv2.setNumThreads(1)
     t = TRANSFORMS[tname]
-    folder, suffix = ("clips", "") if mode == "markerless" else ("clips_markers", "_markers")
-    cap = cv2.VideoCapture(str(SHARED / folder / f"{clip}{suffix}.mp4"))
+    cap = cv2.VideoCapture(str(video(mode, clip)))
     fps = cap.get(cv2.CAP_PROP_FPS) or 25.0
     tracker = Tracker(TrackerConfig(mode="markers", markers="blue") if mode == "markers" else TrackerConfig())
     truth = json.loads(LIDS.read_text())[clip]
@@ -99,23 +119,38 @@ def run(mode: str, tname: str, clip: str) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
-    ap.add_argument("--mode", choices=("markerless", "markers"), default="markerless")
+                                 formatter_class=argparse.RawDescriptionHelpFormatter,
+                                 epilog=__doc__.split("\n\n", 1)[1])
+    ap.add_argument("--mode", choices=("markerless", "markers"), default="markerless",
+                    help="the clips and tracker mode (default markerless)")
     ap.add_argument("--transforms", default="baseline", help="comma-separated names or 'all' (default: baseline)")
     ap.add_argument("--jobs", type=int, default=1, help="parallel processes (default 1)")
     ap.add_argument("--json", type=Path, help="also write every row as JSON here")
-    ap.add_argument("clips", nargs="*", default=list(CLIPS), help=f"clip stems (default: {' '.join(CLIPS)})")
+    ap.add_argument("clips", nargs="*", default=list(CLIPS), help=f"clip stems or paths (default: {' '.join(CLIPS)})")
     args = ap.parse_args(argv)
-    if not SHARED.is_dir():
-        print(f"shared data not found at {SHARED}", file=sys.stderr)
-        return 2
+    if args.jobs < 1:
+        return _fail(f"--jobs must be >= 1, got {args.jobs}", 2)
+    if not args.transforms.strip(" ,"):
+        return _fail("--transforms: empty (give names, or 'all')", 2)
     try:
         names = parse_names(args.transforms, TRANSFORMS)
     except ValueError as exc:
         print(f"--transforms: {exc}", file=sys.stderr)
         return 2
-    tasks = [(args.mode, t, c) for t in names for c in args.clips]
-    with ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool:
+    if args.json is not None and (args.json.is_dir() or not args.json.parent.is_dir()):
+        return _fail(f"--json: cannot write {args.json} (no such folder, or a folder)", 2)
+    known = [k for k in json.loads(LIDS.read_text()) if k != "about"]
+    clips = [clip_name(c) for c in args.clips]
+    bad = [c for c in args.clips if clip_name(c) not in known]
+    if bad:
+        return _fail(f"unknown clip(s) {', '.join(bad)}; known: {', '.join(known)}", 2)
+    if not SHARED.is_dir():
+        return _fail(f"no clips found: no shared data at {SHARED} (set FACERELAY_SHARED)", 1)
+    missing = [str(video(args.mode, c)) for c in clips if not video(args.mode, c).is_file()]
+    if missing:
+        return _fail(f"no such clip video: {', '.join(missing)}", 1)
+    tasks = [(args.mode, t, c) for t in names for c in clips]
+    with ProcessPoolExecutor(max_workers=args.jobs) as pool:
         rows = list(pool.map(run, *zip(*tasks)))
     print(f"blink channels vs MediaPipe lids, {args.mode}, live-style tracking; means over clips and eyes")
     print(f"{'transform':12s} " + " ".join(f"{k:>6s}" for k in METRICS))
@@ -129,7 +164,10 @@ def main(argv: list[str] | None = None) -> int:
         e = row["eyes"]
         print(f"  {row['clip']:8s} " + "  ".join(f"{k} {e['l'][k]:.2f}/{e['r'][k]:.2f}" for k in METRICS))
     if args.json:
-        args.json.write_text(json.dumps(rows, indent=1) + "\n")
+        try:
+            args.json.write_text(json.dumps(rows, indent=1) + "\n")
+        except OSError as exc:
+            return _fail(f"--json: cannot write {args.json}: {exc.strerror or exc}", 2)
     return 0
 
 

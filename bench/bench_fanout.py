@@ -76,8 +76,11 @@ def proc_threads(pid: int) -> int:
 
 
 # ---------------------------------------------------------------- server
-def start_server(fps: float, tracker: str, extra: list[str]) -> tuple[subprocess.Popen[bytes], int, int]:
-    ws_port, udp_port = free_port(socket.SOCK_STREAM), free_port(socket.SOCK_DGRAM)
+def start_server(fps: float, tracker: str, extra: list[str], ws_port: int = 0,
+                 udp_port: int = 0) -> tuple[subprocess.Popen[bytes], int, int]:
+    """The server on ``ws_port``/``udp_port`` (0: a free one each)."""
+    ws_port = ws_port or free_port(socket.SOCK_STREAM)
+    udp_port = udp_port or free_port(socket.SOCK_DGRAM)
     env = {k: v for k, v in os.environ.items() if not k.startswith("FACERELAY_")}
     cmd = [sys.executable, "-m", "server", "--source", "synthetic", "--fps", str(fps), "--tracker", tracker,
            "--ws-port", str(ws_port), "--udp-port", str(udp_port), "--status-interval", "0",
@@ -85,6 +88,8 @@ def start_server(fps: float, tracker: str, extra: list[str]) -> tuple[subprocess
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env)
     deadline = time.monotonic() + 30
     while time.monotonic() < deadline:
+        if proc.poll() is not None:  # e.g. a --ws-port/--udp-port already in use
+            raise SystemExit(f"server did not start (exit code {proc.returncode})")
         try:
             with socket.create_connection(("127.0.0.1", ws_port), timeout=0.2):
                 return proc, ws_port, udp_port
@@ -211,21 +216,54 @@ def pct(values: list[float], q: float) -> float:
     return values[min(len(values) - 1, int(round(q * (len(values) - 1))))]
 
 
+def add_port_options(ap: argparse.ArgumentParser) -> None:
+    ap.add_argument("--ws-port", type=int, default=0, metavar="PORT",
+                    help="the server's WebSocket port (default 0: any free port)")
+    ap.add_argument("--udp-port", type=int, default=0, metavar="PORT",
+                    help="the server's UDP port (default 0: any free port)")
+
+
+def check(ok: bool, msg: str) -> None:
+    """A bad argument: one line on stderr, exit 2."""
+    if not ok:
+        print(f"{Path(sys.argv[0]).name}: error: {msg}", file=sys.stderr)
+        raise SystemExit(2)
+
+
+def check_ports(args: argparse.Namespace) -> None:
+    for name in ("ws_port", "udp_port"):
+        v = getattr(args, name)
+        check(0 <= v <= 65535, f"--{name.replace('_', '-')} must be 0..65535, got {v}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--ws", type=int, default=100, help="WebSocket subscribers")
-    ap.add_argument("--udp", type=int, default=100, help="UDP subscribers")
-    ap.add_argument("--fps", type=float, default=60.0)
-    ap.add_argument("--duration", type=float, default=60.0, help="measured seconds")
-    ap.add_argument("--warmup", type=float, default=3.0)
-    ap.add_argument("--procs", type=int, default=4, help="client processes")
-    ap.add_argument("--tracker", default="none", choices=["none", "pipeline"])
-    ap.add_argument("--slow", type=int, default=0, help="extra WebSocket clients that stop reading")
-    ap.add_argument("--max-behind", type=float, default=5.0)
+    ap.add_argument("--ws", type=int, default=100, metavar="N", help="WebSocket subscribers (default 100)")
+    ap.add_argument("--udp", type=int, default=100, metavar="N", help="UDP subscribers (default 100)")
+    ap.add_argument("--fps", type=float, default=60.0, help="the synthetic source's frame rate (default 60)")
+    ap.add_argument("--duration", type=float, default=60.0, metavar="S", help="measured seconds (default 60)")
+    ap.add_argument("--warmup", type=float, default=3.0, metavar="S",
+                    help="seconds the clients run before the measurement (default 3)")
+    ap.add_argument("--procs", type=int, default=4, metavar="N", help="client processes (default 4)")
+    ap.add_argument("--tracker", default="none", choices=["none", "pipeline"],
+                    help="the server's --tracker (default none: fan-out alone)")
+    ap.add_argument("--slow", type=int, default=0, metavar="N",
+                    help="extra WebSocket clients that stop reading (default 0)")
+    ap.add_argument("--max-behind", type=float, default=5.0, metavar="S",
+                    help="the server's --ws-max-behind: seconds before a stalled client is dropped (default 5)")
+    add_port_options(ap)
     ap.add_argument("--json", action="store_true", help="also print the raw numbers as JSON")
     args = ap.parse_args()
+    check(args.ws >= 0 and args.udp >= 0 and args.slow >= 0, "--ws, --udp and --slow must be >= 0")
+    check(args.ws + args.udp > 0, "no subscribers: --ws and --udp are both 0")
+    check(args.procs >= 1, f"--procs must be >= 1, got {args.procs}")
+    check(args.fps > 0, f"--fps must be > 0, got {args.fps:g}")
+    check(args.duration > 0 and args.warmup >= 0, "--duration must be > 0 and --warmup >= 0")
+    check(args.max_behind > 0, f"--max-behind must be > 0, got {args.max_behind:g}")
+    check_ports(args)
 
-    server, ws_port, udp_port = start_server(args.fps, args.tracker, ["--ws-max-behind", str(args.max_behind)])
+    server, ws_port, udp_port = start_server(args.fps, args.tracker, ["--ws-max-behind", str(args.max_behind)],
+                                             args.ws_port, args.udp_port)
     ctx = mp.get_context("fork")
     out: Any = ctx.Queue()
     try:

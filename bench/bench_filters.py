@@ -4,7 +4,8 @@ usage: python bench/bench_filters.py [--frames N]
 
 1. lag and jitter of the memory buffer vs the One-Euro default on a synthetic ramp + noise;
 2. per-frame cost of PostProcessor.process (each smoothing) and of draw_annotations at 640x480;
-3. when ../shared/data/reference exists: the channel ranges that the reference points give
+3. when the shared data's reference exists (``$FACERELAY_SHARED/data/reference``, else
+   ``../shared/data/reference``): the channel ranges that the reference points give
    (population neutral) - how well the documented channel scalings fit real faces.
 """
 
@@ -20,19 +21,24 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tests"))
+sys.path.insert(0, str(ROOT / "bench"))
 
 from server.tracking.draw import draw_annotations  # noqa: E402
 from server.tracking.processing import BufferFilter, OneEuroFilter, PostProcessor, ProcessingConfig  # noqa: E402
 from server.tracking.processing.testing import make_face  # noqa: E402
 from server.tracking.result import PointObs, TrackResult  # noqa: E402
+from _shared import shared_dir  # noqa: E402
+from _smoothing import lag_and_jitter  # noqa: E402  (the filter test's own measurement, without pytest)
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--frames", type=int, default=3000)
+    ap.add_argument("--frames", type=int, default=3000, metavar="N",
+                    help="frames timed per smoothing (the drawer: at most 1000; default 3000)")
     a = ap.parse_args()
-    from test_processing_filters import lag_and_jitter  # the test's own measurement
+    if a.frames < 1:
+        print(f"--frames: must be >= 1, got {a.frames}", file=sys.stderr)
+        return 2
 
     cfg = ProcessingConfig()
     print("== lag (ms) / jitter (output std / input std) on a ramp, 30 fps +-20% dt, noise 0.01 face width ==")
@@ -70,7 +76,7 @@ def main() -> int:
     ms = np.array(times) * 1000
     print(f"draw_annotations 640x480: mean {ms.mean():.3f} ms  p99 {np.percentile(ms, 99):.3f} ms")
 
-    ref = ROOT.parent / "shared" / "data" / "reference"
+    ref = shared_dir() / "data" / "reference"
     if ref.is_dir():
         print("\n== channels of the reference points (population neutral, smoothing none): p5 / median / p95 ==")
         rows: dict[str, list[float]] = {}

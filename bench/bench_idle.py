@@ -12,8 +12,9 @@ every ``idle_interval_s`` (``docs/tracking.md``, "Face tracker").  This prints, 
   ``--room CLIP``: that clip's first frame with its face box painted over);
 - ``flicker``: the same room under light that changes on every other frame (the gate's worst
   case: every allowed search runs);
-- the tracking CPU per frame (``time.process_time``, single thread) after the first second,
-  the searches per second, and the share of one core this is at ``--fps``;
+- the tracking CPU per frame (``time.process_time``, single thread) after the first second
+  (the warm-up: ``--seconds`` must be longer), the searches per second, and the share of one
+  core this is at ``--fps``;
 
 then the frames until a face that walks in is found (the synthetic actor entering from the
 side at 2 face widths per second after ``--seconds`` of empty room).  Not a test: it only
@@ -23,6 +24,7 @@ prints numbers.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 from pathlib import Path
@@ -76,8 +78,8 @@ def _idle_run(frames: list[np.ndarray], fps: float, seconds: float, gate: bool) 
         tracker.process(frames[i % len(frames)], i / fps)
         if i >= warm:
             cpu += time.process_time() - c0
-    span = (n - warm) / fps
-    return 1000.0 * cpu / max(n - warm, 1), (tracker.face.full_searches - searches0) / max(span, 1e-9)
+    span = (n - warm) / fps  # > 0: main() requires frames after the warm-up
+    return 1000.0 * cpu / (n - warm), (tracker.face.full_searches - searches0) / span
 
 
 def _enter_latency(actor: SyntheticActor, fps: float, seconds: float, gate: bool) -> int | None:
@@ -102,6 +104,11 @@ def _enter_latency(actor: SyntheticActor, fps: float, seconds: float, gate: bool
     return None
 
 
+def _fail(msg: str) -> int:
+    print(f"bench_idle.py: error: {msg}", file=sys.stderr)
+    return 2
+
+
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -114,8 +121,16 @@ def main(argv: list[str]) -> int:
         w, h = (int(v) for v in args.size.lower().split("x"))
     except ValueError:
         ap.error(f"--size: expected WxH, got {args.size!r}")
+    if not (math.isfinite(args.fps) and args.fps > 0) or not math.isfinite(args.seconds):
+        return _fail(f"--fps must be > 0 and --seconds finite, got {args.fps:g} and {args.seconds:g}")
+    if int(round(args.seconds * args.fps)) <= int(round(args.fps)):
+        return _fail(f"--seconds must be more than the 1 s warm-up (at least one measured frame at "
+                     f"{args.fps:g} fps), got {args.seconds:g}")
     cv2.setNumThreads(1)
-    actor = SyntheticActor(w, h, args.fps, seed=3)
+    try:
+        actor = SyntheticActor(w, h, args.fps, seed=3)
+    except ValueError as exc:
+        return _fail(f"--size/--fps: {exc}")
     room: np.ndarray | None = None
     if args.room:
         room = _room_from_clip(args.room, w, h)

@@ -2,8 +2,13 @@
 
     python bench/bench_markers.py accuracy --out /tmp/markers_pred [--pupils none|simple|reference]
     python ../shared/eval/score.py --pred /tmp/markers_pred
-    python bench/bench_markers.py speed [--frames 300]
+    python bench/bench_markers.py speed [--frames 400] [--repeat 3]
     python bench/bench_markers.py modes [--rounds 3] [CLIPS...]
+
+(every subcommand also takes ``--profile NAME|FILE``, default blue).  The clips are
+``data/clips_markers/*_markers.mp4`` in the shared folder (``$FACERELAY_SHARED``, else ``../shared``).
+``speed --frames N`` is the TOTAL number of frames, split evenly over the clips (N // clips from
+each, so at least one per clip); each is timed ``--repeat`` times, as is and letterboxed to 640x480.
 
 ``modes`` runs the real pipeline (``server.tracking.pipeline.Tracker``, single thread, decoded
 frames held in memory) on the same clips in BOTH modes, interleaved, and prints per-stage CPU
@@ -37,13 +42,15 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
 
-from server.tracking.markers import MarkerTracker, load_profile  # noqa: E402
+from _shared import shared_dir  # noqa: E402
+from server.tracking.markers import MarkerTracker, ProfileError, load_profile  # noqa: E402
 from server.tracking.config import TrackerConfig  # noqa: E402
 from server.tracking.pipeline import Tracker  # noqa: E402
 from server.tracking.result import PointObs  # noqa: E402
 
-SHARED = Path(os.environ.get("FACERELAY_SHARED", ROOT.parent / "shared")).resolve()
+SHARED = shared_dir()
 CASCADE = os.path.join(cv2.data.haarcascades, "haarcascade_frontalface_alt.xml")
 
 
@@ -111,13 +118,34 @@ def simple_pupils(frame: np.ndarray, points: dict[str, PointObs], box) -> dict[s
     return out
 
 
+def _fail(msg: str, code: int) -> int:
+    print(f"bench_markers.py: error: {msg}", file=sys.stderr)
+    return code
+
+
+def _marker_clips() -> list[str]:
+    return sorted(glob.glob(str(SHARED / "data" / "clips_markers" / "*_markers.mp4")))
+
+
+NO_CLIPS = f"no clips found ({SHARED / 'data' / 'clips_markers'}/*_markers.mp4; set FACERELAY_SHARED)"
+
+
 def accuracy(args: argparse.Namespace) -> int:
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    clips = sorted(glob.glob(str(SHARED / "data" / "clips_markers" / "*_markers.mp4")))
+    clips = _marker_clips()
+    if not clips:
+        return _fail(NO_CLIPS, 1)
+    refs = {c: SHARED / "data" / "reference" / f"{Path(c).stem[:-len('_markers')]}.json" for c in clips}
+    missing = [str(r) for r in refs.values() if not r.is_file()]
+    if missing:
+        return _fail(f"reference not found: {', '.join(missing)}", 1)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        return _fail(f"--out: cannot create {out}: {exc.strerror or exc}", 2)
     for clip in clips:
         stem = Path(clip).stem
-        ref = json.load(open(SHARED / "data" / "reference" / f"{stem[:-len('_markers')]}.json"))
+        ref = json.load(open(refs[clip]))
         ref_frames = {f["i"]: f for f in ref["frames"]}
         cap = cv2.VideoCapture(clip)
         fps = cap.get(cv2.CAP_PROP_FPS) or 25.0
@@ -144,16 +172,24 @@ def accuracy(args: argparse.Namespace) -> int:
                 pts.update({n: [round(p.x, 2), round(p.y, 2)] for n, p in pupils.items()})
             rows.append({"frame": i, "t": round(i / fps, 4), "face": list(box) if box else None, "points": pts})
             i += 1
-        with open(out / f"{stem}.jsonl", "w") as fh:
-            for r in rows:
-                fh.write(json.dumps(r, separators=(",", ":")) + "\n")
+        try:
+            with open(out / f"{stem}.jsonl", "w") as fh:
+                for r in rows:
+                    fh.write(json.dumps(r, separators=(",", ":")) + "\n")
+        except OSError as exc:
+            return _fail(f"--out: cannot write {out / f'{stem}.jsonl'}: {exc.strerror or exc}", 2)
         print(f"{stem}: {i} frames, states {states}")
     return 0
 
 
 def speed(args: argparse.Namespace) -> int:
     cv2.setNumThreads(1)
-    clips = sorted(glob.glob(str(SHARED / "data" / "clips_markers" / "*_markers.mp4")))
+    clips = _marker_clips()
+    if not clips:
+        return _fail(NO_CLIPS, 1)
+    if args.frames < len(clips):
+        return _fail(f"--frames {args.frames}: the total is split over the {len(clips)} clips, "
+                     f"so it must be >= {len(clips)}", 2)
     face = HaarFace()
     frames, boxes = [], []
     for clip in clips:
@@ -165,6 +201,8 @@ def speed(args: argparse.Namespace) -> int:
                 break
             frames.append(frame)
             boxes.append(face(frame))
+    if not frames:
+        return _fail("no frame could be decoded from the clips", 1)
     # also at 640x480 (the webcam size): the same frames letterboxed
     results = {}
     for label, fr, bx in (("clips", frames, boxes),
@@ -224,11 +262,13 @@ def _instrument(tracker: Tracker) -> _CpuTimer:
 
 def modes(args: argparse.Namespace) -> int:
     cv2.setNumThreads(1)
-    clips = args.clips or sorted(glob.glob(str(SHARED / "data" / "clips_markers" / "*_markers.mp4")))
+    clips = args.clips or _marker_clips()
     if not clips:
-        print("no clips found", file=sys.stderr)
-        return 1
+        return _fail(NO_CLIPS, 1)
     decoded = []
+    for clip in clips:
+        if not Path(clip).is_file():
+            return _fail(f"no such file: {clip}", 1)
     for clip in clips:
         cap = cv2.VideoCapture(str(clip), cv2.CAP_FFMPEG, [cv2.CAP_PROP_N_THREADS, 1])
         fps = cap.get(cv2.CAP_PROP_FPS) or 25.0
@@ -239,6 +279,8 @@ def modes(args: argparse.Namespace) -> int:
                 break
             frames.append(f)
         cap.release()
+        if not frames:
+            return _fail(f"cannot read {clip} (missing, or not a video)", 1)
         decoded.append((fps, frames))
     n = sum(len(fr) for _, fr in decoded)
     per_mode: dict[str, list[dict[str, float]]] = {"markers": [], "markerless": []}
@@ -281,19 +323,30 @@ def main() -> int:
     logging.basicConfig(level=logging.WARNING)
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True)
-    a = sub.add_parser("accuracy")
-    a.add_argument("--out", default="/tmp/markers_pred")
-    a.add_argument("--profile", default="blue")
-    a.add_argument("--pupils", choices=("none", "simple", "reference"), default="simple")
-    s = sub.add_parser("speed")
-    s.add_argument("--profile", default="blue")
-    s.add_argument("--frames", type=int, default=400)
-    s.add_argument("--repeat", type=int, default=3)
-    m = sub.add_parser("modes")
-    m.add_argument("--profile", default="blue")
-    m.add_argument("--rounds", type=int, default=3)
-    m.add_argument("clips", nargs="*", help="default: ../shared/data/clips_markers/*_markers.mp4")
+    prof = "marker profile: a preset name or a profile file (default blue)"
+    a = sub.add_parser("accuracy", help="write one <clip>_markers.jsonl per clip for the scorer")
+    a.add_argument("--out", default="/tmp/markers_pred", help="folder for the predictions (default /tmp/markers_pred)")
+    a.add_argument("--profile", default="blue", help=prof)
+    a.add_argument("--pupils", choices=("none", "simple", "reference"), default="simple",
+                   help="pupil source (default simple; reference is diagnostic only)")
+    s = sub.add_parser("speed", help="time MarkerTracker.detect per frame")
+    s.add_argument("--profile", default="blue", help=prof)
+    s.add_argument("--frames", type=int, default=400, metavar="N",
+                   help="frames in total, split evenly over the clips (default 400)")
+    s.add_argument("--repeat", type=int, default=3, metavar="K", help="passes over the frames (default 3)")
+    m = sub.add_parser("modes", help="per-stage CPU of the pipeline in both modes")
+    m.add_argument("--profile", default="blue", help=prof)
+    m.add_argument("--rounds", type=int, default=3, metavar="K", help="interleaved rounds (default 3)")
+    m.add_argument("clips", nargs="*",
+                   help="marker clips (default: data/clips_markers/*_markers.mp4 in $FACERELAY_SHARED or ../shared)")
     args = p.parse_args()
+    for name, low in (("frames", 1), ("repeat", 1), ("rounds", 1)):
+        if getattr(args, name, low) < low:
+            return _fail(f"--{name} must be >= {low}, got {getattr(args, name)}", 2)
+    try:
+        load_profile(args.profile)
+    except ProfileError as exc:
+        return _fail(f"--profile: {exc}", 2)
     return {"accuracy": accuracy, "speed": speed, "modes": modes}[args.cmd](args)
 
 

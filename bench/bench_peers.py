@@ -1,8 +1,8 @@
 """What the issue's yardsticks cost on *this* machine: MediaPipe FaceMesh and full-frame Haar.
 
     python -m venv /tmp/mp && /tmp/mp/bin/pip install "mediapipe==0.10.14"
-    /tmp/mp/bin/python bench/bench_peers.py [--no-mediapipe] [CLIPS...]
-                                            (default: ../shared/data/clips/*.mp4)
+    /tmp/mp/bin/python bench/bench_peers.py [--no-mediapipe] [--haar-every N] [CLIPS...]
+                             (default: data/clips/*.mp4 in $FACERELAY_SHARED, else ../shared)
 
 Issue #3 gives its speed target (>= 250 fps) next to figures "on these machines": MediaPipe
 FaceMesh ~120 fps, full-frame Haar alone ~59 fps.  Machines differ, so this benchmark measures
@@ -35,7 +35,11 @@ import cv2
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
-DEFAULT_CLIPS = str(ROOT.parent / "shared" / "data" / "clips" / "*.mp4")
+sys.path.insert(0, str(ROOT / "bench"))
+
+from _shared import WHERE, shared_dir  # noqa: E402
+
+DEFAULT_CLIPS = str(shared_dir() / "data" / "clips" / "*.mp4")
 
 #: full-frame Haar settings timed: OpenCV's defaults, then two cheaper common choices
 HAAR_SETTINGS = [("defaults (scale 1.1, min 0 px)", 1.1, 0), ("scale 1.1, min 30 px", 1.1, 30),
@@ -108,34 +112,42 @@ def bench_mediapipe(clips: list[str]) -> None:
 def bench_haar(clips: list[str], every: int) -> None:
     cascade = cv2.CascadeClassifier(os.path.join(cv2.data.haarcascades, "haarcascade_frontalface_alt.xml"))
     grays = [cv2.cvtColor(f, cv2.COLOR_BGR2GRAY) for i, (f, _) in enumerate(frames(clips)) if i % every == 0]
-    h, w = grays[0].shape
+    sizes: dict[str, int] = {}
+    for g in grays:
+        key = f"{g.shape[1]}x{g.shape[0]}"
+        sizes[key] = sizes.get(key, 0) + 1
+    # one size: "512x512"; a mixed set: every size with its frame count
+    size = next(iter(sizes)) if len(sizes) == 1 else "/".join(f"{k} ({n})" for k, n in sorted(sizes.items()))
     for label, scale, min_px in HAAR_SETTINGS:
         ms = []
         for g in grays:
             t0 = time.process_time()
             cascade.detectMultiScale(g, scaleFactor=scale, minNeighbors=3, minSize=(min_px, min_px))
             ms.append((time.process_time() - t0) * 1000)
-        print(f"full-frame Haar {w}x{h}, {label}: {np.mean(ms):.1f} ms/frame "
+        print(f"full-frame Haar {size}, {label}: {np.mean(ms):.1f} ms/frame "
               f"({1000 / np.mean(ms):.0f} fps, detection alone, {len(ms)} frames)")
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("clips", nargs="*", help="video files (default: ../shared/data/clips/*.mp4)")
+    ap.add_argument("clips", nargs="*", help=f"video files (default: data/clips/*.mp4 in {WHERE})")
     ap.add_argument("--no-mediapipe", action="store_true", help="time full-frame Haar only")
     ap.add_argument("--haar-every", type=int, default=10, metavar="N",
                     help="time Haar on every N-th frame (it is slow; default 10)")
     args = ap.parse_args(argv)
+    if args.haar_every < 1:
+        print(f"bench_peers.py: error: --haar-every must be >= 1, got {args.haar_every}", file=sys.stderr)
+        return 2
     clips = args.clips or sorted(glob.glob(DEFAULT_CLIPS))
     if not clips:
-        print(f"no clips (looked for {DEFAULT_CLIPS})", file=sys.stderr)
-        return 2
+        print(f"no clips found (looked for {DEFAULT_CLIPS}; set FACERELAY_SHARED)", file=sys.stderr)
+        return 1
     cv2.setNumThreads(1)
     print(f"{len(clips)} clips, OpenCV {cv2.__version__}, {pin_one_core()}")
     if not args.no_mediapipe:
         bench_mediapipe(clips)
-    bench_haar(clips, max(1, args.haar_every))
+    bench_haar(clips, args.haar_every)
     return 0
 
 

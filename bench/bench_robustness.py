@@ -34,7 +34,8 @@ also scores with the reference's pupils put in the predictions (brow raise and t
 normalised by the IPD depend on the pupils: this shows what the rest reaches).
 ``--json`` writes everything (per clip too); ``--keep DIR`` also writes the transformed
 references and predictions, so ``score.py --pred DIR/<mode>/<t> --ref DIR/<mode>/<t>/ref``
-reproduces a row (``fps/2`` is stored as ``fps_2``).  Not a test: it only prints numbers.
+reproduces a row (``fps/2`` is stored as ``fps_2``).  The shared folder (``--shared``) defaults
+to ``$FACERELAY_SHARED``, else ``../shared``.  Not a test: it only prints numbers.
 """
 
 from __future__ import annotations
@@ -54,6 +55,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
+from _shared import shared_dir  # noqa: E402
 from robustness.scoring import load_scorer, outlier_fractions, pool, pred_frame  # noqa: E402
 from robustness.transforms import (  # noqa: E402
     FLOOR_TRANSFORMS,
@@ -64,7 +66,7 @@ from robustness.transforms import (  # noqa: E402
     transform_reference,
 )
 
-SHARED = ROOT.parent / "shared"
+SHARED = shared_dir()
 METRICS = [  # (column, key path in a summary, higher is better)
     ("det", ("det",), True), ("fp", ("fp_frames",), False),
     ("nme_pup", ("nme", "pupils"), False), ("nme_brow", ("nme", "brows"), False),
@@ -242,7 +244,10 @@ def print_mode(mode: str, rows: dict[str, dict], extra: dict[str, dict]) -> None
             if name not in FLOOR_TRANSFORMS and (c not in worst or d < worst[c][0]):
                 worst[c] = (d, name)
         print(f"{name:<12}" + "".join(cells))
-    if floor:
+    if not floor:
+        print(f"(no noise floor and no ! flags: the floor needs the baseline and at least two pixel-shift "
+              f"rows ({', '.join(FLOOR_TRANSFORMS)}); add them to --transforms)")
+    else:
         print(f"{'noise floor':<12}" + "".join(f"{floor[c]:>8.3f} " if c in floor else f"{'':>9}"
                                                for c, _, _ in METRICS)
               + "  (std over baseline + pixel shifts)")
@@ -295,7 +300,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ref-pupils", action="store_true",
                     help="also print r with the reference pupils put in the predictions (diagnostic)")
     ap.add_argument("--per-clip", action="store_true", help="also print every clip's row")
-    ap.add_argument("--shared", type=Path, default=SHARED, help="the shared folder (data/, eval/)")
+    ap.add_argument("--shared", type=Path, default=SHARED,
+                    help=f"the shared folder (data/, eval/; default $FACERELAY_SHARED or ../shared: {SHARED})")
     ap.add_argument("--causal", action="store_true",
                     help="track as the live server does, frame by frame (default: as 'track' does offline: "
                          "post-processing both ways, the marker pupil prior primed on the first 300 frames)")
@@ -306,12 +312,33 @@ def main(argv: list[str] | None = None) -> int:
                     help='extra tracker configuration, e.g. \'{"face": {"haar_every": 3}}\' '
                          "(TrackerConfig fields; see docs/tracking.md)")
     a = ap.parse_args(argv)
+    if a.jobs < 1:
+        print(f"error: --jobs must be >= 1, got {a.jobs}", file=sys.stderr)
+        return 2
+    if not a.transforms.strip(" ,"):
+        print("error: --transforms is empty (give names, 'all' or 'tilt')", file=sys.stderr)
+        return 2
+    if a.clips is not None and not [c for c in a.clips.split(",") if c.strip()]:
+        print("error: --clips is empty (give clip names, or leave it out for every reference)", file=sys.stderr)
+        return 2
     try:
         names = parse_names(a.transforms, TRANSFORMS)
-        scorer(a.shared)
-    except (ValueError, FileNotFoundError) as exc:
+    except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    if a.mode in ("markers", "both"):
+        from server.tracking.markers import ProfileError, load_profile
+
+        try:
+            load_profile(a.markers)
+        except ProfileError as exc:
+            print(f"error: --markers: {exc}", file=sys.stderr)
+            return 2
+    try:
+        scorer(a.shared)
+    except FileNotFoundError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
     from server.tracking.lookahead import MAX_LOOKAHEAD
 
     if not 0 <= a.lookahead <= MAX_LOOKAHEAD:
@@ -323,6 +350,9 @@ def main(argv: list[str] | None = None) -> int:
     refs = sorted((a.shared / "data" / "reference").glob("*.json"))
     clips = [p.stem for p in refs] if a.clips is None else [c.strip() for c in a.clips.split(",") if c.strip()]
     clips = sorted(clips, key=lambda s: (len(s), s))
+    if not clips:
+        print(f"error: no clips found (no references in {a.shared / 'data' / 'reference'})", file=sys.stderr)
+        return 1
     modes = ["markerless", "markers"] if a.mode == "both" else [a.mode]
     missing = [(m, c) for m in modes for c in clips
                if not clip_video(a.shared, c, m).is_file()

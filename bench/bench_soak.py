@@ -29,7 +29,8 @@ from typing import Any
 import msgpack
 import websockets
 
-from bench_fanout import get_status, proc_fds, proc_rss_mb, proc_threads, start_server
+from bench_fanout import (add_port_options, check, check_ports, get_status, proc_fds, proc_rss_mb, proc_threads,
+                          start_server)
 
 V = [1, 0]
 SUB = msgpack.packb({"v": V, "type": "subscribe", "client": "soak"})
@@ -164,15 +165,27 @@ async def soak(args: argparse.Namespace, ws_port: int, udp_port: int, pid: int) 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--duration", type=float, default=600.0)
-    ap.add_argument("--max-clients", type=int, default=60)
-    ap.add_argument("--fps", type=float, default=30.0)
-    ap.add_argument("--tracker", default="none", choices=["none", "pipeline"])
-    ap.add_argument("--sample", type=float, default=30.0)
-    ap.add_argument("--settle", type=float, default=8.0, help="seconds to wait for expiry at the end")
-    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--duration", type=float, default=600.0, metavar="S",
+                    help="seconds of random client lives (default 600)")
+    ap.add_argument("--max-clients", type=int, default=60, metavar="N",
+                    help="clients alive at once, at most (default 60)")
+    ap.add_argument("--fps", type=float, default=30.0, help="the synthetic source's frame rate (default 30)")
+    ap.add_argument("--tracker", default="none", choices=["none", "pipeline"],
+                    help="the server's --tracker (default none)")
+    ap.add_argument("--sample", type=float, default=30.0, metavar="S",
+                    help="seconds between the server samples printed (default 30)")
+    ap.add_argument("--settle", type=float, default=8.0, metavar="S",
+                    help="seconds to wait for expiry at the end (default 8)")
+    ap.add_argument("--seed", type=int, default=1, help="random seed of the client lives (default 1)")
+    add_port_options(ap)
     args = ap.parse_args()
-    server, ws_port, udp_port = start_server(args.fps, args.tracker, ["--udp-ttl", "3", "--ws-max-behind", "2"])
+    check(args.max_clients >= 1, f"--max-clients must be >= 1, got {args.max_clients}")
+    check(args.duration >= 0 and args.settle >= 0, "--duration and --settle must be >= 0")
+    check(args.sample > 0, f"--sample must be > 0, got {args.sample:g}")
+    check(args.fps > 0, f"--fps must be > 0, got {args.fps:g}")
+    check_ports(args)
+    server, ws_port, udp_port = start_server(args.fps, args.tracker, ["--udp-ttl", "3", "--ws-max-behind", "2"],
+                                             args.ws_port, args.udp_port)
     try:
         time.sleep(1.0)
         asyncio.run(soak(args, ws_port, udp_port, server.pid))

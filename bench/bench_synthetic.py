@@ -6,6 +6,7 @@ Usage: python bench/bench_synthetic.py [--frames N] [--haar-step K]
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 
 import cv2
@@ -19,6 +20,11 @@ def main() -> int:
     ap.add_argument("--frames", type=int, default=300, help="frames rendered per configuration for timing")
     ap.add_argument("--haar-step", type=int, default=4, help="run Haar on every K-th frame of the script")
     args = ap.parse_args()
+    for name in ("frames", "haar_step"):
+        if getattr(args, name) < 1:
+            print(f"bench_synthetic.py: error: --{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}",
+                  file=sys.stderr)
+            return 2
     casc = cv2.CascadeClassifier(cv2.data.haarcascades + "haarcascade_frontalface_alt.xml")
     print(f"{'config':36s} {'ms/frame':>9s} {'p95 ms':>7s} {'haar 1 face':>12s}")
     for size in ((320, 240), (640, 480), (1280, 720)):

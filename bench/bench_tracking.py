@@ -1,7 +1,7 @@
 """Tracking speed benchmark: single thread, decode included, on the development clips.
 
     python bench/bench_tracking.py [--config JSON] [--lookahead N] [--rotate DEG] [CLIPS...]
-                                   (default: ../shared/data/clips/*.mp4)
+                      (default: data/clips/*.mp4 in $FACERELAY_SHARED, else ../shared)
 
 ``--config`` takes extra TrackerConfig fields, e.g. ``'{"face": {"haar_every": 2}}'``, to time a
 configuration without a code change.  ``--lookahead N`` times the live server's ``--lookahead N``
@@ -35,6 +35,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
+from _shared import WHERE, shared_dir  # noqa: E402
 from robustness.transforms import rotation_matrix  # noqa: E402
 from server.tracking.config import TrackerConfig  # noqa: E402
 from server.tracking.lookahead import MAX_LOOKAHEAD, LookaheadTracker  # noqa: E402
@@ -72,7 +73,7 @@ def main(argv: list[str]) -> int:
                     help=f"time the live server's --lookahead N (1-{MAX_LOOKAHEAD}; default 0: none)")
     ap.add_argument("--rotate", type=float, default=0.0, metavar="DEG",
                     help="turn every frame by DEG degrees first (a tilted head; the turn is not timed)")
-    ap.add_argument("clips", nargs="*", type=Path, help="video files (default: ../shared/data/clips/*.mp4)")
+    ap.add_argument("clips", nargs="*", type=Path, help=f"video files (default: data/clips/*.mp4 in {WHERE})")
     args = ap.parse_args(argv)
     if not 0 <= args.lookahead <= MAX_LOOKAHEAD:
         print(f"--lookahead: 0..{MAX_LOOKAHEAD} frames", file=sys.stderr)
@@ -84,9 +85,10 @@ def main(argv: list[str]) -> int:
     except (ValueError, TypeError) as exc:  # bad JSON, not an object, or unknown/invalid fields
         print(f"--config: not a valid TrackerConfig JSON object: {exc}", file=sys.stderr)
         return 2
-    clips = args.clips or sorted((ROOT.parent / "shared" / "data" / "clips").glob("*.mp4"))
+    clips = args.clips or sorted((shared_dir() / "data" / "clips").glob("*.mp4"))
     if not clips:
-        print("no clips found (pass video files, or keep ../shared/data/clips next to the repo)", file=sys.stderr)
+        print(f"no clips found in {shared_dir() / 'data' / 'clips'} (pass video files, set FACERELAY_SHARED, "
+              "or keep ../shared/data/clips next to the repo)", file=sys.stderr)
         return 1
     frame_ms: list[float] = []
     stages: dict[str, float] = {}
@@ -145,6 +147,7 @@ def main(argv: list[str]) -> int:
         return 1
     total = sum(frame_ms)
     print(f"{n} frames from {len(clips)} clips, single thread, decode included"
+          + (f", config {json.dumps(config, separators=(',', ':'))}" if config else "")
           + (f", look-ahead {args.lookahead} frames" if args.lookahead else "")
           + (f", every frame turned {args.rotate:g} deg" if args.rotate else ""))
     print(f"overall: {1000 * n / total:.0f} fps ({total / n:.2f} ms/frame)")

@@ -2,7 +2,7 @@
 
     python -m venv /tmp/mp && /tmp/mp/bin/pip install "mediapipe==0.10.14"
     /tmp/mp/bin/python bench/make_lid_reference.py [--out tests/data/mediapipe_lids.json] [CLIPS...]
-                                                   (default: ../shared/data/clips/*.mp4)
+                                                   (default: data/clips/*.mp4 in $FACERELAY_SHARED or ../shared)
 
 ``../shared/data/reference`` has no eyelid points, so the blink channels (``eye_blink_l/r``) are
 measured against the same model family the reference comes from: MediaPipe FaceMesh (0.10.14,
@@ -11,6 +11,9 @@ three upper-to-lower lid landmark distances over the corner-to-corner width, or 
 face.  The file is small (two numbers a frame) and committed, so the tests that read it need
 neither MediaPipe nor a network; this script is how it was made.  MediaPipe is not a FaceRelay
 dependency (see ``bench/bench_peers.py`` for why it lives in its own venv).
+
+Every clip is checked (it exists and a frame decodes) before MediaPipe runs or anything is
+written: a mistyped clip is an error, not a "0 frames" entry in the committed ``--out`` file.
 """
 
 from __future__ import annotations
@@ -26,7 +29,11 @@ import cv2
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
-DEFAULT_CLIPS = str(ROOT.parent / "shared" / "data" / "clips" / "*.mp4")
+sys.path.insert(0, str(ROOT / "bench"))
+
+from _shared import WHERE, shared_dir  # noqa: E402
+
+DEFAULT_CLIPS = str(shared_dir() / "data" / "clips" / "*.mp4")
 DEFAULT_OUT = ROOT / "tests" / "data" / "mediapipe_lids.json"
 #: FaceMesh landmark indices: eye corners and three upper/lower lid pairs.  MediaPipe's "left eye"
 #: (263/362) is on the image's right: the actor's own left eye for an unmirrored camera.
@@ -58,20 +65,40 @@ def lid_gaps(path: str, face_mesh: object) -> dict[str, list[float | None]]:
     return out
 
 
+def _unreadable(path: str) -> str | None:
+    """Why ``path`` is no clip to measure (None: it decodes)."""
+    if not os.path.isfile(path):
+        return "no such file"
+    cap = cv2.VideoCapture(path)
+    try:
+        ok = cap.isOpened() and cap.read()[0]
+    finally:
+        cap.release()
+    return None if ok else "cannot decode a frame (not a video?)"
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("clips", nargs="*", help="video files (default: ../shared/data/clips/*.mp4)")
+    ap.add_argument("clips", nargs="*", help=f"video files (default: data/clips/*.mp4 in {WHERE})")
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"JSON file to write (default: {DEFAULT_OUT})")
     args = ap.parse_args(argv)
+    clips = args.clips or sorted(glob.glob(DEFAULT_CLIPS))
+    if not clips:
+        print(f"no clips found ({DEFAULT_CLIPS}; set FACERELAY_SHARED)", file=sys.stderr)
+        return 1
+    for path in clips:  # before anything runs or is written
+        problem = _unreadable(path)
+        if problem:
+            print(f"{path}: {problem}; nothing written", file=sys.stderr)
+            return 1
+    if args.out.is_dir() or (args.out.parent.exists() and not args.out.parent.is_dir()):
+        print(f"--out: cannot write {args.out}", file=sys.stderr)
+        return 2
     try:
         import mediapipe as mp
     except ImportError:
         print("mediapipe is not installed here: see this script's docstring", file=sys.stderr)
-        return 2
-    clips = args.clips or sorted(glob.glob(DEFAULT_CLIPS))
-    if not clips:
-        print(f"no clips found ({DEFAULT_CLIPS})", file=sys.stderr)
         return 2
     data: dict[str, object] = {"about": "MediaPipe FaceMesh 0.10.14 lid gap / eye width per frame, actor's "
                                         "own left/right; made by bench/make_lid_reference.py"}
@@ -81,8 +108,12 @@ def main(argv: list[str] | None = None) -> int:
         data[stem] = lid_gaps(path, fm)
         fm.close()
         print(f"{stem}: {len(data[stem]['l'])} frames")  # type: ignore[index]
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(data, separators=(",", ":")) + "\n")
+    try:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(data, separators=(",", ":")) + "\n")
+    except OSError as exc:
+        print(f"--out: cannot write {args.out}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
     print(f"wrote {args.out}")
     return 0
 
