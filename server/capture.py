@@ -143,6 +143,12 @@ class CaptureThread(threading.Thread):
     # ---- control -----------------------------------------------------------------------------
     def stop(self) -> None:
         self._stop_event.set()
+        wake = getattr(self.source, "wake", None)
+        if callable(wake):  # a self-paced source waiting for its next frame returns at once
+            try:
+                wake()
+            except Exception:
+                log.debug("source wake() failed", exc_info=True)
 
     @property
     def stopping(self) -> bool:
@@ -227,6 +233,8 @@ class CaptureThread(threading.Thread):
                 except Exception:
                     log.debug("close after failure failed", exc_info=True)
                 return "failed"
+            if frame is None and self._stop_event.is_set():
+                return "stopped"  # woken to stop (wake()): not the source's end
             if frame is None:
                 problem = str(getattr(source, "end_problem", "") or "")
                 if self._loop and pass_frames > 0 and source.rewind():

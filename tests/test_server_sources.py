@@ -324,6 +324,23 @@ def test_camera_spec_arguments_are_checked(tmp_path: Path) -> None:
             make_source(bad, settings)
 
 
+def test_stop_wakes_a_slow_self_paced_source() -> None:
+    """A synthetic source at 0.1 fps slept up to 10 s in read(): shutdown waited for it (3.2 s, then
+    "the capture thread did not stop in time").  stop() now wakes it, and that is no source end."""
+    from server.sources.synthetic_source import SyntheticSource
+
+    states: list[tuple[str, str]] = []
+    got_one = threading.Event()
+    cap = CaptureThread(SyntheticSource(64, 48, fps=0.1), on_frame=got_one.set,
+                        on_state=lambda s, t: states.append((s, t)))
+    cap.start()
+    assert got_one.wait(10)  # the first frame is due at once; the next one in 10 s
+    cap.stop()
+    cap.join(5)  # a hang guard, far below the 10 s the old sleep took
+    assert not cap.is_alive()
+    assert not [s for s, _ in states if s == "source_ended"]
+
+
 def test_clients_stay_connected_through_source_loss() -> None:
     """End to end: a camera vanishes; the client sees source_lost/searching, then frames again."""
     async def main() -> None:
@@ -825,3 +842,17 @@ def test_source_ended_comes_after_the_last_frame() -> None:
             assert server.capture.captured == 6 and server.capture.dropped > 0  # the slow tracker skipped some
             await ws.close()
     asyncio.run(main())
+
+
+def test_a_one_frame_video_loops(tmp_path: Path) -> None:
+    """The backend acks the seek to frame 0 of a one-frame mp4 but then reads nothing: it used to
+    end as 'no frame since the last rewind: not looping'."""
+    clip = tmp_path / "one.mp4"
+    _write_clip(clip, "mp4v", n=1)
+    src = VideoSource(clip)
+    src.open()
+    passes = []
+    for _ in range(3):
+        passes.append(len(_read_all(src)))
+        assert src.rewind()
+    assert passes == [1, 1, 1] and src.frames_lost == 0 and src.end_problem == ""

@@ -54,7 +54,12 @@ class Source(Protocol):
         """(width, height) of the frames (0, 0 before open when unknown)."""
 
     def rewind(self) -> bool:
-        """Go back to the start (for --loop); False when the source cannot."""
+        """Go back to the start (for --loop); False when the source cannot.
+
+        Optional: ``wake()``, called from another thread when the capture thread is told to
+        stop, makes a ``read`` that waits for its frame's due time return None at once (a
+        self-paced source at a slow rate would otherwise hold shutdown for up to a frame period).
+        """
 
 
 class SourceBase:

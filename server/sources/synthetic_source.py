@@ -6,6 +6,7 @@ keeps ``t`` monotonic (frame index / fps).
 
 from __future__ import annotations
 
+import threading
 import time
 
 from .base import SourceBase, SourceError, SourceFrame
@@ -26,6 +27,7 @@ class SyntheticSource(SourceBase):
         self._next = 0.0
         #: ground truth of the last rendered frame (server/sources/synthetic.py ActorTruth)
         self.last_truth: object | None = None
+        self._wake = threading.Event()
 
     def open(self) -> None:
         try:
@@ -39,13 +41,15 @@ class SyntheticSource(SourceBase):
             raise SourceError(f"synthetic source: {exc}") from None
         self._index = 0
         self._next = time.monotonic()
+        self._wake.clear()
 
     def read(self) -> SourceFrame | None:
         if self._actor is None:
             raise SourceError("synthetic source is not open")
         delay = self._next - time.monotonic()
         if delay > 0:
-            time.sleep(delay)
+            if self._wake.wait(delay):  # told to stop (CaptureThread.stop -> wake())
+                return None
         elif delay < -2.0 / self._fps:  # fell behind (machine busy): restart the schedule
             self._next = time.monotonic()
         self._next += 1.0 / self._fps
@@ -57,6 +61,10 @@ class SyntheticSource(SourceBase):
 
     def close(self) -> None:
         self._actor = None
+
+    def wake(self) -> None:
+        """Interrupt a ``read`` waiting for its frame (thread-safe); later reads return None."""
+        self._wake.set()
 
     def rewind(self) -> bool:
         return False

@@ -55,6 +55,8 @@ class VideoSource(SourceBase):
         self.end_problem = ""
         #: the first damaged spot is logged as a warning, the others (and later passes) at DEBUG
         self._warned = False
+        #: the pass began with a seek to frame 0 (rewind), not with an open
+        self._seeked = False
         self._reset_pass()
 
     def _open_capture(self) -> cv2.VideoCapture:
@@ -102,6 +104,14 @@ class VideoSource(SourceBase):
             raise SourceError(f"{self.description} is not open")
         for _ in range(READ_RETRIES):
             ok, image = self._cap.read()
+            if not (ok and image is not None) and self._seeked and self._decoded == 0 and self._index == 0:
+                # a seek to frame 0 that the backend acked but cannot serve (a one-frame file):
+                # re-open instead, once
+                self._seeked = False
+                self.open()
+                assert self._cap is not None
+                ok, image = self._cap.read()
+            self._seeked = False
             if not (ok and image is not None):
                 image = self._recover()
                 if image is None:  # the end (normal, or decoding gave up)
@@ -257,5 +267,7 @@ class VideoSource(SourceBase):
             return False
         if not self._cap.set(cv2.CAP_PROP_POS_FRAMES, 0):
             self.open()  # some backends cannot seek: re-open instead
+        else:
+            self._seeked = True  # read() re-opens if the seek does not deliver (a one-frame file)
         self._reset_pass()
         return True

@@ -273,6 +273,10 @@ class ReplaySource:
         self._take.close()
         self._it = None
 
+    def wake(self) -> None:
+        """Interrupt a ``read`` waiting for its frame's due time (thread-safe; capture stop)."""
+        self._wake.set()
+
     def rewind(self) -> bool:
         if self._it is None:
             return False
