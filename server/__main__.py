@@ -10,9 +10,10 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
+import signal
 import sys
 
-from server.cli import DefaultsHelpFormatter
+from server.cli import DefaultsHelpFormatter, signals
 
 #: sub-command -> module in server.cli providing ``add_arguments(parser)`` and ``run(args) -> int``
 COMMANDS = {
@@ -52,14 +53,29 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run a command.  Ctrl-C / SIGTERM during start-up are deferred (``server.cli.signals``): the
+    live server stops cleanly once it can, the other commands exit 130, never with a traceback
+    from whatever was being imported."""
+    previous = signals.defer()
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or (argv[0] not in COMMANDS and argv[0] not in ("-h", "--help")):
         argv.insert(0, "serve")
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if getattr(args, "_unavailable", None):
-        parser.error(f"command {args._unavailable!r} is not available in this build")
-    return int(args._run(args) or 0)
+    try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        if getattr(args, "_unavailable", None):
+            parser.error(f"command {args._unavailable!r} is not available in this build")
+        if argv[0] != "serve":
+            signals.restore()
+            if signals.pending() is not None:
+                raise signals.Terminated() if signals.pending() == signal.SIGTERM else KeyboardInterrupt()
+        return int(args._run(args) or 0)
+    except KeyboardInterrupt as exc:
+        what = "terminated (SIGTERM)" if isinstance(exc, signals.Terminated) else "interrupted"
+        sys.stderr.write(f"{_prog()}: {what}\n")
+        return 130
+    finally:
+        signals.reinstate(previous)
 
 
 if __name__ == "__main__":

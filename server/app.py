@@ -420,6 +420,11 @@ async def serve(settings: ServerSettings, stop: asyncio.Event | None = None, **k
             installed.append(sig)
         except (NotImplementedError, RuntimeError):  # not the main thread / not supported
             pass
+    from server.cli import signals
+
+    if installed and signals.pending() is not None:  # Ctrl-C / SIGTERM while starting up
+        log.info("interrupted during start-up: stopping")
+        stop.set()
     server = Server(settings, **kwargs)
     try:
         try:

@@ -1,0 +1,65 @@
+"""Ctrl-C and SIGTERM while a command starts up.
+
+An interrupt that lands inside an import raises wherever it lands: as a traceback, or wrapped in
+another error when it hits a class being built (``RuntimeError: Error calling __set_name__``).  So
+``python -m server`` *defers* both signals from its first line until the command can handle them:
+the first one is noted (a second one interrupts at once, to force the exit), then
+
+* the live server, once its own handlers are installed, stops at once if one was noted (a clean
+  stop, exit 0, as for a signal later on);
+* the other commands get Python's usual Ctrl-C (``KeyboardInterrupt``; SIGTERM alike) back as
+  soon as their modules are imported, and exit 130 if one was noted meanwhile.
+"""
+
+from __future__ import annotations
+
+import signal
+import threading
+from typing import Any
+
+_pending: list[int] = []
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, handled as Ctrl-C is."""
+
+
+def _note(signum: int, frame: Any) -> None:
+    if _pending:  # a second interrupt while deferred: the user insists
+        raise Terminated() if signum == signal.SIGTERM else KeyboardInterrupt()
+    _pending.append(signum)
+
+
+def _terminate(signum: int, frame: Any) -> None:
+    raise Terminated()
+
+
+def defer() -> tuple[Any, Any] | None:
+    """Note SIGINT / SIGTERM instead of acting on them (main thread only; a no-op elsewhere).
+    Returns the previous handlers, for :func:`reinstate` (None off the main thread)."""
+    if threading.current_thread() is not threading.main_thread():
+        return None
+    _pending.clear()
+    old = (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM))
+    signal.signal(signal.SIGINT, _note)
+    signal.signal(signal.SIGTERM, _note)
+    return old
+
+
+def reinstate(old: tuple[Any, Any] | None) -> None:
+    """Put back the handlers :func:`defer` replaced (a program calling ``main()`` in-process)."""
+    if old is not None and threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, old[0])
+        signal.signal(signal.SIGTERM, old[1])
+
+
+def pending() -> int | None:
+    """The signal noted while deferred (None if none)."""
+    return _pending[0] if _pending else None
+
+
+def restore() -> None:
+    """Back to raising: KeyboardInterrupt for SIGINT, :class:`Terminated` for SIGTERM."""
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        signal.signal(signal.SIGTERM, _terminate)

@@ -1,0 +1,67 @@
+"""Ctrl-C / SIGTERM while `python -m server` starts up (server/cli/signals.py).
+
+Before: a signal inside the start-up imports gave a KeyboardInterrupt traceback (or, inside a class
+being built, a RuntimeError), and SIGTERM killed the process with no word.  The signal is sent
+from inside the command's first import here, so it lands mid-import every time."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from server.cli import signals
+
+ROOT = Path(__file__).resolve().parent.parent
+
+SEND_DURING_IMPORT = """
+import importlib, os, signal, sys
+import server.__main__ as m
+sig = getattr(signal, sys.argv[1])
+real = importlib.import_module
+sent = []
+def import_module(name, *a, **k):
+    if not sent:
+        sent.append(1)
+        os.kill(os.getpid(), sig)
+    return real(name, *a, **k)
+m.importlib.import_module = import_module
+sys.argv = ["server", *sys.argv[2:]]
+sys.exit(m.main())
+"""
+
+
+def _run(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-c", SEND_DURING_IMPORT, *args], capture_output=True, text=True,
+                          timeout=60, cwd=str(ROOT))
+
+
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+def test_the_server_stops_cleanly_when_signalled_while_starting(sig: str) -> None:
+    out = _run(sig, "serve", "--source", "synthetic", "--ws-port", "0", "--udp-port", "0")
+    assert out.returncode == 0, out.stderr
+    assert "Traceback" not in out.stderr
+    assert "interrupted during start-up: stopping" in out.stderr and "server: stopped" in out.stderr
+
+
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+def test_other_commands_exit_130_when_signalled_while_starting(sig: str, tmp_path: Path) -> None:
+    out = _run(sig, "takes", "list", str(tmp_path))
+    assert out.returncode == 130 and "Traceback" not in out.stderr
+    assert out.stderr.strip().endswith("terminated (SIGTERM)" if sig == "SIGTERM" else "interrupted")
+
+
+def test_defer_notes_one_signal_and_a_second_one_interrupts() -> None:
+    old = signals.defer()
+    try:
+        os.kill(os.getpid(), signal.SIGINT)  # noted, not raised
+        assert signals.pending() == signal.SIGINT
+        with pytest.raises(KeyboardInterrupt):
+            os.kill(os.getpid(), signal.SIGINT)  # the user insists
+    finally:
+        signals.reinstate(old)
+    assert signal.getsignal(signal.SIGINT) is old[0]  # type: ignore[index]
