@@ -174,6 +174,18 @@ def test_export_to_a_folder_names_the_file_after_the_take(takes_dir: Path, tmp_p
     assert not list(tmp_path.glob("*.part"))
 
 
+def test_export_to_a_new_folder_and_to_a_missing_one(takes_dir: Path, tmp_path: Path,
+                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    """QA: '--out newdir/' wrote a FILE named newdir; a missing parent named the internal .part file."""
+    new = tmp_path / "newdir"
+    code, _, err = run_cli(["export", str(takes_dir / "alpha.frtake"), "--format", "csv", "--out", f"{new}/",
+                            "--no-progress"], capsys)
+    assert code == 0 and err == "" and new.is_dir() and (new / "alpha.csv").is_file()
+    code, _, err = run_cli(["export", str(takes_dir / "alpha.frtake"), "--format", "csv", "--out",
+                            str(tmp_path / "nope" / "x.csv"), "--no-progress"], capsys)
+    assert code == 1 and "the folder" in err and "does not exist" in err and ".part" not in err
+
+
 def test_help_shows_defaults_only_where_they_say_something(capsys: pytest.CaptureFixture[str]) -> None:
     from server.__main__ import main
 

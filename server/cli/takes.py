@@ -154,8 +154,15 @@ def _export(args: argparse.Namespace) -> int:
             n = _export_to(r, args.format, sys.stdout, progress)
         else:
             out = Path(args.out)
+            if args.out.endswith(("/", os.sep)) and not out.exists():  # "newdir/": a folder to make
+                try:
+                    out.mkdir(parents=True)
+                except OSError as exc:
+                    raise TakeError(f"cannot create the folder {args.out}: {exc.strerror or exc}") from None
             if out.is_dir():  # a folder: the take's name with the format's suffix in it
                 out = out / f"{path.stem}.{args.format}"
+            if not out.parent.is_dir():
+                raise TakeError(f"cannot write {out}: the folder {out.parent} does not exist")
             part = out.with_name(out.name + ".part")
             try:
                 with open(part, "w", encoding="utf-8", newline="") as f:
