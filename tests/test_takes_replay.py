@@ -185,6 +185,16 @@ def test_open_replay_source_specs(demo: Path, tmp_path: Path) -> None:
         open_replay_source(f"replay:{demo}", speed=0.0)
     with pytest.raises(TakeError, match="needs a take"):
         open_replay_source("replay:")
+    # the live server's --source replay: (nothing after the colon) is an error too, not the cwd's newest take
+    from server.config import load_settings
+    from server.sources.base import SourceError
+    from server.sources.registry import make_source
+    from server.takes.integration import install
+
+    install()
+    with pytest.raises(SourceError, match="needs a take"):
+        make_source("replay:", load_settings({"source": "synthetic"}))
+    assert make_source(f"replay:{demo.parent}", load_settings({"source": "synthetic"})).path == demo
 
 
 def test_registered_replay_scheme(demo: Path) -> None:

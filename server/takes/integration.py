@@ -97,6 +97,9 @@ def make_replay_source(arg: str, settings: Any) -> ReplaySource:
 
     speed = float(getattr(settings, "speed", 1.0) or 1.0)
     try:
+        if not arg.strip():  # it played the newest take of the current folder, unasked
+            raise TakeError("replay: needs a take: --source replay:TAKE (a .frtake file, or a folder for its "
+                            "newest take, e.g. replay:. or replay:takes)")
         return ReplaySource(resolve_take(arg), speed=speed, pace=bool(getattr(settings, "realtime", True)))
     except TakeError as exc:
         try:
