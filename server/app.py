@@ -112,6 +112,13 @@ class Server:
         self._track_fail_logged = 0.0
 
     # ------------------------------------------------------------------ start
+
+    def _from_where(self, text: str) -> str:
+        """A source error, naming where --source came from unless the user just typed it."""
+        where = self.settings.origin("source")
+        if where and not where.endswith("(command line)"):
+            return f"{text}; the source comes from {where}"
+        return text
     async def _open_source(self) -> tuple[Source, bool]:
         """(source, opened): resolve ``--source`` and open it (files must open; cameras may retry)."""
         loop = asyncio.get_running_loop()
@@ -136,14 +143,14 @@ class Server:
             try:
                 source = make_source(spec, self.settings)
             except SourceError as exc:
-                raise StartupError(str(exc)) from None
+                raise StartupError(self._from_where(str(exc))) from None
         try:
             await loop.run_in_executor(None, source.open)
         except SourceError as exc:
             if source.live:
                 log.warning("%s; retrying in the background (clients see 'source_lost')", exc)
                 return source, False
-            raise StartupError(str(exc)) from None
+            raise StartupError(self._from_where(str(exc))) from None
         return source, True
 
     async def start(self) -> None:

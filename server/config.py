@@ -19,7 +19,7 @@ import tomllib
 from pathlib import Path
 from typing import Any, Callable, Literal
 
-from pydantic import Field, SecretStr, ValidationError, field_validator, model_validator
+from pydantic import Field, PrivateAttr, SecretStr, ValidationError, field_validator, model_validator
 from pydantic_settings import (
     BaseSettings,
     PydanticBaseSettingsSource,
@@ -33,6 +33,14 @@ LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
 
 class ServerSettings(BaseSettings):
     """Every option of ``python -m server`` (serve)."""
+
+    #: where each field's value came from (set by load_settings; None for a settings object built directly)
+    _origins: Callable[[str], str] | None = PrivateAttr(default=None)
+
+    def origin(self, field: str) -> str:
+        """Where ``field``'s value came from: ``--source (command line)``, ``FACERELAY_SOURCE
+        (environment variable for --source)``, ``config file 'x.toml', key 'source'``, or ''."""
+        return self._origins(field) if self._origins is not None else ""
 
     model_config = SettingsConfigDict(
         env_prefix=ENV_PREFIX, extra="forbid", validate_default=True, frozen=True
@@ -271,10 +279,12 @@ def load_settings(overrides: dict[str, Any] | None = None, config_file: Path | s
             {"model_config": SettingsConfigDict(**{**ServerSettings.model_config, "toml_file": path})},
         )
     try:
-        return cls(**overrides)
+        settings = cls(**overrides)
     except ValidationError as exc:
         raise SettingsError(settings_error_text(
             exc, lambda field: value_origin(field, overrides, path, config))) from None
+    settings._origins = lambda field: value_origin(field, overrides, path, config)
+    return settings
 
 
 # ---------------------------------------------------------------- command line

@@ -105,3 +105,19 @@ def test_a_bad_value_names_where_it_came_from(tmp_path: Path, monkeypatch: pytes
     cfg.write_text("ws_prot = 1\n")
     with pytest.raises(SettingsError, match=r"unknown setting 'ws_prot' \(config file .*server.toml"):
         parse("--config", str(cfg))
+
+
+def test_a_bad_source_names_where_it_came_from(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                               caplog: pytest.LogCaptureFixture) -> None:
+    """QA: FACERELAY_SOURCE=/nope.mp4 said only "source '/nope.mp4' is not a camera ..."."""
+    import asyncio
+
+    from server.app import serve
+
+    monkeypatch.setenv("FACERELAY_SOURCE", str(tmp_path / "nope.mp4"))
+    settings = load_settings({"ws_port": 0, "udp_port": 0})
+    assert settings.origin("source") == "FACERELAY_SOURCE (environment variable for --source)"
+    assert load_settings({"source": "x"}).origin("source") == "--source (command line)"
+    assert ServerSettings().origin("source") == ""  # built directly: nothing to say
+    assert asyncio.run(serve(settings)) == 2
+    assert "the source comes from FACERELAY_SOURCE" in caplog.text
