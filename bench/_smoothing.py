@@ -1,4 +1,4 @@
-"""The smoothing filters' lag/jitter measurement (the same as ``tests/test_processing_filters.py``'s),
+"""The smoothing filters' lag/jitter measurement (``tests/test_processing_filters.py`` uses it too),
 here so that ``bench_filters.py`` runs without the tests (and pytest) installed."""
 
 from __future__ import annotations

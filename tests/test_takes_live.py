@@ -39,39 +39,34 @@ def controller(ws: Any) -> Any:
     return ctl
 
 
-class SlowStop(FakeRecorder):
-    """A recorder whose stop takes until the test says so (a writer draining to a slow disk)."""
+class Gated(FakeRecorder):
+    """A recorder whose ``start`` or ``stop`` (``slow``) takes until the test says so: creating a
+    take on, or a writer draining to, a slow disk."""
 
-    def __init__(self) -> None:
+    def __init__(self, slow: str) -> None:
         super().__init__()
+        self.slow = slow
         self.gate = threading.Event()
-        self.stop_thread: int | None = None
+        self.thread: int | None = None
         self.released: bool | None = None
 
-    def stop(self) -> dict[str, Any]:
-        self.stop_thread = threading.get_ident()
-        self.released = self.gate.wait(5)  # False: nobody could release it (the event loop was blocked)
-        return super().stop()
-
-
-class SlowStart(FakeRecorder):
-    """A recorder whose start takes until the test says so (creating a take on a slow disk)."""
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.gate = threading.Event()
-        self.start_thread: int | None = None
-        self.released: bool | None = None
+    def _wait(self, op: str) -> None:
+        if op == self.slow:
+            self.thread = threading.get_ident()
+            self.released = self.gate.wait(5)  # False: nobody could release it (the event loop was blocked)
 
     def start(self, name: str | None = None) -> str:
-        self.start_thread = threading.get_ident()
-        self.released = self.gate.wait(5)
+        self._wait("start")
         return super().start(name)
+
+    def stop(self) -> dict[str, Any]:
+        self._wait("stop")
+        return super().stop()
 
 
 def test_record_start_does_not_freeze_the_stream() -> None:
     async def main() -> None:
-        recorder = SlowStart()
+        recorder = Gated("start")
         async with running_server(source=FakeSource(fps=60), tracker=FakeTracker(), recorder=recorder) as server:
             ws = await subscribed(server)
             await ws.send(pk({"v": V, "type": "control", "id": 98, "op": "record_start", "args": {}}))
@@ -80,14 +75,14 @@ def test_record_start_does_not_freeze_the_stream() -> None:
             recorder.gate.set()
             ack = await recv_until(ws, lambda m: m.get("id") == 98)
             assert ack["type"] == "ack" and ack["result"]["take"] == "take1"
-            assert recorder.released is True and recorder.start_thread != threading.get_ident()
+            assert recorder.released is True and recorder.thread != threading.get_ident()
             await ws.close()
     asyncio.run(main())
 
 
 def test_record_stop_does_not_freeze_the_stream() -> None:
     async def main() -> None:
-        recorder = SlowStop()
+        recorder = Gated("stop")
         async with running_server(source=FakeSource(fps=60), tracker=FakeTracker(), recorder=recorder) as server:
             ws = await subscribed(server)
             ctl = controller(ws)
@@ -98,7 +93,7 @@ def test_record_stop_does_not_freeze_the_stream() -> None:
             recorder.gate.set()
             ack = await recv_until(ws, lambda m: m.get("id") == 99)
             assert ack["type"] == "ack" and ack["result"]["take"] == "take1"
-            assert recorder.released is True and recorder.stop_thread != threading.get_ident()
+            assert recorder.released is True and recorder.thread != threading.get_ident()
             await ws.close()
     asyncio.run(main())
 
