@@ -856,3 +856,14 @@ def test_a_one_frame_video_loops(tmp_path: Path) -> None:
         passes.append(len(_read_all(src)))
         assert src.rewind()
     assert passes == [1, 1, 1] and src.frames_lost == 0 and src.end_problem == ""
+
+
+def test_a_long_bad_spot_is_sought_past_to_the_decodable_tail() -> None:
+    """QA: damage over frames 80..299 of 354; the doubling seeks stopped 127 frames past the
+    failed frame (8 seeks), though frames 300..353 decode."""
+    cap = ScriptedCapture(354, bad=range(80, 300))
+    src = _scripted(cap)
+    times = _read_all(src)
+    assert len(times) > 80 and round(times[80] * 25) >= 300   # the tail was reached
+    assert src.frames_lost == 354 - len(times)
+    assert src.end_problem.endswith(f"frames lost to decoding errors ({len(times)} decoded)")

@@ -28,8 +28,10 @@ COUNT_TOLERANCE_FRACTION = 0.005
 #: failed reads in a row at a bad spot before seeking past it (measured: FFmpeg needed up to
 #: 24 on an MPEG-4 part 2 file with a fifth of its bytes overwritten)
 READ_RETRIES = 32
-#: seeks past a bad spot (1, 2, 4, ... frames beyond it) before giving up on the rest of the file
-SEEK_RETRIES = 8
+#: seeks past a bad spot (0, 1, 3, 7, ... frames beyond it) before giving up on the rest of the
+#: file: enough to reach the end of any file (the doubling stops there), so a decodable tail is
+#: found however long the damage (8 gave up 128 frames past it: QA's file read 80 frames, now 99)
+SEEK_RETRIES = 24
 
 
 class VideoSource(SourceBase):
