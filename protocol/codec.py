@@ -38,12 +38,23 @@ class ProtocolError(ValueError):
 class VersionError(ProtocolError):
     """The peer speaks an incompatible major version."""
 
-    def __init__(self, version: Any) -> None:
+    def __init__(self, version: Any, request_id: int | None = None) -> None:
         super().__init__(
             "version_mismatch",
             f"peer speaks protocol {_fmt_version(version)}, this side speaks {PROTOCOL_MAJOR}.x",
+            request_id=request_id,
         )
         self.version = version
+
+
+def _request_id(obj: dict[str, Any]) -> int | None:
+    """The ``id`` of a control request whose other parts may be wrong, so that the error answering
+    it carries the id (PROTOCOL.md 3.1: a UDP client retries until it gets the ack or error for
+    its id, so an error without it was retried forever)."""
+    if obj.get("type") != "control":
+        return None
+    rid = obj.get("id")
+    return rid if type(rid) is int and 0 <= rid <= 0xFFFFFFFF else None
 
 
 def _fmt_version(v: Any) -> str:
@@ -97,10 +108,15 @@ def unpack(data: bytes | bytearray | memoryview, *, max_size: int = MAX_CLIENT_M
     if not _depth_ok(obj):
         raise ProtocolError("malformed", f"nested deeper than {MAX_DEPTH}")
     v = obj.get("v")
-    if not (isinstance(v, list) and len(v) == 2 and all(type(x) is int and 0 <= x <= 255 for x in v)):
-        raise ProtocolError("bad_message", "missing or invalid 'v' (expected [major, minor])")
+    # [major, minor]; like every array in the protocol a longer one is accepted and its extra
+    # trailing elements ignored (PROTOCOL.md section 1: a minor version may append)
+    if not (isinstance(v, list) and len(v) >= 2 and all(type(x) is int and 0 <= x <= 255 for x in v[:2])):
+        raise ProtocolError("bad_message", "missing or invalid 'v' (expected [major, minor])",
+                            request_id=_request_id(obj))
+    if len(v) > 2:
+        v = obj["v"] = v[:2]
     if v[0] != PROTOCOL_MAJOR:
-        raise VersionError(v)
+        raise VersionError(v, request_id=_request_id(obj))
     if not isinstance(obj.get("type"), str):
         raise ProtocolError("bad_message", "missing or invalid 'type'")
     return obj
@@ -117,9 +133,10 @@ def from_map(obj: dict[str, Any]) -> Message:
     except ValidationError as exc:
         first = exc.errors()[0]
         where = ".".join(str(p) for p in first.get("loc", ())) or "message"
-        raise ProtocolError("bad_message", f"{kind}: {where}: {first.get('msg', 'invalid')}") from None
+        raise ProtocolError("bad_message", f"{kind}: {where}: {first.get('msg', 'invalid')}",
+                            request_id=_request_id(obj)) from None
     except Exception as exc:  # defensive: validation must never crash a receiver
-        raise ProtocolError("bad_message", f"{kind}: {type(exc).__name__}") from None
+        raise ProtocolError("bad_message", f"{kind}: {type(exc).__name__}", request_id=_request_id(obj)) from None
     if isinstance(msg, Control) and msg.op not in CONTROL_OPS:
         raise ProtocolError("unknown_op", f"unknown control operation {msg.op[:32]!r}", request_id=msg.id)
     return msg

@@ -213,7 +213,9 @@ def test_version_checks():
         with pytest.raises(M.IncompatibleVersion) as info:
             M.parse_message(msgpack.packb(hello, use_single_float=True))
         assert "%d.%d" % tuple(bad) in info.value.message
-    for bad in (None, [1], [1, 2, 3], ["1", 0], [256, 0], [True, 0]):
+    hello["v"] = [1, 2, 3]  # a longer array: the extra trailing elements are ignored (PROTOCOL.md 1)
+    assert M.parse_message(msgpack.packb(hello, use_single_float=True)).version == (1, 2)
+    for bad in (None, [1], ["1", 0], [256, 0], [True, 0], [1, "x", 3][1:]):
         hello["v"] = bad
         with pytest.raises(DecodeError) as info:
             M.parse_message(msgpack.packb(hello, use_single_float=True))

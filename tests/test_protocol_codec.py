@@ -109,6 +109,37 @@ def test_unknown_control_op_reports_its_request_id() -> None:
     assert exc.value.code == "unknown_op" and exc.value.request_id == 99
 
 
+def test_every_rejected_control_reports_its_request_id() -> None:
+    """A third-party client (QA): bad args or another major answered with id null, so a UDP client
+    retrying until it gets the ack or error for its id (section 3.2) retried forever."""
+    cases = [({"v": [1, 1], "type": "control", "id": 5, "op": "get_status", "args": None}, "bad_message"),
+             ({"v": [1, 1], "type": "control", "id": 6, "op": 7}, "bad_message"),
+             ({"v": [2, 0], "type": "control", "id": 108, "op": "get_status"}, "version_mismatch"),
+             ({"v": "1.1", "type": "control", "id": 9, "op": "get_status"}, "bad_message")]
+    for wire, code in cases:
+        with pytest.raises(codec.ProtocolError) as exc:
+            codec.decode(msgpack.packb(wire))
+        assert exc.value.code == code and exc.value.request_id == wire["id"]
+    # no readable id (absent, negative, not an int), or not a control: no id to report
+    for wire in ({"v": [1, 1], "type": "control", "op": 7}, {"v": [1, 1], "type": "control", "id": -1, "op": 7},
+                 {"v": [1, 1], "type": "control", "id": "5", "op": 7}, {"v": [1, 1], "type": "subscribe", "id": 5,
+                                                                          "client": 7}):
+        with pytest.raises(codec.ProtocolError) as exc:
+            codec.decode(msgpack.packb(wire))
+        assert exc.value.request_id is None
+
+
+def test_a_longer_version_array_is_accepted() -> None:
+    """Section 1: receivers accept longer arrays and ignore extra trailing elements; v is one."""
+    wire = codec.to_wire(m.Subscribe(client="x"))
+    wire["v"] = [1, 1, 7]
+    msg = codec.decode(msgpack.packb(wire))
+    assert isinstance(msg, m.Subscribe) and msg.v == (1, 1)
+    wire["v"] = [2, 0, 1]
+    with pytest.raises(codec.VersionError):
+        codec.decode(msgpack.packb(wire))
+
+
 def test_not_bytes_is_malformed() -> None:
     with pytest.raises(codec.ProtocolError) as exc:
         codec.decode("text message")  # type: ignore[arg-type]

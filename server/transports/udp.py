@@ -282,7 +282,7 @@ class UdpTransport(asyncio.DatagramProtocol):
             self.stats["rejected"] += 1
             self._invalid(addr, "version_mismatch", exc.message)
             self._drop(addr)
-            self._error(addr, "version_mismatch", exc.message, fatal=True)
+            self._error(addr, "version_mismatch", exc.message, exc.request_id, fatal=True)
             return
         except ProtocolError as exc:
             self.stats["rejected"] += 1

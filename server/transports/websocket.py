@@ -218,13 +218,13 @@ class WsClient(Subscriber):
         return True
 
     # ---- closing -------------------------------------------------------------------------------
-    def kill(self, code: str, message: str, close_code: int = CLOSE_POLICY) -> None:
+    def kill(self, code: str, message: str, close_code: int = CLOSE_POLICY, request_id: int | None = None) -> None:
         """Send a fatal error (without waiting for the client) and close the connection."""
         if self.doomed:
             return
         if self.ws.protocol.state is State.OPEN:
             try:
-                self._write(encode(Error(code=code, message=message[:512], fatal=True)))
+                self._write(encode(Error(code=code, message=message[:512], id=request_id, fatal=True)))
             except Exception:
                 log.debug("could not write the fatal error", exc_info=True)
         self.doomed = True
@@ -287,7 +287,7 @@ class WsClient(Subscriber):
         try:
             msg = decode(message, max_size=MAX_CLIENT_MESSAGE)
         except VersionError as exc:
-            self.kill("version_mismatch", exc.message, CLOSE_PROTOCOL)
+            self.kill("version_mismatch", exc.message, CLOSE_PROTOCOL, exc.request_id)
             return
         except ProtocolError as exc:
             self.error(exc.code, exc.message, exc.request_id)

@@ -366,7 +366,8 @@ def check_version(obj: Any) -> Tuple[int, int]:
     if type(obj) is not dict:
         raise DecodeError("malformed", "a message is a map, got %s" % type(obj).__name__)
     v = obj.get("v")
-    if not (type(v) is list and len(v) == 2 and all(type(x) is int and 0 <= x <= 255 for x in v)):
+    # a longer array is accepted, its extra trailing elements ignored (PROTOCOL.md section 1)
+    if not (type(v) is list and len(v) >= 2 and all(type(x) is int and 0 <= x <= 255 for x in v[:2])):
         raise DecodeError("bad_message", "missing or invalid 'v' (expected [major, minor])")
     if v[0] != PROTOCOL_MAJOR:
         raise IncompatibleVersion(v)
