@@ -44,6 +44,9 @@ ANONYMOUS_READ_OPS = frozenset({"get_status", "preview"})
 #: the one stream this server sends (multi-face streams are a protocol provision, PROTOCOL.md 4.1)
 SERVED_STREAM = 0
 log = logging.getLogger(__name__)
+#: heartbeats go out at this fraction of ``hello.heartbeat``: the hub's tick (50 ms, later on a busy
+#: loop) made them 3-50 ms late, and the protocol promises "at least once per heartbeat"
+HEARTBEAT_EARLY = 0.9
 
 U32 = 0xFFFFFFFF
 MAX_UDP = 1200
@@ -553,7 +556,7 @@ class Hub:
             if not sub.poll(now):
                 self.remove(sub)
                 continue
-            if now - sub.last_state >= self.settings.heartbeat:
+            if now - sub.last_state >= self.settings.heartbeat * HEARTBEAT_EARLY:
                 if wire is None:
                     wire = self._state_wire()
                 self.send_state(sub, wire)
