@@ -64,31 +64,17 @@ class Gated(FakeRecorder):
         return super().stop()
 
 
-def test_record_start_does_not_freeze_the_stream() -> None:
+@pytest.mark.parametrize("op", ["record_start", "record_stop"])
+def test_a_slow_record_control_does_not_freeze_the_stream(op: str) -> None:
+    """Creating a take, or draining its writer, on a slow disk: frames keep coming meanwhile."""
     async def main() -> None:
-        recorder = Gated("start")
+        recorder = Gated(op.split("_")[1])
         async with running_server(source=FakeSource(fps=60), tracker=FakeTracker(), recorder=recorder) as server:
             ws = await subscribed(server)
-            await ws.send(pk({"v": V, "type": "control", "id": 98, "op": "record_start", "args": {}}))
-            for _ in range(5):  # frames keep coming while the take is created
-                await recv_until(ws, lambda m: m["type"] == "frame")
-            recorder.gate.set()
-            ack = await recv_until(ws, lambda m: m.get("id") == 98)
-            assert ack["type"] == "ack" and ack["result"]["take"] == "take1"
-            assert recorder.released is True and recorder.thread != threading.get_ident()
-            await ws.close()
-    asyncio.run(main())
-
-
-def test_record_stop_does_not_freeze_the_stream() -> None:
-    async def main() -> None:
-        recorder = Gated("stop")
-        async with running_server(source=FakeSource(fps=60), tracker=FakeTracker(), recorder=recorder) as server:
-            ws = await subscribed(server)
-            ctl = controller(ws)
-            assert (await ctl("record_start"))["type"] == "ack"
-            await ws.send(pk({"v": V, "type": "control", "id": 99, "op": "record_stop", "args": {}}))
-            for _ in range(5):  # frames keep coming while the recorder stops
+            if op == "record_stop":
+                assert (await controller(ws)("record_start"))["type"] == "ack"
+            await ws.send(pk({"v": V, "type": "control", "id": 99, "op": op, "args": {}}))
+            for _ in range(5):
                 await recv_until(ws, lambda m: m["type"] == "frame")
             recorder.gate.set()
             ack = await recv_until(ws, lambda m: m.get("id") == 99)
