@@ -336,6 +336,7 @@ def test_answer_too_big_for_a_datagram_says_the_operation_ran() -> None:
             st = await c.until(lambda m: m["type"] in ("ack", "error") and m["id"] == 2)
             assert st["type"] == "ack" and st["result"]["truncated"] is True
             assert st["result"]["session"] == server.hub.session and "state" in st["result"]
+            assert st["result"]["lookahead"] == 0 and st["result"]["mode"] == "markers"  # kept, even at 0 (4.5)
             assert st["result"]["markers"]["name"] == "custom"  # (colours too, when they fit)
             real = server.hub.control
 

@@ -46,8 +46,8 @@ CONTROL_CACHE_TTL = 60.0
 
 
 #: status keys a compacted UDP status keeps even when zero or empty
-_STATUS_KEEP = frozenset({"state", "session", "server_version", "mode", "recording", "clients", "fps", "frames",
-                          "seq", "tracker", "source"})
+_STATUS_KEEP = frozenset({"state", "session", "server_version", "mode", "lookahead", "recording", "clients", "fps",
+                          "frames", "seq", "tracker", "source"})
 
 
 def _prune(value: Any) -> Any:
