@@ -860,10 +860,12 @@ def test_a_one_frame_video_loops(tmp_path: Path) -> None:
 
 def test_a_long_bad_spot_is_sought_past_to_the_decodable_tail() -> None:
     """QA: damage over frames 80..299 of 354; the doubling seeks stopped 127 frames past the
-    failed frame (8 seeks), though frames 300..353 decode."""
+    failed frame (8 seeks), though frames 300..353 decode.  The doubling now goes on to the end and
+    then bisects back to the first decodable frame."""
     cap = ScriptedCapture(354, bad=range(80, 300))
     src = _scripted(cap)
     times = _read_all(src)
-    assert len(times) > 80 and round(times[80] * 25) >= 300   # the tail was reached
+    assert len(times) == 80 + 54 and round(times[80] * 25) == 300  # the tail, from its first frame
+    assert sorted(cap.seeks[:8]) == cap.seeks[:8] and 335 in cap.seeks  # doubling, then bisecting back
     assert src.frames_lost == 354 - len(times)
     assert src.end_problem.endswith(f"frames lost to decoding errors ({len(times)} decoded)")

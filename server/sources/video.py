@@ -192,31 +192,67 @@ class VideoSource(SourceBase):
         if self.frame_count <= 0:  # nothing to seek towards: the end
             return self._finish(gave_up=False)
         step = 1
+        last_fail: int | None = None
         for _ in range(SEEK_RETRIES):
             target = self._position() + step - 1  # the frame that failed, then 1, 3, 7, ... past it
             step *= 2
             if target >= self.frame_count:
                 break
-            try:
-                moved = bool(cap.set(cv2.CAP_PROP_POS_FRAMES, target))
-            except cv2.error:
-                moved = False
+            moved, image = self._probe(target)
             if not moved:
                 break
-            ok, image = cap.read()
-            if not (ok and image is not None):
+            if image is None:
                 errors += 1
+                last_fail = target
                 continue
+            if last_fail is not None and target - last_fail > 1:
+                # the doubling overshoots the first decodable frame by up to half its step: bisect back
+                lo, hi, best, at_hi = last_fail, target, image, True
+                while hi - lo > 1:
+                    mid = (lo + hi) // 2
+                    moved, found = self._probe(mid)
+                    if not moved:
+                        break
+                    if found is None:
+                        lo, at_hi = mid, False
+                        errors += 1
+                    else:
+                        hi, best, at_hi = mid, found, True
+                if not at_hi:  # the reader sits after a failed probe: read the chosen frame again
+                    moved, found = self._probe(hi)
+                    if found is None and hi != target:
+                        hi = target
+                        moved, found = self._probe(target)
+                    if found is None:
+                        errors += 1
+                        continue
+                    best = found
+                target, image = hi, best
             pts = self._pts_index()
-            if pts is not None and pts < self._index:  # landed before the bad spot: further
-                errors += 1
-                continue
             if pts is None:  # no timestamps: trust the seek
                 self._lose(target - self._index)
                 self._index = max(self._index, target)
             return self._recovered(start, errors, image, f"seeking to frame {target}")
         self.read_errors += errors
         return self._finish(gave_up=True)
+
+    def _probe(self, target: int) -> tuple[bool, np.ndarray | None]:
+        """Seek to frame ``target`` and read it: (the seek worked, the image or None when it does not
+        decode or lands before the bad spot)."""
+        assert self._cap is not None
+        try:
+            moved = bool(self._cap.set(cv2.CAP_PROP_POS_FRAMES, target))
+        except cv2.error:
+            moved = False
+        if not moved:
+            return False, None
+        ok, image = self._cap.read()
+        if not (ok and image is not None):
+            return True, None
+        pts = self._pts_index()
+        if pts is not None and pts < self._index:  # landed before the bad spot
+            return True, None
+        return True, image
 
     def _recovered(self, start: int, errors: int, image: np.ndarray, how: str) -> np.ndarray:
         self._damaged = True
