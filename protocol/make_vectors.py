@@ -172,10 +172,16 @@ def main(argv: list[str] | None = None) -> int:
             sys.stderr.write(f"out of date: {', '.join(sorted(stale))}\n")
             return 1
         return 0
+    if args.dir == VECTORS_DIR and any(part in ("site-packages", "dist-packages") for part in VECTORS_DIR.parts):
+        sys.stderr.write(f"error: {VECTORS_DIR} is an installed copy, not the source tree: run this from a "
+                         "checkout of the repository, or give --dir\n")
+        return 2
     args.dir.mkdir(parents=True, exist_ok=True)
-    for old in args.dir.glob("*"):
-        if old.name not in files:
-            old.unlink()
+    # stale vectors go, but only from a folder of vectors: a --dir given by mistake loses nothing
+    if (args.dir / "hello.msgpack").is_file():
+        for old in args.dir.glob("*"):
+            if old.name not in files and old.is_file() and old.suffix in (".msgpack", ".json"):
+                old.unlink()
     for name, data in files.items():
         (args.dir / name).write_bytes(data)
     sys.stderr.write(f"wrote {len(files)} files to {args.dir}\n")

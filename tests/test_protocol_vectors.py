@@ -117,3 +117,17 @@ def test_spec_states_the_limits_the_code_enforces() -> None:
     assert f"{codec.MAX_DATAGRAM} bytes" in SPEC
     assert f"{codec.MAX_CLIENT_MESSAGE // 1024} KiB" in SPEC
     assert f"nesting depth of maps/arrays | {codec.MAX_DEPTH}" in SPEC
+
+
+def test_make_vectors_into_another_folder_deletes_nothing_of_its_own(tmp_path: Path) -> None:
+    """A mistaken --dir used to have every file in it that was not a vector deleted."""
+    keep = [tmp_path / "notes.txt", tmp_path / "data.json", tmp_path / "x.msgpack"]
+    for p in keep:
+        p.write_text("mine")
+    assert make_vectors.main(["--dir", str(tmp_path)]) == 0
+    assert all(p.read_text() == "mine" for p in keep)
+    assert (tmp_path / "hello.msgpack").is_file()
+    # a folder of vectors: its stale vectors are cleaned, as before
+    (tmp_path / "gone_vector.msgpack").write_bytes(b"\x80")
+    assert make_vectors.main(["--dir", str(tmp_path)]) == 0
+    assert not (tmp_path / "gone_vector.msgpack").exists() and (tmp_path / "notes.txt").exists()
