@@ -76,7 +76,7 @@ def valid_messages() -> dict[str, m.Message]:
         "control_sample_marker": m.Control(id=11, op="sample_marker",
                                            args={"x": 321.5, "y": 250.0, "name": "blue", "role": "all"}),
         "ack_sample_marker": m.Ack(id=11, op="sample_marker", result={"color": {
-            "name": "blue", "lo": [104, 90, 40], "hi": [124, 255, 255], "role": "all"}}),
+            "name": "blue", "lo": [104, 90, 40], "hi": [124, 255, 255], "role": "all"}, "seq": 42}),
         "ack_calibrate": m.Ack(id=7, op="calibrate_neutral", result={"frames": 15}),
         "error_version": m.Error(code="version_mismatch", message="peer speaks protocol 2.0, this side speaks 1.x",
                                  fatal=True),
