@@ -308,6 +308,11 @@ def test_a_corrupt_take_ends_the_replay_incomplete(demo: Path, tmp_path: Path) -
     (text,) = [t for s, t in states if s == "source_ended"]
     assert len(times) == 12 and "about" in text and "runs to the end" in text
     assert 15 <= cap.lost <= 21  # type: ignore[attr-defined]  # 18 frames (and the end record) were there
+    # a take cut short (a killed recording: a partial last record) is no damage: it ends complete
+    short = tmp_path / "short.frtake"
+    short.write_bytes(bytes(raw[: offset + 30]))
+    times, states, cap = _capture(ReplaySource(short, pace=False), 1000, loop=False)
+    assert len(times) == 12 and cap.end == "complete" and cap.lost == 0  # type: ignore[attr-defined]
     # with --loop every pass counts its loss again (status dropped.source grows)
     times, states, cap = _capture(ReplaySource(bad, pace=False), 29 * 3, loop=True)
     assert len(times) == 87 and cap.lost >= 2  # type: ignore[attr-defined]

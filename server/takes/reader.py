@@ -148,11 +148,9 @@ class TakeReader:
                 problem = f"unknown record kind {kind}" if kind not in KIND_NAMES else f"impossible length {length}"
             else:
                 body = f.read(length + U32.size)
-                if len(body) < length + U32.size:
-                    if not skip_corrupt or self._zero_tail(offset):
-                        self._mark_truncated(offset, body)
-                        break
-                    problem = f"record length {length} runs past the end of the file"
+                if len(body) < length + U32.size:  # a killed recording's partial last record
+                    self._mark_truncated(offset, body)
+                    break
                 else:
                     payload = body[:length]
                     (crc,) = U32.unpack_from(body, length)
