@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
-import signal
 import sys
 
 from server.cli import DefaultsHelpFormatter, signals
@@ -66,9 +65,7 @@ def main(argv: list[str] | None = None) -> int:
         if getattr(args, "_unavailable", None):
             parser.error(f"command {args._unavailable!r} is not available in this build")
         if argv[0] != "serve":
-            signals.restore()
-            if signals.pending() is not None:
-                raise signals.Terminated() if signals.pending() == signal.SIGTERM else KeyboardInterrupt()
+            signals.restore()  # raises the interrupt noted meanwhile, if any
         return int(args._run(args) or 0)
     except KeyboardInterrupt as exc:
         what = "terminated (SIGTERM)" if isinstance(exc, signals.Terminated) else "interrupted"

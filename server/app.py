@@ -112,13 +112,13 @@ class Server:
         self._track_fail_logged = 0.0
 
     # ------------------------------------------------------------------ start
-
     def _from_where(self, text: str) -> str:
         """A source error, naming where --source came from unless the user just typed it."""
         where = self.settings.origin("source")
         if where and not where.endswith("(command line)"):
             return f"{text}; the source comes from {where}"
         return text
+
     async def _open_source(self) -> tuple[Source, bool]:
         """(source, opened): resolve ``--source`` and open it (files must open; cameras may retry)."""
         loop = asyncio.get_running_loop()

@@ -278,12 +278,14 @@ def load_settings(overrides: dict[str, Any] | None = None, config_file: Path | s
             (ServerSettings,),
             {"model_config": SettingsConfigDict(**{**ServerSettings.model_config, "toml_file": path})},
         )
+    def origin(field: str) -> str:
+        return value_origin(field, overrides, path, config)
+
     try:
         settings = cls(**overrides)
     except ValidationError as exc:
-        raise SettingsError(settings_error_text(
-            exc, lambda field: value_origin(field, overrides, path, config))) from None
-    settings._origins = lambda field: value_origin(field, overrides, path, config)
+        raise SettingsError(settings_error_text(exc, origin)) from None
+    settings._origins = origin
     return settings
 
 

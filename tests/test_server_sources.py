@@ -9,7 +9,7 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import cv2
 import msgpack
@@ -156,28 +156,36 @@ def test_file_source_ends_or_loops_with_monotonic_time() -> None:
     assert times[5] == pytest.approx(0.005)
 
 
+class PacingEvent:
+    """Stands in for the capture thread's stop event: its timed waits (the pacing) go to
+    ``on_wait(timeout) -> stopped`` instead of sleeping; an untimed wait (idle at the source's
+    end) and set / is_set are the real event's."""
+
+    def __init__(self, real: threading.Event, on_wait: Callable[[float], bool]) -> None:
+        self.real, self.on_wait = real, on_wait
+
+    def wait(self, timeout: float | None = None) -> bool:
+        return self.real.wait() if timeout is None else self.on_wait(timeout)
+
+    def is_set(self) -> bool:
+        return self.real.is_set()
+
+    def set(self) -> None:
+        self.real.set()
+
+
 def test_realtime_paces_file_sources() -> None:
     """The capture thread waits each frame's due time (recorded, not slept: no wall-clock asserts)."""
     rec = Recorder()
     cap = CaptureThread(FakeSource(fps=50, n_frames=10, live=False), on_frame=rec.on_frame,
                         on_state=rec.on_state, realtime=True)
     waits: list[float] = []
-    real_event = cap._stop_event
 
-    class RecordingEvent:
-        def wait(self, timeout: float | None = None) -> bool:
-            if timeout is None:  # the end of the source: idle until stopped
-                return real_event.wait()
-            waits.append(timeout)
-            return False
+    def record(timeout: float) -> bool:
+        waits.append(timeout)
+        return False
 
-        def is_set(self) -> bool:
-            return real_event.is_set()
-
-        def set(self) -> None:
-            real_event.set()
-
-    cap._stop_event = RecordingEvent()  # type: ignore[assignment]
+    cap._stop_event = PacingEvent(cap._stop_event, record)  # type: ignore[assignment]
     cap.start()
     rec.wait(lambda r: "source_ended" in r.names())
     cap.stop()
@@ -192,8 +200,7 @@ def test_realtime_paces_file_sources() -> None:
     waits.clear()
     cap = CaptureThread(FakeSource(fps=50, n_frames=10, live=False), on_frame=rec.on_frame,
                         on_state=rec.on_state, realtime=False)
-    real_event = cap._stop_event
-    cap._stop_event = RecordingEvent()  # type: ignore[assignment]
+    cap._stop_event = PacingEvent(cap._stop_event, record)  # type: ignore[assignment]
     rec.states.clear()
     cap.start()
     rec.wait(lambda r: "source_ended" in r.names())
@@ -713,20 +720,11 @@ def _paced_handover_times(src: Any, frames: int, *, loop: bool = True) -> tuple[
     holder["cap"] = cap
     real_event = cap._stop_event
 
-    class AdvancingEvent:
-        def wait(self, timeout: float | None = None) -> bool:
-            if timeout is None:
-                return real_event.wait()
-            clock.now += timeout
-            return real_event.is_set()
+    def advance(timeout: float) -> bool:
+        clock.now += timeout
+        return real_event.is_set()
 
-        def is_set(self) -> bool:
-            return real_event.is_set()
-
-        def set(self) -> None:
-            real_event.set()
-
-    cap._stop_event = AdvancingEvent()  # type: ignore[assignment]
+    cap._stop_event = PacingEvent(real_event, advance)  # type: ignore[assignment]
     cap.start()
     cap.join(10)
     assert not cap.is_alive()

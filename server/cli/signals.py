@@ -59,7 +59,10 @@ def pending() -> int | None:
 
 
 def restore() -> None:
-    """Back to raising: KeyboardInterrupt for SIGINT, :class:`Terminated` for SIGTERM."""
+    """Back to raising: KeyboardInterrupt for SIGINT, :class:`Terminated` for SIGTERM; the signal
+    noted while deferred, if any, is raised now."""
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGINT, signal.default_int_handler)
         signal.signal(signal.SIGTERM, _terminate)
+    if _pending:
+        raise Terminated() if _pending[0] == signal.SIGTERM else KeyboardInterrupt()

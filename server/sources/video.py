@@ -30,7 +30,8 @@ COUNT_TOLERANCE_FRACTION = 0.005
 READ_RETRIES = 32
 #: seeks past a bad spot (0, 1, 3, 7, ... frames beyond it) before giving up on the rest of the
 #: file: enough to reach the end of any file (the doubling stops there), so a decodable tail is
-#: found however long the damage (8 gave up 128 frames past it: QA's file read 80 frames, now 99)
+#: found however long the damage (8 gave up 128 frames past it); the first seek that decodes is
+#: then bisected back to the earliest frame that does
 SEEK_RETRIES = 24
 
 

@@ -125,6 +125,13 @@ def vrm_clips(channels: dict[str, float | None]) -> dict[str, float]:
     return out
 
 
+def check_rate(rate: float) -> float:
+    """``rate`` if it is a usable frame rate, else ValueError."""
+    if not (math.isfinite(rate) and 0.0 < rate <= 1000.0):
+        raise ValueError(f"rate must be a number of frames per second in (0, 1000], got {rate!r}")
+    return rate
+
+
 #: the newest frame older than this (the server or the network is gone) stops the stream: a VMC
 #: receiver holds its last pose, and a frozen pose re-sent at full rate would look live
 STALE_SECONDS = 0.5
@@ -132,8 +139,7 @@ STALE_SECONDS = 0.5
 
 async def main(url: str, host: str, port: int, rate: float, vrm: bool = False) -> None:
     """Forward until cancelled; raises the error that stopped the client (e.g. VersionMismatch)."""
-    if not (math.isfinite(rate) and 0.0 < rate <= 1000.0):
-        raise ValueError(f"rate must be a number of frames per second in (0, 1000], got {rate!r}")
+    check_rate(rate)
     send = make_sender(host, port)
     jitter = facerelay.JitterBuffer()
     period = 1.0 / rate
@@ -191,9 +197,10 @@ def _rate(text: str) -> float:
         value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (math.isfinite(value) and 0.0 < value <= 1000.0):
-        raise argparse.ArgumentTypeError(f"must be in (0, 1000] frames per second, got {text}")
-    return value
+    try:
+        return check_rate(value)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 if __name__ == "__main__":

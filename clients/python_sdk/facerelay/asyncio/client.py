@@ -93,10 +93,8 @@ class AsyncClient(ClientBase):
             self._frame_event.set()
 
     async def __aenter__(self) -> AsyncClient:
-        if self._closing:
-            raise RuntimeError("this client was closed: create a new client to connect again")
-        if self._task is None:
-            await self.start()
+        if self._task is None or self._closing:
+            await self.start()  # a closed client: start() says so
         return self
 
     async def __aexit__(self, et: type[BaseException] | None, e: BaseException | None,

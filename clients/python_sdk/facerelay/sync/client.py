@@ -87,10 +87,8 @@ class Client(ClientBase):
             self._cond.notify_all()
 
     def __enter__(self) -> Client:
-        if self._stop_flag.is_set():
-            raise RuntimeError("this client was closed: create a new Client to connect again")
-        if self._thread is None:
-            self.start()
+        if self._thread is None or self._stop_flag.is_set():
+            self.start()  # a closed client: start() says so
         return self
 
     def __exit__(self, et: type[BaseException] | None, e: BaseException | None, tb: TracebackType | None) -> None:
