@@ -110,12 +110,13 @@ def test_roll_tracker_forgets_a_face_gone_for_a_second() -> None:
 
 # -- the face tracker's turned searches -----------------------------------------------------------
 
-def test_a_face_tilted_beyond_the_cascade_is_acquired_by_the_turned_search(actor: SyntheticActor) -> None:
+@pytest.mark.parametrize("tilt", [35.0, -35.0])
+def test_a_face_tilted_beyond_the_cascade_is_acquired_by_the_turned_search(actor: SyntheticActor, tilt: float) -> None:
     upright_only = 0
     ft = FaceTracker()
     found_at = None
     for i in range(8):
-        img, truth = actor.render_params({"head_roll": 35.0}, i)
+        img, truth = actor.render_params({"head_roll": tilt}, i)
         gray = _gray(img)
         upright_only += bool(ft.search_band(gray, 60.0, 480.0))
         obs = ft.update(gray, i / FPS)
@@ -125,8 +126,10 @@ def test_a_face_tilted_beyond_the_cascade_is_acquired_by_the_turned_search(actor
             c = (obs.box[0] + obs.box[2] / 2, obs.box[1] + obs.box[3] / 2)
             tc = (truth.face_box[0] + truth.face_box[2] / 2, truth.face_box[1] + truth.face_box[3] / 2)
     assert upright_only == 0  # the upright cascade does not see a 35 deg head at all
-    assert found_at is not None and found_at <= 3, found_at  # every other fruitless search turns
-    assert abs(roll) == pytest.approx(ACQUIRE_ROLL)
+    # the first fruitless search tries both turns: a head tilted either way at the start is
+    # found on the first frame (later ones turn one way on every 4th search)
+    assert found_at == 0, found_at
+    assert roll == pytest.approx(math.copysign(ACQUIRE_ROLL, tilt))
     assert math.hypot(c[0] - tc[0], c[1] - tc[1]) < 0.15 * truth.face_box[2]
 
 

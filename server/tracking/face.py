@@ -490,14 +490,18 @@ class FaceTracker:
             # a head tilted beyond the cascade's reach (about +-15-20 deg) is looked for at
             # +-ACQUIRE_ROLL from the caller's roll, one angle on every 4th fruitless search (a
             # faceless frame costs 1.25 searches on average; every other one cost 1.5, 73 instead
-            # of 45 ms a frame on lp_d12's empty room; an upright face is found at once)
+            # of 45 ms a frame on lp_d12's empty room; an upright face is found at once), and
+            # both angles on the first one (since start or reset): a head already tilted either
+            # way when tracking starts is found on the first frame, not the fifth
             k = self._acq_k
             self._acq_k += 1
             if k % 4 == 0:
-                self.search_roll = hint + (ACQUIRE_ROLL if k % 8 == 0 else -ACQUIRE_ROLL)
-                found = self._first_confirmed(gray, self.detect_full(gray, self.search_roll))
-                if found is not None:
-                    return found
+                turns = (ACQUIRE_ROLL, -ACQUIRE_ROLL) if k == 0 else (ACQUIRE_ROLL if k % 8 == 0 else -ACQUIRE_ROLL,)
+                for turn in turns:
+                    self.search_roll = hint + turn
+                    found = self._first_confirmed(gray, self.detect_full(gray, self.search_roll))
+                    if found is not None:
+                        return found
                 self.search_roll = hint
         if thumb is not None:
             self._idle_t, self._idle_thumb = t, thumb

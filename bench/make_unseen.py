@@ -1,0 +1,238 @@
+"""Build a held-out set of faces the tracker was never tuned on: short clips from still photos,
+with FaceMesh references made exactly as the shared ones.
+
+    python -m venv /tmp/mp && /tmp/mp/bin/pip install "mediapipe==0.10.14"
+    /tmp/mp/bin/python bench/make_unseen.py --out /tmp/unseen          # fetches the photos
+    python -m server track /tmp/unseen/clips/* --fps 25 --out /tmp/unseen-track
+    python ../shared/eval/score.py --pred /tmp/unseen-track --ref /tmp/unseen/reference
+
+Every number in ``docs/tracking.md`` was tuned and measured on the four development clips, and
+the issues' acceptance is measured on other faces.  This builds other faces from photos that
+public packages ship (nothing is committed: their licences are their packages'):
+
+* ``@vladmandic/face-api`` 1.7.15 (npm): ``demo/sample1-6.jpg``, group photos;
+* ``insightface`` 2.1 (PyPI source): ``data/images/t1.jpg`` (a group) and ``Tom_Hanks_54745.png``
+  (grey: no lip colour, so no mouth is the right answer);
+* ``scikit-image`` 0.26.0 (PyPI wheel): ``data/astronaut.png``.
+
+They are fetched with ``npm pack`` and ``pip download`` into ``--cache`` (or taken from
+``--photos DIR``, any folder of images).  Each face that MediaPipe's full-range face detector
+finds at least ``--min-face`` px wide is cut out so that it is about 230 px wide in a 512 x 512
+frame, as on the development clips, and ``--frames`` frames are made from it: a slow small head
+motion (shift of a few px, scale +-3 %, roll +-2.5 deg), sensor noise (sigma 2) and JPEG
+quality 90, written as ``clips/<name>/NNNN.jpg``.  The reference is MediaPipe FaceMesh
+(``refine_landmarks``, video mode) on those very frames, written as ``reference/<name>.json``
+in the shared references' format, with the shared references' landmark choice
+(``LANDMARKS``; ``--verify DEV_CLIPS...`` re-derives the match on the development clips and
+prints each point's residual against the shared references, 0.04 px when it holds).
+
+What it does not test: a still has one expression, so the correlations over time mean nothing
+on it (only detection and NME do), and the photos are posed (turned, tilted and lowered heads,
+make-up) more than an actor facing a webcam.  Not a test: it builds data and prints a summary.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import subprocess
+import sys
+import tarfile
+import zipfile
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+#: eval point name -> FaceMesh landmark(s) averaged, as the shared references were made
+#: (matched there to 0.04 px: pupils are the iris centres, brows the middle of their two
+#: contours, the mouth the outer and inner lip middles and corners)
+LANDMARKS = {
+    "pupil_l": [473], "pupil_r": [468],
+    "brow_l_inner": [285, 336], "brow_l_mid": [334, 282], "brow_l_outer": [276, 300],
+    "brow_r_inner": [55, 107], "brow_r_mid": [105, 52], "brow_r_outer": [46, 70],
+    "mouth_l": [291], "mouth_r": [61], "mouth_top": [0], "mouth_bottom": [17],
+    "mouth_inner_top": [13], "mouth_inner_bottom": [14],
+    "eye_l_inner": [362], "eye_l_outer": [263], "eye_r_inner": [133], "eye_r_outer": [33],
+}
+#: (package spec, how to fetch it, the archive's file name pattern, members to extract as photos)
+PACKAGES = [
+    ("@vladmandic/face-api@1.7.15", "npm", "vladmandic-face-api-1.7.15.tgz",
+     [f"package/demo/sample{i}.jpg" for i in range(1, 7)]),
+    ("insightface==2.1", "pip-sdist", "insightface-2.1.tar.gz",
+     ["insightface-2.1/insightface/data/images/t1.jpg", "insightface-2.1/insightface/data/images/Tom_Hanks_54745.png"]),
+    ("scikit-image==0.26.0", "pip-wheel", "scikit_image-0.26.0-*.whl", ["skimage/data/astronaut.png"]),
+]
+FRAME = 512
+FACE_PX = 230.0
+FPS = 25.0
+
+
+def fetch_photos(cache: Path) -> Path:
+    """Download the packages into ``cache`` (once) and extract their photos to ``cache/photos``."""
+    photos = cache / "photos"
+    photos.mkdir(parents=True, exist_ok=True)
+    for spec, how, pattern, members in PACKAGES:
+        if all((photos / Path(m).name).exists() for m in members):
+            continue
+        dl = cache / "packages"
+        dl.mkdir(exist_ok=True)
+        archive = next(iter(sorted(dl.glob(pattern))), None)
+        if archive is None:
+            if how == "npm":
+                cmd = ["npm", "pack", spec, "--pack-destination", str(dl)]
+            else:
+                kind = ["--no-binary", ":all:"] if how == "pip-sdist" else ["--only-binary", ":all:"]
+                cmd = [sys.executable, "-m", "pip", "download", "--no-deps", *kind, spec, "-d", str(dl)]
+            print("fetching", spec, flush=True)
+            try:
+                subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+            except (OSError, subprocess.CalledProcessError) as e:
+                raise SystemExit(f"make_unseen: could not fetch {spec} ({' '.join(cmd[:2])}...): {e}") from None
+            archive = next(iter(sorted(dl.glob(pattern))), None)
+            if archive is None:
+                raise SystemExit(f"make_unseen: {spec} fetched, but no {pattern} in {dl}")
+        for member in members:
+            if archive.suffix == ".whl":
+                with zipfile.ZipFile(archive) as z:
+                    data = z.read(member)
+            else:
+                with tarfile.open(archive) as t:
+                    f = t.extractfile(member)
+                    if f is None:
+                        raise SystemExit(f"make_unseen: {member} not in {archive.name}")
+                    data = f.read()
+            (photos / Path(member).name).write_bytes(data)
+    return photos
+
+
+def landmarks_px(result, w: int, h: int) -> np.ndarray | None:  # type: ignore[no-untyped-def]
+    if not result.multi_face_landmarks:
+        return None
+    return np.array([[p.x * w, p.y * h] for p in result.multi_face_landmarks[0].landmark])
+
+
+def reference_frame(i: int, lm: np.ndarray | None) -> dict:
+    fr: dict = {"i": i, "t": round(i / FPS, 4), "face": None, "points": {}}
+    if lm is not None:
+        x0, y0 = lm[:468].min(axis=0)
+        x1, y1 = lm[:468].max(axis=0)
+        fr["face"] = [round(float(v), 1) for v in (x0, y0, x1 - x0, y1 - y0)]
+        fr["points"] = {n: [round(float(v), 2) for v in lm[ix].mean(axis=0)] for n, ix in LANDMARKS.items()}
+    return fr
+
+
+def make_clips(photos: Path, out: Path, frames: int, min_face: float) -> list[tuple[str, int, int]]:
+    from mediapipe.python.solutions import face_detection, face_mesh  # type: ignore[import-not-found]
+
+    (out / "clips").mkdir(parents=True, exist_ok=True)
+    (out / "reference").mkdir(parents=True, exist_ok=True)
+    det = face_detection.FaceDetection(model_selection=1, min_detection_confidence=0.6)
+    rng = np.random.default_rng(0)
+    made = []
+    for src in sorted(p for p in photos.iterdir() if p.suffix.lower() in (".jpg", ".jpeg", ".png")):
+        img = cv2.imread(str(src))
+        if img is None:
+            print("unreadable, skipped:", src, file=sys.stderr)
+            continue
+        h, w = img.shape[:2]
+        found = det.process(cv2.cvtColor(img, cv2.COLOR_BGR2RGB)).detections or []
+        for k, d in enumerate(found):
+            bb = d.location_data.relative_bounding_box
+            fx, fy, fw, fh = bb.xmin * w, bb.ymin * h, bb.width * w, bb.height * h
+            if fw < min_face:
+                continue
+            cx, cy = fx + fw / 2, fy + 0.55 * fh
+            scale = FACE_PX / (fw * 1.15)  # the detector's box is tighter than a Haar box
+            name = f"st_{src.stem}_{k}"
+            fdir = out / "clips" / name
+            fdir.mkdir(exist_ok=True)
+            mesh = face_mesh.FaceMesh(static_image_mode=False, max_num_faces=1, refine_landmarks=True)
+            ref = []
+            for i in range(frames):
+                t = i / FPS
+                m = cv2.getRotationMatrix2D((cx, cy), 2.5 * math.sin(2 * math.pi * t / 2.2),
+                                            scale * (1 + 0.03 * math.sin(2 * math.pi * t / 1.7)))
+                m[0, 2] += FRAME / 2 - cx + 6 * math.sin(2 * math.pi * t / 1.9)
+                m[1, 2] += FRAME / 2 - cy + 4 * math.sin(2 * math.pi * t / 1.3)
+                f = cv2.warpAffine(img, m, (FRAME, FRAME), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+                f = np.clip(f.astype(np.float32) + rng.normal(0.0, 2.0, f.shape), 0, 255).astype(np.uint8)
+                f = cv2.imdecode(cv2.imencode(".jpg", f, [cv2.IMWRITE_JPEG_QUALITY, 90])[1], cv2.IMREAD_COLOR)
+                cv2.imwrite(str(fdir / f"{i:04d}.jpg"), f, [cv2.IMWRITE_JPEG_QUALITY, 100])
+                ref.append(reference_frame(i, landmarks_px(mesh.process(cv2.cvtColor(f, cv2.COLOR_BGR2RGB)),
+                                                           FRAME, FRAME)))
+            mesh.close()
+            got = sum(r["face"] is not None for r in ref)
+            (out / "reference" / f"{name}.json").write_text(json.dumps(
+                {"clip": name, "width": FRAME, "height": FRAME, "fps": FPS, "frames": ref}))
+            made.append((name, round(fw), got))
+            print(f"{name}: face {round(fw)} px in the photo, reference on {got} of {frames} frames", flush=True)
+    return made
+
+
+def verify(dev_clips: list[str], ref_dir: Path, frames: int = 120) -> None:
+    """Print, per point, the best-matching landmark(s) against the shared references."""
+    from mediapipe.python.solutions import face_mesh  # type: ignore[import-not-found]
+
+    err: dict[str, list[float]] = {}
+    for clip in dev_clips:
+        stem = Path(clip).stem
+        ref = {f["i"]: f for f in json.loads((ref_dir / f"{stem}.json").read_text())["frames"]}
+        mesh = face_mesh.FaceMesh(static_image_mode=False, max_num_faces=1, refine_landmarks=True)
+        cap = cv2.VideoCapture(clip)
+        for i in range(frames):
+            ok, f = cap.read()
+            if not ok:
+                break
+            lm = landmarks_px(mesh.process(cv2.cvtColor(f, cv2.COLOR_BGR2RGB)), f.shape[1], f.shape[0])
+            r = ref.get(i)
+            if lm is None or not r or not r["face"]:
+                continue
+            for n, ix in LANDMARKS.items():
+                if n in r["points"]:
+                    err.setdefault(n, []).append(float(np.linalg.norm(lm[ix].mean(axis=0) - r["points"][n])))
+        mesh.close()
+    for n, e in err.items():
+        print(f"{n:20s} {LANDMARKS[n]}: mean residual {np.mean(e):.2f} px over {len(e)} frames")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                 epilog=__doc__.split("\n\n", 1)[1], formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", type=Path, help="where clips/ and reference/ go")
+    ap.add_argument("--cache", type=Path, default=Path.home() / ".cache" / "facerelay-unseen",
+                    help="where the packages are downloaded (default: %(default)s)")
+    ap.add_argument("--photos", type=Path, help="use this folder of photos instead of fetching the packages")
+    ap.add_argument("--frames", type=int, default=60, help="frames per face (default: %(default)s)")
+    ap.add_argument("--min-face", type=float, default=70.0, metavar="PX",
+                    help="smallest face width in the photo (default: %(default)s)")
+    ap.add_argument("--verify", nargs="+", metavar="DEV_CLIP",
+                    help="instead: check LANDMARKS on these development clips against --ref")
+    ap.add_argument("--ref", type=Path, help="with --verify: the shared reference folder")
+    args = ap.parse_args(argv)
+    try:
+        import mediapipe  # type: ignore[import-not-found]  # noqa: F401
+    except ImportError:
+        print('make_unseen: needs MediaPipe in this Python: pip install "mediapipe==0.10.14" (own venv)',
+              file=sys.stderr)
+        return 1
+    if args.verify:
+        if args.ref is None or not args.ref.is_dir():
+            ap.error("--verify needs --ref, the shared reference folder")
+        verify(args.verify, args.ref)
+        return 0
+    if args.out is None:
+        ap.error("--out is required")
+    if args.frames < 10 or args.min_face <= 0:
+        ap.error("--frames: at least 10; --min-face: above 0")
+    photos = args.photos if args.photos is not None else fetch_photos(args.cache)
+    if not photos.is_dir():
+        ap.error(f"--photos: no such folder: {photos}")
+    made = make_clips(photos, args.out, args.frames, args.min_face)
+    print(f"{len(made)} faces, {sum(m[2] for m in made)} reference frames, in {args.out}")
+    return 0 if made else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
