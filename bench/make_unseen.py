@@ -41,6 +41,7 @@ import sys
 import tarfile
 import zipfile
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -94,17 +95,27 @@ def fetch_photos(cache: Path) -> Path:
             if archive is None:
                 raise SystemExit(f"make_unseen: {spec} fetched, but no {pattern} in {dl}")
         for member in members:
-            if archive.suffix == ".whl":
-                with zipfile.ZipFile(archive) as z:
-                    data = z.read(member)
-            else:
-                with tarfile.open(archive) as t:
-                    f = t.extractfile(member)
-                    if f is None:
-                        raise SystemExit(f"make_unseen: {member} not in {archive.name}")
-                    data = f.read()
-            (photos / Path(member).name).write_bytes(data)
+            (photos / Path(member).name).write_bytes(_member(archive, member))
     return photos
+
+
+def _member(archive: Path, member: str) -> bytes:
+    """One file of a wheel (zip) or an npm / sdist tarball; a missing member or a damaged archive
+    is a one-line error naming the archive (delete it from the cache to fetch it again)."""
+    try:
+        if archive.suffix == ".whl":
+            with zipfile.ZipFile(archive) as z:
+                return z.read(member)
+        with tarfile.open(archive) as t:
+            f = t.extractfile(member)
+            if f is None:
+                raise KeyError(member)
+            return f.read()
+    except KeyError:
+        raise SystemExit(f"make_unseen: {member} is not in {archive}") from None
+    except (OSError, tarfile.TarError, zipfile.BadZipFile) as e:
+        why = (str(e).splitlines() or [type(e).__name__])[0].rstrip(":")
+        raise SystemExit(f"make_unseen: {archive} is damaged ({why}); delete it to fetch it again") from None
 
 
 def landmarks_px(result, w: int, h: int) -> np.ndarray | None:  # type: ignore[no-untyped-def]
@@ -113,8 +124,8 @@ def landmarks_px(result, w: int, h: int) -> np.ndarray | None:  # type: ignore[n
     return np.array([[p.x * w, p.y * h] for p in result.multi_face_landmarks[0].landmark])
 
 
-def reference_frame(i: int, lm: np.ndarray | None) -> dict:
-    fr: dict = {"i": i, "t": round(i / FPS, 4), "face": None, "points": {}}
+def reference_frame(i: int, lm: np.ndarray | None) -> dict[str, Any]:
+    fr: dict[str, Any] = {"i": i, "t": round(i / FPS, 4), "face": None, "points": {}}
     if lm is not None:
         x0, y0 = lm[:468].min(axis=0)
         x1, y1 = lm[:468].max(axis=0)
@@ -158,7 +169,9 @@ def make_clips(photos: Path, out: Path, frames: int, min_face: float) -> list[tu
                 m[1, 2] += FRAME / 2 - cy + 4 * math.sin(2 * math.pi * t / 1.3)
                 f = cv2.warpAffine(img, m, (FRAME, FRAME), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
                 f = np.clip(f.astype(np.float32) + rng.normal(0.0, 2.0, f.shape), 0, 255).astype(np.uint8)
-                f = cv2.imdecode(cv2.imencode(".jpg", f, [cv2.IMWRITE_JPEG_QUALITY, 90])[1], cv2.IMREAD_COLOR)
+                jpeg = cv2.imdecode(cv2.imencode(".jpg", f, [cv2.IMWRITE_JPEG_QUALITY, 90])[1], cv2.IMREAD_COLOR)
+                assert jpeg is not None
+                f = jpeg
                 cv2.imwrite(str(fdir / f"{i:04d}.jpg"), f, [cv2.IMWRITE_JPEG_QUALITY, 100])
                 ref.append(reference_frame(i, landmarks_px(mesh.process(cv2.cvtColor(f, cv2.COLOR_BGR2RGB)),
                                                            FRAME, FRAME)))
@@ -173,7 +186,7 @@ def make_clips(photos: Path, out: Path, frames: int, min_face: float) -> list[tu
 
 def verify(dev_clips: list[str], ref_dir: Path, frames: int = 120) -> None:
     """Print, per point, the best-matching landmark(s) against the shared references."""
-    from mediapipe.python.solutions import face_mesh  # type: ignore[import-not-found]
+    from mediapipe.python.solutions import face_mesh  # type: ignore[import-not-found,unused-ignore]
 
     err: dict[str, list[float]] = {}
     for clip in dev_clips:
@@ -197,6 +210,25 @@ def verify(dev_clips: list[str], ref_dir: Path, frames: int = 120) -> None:
         print(f"{n:20s} {LANDMARKS[n]}: mean residual {np.mean(e):.2f} px over {len(e)} frames")
 
 
+def _argument_problem(args: argparse.Namespace) -> str | None:
+    """What is wrong with the arguments (one line), or None."""
+    if args.verify:
+        if args.ref is None or not args.ref.is_dir():
+            return "--verify needs --ref, the shared reference folder"
+        for clip in args.verify:
+            if not Path(clip).is_file() or not (args.ref / f"{Path(clip).stem}.json").is_file():
+                return f"--verify: {clip}: no such clip, or no {Path(clip).stem}.json in {args.ref}"
+    elif args.out is None:
+        return "--out is required"
+    if args.frames < 10:
+        return f"--frames must be at least 10, got {args.frames}"
+    if not args.min_face > 0:
+        return f"--min-face must be above 0, got {args.min_face}"
+    if args.photos is not None and not args.photos.is_dir():
+        return f"--photos: no such folder: {args.photos}"
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  epilog=__doc__.split("\n\n", 1)[1], formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -211,6 +243,10 @@ def main(argv: list[str] | None = None) -> int:
                     help="instead: check LANDMARKS on these development clips against --ref")
     ap.add_argument("--ref", type=Path, help="with --verify: the shared reference folder")
     args = ap.parse_args(argv)
+    problem = _argument_problem(args)
+    if problem:
+        print(f"make_unseen.py: error: {problem}", file=sys.stderr)
+        return 2
     try:
         import mediapipe  # type: ignore[import-not-found]  # noqa: F401
     except ImportError:
@@ -218,17 +254,9 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return 1
     if args.verify:
-        if args.ref is None or not args.ref.is_dir():
-            ap.error("--verify needs --ref, the shared reference folder")
         verify(args.verify, args.ref)
         return 0
-    if args.out is None:
-        ap.error("--out is required")
-    if args.frames < 10 or args.min_face <= 0:
-        ap.error("--frames: at least 10; --min-face: above 0")
     photos = args.photos if args.photos is not None else fetch_photos(args.cache)
-    if not photos.is_dir():
-        ap.error(f"--photos: no such folder: {photos}")
     made = make_clips(photos, args.out, args.frames, args.min_face)
     print(f"{len(made)} faces, {sum(m[2] for m in made)} reference frames, in {args.out}")
     return 0 if made else 1
