@@ -65,6 +65,12 @@ PACKAGES = [
      ["insightface-2.1/insightface/data/images/t1.jpg", "insightface-2.1/insightface/data/images/Tom_Hanks_54745.png"]),
     ("scikit-image==0.26.0", "pip-wheel", "scikit_image-0.26.0-*.whl", ["skimage/data/astronaut.png"]),
 ]
+#: painted markers (``--paint-markers``), as on ../shared/data/clips_markers: flat blue discs
+#: (BGR, measured on lp_d0_markers.mp4) of radius 0.048 IPD on the brows and the outer mouth
+MARKER_BGR = (205, 105, 22)
+MARKER_R = 0.048
+MARKER_POINTS = ["brow_l_inner", "brow_l_mid", "brow_l_outer", "brow_r_inner", "brow_r_mid", "brow_r_outer",
+                 "mouth_l", "mouth_r", "mouth_top", "mouth_bottom"]
 FRAME = 512
 FACE_PX = 230.0
 FPS = 25.0
@@ -184,6 +190,33 @@ def make_clips(photos: Path, out: Path, frames: int, min_face: float) -> list[tu
     return made
 
 
+def paint_markers(out: Path) -> int:
+    """``clips_markers/<name>_markers/`` beside ``clips/``: every frame with a reference gets the
+    stickers painted at its reference points (sub-pixel, anti-aliased), then JPEG quality 90 again;
+    a frame without one is copied.  Returns the number of clips painted."""
+    n = 0
+    for ref_path in sorted((out / "reference").glob("*.json")):
+        name = ref_path.stem
+        src = out / "clips" / name
+        dst = out / "clips_markers" / f"{name}_markers"
+        dst.mkdir(parents=True, exist_ok=True)
+        for fr in json.loads(ref_path.read_text())["frames"]:
+            path = src / f"{fr['i']:04d}.jpg"
+            f = cv2.imread(str(path))
+            if f is None:
+                raise SystemExit(f"make_unseen: {path} is missing or unreadable")
+            pts = fr["points"]
+            if fr["face"] is not None:
+                ipd = float(np.hypot(*np.subtract(pts["pupil_l"], pts["pupil_r"])))
+                for k in MARKER_POINTS:
+                    x, y = pts[k]
+                    cv2.circle(f, (round(x * 16), round(y * 16)), max(1, round(MARKER_R * ipd * 16)), MARKER_BGR,
+                               -1, cv2.LINE_AA, 4)
+            cv2.imwrite(str(dst / f"{fr['i']:04d}.jpg"), f, [cv2.IMWRITE_JPEG_QUALITY, 90])
+        n += 1
+    return n
+
+
 def verify(dev_clips: list[str], ref_dir: Path, frames: int = 120) -> None:
     """Print, per point, the best-matching landmark(s) against the shared references."""
     from mediapipe.python.solutions import face_mesh  # type: ignore[import-not-found,unused-ignore]
@@ -242,11 +275,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--verify", nargs="+", metavar="DEV_CLIP",
                     help="instead: check LANDMARKS on these development clips against --ref")
     ap.add_argument("--ref", type=Path, help="with --verify: the shared reference folder")
+    ap.add_argument("--paint-markers", action="store_true",
+                    help="instead: paint blue stickers at the reference points of an existing --out set "
+                         "(clips_markers/; needs no MediaPipe)")
     args = ap.parse_args(argv)
     problem = _argument_problem(args)
     if problem:
         print(f"make_unseen.py: error: {problem}", file=sys.stderr)
         return 2
+    if args.paint_markers:
+        if not (args.out / "reference").is_dir():
+            print(f"make_unseen.py: error: --paint-markers: no reference/ in {args.out} (build the set first)",
+                  file=sys.stderr)
+            return 2
+        n = paint_markers(args.out)
+        print(f"{n} clips painted, in {args.out / 'clips_markers'}")
+        return 0 if n else 1
     try:
         import mediapipe  # type: ignore[import-not-found]  # noqa: F401
     except ImportError:

@@ -126,3 +126,41 @@ def test_without_mediapipe_it_says_how_to_get_it(tmp_path: Path) -> None:
     assert res.stderr.strip().splitlines() == [
         'make_unseen: needs MediaPipe in this Python: pip install "mediapipe==0.10.14" (own venv)']
     assert not (tmp_path / "out").exists()
+
+
+def test_painted_markers_sit_on_the_reference_points(tmp_path: Path) -> None:
+    """--paint-markers: blue stickers at every reference point (sub-pixel), found there by the
+    blue preset; a frame without a reference face is copied unpainted."""
+    import cv2
+
+    from server.tracking.markers import load_profile
+    from server.tracking.markers.blobs import find_blobs
+
+    mu = _module()
+    (tmp_path / "clips" / "x").mkdir(parents=True)
+    (tmp_path / "reference").mkdir()
+    skin = np.full((512, 512, 3), (150, 170, 210), np.uint8)
+    for i in range(2):
+        cv2.imwrite(str(tmp_path / "clips" / "x" / f"{i:04d}.jpg"), skin)
+    rng = np.random.default_rng(2)
+    pts = {n: [float(x), float(y)] for n, (x, y) in zip(
+        mu.MARKER_POINTS, rng.uniform(0, 1, (10, 2)) * 0.5 + np.array(
+            [[a, b] for a in (0.0, 0.5) for b in (0.0, 0.25, 0.5, 0.75, 1.0)]) * 300 + 100)}
+    pts.update(pupil_l=[300.0, 200.0], pupil_r=[210.0, 200.0])
+    frames = [{"i": 0, "t": 0.0, "face": [150.0, 120.0, 220.0, 260.0], "points": pts},
+              {"i": 1, "t": 0.04, "face": None, "points": {}}]
+    (tmp_path / "reference" / "x.json").write_text(json.dumps({"clip": "x", "frames": frames}))
+    assert mu.paint_markers(tmp_path) == 1
+    painted = cv2.imread(str(tmp_path / "clips_markers" / "x_markers" / "0000.jpg"))
+    blobs, _ = find_blobs(painted, (0, 0), 220.0, load_profile("blue"))
+    assert len(blobs) == len(mu.MARKER_POINTS)
+    for n in mu.MARKER_POINTS:
+        d = min(float(np.hypot(b.x - pts[n][0], b.y - pts[n][1])) for b in blobs)
+        assert d < 0.5, (n, d)
+    plain = cv2.imread(str(tmp_path / "clips_markers" / "x_markers" / "0001.jpg"))
+    assert not find_blobs(plain, (0, 0), 220.0, load_profile("blue"))[0]
+
+
+def test_paint_markers_needs_a_built_set(tmp_path: Path) -> None:
+    res = _run("--out", str(tmp_path), "--paint-markers")
+    assert res.returncode == 2 and "reference/" in res.stderr and "Traceback" not in res.stderr

@@ -223,3 +223,42 @@ def test_degenerate_marker_contour_fits_reproducibly() -> None:
         results.append(_blob_from_contour(cnt, 0.0, 1e9, loose, BlobStats()))
     assert results[0] is not None
     assert results[0] == results[1] == results[2]
+
+
+@pytest.mark.parametrize("tilt", [44.0, -50.0])
+def test_a_head_tilted_past_40_degrees_is_named_in_its_own_frame(blue_actor: SyntheticActor, tilt: float) -> None:
+    """The pipeline tracks a tilted head in an upright frame and knows its roll: with it, the
+    pupils' steep line is plausible and the markers are named in the tilted face frame (without
+    it a 44 deg pupil line was refused, the upright box frame put the mouth markers in the brow
+    region, and nothing was named right).  Cold start: no history to lean on."""
+    _, upright = blue_actor.render_params({"head_roll": 0.0}, 0)
+    frame, truth = blue_actor.render_params({"head_roll": tilt}, 0)
+    box = upright.face_box  # the face's own (upright) box, centred on the tilted face
+    pupils = {k: PointObs(*truth.points[k]) for k in ("pupil_l", "pupil_r")}
+    tracker = MarkerTracker(load_profile("blue"))
+    det = tracker.detect(frame, box, None, pupils, roll=math.radians(tilt))
+    _check_exact(truth, det, MARKER_POINTS)
+    assert tracker.dropped.get("implausible_pupils", 0) == 0
+    # without the roll, the same frame is not named right (the failure this guards against)
+    tracker.reset()
+    det0 = tracker.detect(frame, box, None, pupils)
+    wrong = [n for n, (x, y) in truth.markers.items()
+             if n not in det0.points or math.hypot(det0.points[n].x - x, det0.points[n].y - y) > TOL_PX]
+    assert wrong
+
+
+def test_box_frame_turns_about_the_box_centre() -> None:
+    from server.tracking.markers.naming import BOX_EYE_Y, FaceFrame
+
+    box = (100.0, 50.0, 200.0, 200.0)
+    upright = FaceFrame.from_box(box)
+    assert (upright.ox, upright.oy) == pytest.approx((200.0, 50.0 + BOX_EYE_Y * 200.0))
+    # a head rolled 90 deg (its left pupil straight below its right): "up" points image-right,
+    # so the eye line sits right of the box centre by the same distance it sat above it
+    turned = FaceFrame.from_box(box, math.radians(90.0))
+    assert (turned.ox, turned.oy) == pytest.approx((200.0 + (0.5 - BOX_EYE_Y) * 200.0, 150.0))
+    assert turned.roll == pytest.approx(math.radians(90.0))
+    # face coordinates: the box centre is below the eye line in both
+    for f in (upright, turned):
+        u, v = f.to_face(np.array([[200.0, 150.0]]))[0]
+        assert u == pytest.approx(0.0, abs=1e-9) and v < 0

@@ -72,8 +72,8 @@ class _MarkerSeam:
 
     def detect(self, frame: np.ndarray, face: tuple[float, float, float, float],
                rois: dict[str, tuple[int, int, int, int]], pupils: dict[str, PointObs],
-               constrain: bool = True) -> Any:
-        return self.tracker.detect(frame, face, rois, pupils, constrain)
+               constrain: bool = True, roll: float = 0.0) -> Any:
+        return self.tracker.detect(frame, face, rois, pupils, constrain, roll)
 
     def reset(self) -> None:
         self.tracker.reset()
@@ -340,7 +340,8 @@ class Tracker:
         if markers_on:
             if turn is not None:
                 d.pupils = {k: turn.point_to_image(p) for k, p in d.pupils.items()}
-            d.markers = self._markers.detect(image, box, rois, d.pupils, constrain=False)
+            d.markers = self._markers.detect(image, box, rois, d.pupils, constrain=False,
+                                             roll=0.0 if turn is None else turn.roll)
             timings["markers"] = (time.perf_counter() - t2) * 1000.0
         else:
             for name, p in self.brows.detect(gray, rois, d.points, box).items():

@@ -48,8 +48,15 @@ class FaceFrame:
 
     @classmethod
     def from_box(cls, box: tuple[float, float, float, float], roll: float = 0.0) -> "FaceFrame":
+        """The frame a face box implies: the eye-line centre at the box's eye position, turned by
+        ``roll`` about the box centre (the box of a tilted head is its own, upright one)."""
         x, y, w, h = box
-        return cls(x + BOX_EYE_X * w, y + BOX_EYE_Y * h, math.cos(roll), math.sin(roll), BOX_IPD * w, False)
+        ax, ay = math.cos(roll), math.sin(roll)
+        # the eye position's offset from the box centre, in the face's (across, up) axes
+        du, dv = (BOX_EYE_X - 0.5) * w, (0.5 - BOX_EYE_Y) * h
+        ox = x + 0.5 * w + du * ax + dv * ay
+        oy = y + 0.5 * h + du * ay - dv * ax
+        return cls(ox, oy, ax, ay, BOX_IPD * w, False)
 
     def to_face(self, pts: np.ndarray) -> np.ndarray:
         """(N, 2) source pixels -> (N, 2) face coordinates (u, v)."""

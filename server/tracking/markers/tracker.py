@@ -84,19 +84,23 @@ class MarkerTracker:
     # ---- per frame ------------------------------------------------------------------------
     def detect(self, frame_bgr: np.ndarray, face_box: Box | None,
                rois: dict[str, tuple[int, int, int, int]] | None = None,
-               pupils: dict[str, PointObs] | None = None, constrain: bool = True) -> MarkerDetection:
+               pupils: dict[str, PointObs] | None = None, constrain: bool = True,
+               roll: float = 0.0) -> MarkerDetection:
         """Markers of one frame.  ``rois`` is accepted for the pipeline's convenience and unused:
         markers are searched in the enlarged face box, which contains every marker ROI.
         ``det.pupils`` replaces the given pupils (checked against the brow markers).  With
         ``constrain=False`` the pupil prior is left to the caller (``det.pupils`` = the given
-        pupils; ``pupil_prior.update(pupils, det.points)`` is then what ``detect`` would have done)."""
-        det = self._detect(frame_bgr, face_box, pupils, constrain)
+        pupils; ``pupil_prior.update(pupils, det.points)`` is then what ``detect`` would have done).
+        ``roll`` (radians, image axes) is the head's roll as the caller knows it (the pipeline's
+        upright frame of a tilted head): the pupils' line is checked against it, and without
+        usable pupils or brow markers the face frame is turned by it."""
+        det = self._detect(frame_bgr, face_box, pupils, constrain, roll)
         if not self._prior_ran:
             det.pupils = dict(pupils or {})
         return det
 
     def _detect(self, frame_bgr: np.ndarray, face_box: Box | None,
-                pupils: dict[str, PointObs] | None, constrain: bool = True) -> MarkerDetection:
+                pupils: dict[str, PointObs] | None, constrain: bool = True, roll: float = 0.0) -> MarkerDetection:
         self.frames += 1
         self._prior_ran = False
         if not _is_bgr(frame_bgr):
@@ -121,7 +125,7 @@ class MarkerTracker:
             self._last_xy = []
             self._last_named = {}
             return det
-        frame = self._face_frame(face_box, pupils)
+        frame = self._face_frame(face_box, pupils, roll)
         xy = np.array([(b.x, b.y) for b in blobs], dtype=np.float64)
         uv = frame.to_face(xy)
         assign = self._namer.assign(xy, uv, [b.role for b in blobs], frame)
@@ -196,27 +200,29 @@ class MarkerTracker:
             return None
         return x0, y0, x1 - x0, y1 - y0
 
-    def _face_frame(self, face_box: Box, pupils: dict[str, PointObs] | None) -> FaceFrame:
+    def _face_frame(self, face_box: Box, pupils: dict[str, PointObs] | None, roll: float = 0.0) -> FaceFrame:
         if pupils:
             pl, pr = pupils.get("pupil_l"), pupils.get("pupil_r")
             if pl is not None and pr is not None:
                 f = FaceFrame.from_pupils_xy((pl.x, pl.y), (pr.x, pr.y))
-                if f is not None and _plausible_eyes(f, face_box):
+                if f is not None and _plausible_eyes(f, face_box, roll):
                     return f
                 self.dropped["implausible_pupils"] += 1
-        return FaceFrame.from_box(face_box, self._brow_roll())
+        brow = self._brow_roll()
+        return FaceFrame.from_box(face_box, roll if brow is None else brow)
 
-    def _brow_roll(self) -> float:
-        """Eye-line roll from last frame's brows: the line between matching left/right points."""
+    def _brow_roll(self) -> float | None:
+        """Eye-line roll from last frame's brows: the line between matching left/right points
+        (None without such a pair, or beyond 45 degrees)."""
         angles = []
         for ln, rn in zip(BROW_L, BROW_R):
             a, b = self._last_brows.get(ln), self._last_brows.get(rn)
             if a is not None and b is not None and a[0] > b[0]:
                 angles.append(math.atan2(a[1] - b[1], a[0] - b[0]))
         if not angles:
-            return 0.0
+            return None
         roll = float(np.median(angles))
-        return roll if abs(roll) < math.radians(45) else 0.0
+        return roll if abs(roll) < math.radians(45) else None
 
     def _fill(self, det: MarkerDetection, blobs: list[Blob], assign: dict[str, int]) -> None:
         by_blob = {j: n for n, j in assign.items()}
@@ -282,14 +288,15 @@ def similarity_fit(src: np.ndarray, dst: np.ndarray) -> Similarity | None:
     return Similarity(scale, rot, fit.shift, rms)
 
 
-def _plausible_eyes(f: FaceFrame, box: Box) -> bool:
-    """Pupils that can be this face's: IPD 0.22-0.6 of the box width, roll < 40 degrees, the
-    eye-line centre near the box's expected eye position.  A pupil detector's miss (a brow or
-    a glasses rim taken for a pupil) must not rotate or shift the face frame."""
-    x, y, w, h = box
-    ex, ey = x + BOX_EYE_X * w, y + BOX_EYE_Y * h
-    return (0.22 * w <= f.ipd <= 0.6 * w and abs(f.roll) < math.radians(40)
-            and abs(f.ox - ex) < 0.2 * w and abs(f.oy - ey) < 0.2 * h)
+def _plausible_eyes(f: FaceFrame, box: Box, roll: float = 0.0) -> bool:
+    """Pupils that can be this face's: IPD 0.22-0.6 of the box width, their line within 40
+    degrees of the head's known ``roll``, the eye-line centre near the box's expected eye
+    position (turned by ``roll`` about the box centre).  A pupil detector's miss (a brow or a
+    glasses rim taken for a pupil) must not rotate or shift the face frame."""
+    box_frame = FaceFrame.from_box(box, roll)
+    d_roll = math.remainder(f.roll - roll, 2.0 * math.pi)
+    return (0.22 * box[2] <= f.ipd <= 0.6 * box[2] and abs(d_roll) < math.radians(40)
+            and abs(f.ox - box_frame.ox) < 0.2 * box[2] and abs(f.oy - box_frame.oy) < 0.2 * box[3])
 
 
 def _is_bgr(frame: object) -> bool:
