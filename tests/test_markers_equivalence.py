@@ -17,7 +17,7 @@ import pytest
 
 from server.sources.synthetic import SyntheticActor
 from server.tracking.markers import MarkerColor, MarkerProfile, MarkerTracker, load_profile
-from server.tracking.markers.blobs import BlobStats, _blob_from_contour, color_mask, find_blobs
+from server.tracking.markers.blobs import BlobStats, _blob_from_contour, _split_pairs, color_mask, find_blobs
 from server.tracking.markers.naming import MarkerNamer, _greedy_match, _role_allows
 from server.tracking.result import PointObs
 
@@ -38,10 +38,9 @@ def _ref_find_blobs(roi, offset, face_width, profile):
         combined = mask if combined is None else cv2.bitwise_or(combined, mask)
         contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
         stats.contours += len(contours)
-        for cnt in contours:
-            b = _blob_from_contour(cnt, d_min, d_max, profile, stats)
-            if b is not None:
-                blobs.append((b[0] + offset[0], b[1] + offset[1], b[2], color.role, color.name))
+        found = [b for b in (_blob_from_contour(cnt, d_min, d_max, profile, stats) for cnt in contours) if b is not None]
+        for x, y, d in _split_pairs(found, stats):
+            blobs.append((x + offset[0], y + offset[1], d, color.role, color.name))
     return blobs, combined, stats
 
 
@@ -88,8 +87,8 @@ def test_find_blobs_identical_to_whole_roi_reference(face_width: float) -> None:
             ref_blobs, ref_mask, ref_stats = _ref_find_blobs(roi, (x0, y0), face_width, profile)
             assert np.array_equal(mask, ref_mask)
             assert [(b.x, b.y, b.diameter, b.role, b.color) for b in blobs] == ref_blobs
-            assert (stats.contours, stats.too_small, stats.too_large, stats.bad_shape) == \
-                (ref_stats.contours, ref_stats.too_small, ref_stats.too_large, ref_stats.bad_shape)
+            assert (stats.contours, stats.too_small, stats.too_large, stats.bad_shape, stats.split) == \
+                (ref_stats.contours, ref_stats.too_small, ref_stats.too_large, ref_stats.bad_shape, ref_stats.split)
             compared += len(ref_blobs)
     assert compared > 50   # the scenes did contain accepted blobs
 

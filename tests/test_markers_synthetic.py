@@ -262,3 +262,56 @@ def test_box_frame_turns_about_the_box_centre() -> None:
     for f in (upright, turned):
         u, v = f.to_face(np.array([[200.0, 150.0]]))[0]
         assert u == pytest.approx(0.0, abs=1e-9) and v < 0
+
+
+def _sticker_scene(moves: dict[str, tuple[float, float]] | None = None, r: float = 4.5):
+    """A skin frame with a blue sticker at every template point (IPD 90 px, pupils level), some
+    moved (``moves``: name -> image position); returns the frame, the stickers and the pupils."""
+    import cv2
+
+    from server.tracking.markers.layout import DEFAULT_TEMPLATE
+
+    frame = np.full((400, 500, 3), (120, 150, 200), np.uint8)
+    cx, cy, ipd = 250.0, 200.0, 90.0
+    pos = {n: (cx + u * ipd, cy - v * ipd) for n, (u, v) in DEFAULT_TEMPLATE.items()}
+    pos.update(moves or {})
+    for x, y in pos.values():
+        cv2.circle(frame, (round(x * 16), round(y * 16)), round(r * 16), (205, 105, 22), -1, cv2.LINE_AA, 4)
+    pupils = {"pupil_l": PointObs(cx + 0.5 * ipd, cy), "pupil_r": PointObs(cx - 0.5 * ipd, cy)}
+    return frame, pos, pupils, (cx - 125.0, cy - 100.0, 250.0, 250.0)
+
+
+@pytest.mark.parametrize(("gap", "angle"), [(1.8, 45.0), (2.1, 20.0), (2.4, -35.0), (2.6, 90.0)])
+def test_two_touching_stickers_are_split_and_named(gap: float, angle: float) -> None:
+    """Two stickers brought together (a turned head foreshortens the far brow) are one blob of
+    twice a sticker's area: it is split in two across its long axis, both named, each centre
+    within half a pixel (before, the brows had five markers and the naming shifted across the
+    face).  ``gap``: the centres' distance in sticker radii (1.8: overlapping)."""
+    outer = (250.0 + 0.88 * 90.0, 200.0 - 0.23 * 90.0)
+    a = math.radians(angle)
+    mid = (outer[0] - gap * 4.5 * math.cos(a), outer[1] - gap * 4.5 * math.sin(a))
+    frame, pos, pupils, box = _sticker_scene({"brow_l_mid": mid})
+    tracker = MarkerTracker(load_profile("blue"))
+    det = tracker.detect(frame, box, None, pupils)
+    assert set(det.points) == set(pos), sorted(det.points)
+    for name, (x, y) in pos.items():
+        p = det.points[name]
+        assert math.hypot(p.x - x, p.y - y) < 0.5, (name, (p.x, p.y), (x, y))
+    assert tracker.frames == 1
+
+
+def test_single_stickers_are_not_split() -> None:
+    """A larger sticker (1.4x the area) or an oblique one (elongation 1.5) stays one marker."""
+    import cv2
+
+    from server.tracking.markers.blobs import BlobStats, find_blobs
+
+    frame, pos, _, _ = _sticker_scene()
+    big = pos["brow_r_mid"]
+    cv2.circle(frame, (round(big[0] * 16), round(big[1] * 16)), round(4.5 * math.sqrt(1.4) * 16), (205, 105, 22),
+               -1, cv2.LINE_AA, 4)
+    obl = pos["mouth_top"]
+    cv2.ellipse(frame, (round(obl[0]), round(obl[1])), (7, 5), 30.0, 0, 360, (205, 105, 22), -1, cv2.LINE_AA)
+    stats = BlobStats()
+    blobs, _ = find_blobs(frame, (0, 0), 250.0, load_profile("blue"), stats)
+    assert stats.split == 0 and len(blobs) == len(pos)

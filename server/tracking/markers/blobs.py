@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -29,12 +30,23 @@ class Blob:
 
 @dataclass(slots=True)
 class BlobStats:
-    """What the segmentation dropped, for diagnostics."""
+    """What the segmentation dropped (and split), for diagnostics."""
 
     contours: int = 0
     too_small: int = 0
     too_large: int = 0
     bad_shape: int = 0
+    split: int = 0
+
+
+#: two stickers that touch (close on the face, or brought together by a turned head, where the
+#: far brow is foreshortened) are one blob of twice a sticker's area, elongated like two
+#: discs side by side (2 when just touching): a blob of at least SPLIT_AREA times the colour's
+#: median blob area and SPLIT_ELONG elongation is taken for two, at the centroids of its halves
+#: either side of its minor axis.  Single stickers measure 0.8-1.5 times the median
+#: area and at most 1.25 elongation on the unseen-face marker set (docs/unseen.md), touching
+#: pairs 2.0-2.8 and 2.2-2.35; a colour needs SPLIT_MIN blobs for a median
+SPLIT_AREA, SPLIT_ELONG, SPLIT_MIN = 1.7, 1.6, 3
 
 
 #: seed of OpenCV's RNG for :func:`cv2.fitEllipse` (reproducible degenerate fits)
@@ -90,18 +102,65 @@ def find_blobs(roi_bgr: np.ndarray, offset: tuple[int, int], face_width: float, 
             contours = ()
         combined = mask if combined is None else cv2.bitwise_or(combined, mask)
         stats.contours += len(contours)
-        for cnt in contours:
-            blob = _blob_from_contour(cnt, d_min, d_max, profile, stats)
-            if blob is not None:
-                bx, by, d = blob
-                blobs.append(Blob(bx + ox, by + oy, d, color.role, color.name))
+        found = [b for b in (_blob_from_contour(cnt, d_min, d_max, profile, stats) for cnt in contours) if b is not None]
+        for bx, by, d in _split_pairs(found, stats):
+            blobs.append(Blob(bx + ox, by + oy, d, color.role, color.name))
     if combined is None:  # pragma: no cover - profiles have >= 1 colour
         combined = np.zeros(roi_bgr.shape[:2], np.uint8)
     return blobs, combined
 
 
+class _Fit(NamedTuple):
+    """A contour that can be a sticker: centre, equivalent-area diameter, its fitted ellipse's
+    elongation and major-axis angle (radians; 1 and 0 for a contour too short to fit), and the
+    contour itself."""
+
+    x: float
+    y: float
+    d: float
+    elong: float
+    angle: float
+    contour: np.ndarray
+
+
+def _split_pairs(found: list[_Fit], stats: BlobStats) -> list[tuple[float, float, float]]:
+    """``(x, y, diameter)`` of one colour's blobs, a blob of two touching stickers split in two
+    (SPLIT_AREA, SPLIT_ELONG)."""
+    if len(found) < SPLIT_MIN:
+        return [(b.x, b.y, b.d) for b in found]
+    d_med = float(np.median([b.d for b in found]))
+    out: list[tuple[float, float, float]] = []
+    for b in found:
+        if b.d * b.d >= SPLIT_AREA * d_med * d_med and b.elong >= SPLIT_ELONG:
+            halves = _halves(b)
+            if halves is not None:
+                out += [(x, y, d_med) for x, y in halves]
+                stats.split += 1
+                continue
+        out.append((b.x, b.y, b.d))
+    return out
+
+
+def _halves(b: _Fit) -> list[tuple[float, float]] | None:
+    """Centroids of the blob's two halves either side of the line through its centre across
+    its major axis: for two equal touching discs, their centres."""
+    x0, y0, w, h = cv2.boundingRect(b.contour)
+    fill = np.zeros((h, w), np.uint8)
+    cv2.drawContours(fill, [b.contour], -1, 1, -1, offset=(-x0, -y0))
+    ys, xs = np.nonzero(fill)
+    px, py = xs + float(x0), ys + float(y0)
+    along = (px - b.x) * math.cos(b.angle) + (py - b.y) * math.sin(b.angle)
+    out = []
+    for side in (along < 0.0, along >= 0.0):
+        if not side.any():
+            return None
+        out.append((float(px[side].mean()), float(py[side].mean())))
+    return out
+
+
 def _blob_from_contour(cnt: np.ndarray, d_min: float, d_max: float, profile: MarkerProfile,
-                       stats: BlobStats) -> tuple[float, float, float] | None:
+                       stats: BlobStats) -> _Fit | None:
+    """The centre, size and shape of a contour that can be a sticker, else None (counted)."""
     n = len(cnt)
     # pixel area: polygon area of the boundary centres + half the perimeter (pixel half-widths)
     area = cv2.contourArea(cnt) + 0.5 * cv2.arcLength(cnt, True) + 1.0
@@ -116,7 +175,7 @@ def _blob_from_contour(cnt: np.ndarray, d_min: float, d_max: float, profile: Mar
         # OpenCV jitters a degenerate (e.g. collinear) contour with its global RNG before
         # fitting: a fixed seed keeps the result reproducible run to run
         cv2.setRNGSeed(FIT_SEED)
-        (cx, cy), (a, b), _ = cv2.fitEllipse(cnt)
+        (cx, cy), (a, b), ang = cv2.fitEllipse(cnt)
         major, minor = max(a, b), min(a, b)
         if minor <= 0.0 or major / minor > profile.max_elongation:
             stats.bad_shape += 1
@@ -126,9 +185,10 @@ def _blob_from_contour(cnt: np.ndarray, d_min: float, d_max: float, profile: Mar
         if area / ell_area < profile.min_fill:
             stats.bad_shape += 1
             return None
-        return float(cx), float(cy), d
+        # (OpenCV's angle is the first axis'; the major one is the other when b > a)
+        return _Fit(float(cx), float(cy), d, major / minor, math.radians(ang if a >= b else ang + 90.0), cnt)
     m = cv2.moments(cnt)
     if m["m00"] > 1e-6:
-        return m["m10"] / m["m00"], m["m01"] / m["m00"], d
+        return _Fit(m["m10"] / m["m00"], m["m01"] / m["m00"], d, 1.0, 0.0, cnt)
     pts = cnt.reshape(-1, 2).astype(np.float64)
-    return float(pts[:, 0].mean()), float(pts[:, 1].mean()), d
+    return _Fit(float(pts[:, 0].mean()), float(pts[:, 1].mean()), d, 1.0, 0.0, cnt)
