@@ -81,3 +81,47 @@ def test_a_dark_glasses_rim_below_the_iris_does_not_make_the_iris_a_brow(below_i
         assert p is not None
         assert np.hypot(p[0] - truth[side][0], p[1] - truth[side][1]) < 0.08 * ipd, (side, p, truth[side])
         assert out[side].conf > 0.5
+
+
+def _eyes_with_stickers(dx: float, dy: float, value: int):  # type: ignore[no-untyped-def]
+    """Drawn eyes (brow line, sclera, iris) with a dark sticker on each eye's low brow, ``dx``,
+    ``dy`` IPD from the iris (image axes); returns the image, ROIs, box, truth and stickers."""
+    import cv2
+
+    from server.tracking.rois import select_rois
+
+    box = (100.0, 100.0, 240.0, 240.0)
+    rois = select_rois(box, 440, 440)
+    truth, img = {}, np.full((440, 440), 170, np.uint8)
+    for side in ("r", "l"):
+        x0, y0, rw, rh = rois[f"eye_{side}"]
+        truth[side] = (x0 + 0.5 * rw, y0 + 0.68 * rh)
+    ipd = truth["l"][0] - truth["r"][0]
+    stickers = []
+    for side, (px, py) in truth.items():
+        x0, y0, rw, rh = rois[f"eye_{side}"]
+        cv2.line(img, (x0 + 10, y0 + int(0.3 * rh)), (x0 + rw - 10, y0 + int(0.3 * rh)), 110, 5)  # brow
+        cv2.ellipse(img, (int(px), int(py)), (30, 11), 0, 0, 360, 225, -1)                       # sclera
+        cv2.circle(img, (int(px), int(py)), int(0.11 * rw), 70, -1)                              # iris
+        sx, sy, r = px + dx * ipd, py + dy * ipd, 0.048 * ipd
+        cv2.circle(img, (int(round(sx)), int(round(sy))), int(round(r)), value, -1, cv2.LINE_AA)   # sticker
+        stickers.append((sx, sy, 2.0 * r))
+    return cv2.GaussianBlur(img, (0, 0), 0.8), rois, box, truth, ipd, stickers
+
+
+@pytest.mark.parametrize(("dx", "dy", "value"), [(0.25, -0.15, 30), (-0.2, -0.12, 30)])
+def test_a_brow_sticker_near_the_eye_is_avoided(dx: float, dy: float, value: int) -> None:
+    """Marker mode: a sticker on a low brow is a dark disc darker than the iris, near it (a
+    pale face: the painted-sticker unseen faces, docs/unseen.md).  Without ``avoid`` the
+    detector takes it for the pupil on at least one eye; with the stickers as ``avoid`` discs
+    both pupils are on their iris."""
+    img, rois, box, truth, ipd, stickers = _eyes_with_stickers(dx, dy, value)
+    errs = {}
+    for avoid in (None, stickers):
+        det = PupilDetector()
+        for _ in range(5):
+            out = det.detect_pair(img, rois, box, avoid)
+        errs[avoid is None] = [float(np.hypot(out[s].pupil[0] - truth[s][0], out[s].pupil[1] - truth[s][1])) / ipd
+                               for s in ("r", "l")]
+    assert max(errs[True]) > 0.15      # the sticker won on an eye
+    assert max(errs[False]) < 0.02     # avoided: both on the iris

@@ -78,6 +78,18 @@ class _MarkerSeam:
     def reset(self) -> None:
         self.tracker.reset()
 
+    def stickers(self, turn: Turn | None) -> list[tuple[float, float, float]]:
+        """Last frame's brow-sticker discs ``(x, y, radius)`` for the pupil detector to keep off
+        (a sticker's diameter as the radius: a pupil is never that near a brow sticker), in the
+        detection frame (``turn``: a tilted head's upright frame)."""
+        out = []
+        for x, y, d in self.tracker.last_stickers:
+            if turn is not None:
+                m = turn.m
+                x, y = m[0, 0] * x + m[0, 1] * y + m[0, 2], m[1, 0] * x + m[1, 1] * y + m[1, 2]
+            out.append((float(x), float(y), float(d)))
+        return out
+
     def face_support(self, frame: np.ndarray) -> Any:
         """For FaceTracker.update: the markers' rigid motion carries the box over Haar misses."""
         return lambda predicted: self.tracker.follow(frame, predicted)
@@ -319,7 +331,8 @@ class Tracker:
         t1 = time.perf_counter()
         # both eyes at once: the two-eye check (IPD, pupil line) rejects a wild single eye
         pupils = d.pupils if markers_on else d.points
-        for side, eye in self.pupils.detect_pair(gray, rois, box).items():
+        avoid = self._markers.stickers(turn) if markers_on else None
+        for side, eye in self.pupils.detect_pair(gray, rois, box, avoid).items():
             if eye.pupil is not None:
                 # marker mode: the prior checks the pupils against the brow markers (holding the
                 # eyes the detector does not vouch for cost its brow and mouth_wide)

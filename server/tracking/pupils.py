@@ -102,6 +102,8 @@ WILD_CONF = 0.2
 #: blob (with the lid shadow or a glasses rim) touches it (BORDER_IRIS handles the sides)
 HAIR_UP = 1.5
 HAIR_FACTOR = 0.05
+#: a candidate inside an ``avoid`` disc (marker mode: a brow sticker) is rated this much lower
+AVOID_FACTOR = 0.05
 #: closed eye: the rating below this fraction of the eye's typical rating lowers the confidence
 OPEN_FRAC = 0.5
 TYP_ALPHA = 0.05
@@ -451,7 +453,8 @@ class PupilDetector:
 
     # -- both eyes -------------------------------------------------------------------------------
     def detect_pair(self, gray: np.ndarray, rois: dict[str, Rect],
-                    box: tuple[float, float, float, float]) -> dict[str, EyeObs]:
+                    box: tuple[float, float, float, float],
+                    avoid: list[tuple[float, float, float]] | None = None) -> dict[str, EyeObs]:
         """Pupils of ``eye_r`` (image left) and ``eye_l`` (image right) from their ROIs.
 
         Each eye gives its best few candidates; the pair that is best rated *and*
@@ -460,9 +463,13 @@ class PupilDetector:
         slowly between frames; it also keeps the two pupils vertically consistent).  An eye
         whose best consistent candidate is still off (or much weaker than usual: a closed
         eye) gets a lowered confidence, so the post-processor's fixation holds it.
+
+        ``avoid``: ``(x, y, radius)`` discs of ``gray`` that are no pupil (marker mode: the
+        stickers on the brows, which are dark blobs on a pale face, and a low brow brings them
+        into the eye's region); a candidate within one is rated AVOID_FACTOR as high.
         """
         self.pair_roll = None
-        cands = {side: self._candidates(gray, rois[f"eye_{side}"], side == "r") for side in ("r", "l")}
+        cands = {side: self._candidates(gray, rois[f"eye_{side}"], side == "r", avoid) for side in ("r", "l")}
         out: dict[str, EyeObs] = {"r": EyeObs(None, 0.0), "l": EyeObs(None, 0.0)}
         cr, cl = cands["r"], cands["l"]
         bw = float(box[2])
@@ -588,7 +595,8 @@ class PupilDetector:
             r = self._ring_cache[key] = (rad, order, starts, int(srt[-1]) + 1)
         return r
 
-    def _candidates(self, gray: np.ndarray, roi: Rect, inner_right: bool) -> _Cands | None:
+    def _candidates(self, gray: np.ndarray, roi: Rect, inner_right: bool,
+                    avoid: list[tuple[float, float, float]] | None = None) -> _Cands | None:
         x0, y0, rw, rh = roi
         if rw < 8 or rh < 8:
             return None
@@ -655,6 +663,19 @@ class PupilDetector:
         if g is None:
             return None
         fmap = self._factors(dark, blurred, above, med, ri, w, h)
+        if avoid:
+            r_top = int(EYE_TOP_FRAC * h) - 2  # fmap is 0 above (a brow sticker mostly is)
+            for ax, ay, ar in avoid:
+                # source -> work pixel centres; only the disc's bounding square, where it
+                # reaches the part of the ROI that the candidates can be in
+                wx, wy, wr = (ax - x0 + 0.5) * s - 0.5, (ay - y0 + 0.5) * s - 0.5, ar * s
+                bx0, bx1 = max(0, int(math.floor(wx - wr))), min(w, int(math.ceil(wx + wr)) + 1)
+                by0, by1 = max(r_top, 0, int(math.floor(wy - wr))), min(h, int(math.ceil(wy + wr)) + 1)
+                if bx1 <= bx0 or by1 <= by0:
+                    continue
+                sub = fmap[by0:by1, bx0:bx1]
+                near = (xx[by0:by1, bx0:bx1] - wx) ** 2 + (yy[by0:by1, bx0:bx1] - wy) ** 2 <= wr * wr
+                sub[near] *= AVOID_FACTOR
         score = self._rate(g, cxs.astype(np.float32), cys.astype(np.float32), fmap, prev, w, cxs, cys)
         # the best few, an iris diameter apart (non-maximum suppression)
         picks: list[int] = []

@@ -65,6 +65,9 @@ class MarkerTracker:
         self._namer = MarkerNamer(self.layout)
         self._last_brows: dict[str, tuple[float, float]] = {}
         self._last_xy: list[tuple[float, float]] = []
+        #: last frame's blobs that can be brow stickers, (x, y, diameter) in image pixels: the
+        #: pupil detector keeps off them (``PupilDetector.detect_pair``'s ``avoid``)
+        self.last_stickers: list[tuple[float, float, float]] = []
         self.pupil_prior = PupilPrior()
         self._last_named: dict[str, tuple[float, float]] = {}
         self._last_box: Box | None = None
@@ -77,6 +80,7 @@ class MarkerTracker:
         self._namer.reset()
         self._last_brows = {}
         self._last_xy = []
+        self.last_stickers = []
         self._last_named = {}
         self._last_box = None
         self.pupil_prior.reset()
@@ -111,6 +115,7 @@ class MarkerTracker:
             if face_box is not None:
                 self.dropped["bad_face_box"] += 1
             self._last_xy = []
+            self.last_stickers = []
             self._last_named = {}
             return MarkerDetection()
         x0, y0, w, h = roi
@@ -123,6 +128,7 @@ class MarkerTracker:
         self._last_box = tuple(float(v) for v in face_box)  # type: ignore[assignment]
         if not blobs:
             self._last_xy = []
+            self.last_stickers = []
             self._last_named = {}
             return det
         frame = self._face_frame(face_box, pupils, roll)
@@ -134,6 +140,7 @@ class MarkerTracker:
             det.pupils = self.pupil_prior.update(pupils, det.points)
             self._prior_ran = True
         self._last_brows = {n: (p.x, p.y) for n, p in det.points.items() if n.startswith("brow_")}
+        self.last_stickers = [(b.x, b.y, b.diameter) for b in blobs if b.role != "mouth"]
         self._last_xy = [(p.x, p.y) for p in det.points.values()]
         self._last_named = {n: (p.x, p.y) for n, p in det.points.items()}
         return det
