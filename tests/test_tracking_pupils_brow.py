@@ -50,10 +50,9 @@ def test_closed_eye_under_a_low_brow_gives_no_confident_brow_pupil(roll: float, 
     assert seen > 0   # the lid line itself is still reported (it is where the pupil is)
 
 
-@pytest.mark.parametrize("below_ipd", [0.2, 0.25])
-def test_a_dark_glasses_rim_below_the_iris_does_not_make_the_iris_a_brow(below_ipd: float) -> None:
-    """A thick rim darker than the iris ~0.2 IPD below it (glasses): the iris has the sclera
-    beside it, so it is no brow (band) and keeps its rating; the rim is not the pupil."""
+def _drawn_eyes(brow: int, iris: int):  # type: ignore[no-untyped-def]
+    """Two drawn eyes in their ROIs (a brow line, the sclera, the iris) on a plain face, not
+    yet blurred; returns the image, the ROIs, the box, the irises' centres and the IPD."""
     import cv2
 
     from server.tracking.rois import select_rois
@@ -64,12 +63,21 @@ def test_a_dark_glasses_rim_below_the_iris_does_not_make_the_iris_a_brow(below_i
     for side in ("r", "l"):
         x0, y0, rw, rh = rois[f"eye_{side}"]
         truth[side] = (x0 + 0.5 * rw, y0 + 0.68 * rh)
-    ipd = truth["l"][0] - truth["r"][0]
-    for side, (px, py) in truth.items():
-        x0, y0, rw, rh = rois[f"eye_{side}"]
-        cv2.line(img, (x0 + 10, y0 + int(0.3 * rh)), (x0 + rw - 10, y0 + int(0.3 * rh)), 90, 5)  # brow
-        cv2.ellipse(img, (int(px), int(py)), (30, 11), 0, 0, 360, 225, -1)                     # sclera
-        cv2.circle(img, (int(px), int(py)), int(0.11 * rw), 55, -1)                            # iris
+        px, py = truth[side]
+        cv2.line(img, (x0 + 10, y0 + int(0.3 * rh)), (x0 + rw - 10, y0 + int(0.3 * rh)), brow, 5)
+        cv2.ellipse(img, (int(px), int(py)), (30, 11), 0, 0, 360, 225, -1)
+        cv2.circle(img, (int(px), int(py)), int(0.11 * rw), iris, -1)
+    return img, rois, box, truth, truth["l"][0] - truth["r"][0]
+
+
+@pytest.mark.parametrize("below_ipd", [0.2, 0.25])
+def test_a_dark_glasses_rim_below_the_iris_does_not_make_the_iris_a_brow(below_ipd: float) -> None:
+    """A thick rim darker than the iris ~0.2 IPD below it (glasses): the iris has the sclera
+    beside it, so it is no brow (band) and keeps its rating; the rim is not the pupil."""
+    import cv2
+
+    img, rois, box, truth, ipd = _drawn_eyes(brow=90, iris=55)
+    for px, py in truth.values():
         y = int(py + below_ipd * ipd)
         cv2.ellipse(img, (int(px), y - 30), (45, 30), 0, 20, 160, 30, 4)                       # rim
     img = cv2.GaussianBlur(img, (0, 0), 0.8)
@@ -84,27 +92,15 @@ def test_a_dark_glasses_rim_below_the_iris_does_not_make_the_iris_a_brow(below_i
 
 
 def _eyes_with_stickers(dx: float, dy: float, value: int):  # type: ignore[no-untyped-def]
-    """Drawn eyes (brow line, sclera, iris) with a dark sticker on each eye's low brow, ``dx``,
-    ``dy`` IPD from the iris (image axes); returns the image, ROIs, box, truth and stickers."""
+    """:func:`_drawn_eyes` with a dark sticker on each eye's low brow, ``dx``, ``dy`` IPD from
+    the iris (image axes); returns the blurred image, ROIs, box, truth, IPD and the stickers."""
     import cv2
 
-    from server.tracking.rois import select_rois
-
-    box = (100.0, 100.0, 240.0, 240.0)
-    rois = select_rois(box, 440, 440)
-    truth, img = {}, np.full((440, 440), 170, np.uint8)
-    for side in ("r", "l"):
-        x0, y0, rw, rh = rois[f"eye_{side}"]
-        truth[side] = (x0 + 0.5 * rw, y0 + 0.68 * rh)
-    ipd = truth["l"][0] - truth["r"][0]
+    img, rois, box, truth, ipd = _drawn_eyes(brow=110, iris=70)
     stickers = []
-    for side, (px, py) in truth.items():
-        x0, y0, rw, rh = rois[f"eye_{side}"]
-        cv2.line(img, (x0 + 10, y0 + int(0.3 * rh)), (x0 + rw - 10, y0 + int(0.3 * rh)), 110, 5)  # brow
-        cv2.ellipse(img, (int(px), int(py)), (30, 11), 0, 0, 360, 225, -1)                       # sclera
-        cv2.circle(img, (int(px), int(py)), int(0.11 * rw), 70, -1)                              # iris
+    for px, py in truth.values():
         sx, sy, r = px + dx * ipd, py + dy * ipd, 0.048 * ipd
-        cv2.circle(img, (int(round(sx)), int(round(sy))), int(round(r)), value, -1, cv2.LINE_AA)   # sticker
+        cv2.circle(img, (int(round(sx)), int(round(sy))), int(round(r)), value, -1, cv2.LINE_AA)
         stickers.append((sx, sy, 2.0 * r))
     return cv2.GaussianBlur(img, (0, 0), 0.8), rois, box, truth, ipd, stickers
 
