@@ -596,12 +596,19 @@ class TestMarkerMode:
         assert page.is_visible("#mask")
         mask = self._mask(page, None)
         assert mask["on"] >= 30 and mask["in_mouth"] > 0.3 * mask["on"], mask
-        near = page.evaluate("""(t) => { const m = document.getElementById('mask');
-            const d = m.getContext('2d').getImageData(0, 0, m.width, m.height).data;
-            const x = Math.round(t.x * m.width / t.fw), y = Math.round(t.y * m.height / t.fh); let n = 0;
-            for (let dy = -1; dy <= 1; dy++) for (let dx = -1; dx <= 1; dx++) n += d[((y + dy) * m.width + x + dx) * 4] === 255;
-            return n; }""", target)
-        assert near >= 5, near
+        # ... exactly where the clicked 5x5 patch (the pixels the colour was read from) is in the
+        # sampled range.  (Not "most of the patch": the preview's overlay, a marker's number or
+        # the mouth line, can cross the patch; the median colour is in range all the same.)
+        patch = page.evaluate("""(t) => { const m = document.getElementById('mask');
+            const x = Math.round(t.x * m.width / t.fw), y = Math.round(t.y * m.height / t.fh);
+            const d = m.getContext('2d').getImageData(x - 2, y - 2, 5, 5).data, out = [];
+            for (let i = 0; i < 25; i++) out.push(d[4 * i] === 255);
+            return out; }""", target)
+        ph = hsv[:, 0]
+        in_hue = (ph >= lo[0]) & (ph <= hi[0]) if lo[0] <= hi[0] else (ph >= lo[0]) | (ph <= hi[0])
+        in_range = in_hue & (hsv[:, 1] >= lo[1]) & (hsv[:, 1] <= hi[1]) & (hsv[:, 2] >= lo[2]) & (hsv[:, 2] <= hi[2])
+        agree = int(np.sum(np.array(patch) == in_range))
+        assert in_range.sum() >= 5 and agree >= 23, (agree, patch, in_range.tolist())
 
     @staticmethod
     def _mask(page: Any, after: int | None) -> Any:
