@@ -15,10 +15,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _scoring import load_scorer
 
 ROOT = Path(__file__).resolve().parent.parent
 SCRIPT = ROOT / "bench" / "make_unseen.py"
-sys.path.insert(0, str(ROOT.parent / "shared" / "eval"))
 
 
 def _module():  # type: ignore[no-untyped-def]
@@ -94,8 +94,10 @@ def test_reference_frames_have_the_shared_format_and_mapping() -> None:
     json.dumps(fr)  # plain JSON types
 
 
-def test_the_mapping_names_every_eval_point() -> None:
-    common = pytest.importorskip("common", reason="../shared/eval is absent (the shared data folder)")
+def test_the_mapping_names_every_eval_point(shared_eval: Path) -> None:
+    load_scorer(shared_eval)  # puts ../shared/eval on the path
+    import common  # type: ignore[import-not-found]
+
     assert set(_module().LANDMARKS) == set(common.POINT_NAMES)
 
 

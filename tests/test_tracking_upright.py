@@ -316,3 +316,15 @@ def test_the_mouth_gets_the_images_black_level_not_the_canvas(actor: SyntheticAc
     assert tracker.roll.upright
     expected = black_level((actor.render_params({"head_roll": 25.0}, 19)[0] // 2 + 64).astype(np.uint8))
     assert expected >= 64 and seen[-1] == expected
+
+
+def test_turn_maps_points_both_ways() -> None:
+    from server.tracking.upright import Turn, face_centre
+
+    box = (100.0, 80.0, 200.0, 200.0)
+    turn = Turn.about(box, math.radians(33.0))
+    for x, y in [(0.0, 0.0), (150.0, 260.0), (412.5, 37.25)]:
+        assert turn.to_image(*turn.to_upright(x, y)) == pytest.approx((x, y), abs=1e-9)
+    # the face centre is the turn's fixed point; another point turns about it
+    assert turn.to_upright(*face_centre(box)) == pytest.approx(face_centre(box), abs=1e-9)
+    assert turn.to_upright(0.0, 0.0) != pytest.approx((0.0, 0.0), abs=1.0)

@@ -82,13 +82,9 @@ class _MarkerSeam:
         """Last frame's brow-sticker discs ``(x, y, radius)`` for the pupil detector to keep off
         (a sticker's diameter as the radius: a pupil is never that near a brow sticker), in the
         detection frame (``turn``: a tilted head's upright frame)."""
-        out = []
-        for x, y, d in self.tracker.last_stickers:
-            if turn is not None:
-                m = turn.m
-                x, y = m[0, 0] * x + m[0, 1] * y + m[0, 2], m[1, 0] * x + m[1, 1] * y + m[1, 2]
-            out.append((float(x), float(y), float(d)))
-        return out
+        if turn is None:
+            return list(self.tracker.last_stickers)
+        return [(*turn.to_upright(x, y), d) for x, y, d in self.tracker.last_stickers]
 
     def face_support(self, frame: np.ndarray) -> Any:
         """For FaceTracker.update: the markers' rigid motion carries the box over Haar misses."""

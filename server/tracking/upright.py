@@ -139,6 +139,11 @@ class Turn:
         a = self.inv
         return (float(a[0, 0] * x + a[0, 1] * y + a[0, 2]), float(a[1, 0] * x + a[1, 1] * y + a[1, 2]))
 
+    def to_upright(self, x: float, y: float) -> tuple[float, float]:
+        """An image point in the upright frame (the inverse of :meth:`to_image`)."""
+        a = self.m
+        return (float(a[0, 0] * x + a[0, 1] * y + a[0, 2]), float(a[1, 0] * x + a[1, 1] * y + a[1, 2]))
+
     def point_to_image(self, p: PointObs) -> PointObs:
         x, y = self.to_image(p.x, p.y)
         return PointObs(x, y, p.conf, p.valid)

@@ -126,8 +126,8 @@ class _Fit(NamedTuple):
 def _split_pairs(found: list[_Fit], stats: BlobStats) -> list[tuple[float, float, float]]:
     """``(x, y, diameter)`` of one colour's blobs, a blob of two touching stickers split in two
     (SPLIT_AREA, SPLIT_ELONG)."""
-    if len(found) < SPLIT_MIN:
-        return [(b.x, b.y, b.d) for b in found]
+    if len(found) < SPLIT_MIN or all(b.elong < SPLIT_ELONG for b in found):
+        return [(b.x, b.y, b.d) for b in found]  # (no candidate: no median needed, every frame's case)
     d_med = float(np.median([b.d for b in found]))
     out: list[tuple[float, float, float]] = []
     for b in found:
