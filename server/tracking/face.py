@@ -33,6 +33,7 @@ import cv2
 import numpy as np
 
 from .config import FaceConfig
+from .image_kernels import area_cells
 
 log = logging.getLogger(__name__)
 
@@ -122,27 +123,8 @@ def area_resize(img: np.ndarray, s: float) -> np.ndarray:
     if (h * w <= _AREA_CV2_MAX_PX or img.ndim != 2 or s >= 1.0 or dw < 1 or dh < 1
             or abs(inv - round(inv)) < 1e-9):  # OpenCV's integer-factor path is fast (and rounds up)
         return cv2.resize(img, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
-    integ = _integral(img)  # int32, (h + 1, w + 1), valid until the next call in this thread
-    ux = np.arange(dw + 1) * inv
-    np.minimum(ux, w, out=ux)
-    uy = np.arange(dh + 1) * inv
-    np.minimum(uy, h, out=uy)
-    ix = ux.astype(np.intp)
-    np.minimum(ix, w - 1, out=ix)
-    iy = uy.astype(np.intp)
-    np.minimum(iy, h - 1, out=iy)
-    ax = ux - ix
-    ay = (uy - iy)[:, None]
-    r0, r1 = integ[iy], integ[iy + 1]
-    ix1 = ix + 1
-    top = r0[:, ix]
-    top = top + (r0[:, ix1] - top) * ax
-    bot = r1[:, ix]
-    bot = bot + (r1[:, ix1] - bot) * ax
-    corner = top + (bot - top) * ay
-    cell = corner[1:, 1:] - corner[:-1, 1:] - corner[1:, :-1] + corner[:-1, :-1]
-    cell /= np.diff(uy)[:, None] * np.diff(ux)
-    return np.rint(cell).astype(np.uint8)
+    # the cell means from bilinear samples of the integral at the cell corners (compiled)
+    return area_cells(_integral(img), h, w, dh, dw, inv)  # (the integral is valid until the next call)
 
 
 def _thumbnail(gray: np.ndarray) -> np.ndarray:

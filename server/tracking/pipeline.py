@@ -26,6 +26,7 @@ from .config import TrackerConfig
 from .eyes import EyeCornerModel
 from .face import FaceTracker
 from .frames import black_level, frame_problem
+from .jit import warm_up
 from .lids import EyelidDetector
 from .mouth import MouthDetector
 from .pupils import PupilDetector
@@ -128,6 +129,7 @@ class Tracker:
 
     def __init__(self, config: TrackerConfig | None = None) -> None:
         self.config = config or TrackerConfig()
+        warm_up()  # the compiled kernels (once per process: loaded from numba's cache, or compiled)
         self.face = FaceTracker(self.config.face)
         self.pupils = PupilDetector(self.config.pupils)
         self.corners = EyeCornerModel()

@@ -52,6 +52,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from . import pupil_kernels as K
 from .config import PupilConfig
 from .rois import Rect
 
@@ -185,6 +186,8 @@ class _Cands:
 
 
 _K3 = np.ones((3, 3), np.uint8)
+#: the hair-label map when no pixel can fail the hair test (:func:`_hair_labels` gave None)
+_NO_LABELS = np.zeros((1, 1), np.uint16)
 #: the 5x5 refinement window around a lattice maximum
 _OY, _OX = (a.ravel() for a in np.mgrid[-2:3, -2:3])
 
@@ -223,21 +226,9 @@ def gauss_u8(img: np.ndarray, sigma: float) -> np.ndarray:
     return cv2.GaussianBlur(img, (0, 0), sigma) if k is None else _sep_u8(img, k)
 
 
-def _objective(gxs: np.ndarray, gys: np.ndarray, ux: np.ndarray, uy: np.ndarray,
-               cxs: np.ndarray, cys: np.ndarray) -> np.ndarray:
-    """Timm & Barth objective at centres (cxs, cys) for unit gradients (ux, uy) at (gxs, gys):
-    mean of max(0, d . g)^2 with d the unit displacement centre -> gradient pixel."""
-    dx = gxs[None, :] - cxs[:, None]
-    dy = gys[None, :] - cys[:, None]
-    dot = dx * ux[None, :] + dy * uy[None, :]
-    np.maximum(dot, 0.0, out=dot)
-    np.multiply(dx, dx, out=dx)
-    np.multiply(dy, dy, out=dy)
-    dx += dy
-    dx += 1e-6
-    np.multiply(dot, dot, out=dot)
-    np.divide(dot, dx, out=dot)
-    return dot.sum(axis=1) / dot.shape[1]
+#: Timm & Barth objective at centres (cxs, cys) for unit gradients (ux, uy) at (gxs, gys): mean of
+#: max(0, d . g)^2 with d the unit displacement centre -> gradient pixel (float32 arrays; compiled)
+_objective = K.objective
 
 
 def _gradients(img: np.ndarray, region: np.ndarray, sigma: float, max_grad: int
@@ -248,23 +239,19 @@ def _gradients(img: np.ndarray, region: np.ndarray, sigma: float, max_grad: int
     gy = cv2.Sobel(sm, cv2.CV_32F, 0, 1, ksize=3)
     # not cv2.magnitude: its SIMD body and scalar tail round differently, so its result
     # depended on the buffers' memory alignment (run-to-run differences up to ~0.02 px)
-    mag = gx * gx
-    mag += gy * gy
-    np.sqrt(mag, out=mag)
+    mag = K.magnitude(gx, gy)
     grow8 = cv2.dilate(region.view(np.uint8), _K3)
     if cv2.countNonZero(grow8) < 8:
         return None
     mean, std = cv2.meanStdDev(mag, mask=grow8)
     thr = float(mean[0, 0] + 0.3 * std[0, 0])
-    gys, gxs = np.nonzero((grow8 > 0) & (mag > thr))
+    gxs, gys, ux, uy, gm = K.strong_gradients(gx, gy, mag, grow8, thr)
     if gxs.size < 4:
         return None
-    gm = mag[gys, gxs]
     if gxs.size > max_grad:
         keep = np.argpartition(gm, -max_grad)[-max_grad:]
-        gys, gxs, gm = gys[keep], gxs[keep], gm[keep]
-    ux, uy = gx[gys, gxs] / gm, gy[gys, gxs] / gm
-    return gxs.astype(np.float32), gys.astype(np.float32), ux, uy
+        gxs, gys, ux, uy = gxs[keep], gys[keep], ux[keep], uy[keep]
+    return gxs, gys, ux, uy
 
 
 def timm_barth(img: np.ndarray, region: np.ndarray, sigma: float, darkf: np.ndarray,
@@ -322,29 +309,20 @@ def refine_pupil(gray: np.ndarray, roi: Rect, xy: tuple[float, float]) -> tuple[
     # above the threshold, not only the strongest few: the strongest are the lash line's and a
     # glint's, the iris rim's weaker ones then decide less): the blur and the Sobel in one
     # separable filter per axis
-    gx = cv2.sepFilter2D(crop, cv2.CV_32F, rf.k_diff, rf.k_smooth).ravel()[rf.disc]
-    gy = cv2.sepFilter2D(crop, cv2.CV_32F, rf.k_smooth, rf.k_diff).ravel()[rf.disc]
-    mag = gx * gx
-    mag += gy * gy
-    np.sqrt(mag, out=mag)
-    mean, std = cv2.meanStdDev(mag)
-    thr = float(mean[0, 0] + 0.3 * std[0, 0])
-    sel = np.flatnonzero(mag > thr)
-    if sel.size < 4:
-        return xy
-    gm = mag[sel]
+    gx = cv2.sepFilter2D(crop, cv2.CV_32F, rf.k_diff, rf.k_smooth)
+    gy = cv2.sepFilter2D(crop, cv2.CV_32F, rf.k_smooth, rf.k_diff)
     # the grid around the pupil's position in the crop
     u0, v0 = (xy[0] - xa + 0.5) * k - 0.5, (xy[1] - ya + 0.5) * k - 0.5
     r = rf.reach
     iu = min(max(int(round(u0)), g + r), n - 1 - g - r)
     iv = min(max(int(round(v0)), g + r), n - 1 - g - r)
-    obj = _objective(rf.dx[sel], rf.dy[sel], gx[sel] / gm, gy[sel] / gm,
-                     rf.ox + np.float32(iu), rf.oy + np.float32(iv))
-    # darkness at the grid only: the separable Gaussian as two small matrix products
+    # the gradients above mean + 0.3 sd of the disc's magnitudes, their objective on the grid,
+    # times the darkness at the grid only (the separable Gaussian as two small matrix products)
+    sc = K.refine_rating(gx, gy, crop, rf.disc, rf.dx, rf.dy, rf.ox, rf.oy, iu, iv, rf.band, rf.band_cols, r,
+                         REFINE_DARK_POW)
+    if sc.size == 0:
+        return xy
     c = REFINE_COLS // 2
-    win = crop[iv - g - r: iv + g + r + 1, iu - c - r: iu + c + r + 1].astype(np.float32)
-    dark = 255.0 - (rf.band @ win @ rf.band[g - c: g + c + 1, g - c: g + c + 2 * r + 1].T).ravel()
-    sc = obj * np.power(dark, REFINE_DARK_POW)
     j = int(np.argmax(sc))
     m = 2 * c + 1
     jy, jx = min(max(j // m, 1), 2 * g - 1), j % m
@@ -366,6 +344,7 @@ class _Refiner:
     ox: np.ndarray        # grid offsets (row-major)
     oy: np.ndarray
     band: np.ndarray      # (2 g + 1, 2 g + 1 + 2 reach): the Gaussian rows for the grid's pixels
+    band_cols: np.ndarray  # (2 c + 1, 2 c + 1 + 2 reach): the same for its columns (c = REFINE_COLS // 2)
 
 
 @functools.lru_cache(maxsize=1)
@@ -391,8 +370,10 @@ def _refiner() -> _Refiner:
     gk = cv2.getGaussianKernel(int(round(gs * 6 + 1)) | 1, gs, cv2.CV_64F).ravel()
     k_smooth = np.convolve(gk, [1.0, 2.0, 1.0]).astype(np.float32)
     k_diff = np.convolve(gk, [-1.0, 0.0, 1.0]).astype(np.float32)  # (filters correlate: right minus left)
+    band_cols = np.ascontiguousarray(band[g - c: g + c + 1, g - c: g + c + 2 * reach + 1])
     return _Refiner(n, reach, k_smooth, k_diff, disc,
-                    xx.ravel()[disc].astype(np.float32), yy.ravel()[disc].astype(np.float32), ox, oy, band)
+                    xx.ravel()[disc].astype(np.float32), yy.ravel()[disc].astype(np.float32), ox, oy, band,
+                    band_cols)
 
 
 def _parabola1(a: float, b: float, c: float) -> float:
@@ -406,7 +387,7 @@ class PupilDetector:
 
     def __init__(self, config: PupilConfig | None = None) -> None:
         self.cfg = config or PupilConfig()
-        self._ring_cache: dict[tuple[int, int, bool], tuple[np.ndarray, np.ndarray, np.ndarray, int]] = {}
+        self._ring_cache: dict[tuple[int, int, bool], tuple[np.ndarray, int]] = {}
         self._disc_cache: dict[int, np.ndarray] = {}
         self._below_k: dict[tuple[int, int, int], np.ndarray] = {}
         self._edge_cache: dict[tuple[int, float], np.ndarray] = {}
@@ -579,20 +560,17 @@ class PupilDetector:
         self._typ[key] = s if typ is None else typ + TYP_ALPHA * (s - typ)
 
     # -- candidates ------------------------------------------------------------------------------
-    def _ring(self, h: int, w: int, inner_right: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
-        """Radius grid from the lower inner corner, its sort order and the ring starts."""
+    def _ring(self, h: int, w: int, inner_right: bool) -> tuple[np.ndarray, int]:
+        """Integer radius grid from the lower inner corner, and the number of radii (every
+        radius 0..max occurs on the integer grid: the ring of radius r holds the pixel (r, 0)
+        or the row/column through the corner)."""
         key = (h, w, inner_right)
         r = self._ring_cache.get(key)
         if r is None:
             yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
             cx = w - 1 if inner_right else 0
             rad = np.sqrt((xx - cx) ** 2 + (yy - (h - 1)) ** 2).astype(np.int32)
-            order = np.argsort(rad.ravel(), kind="stable")
-            srt = rad.ravel()[order]
-            starts = np.searchsorted(srt, np.arange(int(srt[-1]) + 1))
-            # every radius 0..max occurs on the integer grid (the ring of radius r holds
-            # the pixel (r, 0) or the row/column through the corner)
-            r = self._ring_cache[key] = (rad, order, starts, int(srt[-1]) + 1)
+            r = self._ring_cache[key] = (rad, int(rad.max()) + 1)
         return r
 
     def _candidates(self, gray: np.ndarray, roi: Rect, inner_right: bool,
@@ -607,62 +585,33 @@ class PupilDetector:
         # blur at the iris' scale (diameter ~0.2 IPD ~ 0.22 of the eye ROI width), invert:
         # the darkness maximum is then the iris centre, not a lash or a lid shadow
         sigma = IRIS_SIGMA * w
-        blurred = gauss_u8(img, sigma)
-        dark = np.subtract(np.float32(255.0), blurred, dtype=np.float32)
-        # 2. restrict to the eye: grow a disc from the lower inner corner
-        rad, order, starts, nr = self._ring(h, w, inner_right)
-        ring = np.maximum.reduceat(dark.ravel()[order], starts)
-        ring = cv2.GaussianBlur(ring.reshape(1, -1), (5, 1), 0).ravel()
-        lo, hi = float(ring.min()), float(ring.max())
-        stop = nr - 1
-        if hi - lo > 1e-3:
-            level = lo + 0.5 * (hi - lo)
-            r_start = max(1, int(0.2 * w))  # the corner itself (bare skin) is not the eye
-            mid = ring[r_start:nr - 1]
-            peak = ((mid >= level) & (mid >= ring[r_start + 1:nr]) & (mid >= ring[r_start - 1:nr - 2]))
-            hit = np.flatnonzero(peak)
-            if hit.size:
-                stop = r_start + int(hit[0])
-        reach = stop + int(round(REACH_MARGIN * w))
-        region = rad <= reach
-        # and below the brow line: in the average face the brows end ~0.45 of the eye ROI's
-        # height from its top, the pupils sit at 0.57-0.80 of it
-        region[: int(EYE_TOP_FRAC * h)] = False
-        vals = dark[region]
-        if vals.size < 10:
-            return None
-        # 3. CDF threshold: the darkest fraction of the disclosed pixels
-        k_cdf = int((1.0 - self.cfg.cdf_fraction) * (vals.size - 1))
-        k_med = vals.size // 2
-        part = np.partition(vals, (k_med, k_cdf))
-        cdf_level, med = float(part[k_cdf]), float(part[k_med])
-        # 4. maximum search + 95 % threshold of the min..max range
-        vmin, vmax = float(vals.min()), float(vals.max())
-        peak_level = vmin + self.cfg.peak_fraction * (vmax - vmin)
-        level = min(cdf_level, peak_level)
-        above = dark >= level
-        blobs = above & region
-        if not blobs.any():
+        blurred = gauss_u8(img, sigma)  # (the darkness is 255 - blurred)
+        # 2. restrict to the eye: grow a disc from the lower inner corner; every ring's maximum
+        # darkness, smoothed along the radius
+        rad, nr = self._ring(h, w, inner_right)
+        ring = cv2.GaussianBlur(K.ring_darkness(blurred, rad, nr), (5, 1), 0).ravel()
+        # the first ring maximum that stands out stops the disc (the corner itself, bare skin,
+        # is not the eye), grown by REACH_MARGIN; and below the brow line: in the average face
+        # the brows end ~0.45 of the eye ROI's height from its top, the pupils sit at 0.57-0.80
+        # of it.  3. CDF threshold: the darkest fraction of the disclosed pixels; 4. maximum
+        # search: the 95 % threshold of their min..max range, the lower of the two
+        region, above, blobs = (np.empty((h, w), np.uint8) for _ in range(3))
+        ok, med, vmax = K.eye_region(blurred, rad, ring, nr, max(1, int(0.2 * w)), int(round(REACH_MARGIN * w)),
+                                     int(EYE_TOP_FRAC * h), self.cfg.cdf_fraction, self.cfg.peak_fraction,
+                                     region, above, blobs)
+        if not ok:
             return None
         # 5. candidates: the CDF blobs grown by half an iris radius (a pale iris is wider
         # than its dark blob) and a window around the last pupil, on a 2-px lattice
         ri = IRIS_R * w
-        cand = cv2.dilate(blobs.view(np.uint8), self._disc(max(1, int(round(0.5 * ri))))) > 0
-        yy, xx = self._grid(h, w)
+        cand = cv2.dilate(blobs, self._disc(max(1, int(round(0.5 * ri)))))
         prev = self._prev.get(inner_right)
-        if prev is not None:
-            d2 = (xx - prev[0] * w) ** 2 + (yy - prev[1] * w) ** 2
-            cand |= d2 <= ri * ri
-        cand &= region
-        cys, cxs = np.nonzero(cand[::2, ::2])
-        if cys.size:
-            cys, cxs = 2 * cys, 2 * cxs
-        else:
-            cys, cxs = np.nonzero(cand)
+        px, py = (prev[0] * w, prev[1] * w) if prev is not None else (0.0, 0.0)
+        cxs, cys = K.lattice(cand, region, px, py, prev is not None, ri * ri)
         g = _gradients(img, region, sigma, MAX_GRAD)
         if g is None:
             return None
-        fmap = self._factors(dark, blurred, above, med, ri, w, h)
+        fmap = self._factors(blurred, above, med, ri, w, h)
         if avoid:
             r_top = int(EYE_TOP_FRAC * h) - 2  # fmap is 0 above (a brow sticker mostly is)
             for ax, ay, ar in avoid:
@@ -674,9 +623,10 @@ class PupilDetector:
                 if bx1 <= bx0 or by1 <= by0:
                     continue
                 sub = fmap[by0:by1, bx0:bx1]
+                yy, xx = self._grid(h, w)
                 near = (xx[by0:by1, bx0:bx1] - wx) ** 2 + (yy[by0:by1, bx0:bx1] - wy) ** 2 <= wr * wr
                 sub[near] *= AVOID_FACTOR
-        score = self._rate(g, cxs.astype(np.float32), cys.astype(np.float32), fmap, prev, w, cxs, cys)
+        score = self._rate(g, cxs, cys, fmap, prev, w)
         # the best few, an iris diameter apart (non-maximum suppression)
         picks: list[int] = []
         picks_xy: list[tuple[int, int]] = []
@@ -701,8 +651,7 @@ class PupilDetector:
         pk = np.asarray(picks)
         fxi = np.minimum(np.maximum(cxs[pk][:, None] + _OX[None, :], 0), w - 1).ravel()
         fyi = np.minimum(np.maximum(cys[pk][:, None] + _OY[None, :], 0), h - 1).ravel()
-        sc = self._rate(g, fxi.astype(np.float32), fyi.astype(np.float32), fmap, prev, w, fxi, fyi
-                        ).reshape(len(picks), 5, 5)
+        sc = self._rate(g, fxi, fyi, fmap, prev, w).reshape(len(picks), 5, 5)
         inner = sc[:, 1:4, 1:4].reshape(len(picks), 9)
         am = np.argmax(inner, axis=1)
         iy, ix = am // 3 + 1, am % 3 + 1
@@ -724,7 +673,7 @@ class PupilDetector:
         contrast = (vmax - med) / 255.0
         return _Cands(xy, work, best, float(min(1.0, contrast * 4.0)), w)
 
-    def _factors(self, dark: np.ndarray, blurred: np.ndarray, above: np.ndarray, med: float, ri: float,
+    def _factors(self, blurred: np.ndarray, above: np.ndarray, med: float, ri: float,
                  w: int, h: int) -> np.ndarray:
         """Per work pixel: darkness x ROI-side x hair x brow factor (the rating's parts that do
         not depend on the gradients or the last pupil), one map per eye and frame.  Only the
@@ -732,35 +681,19 @@ class PupilDetector:
         line down) are filled; the rows above are 0."""
         r0 = max(0, int(EYE_TOP_FRAC * h) - 2)
         f = np.zeros((h, w), np.float32)
-        fs = f[r0:]
-        ds = dark[r0:]
         # an iris is never cut by the ROI's side: a dark blob at the side is hair or the
         # background (and its gradients only ever cover half a disc)
-        np.multiply(ds, self._edge(w, ri)[None, :], out=fs)
         # hair when the blob under the centre touches the ROI's border or runs upward more
         # than HAIR_UP iris diameters above the centre
         up = HAIR_UP * 2.0 * ri
         lab, top = _hair_labels(above, ri, w, h, up)
-        if lab is not None:
-            rows = np.arange(r0, h, dtype=np.float32)[:, None]
-            fs[rows - top[lab[r0:]] > up] *= HAIR_FACTOR
         # the brow: the eye (something about as dark) lies below it
         # ... and the brow is a band: dark beside it too (an iris has the bright sclera left
         # and right of it, so a glasses rim below an iris does not make it a brow)
         # (both: the lesser of the two darknesses, below and beside, decides)
-        x = self._below(blurred, ri)[r0:]
-        d = max(1, int(round(BAND_SIDE * ri)))
-        side = np.zeros(ds.shape, np.float32)
-        if w > 2 * d:
-            np.maximum(ds[:, : w - 2 * d], ds[:, 2 * d:], out=side[:, d: w - d])
-        np.minimum(x, side, out=x)
-        x -= med
-        x /= np.maximum(ds - med, 1e-3)
-        x -= BELOW_LO
-        np.minimum(np.maximum(x, 0.0, out=x), BELOW_HI - BELOW_LO, out=x)
-        x *= -(1.0 - BROW_FACTOR) / (BELOW_HI - BELOW_LO)
-        x += 1.0
-        fs *= x
+        K.factors(blurred, self._below(blurred, ri)[r0:], self._edge(w, ri),
+                  lab if lab is not None else _NO_LABELS, top, lab is not None, r0, up, HAIR_FACTOR,
+                  max(1, int(round(BAND_SIDE * ri))), med, BELOW_LO, BELOW_HI, BROW_FACTOR, f)
         return f
 
     def _edge(self, w: int, ri: float) -> np.ndarray:
@@ -772,17 +705,13 @@ class PupilDetector:
             e = self._edge_cache[(w, ri)] = np.minimum(np.maximum(e, 0.0), 1.0).astype(np.float32)
         return e
 
-    def _rate(self, g: tuple[np.ndarray, ...], cxs: np.ndarray, cys: np.ndarray, fmap: np.ndarray,
-              prev: tuple[float, float] | None, w: int, ixs: np.ndarray, iys: np.ndarray) -> np.ndarray:
-        """Objective x the per-pixel factors (:meth:`_factors`) x temporal prior at the given
-        centres (float32 arrays of whole pixels; ``ixs``, ``iys``: the same as integers)."""
-        obj = _objective(*g, cxs, cys)
-        obj *= fmap[iys, ixs]
-        if prev is not None and PRIOR_WEIGHT > 0:
-            # temporal prior: the pupil moved little since the last frame (ROI-relative)
-            d2 = (cxs - prev[0] * w) ** 2 + (cys - prev[1] * w) ** 2
-            obj *= (1.0 - PRIOR_WEIGHT) + PRIOR_WEIGHT * np.exp(-d2 / (2.0 * (PRIOR_SIGMA * w) ** 2))
-        return obj
+    def _rate(self, g: tuple[np.ndarray, ...], xs: np.ndarray, ys: np.ndarray, fmap: np.ndarray,
+              prev: tuple[float, float] | None, w: int) -> np.ndarray:
+        """Objective x the per-pixel factors (:meth:`_factors`) x temporal prior (the pupil moved
+        little since the last frame, ROI-relative) at the given whole pixels (integer arrays)."""
+        has = prev is not None and PRIOR_WEIGHT > 0
+        px, py = (prev[0] * w, prev[1] * w) if prev is not None else (0.0, 0.0)
+        return K.rate(*g, xs, ys, fmap, px, py, has, PRIOR_WEIGHT, 2.0 * (PRIOR_SIGMA * w) ** 2)
 
     def _below(self, blurred: np.ndarray, ri: float) -> np.ndarray:
         """Per pixel: the maximum darkness (255 - ``blurred``) BELOW_FROM..BELOW_TO iris radii

@@ -1,0 +1,69 @@
+"""Compiled per-pixel kernels: numba's ``njit``, or plain Python where numba is missing.
+
+The detectors are sequences of small-array steps on work images of a few thousand pixels,
+where each numpy call costs more in dispatch and temporary arrays than in arithmetic
+(``bench/bench_tracking.py``: about half of a frame's CPU time was numpy's and the
+interpreter's overhead).  The steps that run every frame are fused into loops compiled by
+numba (a well-kept JIT compiler for numpy code, with wheels for every platform we support);
+OpenCV keeps the filters it does best (resize, blur, Sobel, morphology, labelling).
+
+``njit`` caches the machine code next to the module (``__pycache__``; numba falls back to a
+per-user cache where that is read-only), so only the first run on a machine compiles (about a
+second per kernel module).  :func:`warm_up` compiles everything at start-up instead of on the
+first tracked frame.  Without numba (``FACERELAY_NO_JIT=1``, or a platform without its wheels)
+the same functions run as Python loops: correct, far too slow for live use, and logged once.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Callable
+from typing import Any, TypeVar
+
+log = logging.getLogger(__name__)
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+_DISABLED = os.environ.get("FACERELAY_NO_JIT", "") not in ("", "0")
+
+try:
+    if _DISABLED:
+        raise ImportError("FACERELAY_NO_JIT is set")
+    import numba as _numba
+except ImportError as exc:  # pragma: no cover - numba is a dependency; this is the escape hatch
+    _numba = None
+    _WHY = str(exc)
+else:
+    _WHY = ""
+
+#: whether the kernels are compiled (False: they run as plain Python)
+COMPILED = _numba is not None
+
+
+def njit(fn: F) -> F:
+    """``numba.njit(cache=True)`` (no fastmath: IEEE arithmetic, as numpy's), or ``fn`` itself."""
+    if _numba is None:
+        return fn
+    return _numba.njit(cache=True, nogil=True)(fn)  # type: ignore[no-any-return]
+
+
+_warm = False
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) every kernel now, once per process: a tracker calls this
+    when it is built, so its first frame runs at full speed.  Logs once when the kernels are not
+    compiled."""
+    global _warm
+    if _warm:
+        return
+    _warm = True
+    if _numba is None:
+        log.warning("numba is not available (%s): the tracking kernels run as plain Python, "
+                    "far slower than real time", _WHY)
+        return
+    from . import image_kernels, pupil_kernels
+
+    image_kernels.warm_up()
+    pupil_kernels.warm_up()

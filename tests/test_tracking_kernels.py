@@ -1,0 +1,292 @@
+"""The compiled kernels (server.tracking.pupil_kernels, image_kernels) against the numpy code they
+replaced, kept here as the reference: the same results up to float rounding (bit for bit where
+the kernel keeps numpy's order of operations)."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from server.tracking import image_kernels as IK
+from server.tracking import jit
+from server.tracking import pupil_kernels as K
+from server.tracking.face import area_resize
+from server.tracking.pupils import (BAND_SIDE, BELOW_HI, BELOW_LO, BROW_FACTOR, EYE_TOP_FRAC, HAIR_FACTOR,
+                                    HAIR_UP, IRIS_R, IRIS_SIGMA, MAX_GRAD, PRIOR_SIGMA, PRIOR_WEIGHT,
+                                    REACH_MARGIN, REFINE_COLS, REFINE_DARK_POW, REFINE_GRID, PupilDetector,
+                                    _hair_labels, _refiner, gauss_u8)
+
+
+def test_the_kernels_are_compiled() -> None:
+    """numba is a dependency: without it the kernels would run as Python loops (far too slow)."""
+    assert jit.COMPILED
+
+
+def _eye(seed: int, h: int = 40, w: int = 48) -> np.ndarray:
+    """A work-size eye image: skin, a darker brow band, an iris with a pupil, noise."""
+    rng = np.random.default_rng(seed)
+    img = np.full((h, w), 170, np.float32)
+    img[int(0.25 * h):int(0.38 * h), 6:w - 6] -= 70 * rng.uniform(0.5, 1.0)
+    cx, cy = rng.uniform(14, w - 14), rng.uniform(0.6 * h, 0.78 * h)
+    yy, xx = np.mgrid[0:h, 0:w]
+    img[(xx - cx) ** 2 + (yy - cy) ** 2 < (0.11 * w) ** 2] = rng.uniform(30, 90)
+    img += rng.normal(0, 4, img.shape)
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+# -- the numpy reference versions --------------------------------------------------------------
+
+def _ref_objective(gxs, gys, ux, uy, cxs, cys):  # type: ignore[no-untyped-def]
+    dx = gxs[None, :] - cxs[:, None]
+    dy = gys[None, :] - cys[:, None]
+    dot = dx * ux[None, :] + dy * uy[None, :]
+    np.maximum(dot, 0.0, out=dot)
+    d2 = dx * dx + dy * dy + np.float32(1e-6)
+    return (dot * dot / d2).sum(axis=1) / dot.shape[1]
+
+
+def _ref_region(blurred, rad, nr, w, h, cdf_fraction=0.05, peak_fraction=0.95):  # type: ignore[no-untyped-def]
+    dark = np.subtract(np.float32(255.0), blurred, dtype=np.float32)
+    order = np.argsort(rad.ravel(), kind="stable")
+    starts = np.searchsorted(rad.ravel()[order], np.arange(nr))
+    ring = np.maximum.reduceat(dark.ravel()[order], starts)
+    ring = cv2.GaussianBlur(ring.reshape(1, -1), (5, 1), 0).ravel()
+    lo, hi = float(ring.min()), float(ring.max())
+    stop = nr - 1
+    if hi - lo > 1e-3:
+        level = lo + 0.5 * (hi - lo)
+        r_start = max(1, int(0.2 * w))
+        mid = ring[r_start:nr - 1]
+        hit = np.flatnonzero((mid >= level) & (mid >= ring[r_start + 1:nr]) & (mid >= ring[r_start - 1:nr - 2]))
+        if hit.size:
+            stop = r_start + int(hit[0])
+    region = rad <= stop + int(round(REACH_MARGIN * w))
+    region[: int(EYE_TOP_FRAC * h)] = False
+    vals = dark[region]
+    if vals.size < 10:
+        return None
+    k_cdf = int((1.0 - cdf_fraction) * (vals.size - 1))
+    k_med = vals.size // 2
+    part = np.partition(vals, (k_med, k_cdf))
+    vmin, vmax = float(vals.min()), float(vals.max())
+    level = min(float(part[k_cdf]), vmin + peak_fraction * (vmax - vmin))
+    above = dark >= level
+    return region, above, above & region, float(part[k_med]), vmax
+
+
+def _ring(h: int, w: int, inner_right: bool) -> tuple[np.ndarray, int]:
+    return PupilDetector()._ring(h, w, inner_right)
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_eye_region_matches_numpy(seed: int) -> None:
+    img = _eye(seed)
+    h, w = img.shape
+    blurred = gauss_u8(img, IRIS_SIGMA * w)
+    rad, nr = _ring(h, w, seed % 2 == 0)
+    ring = cv2.GaussianBlur(K.ring_darkness(blurred, rad, nr), (5, 1), 0).ravel()
+    region, above, blobs = (np.empty((h, w), np.uint8) for _ in range(3))
+    ok, med, vmax = K.eye_region(blurred, rad, ring, nr, max(1, int(0.2 * w)), int(round(REACH_MARGIN * w)),
+                                 int(EYE_TOP_FRAC * h), 0.05, 0.95, region, above, blobs)
+    ref = _ref_region(blurred, rad, nr, w, h)
+    assert ref is not None and ok
+    assert np.array_equal(region.astype(bool), ref[0])
+    assert np.array_equal(above.astype(bool), ref[1])
+    assert np.array_equal(blobs.astype(bool), ref[2])
+    assert (med, vmax) == (ref[3], ref[4])
+
+
+def test_eye_region_refuses_a_tiny_region() -> None:
+    blurred = np.full((6, 6), 100, np.uint8)
+    rad = np.zeros((6, 6), np.int32)  # every pixel on ring 0: the region is the rows below `top`
+    reg, abv, blb = (np.empty((6, 6), np.uint8) for _ in range(3))
+    ok, _, _ = K.eye_region(blurred, rad, np.zeros(1, np.float32), 1, 1, 0, 5, 0.05, 0.95, reg, abv, blb)
+    assert not ok  # 6 pixels < 10
+
+
+@pytest.mark.parametrize("has_prev", [True, False])
+def test_lattice_matches_numpy(has_prev: bool) -> None:
+    rng = np.random.default_rng(3)
+    cand = (rng.random((40, 48)) < 0.2).astype(np.uint8)
+    region = (rng.random((40, 48)) < 0.7).astype(np.uint8)
+    px, py, r2 = 20.3, 27.8, 5.28 ** 2
+    xs, ys = K.lattice(cand, region, px, py, has_prev, r2)
+    yy, xx = np.mgrid[0:40, 0:48].astype(np.float32)
+    c = cand > 0
+    if has_prev:
+        c |= (xx - px) ** 2 + (yy - py) ** 2 <= r2
+    c &= region > 0
+    ry, rx = np.nonzero(c[::2, ::2])
+    assert np.array_equal(xs, 2 * rx) and np.array_equal(ys, 2 * ry)
+
+
+def test_lattice_falls_back_to_every_pixel() -> None:
+    cand = np.zeros((10, 10), np.uint8)
+    cand[3, 5] = 1  # odd row: not on the 2-px lattice
+    xs, ys = K.lattice(cand, np.ones((10, 10), np.uint8), 0.0, 0.0, False, 1.0)
+    assert xs.tolist() == [5] and ys.tolist() == [3]
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_gradients_and_objective_match_numpy(seed: int) -> None:
+    img = _eye(seed)
+    sm = gauss_u8(img, 0.6).astype(np.float32)
+    gx = cv2.Sobel(sm, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(sm, cv2.CV_32F, 0, 1, ksize=3)
+    mag = K.magnitude(gx, gy)
+    ref_mag = gx * gx
+    ref_mag += gy * gy
+    np.sqrt(ref_mag, out=ref_mag)
+    assert np.array_equal(mag, ref_mag)
+    mask = np.zeros(img.shape, np.uint8)
+    mask[15:, :] = 1
+    thr = float(ref_mag[mask > 0].mean())
+    xs, ys, ux, uy, gm = K.strong_gradients(gx, gy, mag, mask, thr)
+    ry, rx = np.nonzero((mask > 0) & (ref_mag > thr))
+    assert np.array_equal(xs, rx.astype(np.float32)) and np.array_equal(ys, ry.astype(np.float32))
+    assert np.array_equal(gm, ref_mag[ry, rx])
+    assert np.array_equal(ux, gx[ry, rx] / gm) and np.array_equal(uy, gy[ry, rx] / gm)
+    cx = np.arange(0, 48, 3, dtype=np.float32)
+    cy = np.full_like(cx, 28.0)
+    got = K.objective(xs[:MAX_GRAD], ys[:MAX_GRAD], ux[:MAX_GRAD], uy[:MAX_GRAD], cx, cy)
+    ref = _ref_objective(xs[:MAX_GRAD], ys[:MAX_GRAD], ux[:MAX_GRAD], uy[:MAX_GRAD], cx, cy)
+    assert got.dtype == np.float32
+    np.testing.assert_allclose(got, ref, rtol=1e-5, atol=1e-9)  # (a loop's sum against numpy's pairwise one)
+
+
+def test_rate_matches_numpy() -> None:
+    rng = np.random.default_rng(5)
+    g = tuple(rng.uniform(0, 48, 80).astype(np.float32) for _ in range(2)) + \
+        tuple(rng.uniform(-1, 1, 80).astype(np.float32) for _ in range(2))
+    fmap = rng.uniform(0, 200, (40, 48)).astype(np.float32)
+    xs, ys = rng.integers(0, 48, 50), rng.integers(0, 40, 50)
+    w, prev = 48, (0.4, 0.6)
+    got = K.rate(*g, xs, ys, fmap, prev[0] * w, prev[1] * w, True, PRIOR_WEIGHT, 2.0 * (PRIOR_SIGMA * w) ** 2)
+    cx, cy = xs.astype(np.float32), ys.astype(np.float32)
+    ref = _ref_objective(*g, cx, cy) * fmap[ys, xs]
+    d2 = (cx - prev[0] * w) ** 2 + (cy - prev[1] * w) ** 2
+    ref *= (1.0 - PRIOR_WEIGHT) + PRIOR_WEIGHT * np.exp(-d2 / (2.0 * (PRIOR_SIGMA * w) ** 2))
+    np.testing.assert_allclose(got, ref, rtol=1e-5)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_factors_match_numpy(seed: int) -> None:
+    img = _eye(seed)
+    h, w = img.shape
+    blurred = gauss_u8(img, IRIS_SIGMA * w)
+    det = PupilDetector()
+    ri = IRIS_R * w
+    above = (blurred < np.percentile(blurred, 20)).astype(np.uint8)
+    up = HAIR_UP * 2.0 * ri
+    lab, top = _hair_labels(above, ri, w, h, up)
+    r0 = max(0, int(EYE_TOP_FRAC * h) - 2)
+    med = float(np.median(255.0 - blurred))
+    below = det._below(blurred, ri)[r0:]
+    d = max(1, int(round(BAND_SIDE * ri)))
+    got = np.zeros((h, w), np.float32)
+    K.factors(blurred, below, det._edge(w, ri), lab if lab is not None else np.zeros((1, 1), np.uint16), top,
+              lab is not None, r0, up, HAIR_FACTOR, d, med, BELOW_LO, BELOW_HI, BROW_FACTOR, got)
+    # the numpy version
+    dark = np.subtract(np.float32(255.0), blurred, dtype=np.float32)
+    f = np.zeros((h, w), np.float32)
+    fs, ds = f[r0:], dark[r0:]
+    np.multiply(ds, det._edge(w, ri)[None, :], out=fs)
+    if lab is not None:
+        rows = np.arange(r0, h, dtype=np.float32)[:, None]
+        fs[rows - top[lab[r0:]] > up] *= HAIR_FACTOR
+    x = below.copy()
+    side = np.zeros(ds.shape, np.float32)
+    np.maximum(ds[:, : w - 2 * d], ds[:, 2 * d:], out=side[:, d: w - d])
+    np.minimum(x, side, out=x)
+    x -= med
+    x /= np.maximum(ds - med, 1e-3)
+    x -= BELOW_LO
+    np.minimum(np.maximum(x, 0.0, out=x), BELOW_HI - BELOW_LO, out=x)
+    x *= -(1.0 - BROW_FACTOR) / (BELOW_HI - BELOW_LO)
+    x += 1.0
+    fs *= x
+    assert np.array_equal(got, f)
+
+
+def test_refine_rating_matches_numpy() -> None:
+    rf = _refiner()
+    rng = np.random.default_rng(7)
+    n, g, c, r = rf.n, REFINE_GRID, REFINE_COLS // 2, rf.reach
+    yy, xx = np.mgrid[0:n, 0:n]
+    crop = np.clip(180 - 120 * (((xx - n / 2) ** 2 + (yy - n / 2 - 2) ** 2) < (0.11 * 96) ** 2)
+                   + rng.normal(0, 5, (n, n)), 0, 255).astype(np.uint8)
+    gx = cv2.sepFilter2D(crop, cv2.CV_32F, rf.k_diff, rf.k_smooth)
+    gy = cv2.sepFilter2D(crop, cv2.CV_32F, rf.k_smooth, rf.k_diff)
+    iu = iv = n // 2
+    got = K.refine_rating(gx, gy, crop, rf.disc, rf.dx, rf.dy, rf.ox, rf.oy, iu, iv, rf.band, rf.band_cols, r,
+                          REFINE_DARK_POW)
+    # the numpy version
+    gxd, gyd = gx.ravel()[rf.disc], gy.ravel()[rf.disc]
+    mag = np.sqrt(gxd * gxd + gyd * gyd)
+    mean, std = cv2.meanStdDev(mag)
+    sel = np.flatnonzero(mag > float(mean[0, 0] + 0.3 * std[0, 0]))
+    obj = _ref_objective(rf.dx[sel], rf.dy[sel], gxd[sel] / mag[sel], gyd[sel] / mag[sel],
+                         rf.ox + np.float32(iu), rf.oy + np.float32(iv))
+    win = crop[iv - g - r: iv + g + r + 1, iu - c - r: iu + c + r + 1].astype(np.float32)
+    dark = 255.0 - (rf.band @ win @ rf.band[g - c: g + c + 1, g - c: g + c + 2 * r + 1].T).ravel()
+    ref = obj * np.power(dark, REFINE_DARK_POW)
+    np.testing.assert_allclose(got, ref, rtol=1e-4)
+    assert int(np.argmax(got)) == int(np.argmax(ref))
+
+
+def _ref_area_resize(img: np.ndarray, s: float) -> np.ndarray:
+    """The numpy version of area_resize's non-integer path."""
+    h, w = img.shape
+    dw, dh = int(round(w * s)), int(round(h * s))
+    inv = 1.0 / s
+    integ = cv2.integral(img)
+    ux = np.minimum(np.arange(dw + 1) * inv, w)
+    uy = np.minimum(np.arange(dh + 1) * inv, h)
+    ix = np.minimum(ux.astype(np.intp), w - 1)
+    iy = np.minimum(uy.astype(np.intp), h - 1)
+    ax, ay = ux - ix, (uy - iy)[:, None]
+    r0, r1 = integ[iy], integ[iy + 1]
+    top = r0[:, ix]
+    top = top + (r0[:, ix + 1] - top) * ax
+    bot = r1[:, ix]
+    bot = bot + (r1[:, ix + 1] - bot) * ax
+    corner = top + (bot - top) * ay
+    cell = corner[1:, 1:] - corner[:-1, 1:] - corner[1:, :-1] + corner[:-1, :-1]
+    cell /= np.diff(uy)[:, None] * np.diff(ux)
+    return np.rint(cell).astype(np.uint8)
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_area_cells_is_the_numpy_version_bit_for_bit(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    h, w = (int(v) for v in rng.integers(310, 560, 2))
+    img = rng.integers(0, 256, (h, w)).astype(np.uint8)
+    s = float(rng.uniform(0.06, 0.9))
+    got = area_resize(img, s)
+    assert np.array_equal(got, _ref_area_resize(img, s))
+    cv = cv2.resize(img, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
+    assert got.shape == cv.shape and int(np.abs(got.astype(int) - cv).max()) <= 1
+
+
+def test_area_cells_of_a_flat_image() -> None:
+    integ = cv2.integral(np.full((30, 40), 77, np.uint8))
+    out = IK.area_cells(integ, 30, 40, 9, 12, 40 / 12)
+    assert out.shape == (9, 12) and (out == 77).all()
+
+
+def test_ring_darkness() -> None:
+    blurred = np.array([[10, 200], [50, 90]], np.uint8)
+    rad = np.array([[1, 1], [0, 1]], np.int32)
+    out = K.ring_darkness(blurred, rad, 2)
+    assert out.shape == (1, 2) and out.dtype == np.float32
+    assert out[0].tolist() == [255 - 50, 255 - 10]
+
+
+def test_warm_up_is_idempotent() -> None:
+    jit.warm_up()
+    jit.warm_up()
+    assert math.isfinite(float(K.objective(*(np.ones(4, np.float32),) * 4, np.zeros(1, np.float32),
+                                           np.zeros(1, np.float32))[0]))
