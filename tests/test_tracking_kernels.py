@@ -290,3 +290,94 @@ def test_warm_up_is_idempotent() -> None:
     jit.warm_up()
     assert math.isfinite(float(K.objective(*(np.ones(4, np.float32),) * 4, np.zeros(1, np.float32),
                                            np.zeros(1, np.float32))[0]))
+
+
+def _ref_parabola(a, b, c):  # type: ignore[no-untyped-def]
+    den = a - 2.0 * b + c
+    ok = den < -1e-12
+    off = np.where(ok, 0.5 * (a - c) / np.where(ok, den, -1.0), 0.0)
+    return np.minimum(np.maximum(off, -0.5), 0.5)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_best_candidates_match_numpy(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    h, w = 40, 48
+    g = tuple(rng.uniform(0, 48, 90).astype(np.float32) for _ in range(2)) + \
+        tuple(rng.uniform(-1, 1, 90).astype(np.float32) for _ in range(2))
+    fmap = rng.uniform(0, 200, (h, w)).astype(np.float32)
+    xs, ys = 2 * rng.integers(0, w // 2, 60), 2 * rng.integers(0, h // 2, 60)
+    px, py, has, weight, two_sig2 = 20.0, 25.0, True, PRIOR_WEIGHT, 2.0 * (PRIOR_SIGMA * w) ** 2
+    score = K.rate(*g, xs, ys, fmap, px, py, has, weight, two_sig2)
+    top = np.argsort(-score)[:12]
+    ri, x0, y0, s = IRIS_R * w, 101, 57, 0.47
+    xy, work, best = K.best_candidates(*g, xs, ys, score, top, fmap, px, py, has, weight, two_sig2,
+                                       4.0 * ri * ri, 3, x0, y0, s)
+    # the numpy version (pupils.PupilDetector._candidates before the kernel)
+    picks: list[int] = []
+    for idx in top.tolist():
+        if score[idx] <= 0:
+            break
+        if all((xs[idx] - xs[p]) ** 2 + (ys[idx] - ys[p]) ** 2 >= 4.0 * ri * ri for p in picks):
+            picks.append(idx)
+            if len(picks) == 3:
+                break
+    pk = np.asarray(picks)
+    oy, ox = (a.ravel() for a in np.mgrid[-2:3, -2:3])
+    fxi = np.minimum(np.maximum(xs[pk][:, None] + ox[None, :], 0), w - 1).ravel()
+    fyi = np.minimum(np.maximum(ys[pk][:, None] + oy[None, :], 0), h - 1).ravel()
+    sc = K.rate(*g, fxi, fyi, fmap, px, py, has, weight, two_sig2).reshape(len(pk), 5, 5)
+    am = np.argmax(sc[:, 1:4, 1:4].reshape(len(pk), 9), axis=1)
+    iy, ix = am // 3 + 1, am % 3 + 1
+    n_ = np.arange(len(pk))
+    c0 = sc[n_, iy, ix]
+    off = _ref_parabola(np.concatenate((sc[n_, iy, ix - 1], sc[n_, iy - 1, ix])), np.concatenate((c0, c0)),
+                        np.concatenate((sc[n_, iy, ix + 1], sc[n_, iy + 1, ix])))
+    ref_work = np.empty((len(pk), 2), np.float32)
+    ref_work[:, 0] = xs[pk] + ix - 2 + off[:len(pk)]
+    ref_work[:, 1] = ys[pk] + iy - 2 + off[len(pk):]
+    order = np.argsort(-c0)
+    ref_work, ref_best = ref_work[order], c0[order]
+    ref_xy = np.empty_like(ref_work)
+    ref_xy[:, 0] = x0 + (ref_work[:, 0] + 0.5) / s - 0.5
+    ref_xy[:, 1] = y0 + (ref_work[:, 1] + 0.5) / s - 0.5
+    assert np.array_equal(best, ref_best)
+    np.testing.assert_allclose(work, ref_work, atol=1e-5)
+    np.testing.assert_allclose(xy, ref_xy, atol=1e-4)
+
+
+def test_best_candidates_with_nothing_rated() -> None:
+    z = np.zeros(4, np.float32)
+    xs = np.array([2, 4], np.int64)
+    xy, work, best = K.best_candidates(z, z, z, z, xs, xs, np.zeros(2, np.float32), np.array([0, 1]),
+                                       np.ones((8, 8), np.float32), 0.0, 0.0, False, 0.5, 1.0, 4.0, 3, 0, 0, 1.0)
+    assert xy.shape == (0, 2) and work.shape == (0, 2) and best.shape == (0,)
+
+
+@pytest.mark.parametrize("sigma", [0.6, 1.2, 1.7, 2.5])
+def test_gauss_u8_is_opencvs_blur_bit_for_bit(sigma: float) -> None:
+    img = np.random.default_rng(int(sigma * 10)).integers(0, 256, (41, 57), dtype=np.uint8)
+    assert np.array_equal(gauss_u8(img, sigma), cv2.GaussianBlur(img, (0, 0), sigma))
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_hair_labels_match_numpy(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    mask = (cv2.GaussianBlur(rng.random((40, 48)).astype(np.float32), (0, 0), 2.0) > 0.52).astype(np.uint8)
+    if seed == 0:
+        mask[0, 10:14] = 1  # a blob at the top border
+    ri, up = IRIS_R * 48, HAIR_UP * 2.0 * IRIS_R * 48
+    lab, top = _hair_labels(mask, ri, 48, 40, up)
+    n, ref_lab, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8, ltype=cv2.CV_16U)
+    ref_top = stats[:, cv2.CC_STAT_TOP].astype(np.float32)
+    border = ref_top <= 0
+    ref_top[border] = -np.inf
+    ref_top[0] = np.inf
+    assert np.array_equal(top, ref_top)
+    r = max(1, int(round(0.5 * ri)))
+    skip = n > 1 and not border[1:].any() and int(stats[1:, cv2.CC_STAT_HEIGHT].max()) - 1 + r <= up
+    if skip:
+        assert lab is None
+    else:
+        grown = cv2.dilate(ref_lab, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
+        assert lab is not None and np.array_equal(lab, np.where(ref_lab > 0, ref_lab, grown))

@@ -43,7 +43,22 @@ def area_cells(integ: np.ndarray, h: int, w: int, dh: int, dw: int, inv: float) 
     return out
 
 
+@njit
+def fixed_point_u8(acc: np.ndarray) -> np.ndarray:
+    """A separable integer-tap filter's float32 sums (taps summing to 256 per axis) to 8 bits,
+    rounding half up as OpenCV's fixed-point path does: ``uint8((acc + 32768) / 65536)``."""
+    h, w = acc.shape
+    out = np.empty((h, w), np.uint8)
+    half = np.float32(32768.0)
+    scale = np.float32(1.0 / 65536.0)
+    for y in range(h):
+        for x in range(w):
+            out[y, x] = np.uint8((acc[y, x] + half) * scale)
+    return out
+
+
 def warm_up() -> None:
     """Compile every kernel on a tiny input."""
     integ = np.zeros((9, 9), np.int32)
     area_cells(integ, 8, 8, 3, 3, 8 / 3)
+    fixed_point_u8(np.zeros((4, 4), np.float32))

@@ -379,6 +379,122 @@ def refine_rating(gxf: np.ndarray, gyf: np.ndarray, crop: np.ndarray, disc: np.n
     return out
 
 
+@njit
+def parabola1(a: float, b: float, c: float) -> float:
+    """Vertex offset (-0.5..0.5) of the parabola through (-1, a), (0, b), (1, c) (float32)."""
+    den = a - np.float32(2.0) * b + c
+    if den < -1e-12:
+        off = np.float32(0.5) * (a - c) / den
+        return min(max(off, np.float32(-0.5)), np.float32(0.5))
+    return np.float32(0.0)
+
+
+@njit
+def best_candidates(gxs: np.ndarray, gys: np.ndarray, ux: np.ndarray, uy: np.ndarray, xs: np.ndarray,
+                    ys: np.ndarray, score: np.ndarray, top: np.ndarray, fmap: np.ndarray, px: float, py: float,
+                    has_prev: bool, weight: float, two_sig2: float, d2min: float, top_k: int, x0: int, y0: int,
+                    s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Step 5's end: of the candidates in ``top`` order (the best rated first), the best
+    ``top_k`` at least sqrt(``d2min``) apart with a positive rating; each re-rated on the 5 x 5
+    pixels around it (clipped to the image), moved to the best of the inner 3 x 3 and to
+    sub-pixel by a parabola per axis.  Returns the picks' image positions (source pixels: ROI
+    origin ``x0``, ``y0``, work scale ``s``), work-image positions and ratings, best first."""
+    h, w = fmap.shape
+    picks = np.empty(top_k, np.int64)
+    k = 0
+    for t in range(top.shape[0]):
+        i = top[t]
+        if score[i] <= 0:
+            break
+        far = True
+        for q in range(k):
+            ddx = float(xs[i] - xs[picks[q]])
+            ddy = float(ys[i] - ys[picks[q]])
+            if ddx * ddx + ddy * ddy < d2min:
+                far = False
+                break
+        if far:
+            picks[k] = i
+            k += 1
+            if k == top_k:
+                break
+    fx = np.empty(25 * k, np.int64)
+    fy = np.empty(25 * k, np.int64)
+    for q in range(k):
+        for j in range(25):
+            fx[25 * q + j] = min(max(xs[picks[q]] + j % 5 - 2, 0), w - 1)
+            fy[25 * q + j] = min(max(ys[picks[q]] + j // 5 - 2, 0), h - 1)
+    sc = rate(gxs, gys, ux, uy, fx, fy, fmap, px, py, has_prev, weight, two_sig2)
+    work = np.empty((k, 2), np.float32)
+    best = np.empty(k, np.float32)
+    for q in range(k):
+        b = 25 * q
+        jy, jx, m = 1, 1, sc[b + 6]
+        for yy in range(1, 4):
+            for xx in range(1, 4):
+                v = sc[b + 5 * yy + xx]
+                if v > m:
+                    m, jy, jx = v, yy, xx
+        c0 = sc[b + 5 * jy + jx]
+        ox = parabola1(sc[b + 5 * jy + jx - 1], c0, sc[b + 5 * jy + jx + 1])
+        oy = parabola1(sc[b + 5 * (jy - 1) + jx], c0, sc[b + 5 * (jy + 1) + jx])
+        work[q, 0] = np.float32(float(xs[picks[q]] + jx - 2) + float(ox))
+        work[q, 1] = np.float32(float(ys[picks[q]] + jy - 2) + float(oy))
+        best[q] = c0
+    # best first (a stable insertion sort: k <= top_k)
+    for q in range(1, k):
+        j = q
+        while j > 0 and best[j] > best[j - 1]:
+            best[j], best[j - 1] = best[j - 1], best[j]
+            a0, a1 = work[j, 0], work[j, 1]
+            work[j, 0], work[j, 1] = work[j - 1, 0], work[j - 1, 1]
+            work[j - 1, 0], work[j - 1, 1] = a0, a1
+            j -= 1
+    xy = np.empty((k, 2), np.float32)
+    fs = np.float32(s)
+    half = np.float32(0.5)
+    for q in range(k):
+        xy[q, 0] = np.float32(x0) + (work[q, 0] + half) / fs - half
+        xy[q, 1] = np.float32(y0) + (work[q, 1] + half) / fs - half
+    return xy, work, best
+
+
+@njit
+def hair_tops(stats: np.ndarray, r: int, up: float, has_up: bool) -> tuple[np.ndarray, bool]:
+    """From ``cv2.connectedComponentsWithStats``' stats: each label's top row (float32; -inf for a
+    blob touching the top border: hair whatever the centre; +inf for label 0: never hair), and
+    whether any pixel can fail the hair test (a blob at the top border, or one whose extent grown
+    by ``r`` spans more than ``up`` rows; always when ``has_up`` is False or there is no blob)."""
+    n = stats.shape[0]
+    top = np.empty(n, np.float32)
+    border = False
+    tallest = 0
+    for i in range(n):
+        t = stats[i, 1]   # cv2.CC_STAT_TOP
+        if t <= 0:
+            top[i] = -np.inf
+            if i > 0:
+                border = True
+        else:
+            top[i] = np.float32(t)
+        if i > 0 and stats[i, 3] > tallest:  # cv2.CC_STAT_HEIGHT
+            tallest = stats[i, 3]
+    top[0] = np.inf
+    if has_up and n > 1 and not border and tallest - 1 + r <= up:
+        return top, False
+    return top, True
+
+
+@njit
+def fill_background(lab: np.ndarray, grown: np.ndarray) -> None:
+    """Label 0 (background) pixels of ``lab`` take ``grown``'s label, in place."""
+    h, w = lab.shape
+    for y in range(h):
+        for x in range(w):
+            if lab[y, x] == 0:
+                lab[y, x] = grown[y, x]
+
+
 def warm_up() -> None:
     """Compile every kernel on tiny inputs (the first tracked frame then runs at full speed)."""
     b = np.full((8, 8), 200, np.uint8)
@@ -396,8 +512,12 @@ def warm_up() -> None:
     mag = magnitude(g, g)
     gxs, gys, ux, uy, _ = strong_gradients(g, g, mag, reg, 0.5)
     fm = np.ones((8, 8), np.float32)
-    rate(gxs, gys, ux, uy, xs, ys, fm, 3.0, 4.0, True, 0.5, 2.0)
+    sc = rate(gxs, gys, ux, uy, xs, ys, fm, 3.0, 4.0, True, 0.5, 2.0)
+    best_candidates(gxs, gys, ux, uy, xs, ys, sc, np.argsort(-sc)[:9], fm, 3.0, 4.0, True, 0.5, 2.0, 4.0, 3, 0, 0, 0.5)
     lab = np.zeros((8, 8), np.uint16)
+    hair_tops(np.zeros((2, 5), np.int32), 1, 3.0, True)
+    fill_background(lab, lab)
+    fill_background(lab.astype(np.int32), lab.astype(np.int32))
     top = np.zeros(1, np.float32)
     factors(b, fm, np.ones(8, np.float32), lab, top, False, 0, 3.0, 0.05, 1, 10.0, 0.5, 0.8, 0.2, fm)
     factors(b, fm, np.ones(8, np.float32), lab.astype(np.int32), top, True, 0, 3.0, 0.05, 1, 10.0, 0.5, 0.8, 0.2, fm)

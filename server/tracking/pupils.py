@@ -53,6 +53,7 @@ import cv2
 import numpy as np
 
 from . import pupil_kernels as K
+from .image_kernels import fixed_point_u8
 from .config import PupilConfig
 from .rois import Rect
 
@@ -188,8 +189,6 @@ class _Cands:
 _K3 = np.ones((3, 3), np.uint8)
 #: the hair-label map when no pixel can fail the hair test (:func:`_hair_labels` gave None)
 _NO_LABELS = np.zeros((1, 1), np.uint16)
-#: the 5x5 refinement window around a lattice maximum
-_OY, _OX = (a.ravel() for a in np.mgrid[-2:3, -2:3])
 
 
 def _bitexact_kernel(sigma: float) -> np.ndarray | None:
@@ -208,10 +207,7 @@ def _bitexact_kernel(sigma: float) -> np.ndarray | None:
 def _sep_u8(img: np.ndarray, k: np.ndarray) -> np.ndarray:
     # integer taps: every partial sum is an integer < 255 * 256 * 256 < 2^24, exact in float32;
     # rounding half up to 8 bits as OpenCV's fixed-point path does
-    acc = cv2.sepFilter2D(img, cv2.CV_32F, k, k)
-    acc += 32768.0
-    acc *= 1.0 / 65536.0
-    return acc.astype(np.uint8)
+    return fixed_point_u8(cv2.sepFilter2D(img, cv2.CV_32F, k, k))
 
 
 _BITEXACT: dict[float, np.ndarray | None] = {}
@@ -377,7 +373,7 @@ def _refiner() -> _Refiner:
 
 
 def _parabola1(a: float, b: float, c: float) -> float:
-    """:func:`_parabola` for one triple of plain floats."""
+    """Vertex offset (-0.5..0.5) of the parabola through (-1, a), (0, b), (1, c)."""
     den = a - 2.0 * b + c
     return min(max(0.5 * (a - c) / den, -0.5), 0.5) if den < -1e-12 else 0.0
 
@@ -627,49 +623,15 @@ class PupilDetector:
                 near = (xx[by0:by1, bx0:bx1] - wx) ** 2 + (yy[by0:by1, bx0:bx1] - wy) ** 2 <= wr * wr
                 sub[near] *= AVOID_FACTOR
         score = self._rate(g, cxs, cys, fmap, prev, w)
-        # the best few, an iris diameter apart (non-maximum suppression)
-        picks: list[int] = []
-        picks_xy: list[tuple[int, int]] = []
-        top = np.argsort(-score)[: 4 * TOP_K]
-        d2min = 4.0 * ri * ri
-        for idx, sc_, x_, y_ in zip(top.tolist(), score[top].tolist(), cxs[top].tolist(), cys[top].tolist()):
-            if sc_ <= 0:
-                break
-            for px_, py_ in picks_xy:
-                if (x_ - px_) ** 2 + (y_ - py_) ** 2 < d2min:
-                    break
-            else:
-                picks.append(idx)
-                picks_xy.append((x_, y_))
-                if len(picks) == TOP_K:
-                    break
-        if not picks:
+        # the best few, an iris diameter apart (non-maximum suppression); sub-pixel: the rating
+        # on the 5x5 pixels around each lattice maximum (one evaluation for all picks), the best
+        # of them refined by a parabola through its neighbours
+        has = prev is not None and PRIOR_WEIGHT > 0
+        xy, work, best = K.best_candidates(*g, cxs, cys, score, np.argsort(-score)[: 4 * TOP_K], fmap, px, py, has,
+                                           PRIOR_WEIGHT, 2.0 * (PRIOR_SIGMA * w) ** 2, 4.0 * ri * ri, TOP_K,
+                                           x0, y0, s)
+        if not len(best):
             return None
-        # sub-pixel: the rating on the 5x5 pixels around each lattice maximum (one
-        # evaluation for all picks), the best of them refined by a parabola through its
-        # neighbours
-        pk = np.asarray(picks)
-        fxi = np.minimum(np.maximum(cxs[pk][:, None] + _OX[None, :], 0), w - 1).ravel()
-        fyi = np.minimum(np.maximum(cys[pk][:, None] + _OY[None, :], 0), h - 1).ravel()
-        sc = self._rate(g, fxi, fyi, fmap, prev, w).reshape(len(picks), 5, 5)
-        inner = sc[:, 1:4, 1:4].reshape(len(picks), 9)
-        am = np.argmax(inner, axis=1)
-        iy, ix = am // 3 + 1, am % 3 + 1
-        n_ = np.arange(len(picks))
-        c0 = sc[n_, iy, ix]
-        # both axes' parabolas in one call: (left, right) and (above, below) neighbours
-        off = _parabola(np.concatenate((sc[n_, iy, ix - 1], sc[n_, iy - 1, ix])), np.concatenate((c0, c0)),
-                        np.concatenate((sc[n_, iy, ix + 1], sc[n_, iy + 1, ix])))
-        k_ = len(picks)
-        work = np.empty((k_, 2), np.float32)
-        work[:, 0] = cxs[pk] + ix - 2 + off[:k_]
-        work[:, 1] = cys[pk] + iy - 2 + off[k_:]
-        best = c0.astype(np.float32, copy=False)
-        order_ = np.argsort(-best)
-        work, best = work[order_], best[order_]
-        xy = np.empty_like(work)
-        xy[:, 0] = x0 + (work[:, 0] + 0.5) / s - 0.5
-        xy[:, 1] = y0 + (work[:, 1] + 0.5) / s - 0.5
         contrast = (vmax - med) / 255.0
         return _Cands(xy, work, best, float(min(1.0, contrast * 4.0)), w)
 
@@ -754,29 +716,17 @@ def _hair_labels(mask: np.ndarray, ri: float, w: int, h: int, up: float | None =
     # ~2500): the same labels, cheaper
     ltype = cv2.CV_16U if mask.size < 65535 else cv2.CV_32S
     n, lab, stats, _ = cv2.connectedComponentsWithStats(mask.view(np.uint8), connectivity=8, ltype=ltype)
-    top = stats[:, cv2.CC_STAT_TOP].astype(np.float32)
-    border = top <= 0
-    top[border] = -np.inf
-    top[0] = np.inf
     r = max(1, int(round(0.5 * ri)))
-    if up is not None and n > 1 and not border[1:].any() \
-            and int(stats[1:, cv2.CC_STAT_HEIGHT].max()) - 1 + r <= up:
+    top, needed = K.hair_tops(stats, r, 0.0 if up is None else up, up is not None)
+    if not needed:
         return None, top
     # the label maximum over the disc (uint16 dilates directly; 32-bit labels via float32)
     grown = cv2.dilate(lab, _ellipse(r)) if lab.dtype == np.uint16 else \
         cv2.dilate(lab.astype(np.float32), _ellipse(r)).astype(np.int32)
-    lab = np.where(lab > 0, lab, grown)
+    K.fill_background(lab, grown)
     return lab, top
 
 
 @functools.lru_cache(maxsize=16)
 def _ellipse(r: int) -> np.ndarray:
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
-
-
-def _parabola(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
-    """Vertex offsets (-0.5..0.5) of the parabolas through (-1, a), (0, b), (1, c)."""
-    den = a - 2.0 * b + c
-    ok = den < -1e-12
-    off = np.where(ok, 0.5 * (a - c) / np.where(ok, den, -1.0), 0.0)
-    return np.minimum(np.maximum(off, -0.5), 0.5)
