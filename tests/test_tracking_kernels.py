@@ -381,3 +381,39 @@ def test_hair_labels_match_numpy(seed: int) -> None:
     else:
         grown = cv2.dilate(ref_lab, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
         assert lab is not None and np.array_equal(lab, np.where(ref_lab > 0, ref_lab, grown))
+
+
+def test_black_level_is_the_strided_minimum() -> None:
+    from server.tracking.frames import BLACK_STEP, black_level
+
+    rng = np.random.default_rng(11)
+    for _ in range(50):
+        h, w = (int(v) for v in rng.integers(1, 90, 2))
+        frame = rng.integers(3, 256, (h, w, 3)).astype(np.uint8)
+        for f in (frame, frame[::-1, w // 3:]):  # (a reversed, cut view too)
+            if f.size:
+                assert black_level(f) == int(f[::BLACK_STEP, ::BLACK_STEP].min())
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_pair_rating_matches_numpy(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    kr, kl = (int(v) for v in rng.integers(1, 4, 2))
+    xr = (rng.uniform(0, 20, (kr, 2)) + (100, 200)).astype(np.float32)
+    xl = (rng.uniform(0, 20, (kl, 2)) + (190, 200)).astype(np.float32)
+    sr = np.sort(rng.uniform(1, 5, kr))[::-1].astype(np.float32)
+    sl = np.sort(rng.uniform(1, 5, kl))[::-1].astype(np.float32)
+    bw, ipd_ref, sig_ipd, roll_ref, sig_roll = 250.0, 0.37, 0.08, 0.05, math.radians(6.0)
+    i, j, ok, dist, ang, dx, dy = K.pair_rating(xr, xl, sr, sl, bw, ipd_ref, sig_ipd, roll_ref, sig_roll)
+    d = xl[None, :, :] - xr[:, None, :]
+    rd = np.hypot(d[..., 0], d[..., 1]) / bw
+    ra = np.arctan2(d[..., 1], d[..., 0])
+    dr = (ra - roll_ref + math.pi) % (2.0 * math.pi) - math.pi
+    cons = np.exp(-0.5 * (np.log(np.maximum(rd, 1e-6) / ipd_ref) / sig_ipd) ** 2 - 0.5 * (dr / sig_roll) ** 2)
+    rate = (sr / sr[0])[:, None] * (sl / sl[0])[None, :] * cons
+    ri, rj = np.unravel_index(int(np.argmax(rate)), rate.shape)
+    assert (i, j) == (ri, rj)
+    assert ok == pytest.approx(float(cons[ri, rj]), rel=1e-5, abs=1e-12)
+    assert dist == pytest.approx(float(rd[ri, rj]), rel=1e-6)
+    assert ang == pytest.approx(float(ra[ri, rj]), abs=1e-6)
+    assert (dx, dy) == (float(d[ri, rj, 0]), float(d[ri, rj, 1]))

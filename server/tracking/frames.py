@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .image_kernels import strided_min
+
 #: the black level is measured on every BLACK_STEP-th pixel of every BLACK_STEP-th row
 BLACK_STEP = 8
 
@@ -31,4 +33,6 @@ def black_level(frame: np.ndarray) -> int:
     above it (saturation, colour ratios) is then the scene's again: halving the contrast about
     mid-grey adds 64 to every channel, which halves a sticker's HSV saturation but not the
     saturation of the frame minus its black level."""
+    if frame.ndim == 3 and frame.dtype == np.uint8 and frame.shape[0] and frame.shape[1] and frame.shape[2]:
+        return int(strided_min(frame, BLACK_STEP))  # (compiled: numpy's strided reduction costs ~20 us)
     return int(frame[::BLACK_STEP, ::BLACK_STEP].min())

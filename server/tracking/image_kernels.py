@@ -57,8 +57,23 @@ def fixed_point_u8(acc: np.ndarray) -> np.ndarray:
     return out
 
 
+@njit
+def strided_min(img: np.ndarray, step: int) -> int:
+    """The smallest value of ``img`` (H x W x C, uint8) on every ``step``-th row and column."""
+    h, w, c = img.shape
+    m = 255
+    for y in range(0, h, step):
+        for x in range(0, w, step):
+            for k in range(c):
+                v = img[y, x, k]
+                if v < m:
+                    m = v
+    return m
+
+
 def warm_up() -> None:
     """Compile every kernel on a tiny input."""
     integ = np.zeros((9, 9), np.int32)
     area_cells(integ, 8, 8, 3, 3, 8 / 3)
     fixed_point_u8(np.zeros((4, 4), np.float32))
+    strided_min(np.zeros((4, 4, 3), np.uint8), 2)

@@ -48,6 +48,15 @@ def njit(fn: F) -> F:
     return _numba.njit(cache=True, nogil=True)(fn)  # type: ignore[no-any-return]
 
 
+def njit_sum(fn: F) -> F:
+    """:func:`njit` allowing the compiler to reorder additions (``fastmath`` reassoc): a sum's
+    loop then runs on SIMD lanes, in another order than written (numpy's pairwise sums also
+    differ from a loop's in the last bits).  Every other operation stays IEEE."""
+    if _numba is None:
+        return fn
+    return _numba.njit(cache=True, nogil=True, fastmath={"reassoc", "nsz"})(fn)  # type: ignore[no-any-return]
+
+
 _warm = False
 
 

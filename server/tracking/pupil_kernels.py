@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 
-from .jit import njit
+from .jit import njit, njit_sum
 
 
 @njit
@@ -199,26 +199,28 @@ def strong_gradients(gx: np.ndarray, gy: np.ndarray, mag: np.ndarray, mask: np.n
     return xs, ys, ux, uy, gm
 
 
-@njit
+@njit_sum
 def objective(gxs: np.ndarray, gys: np.ndarray, ux: np.ndarray, uy: np.ndarray,
               cxs: np.ndarray, cys: np.ndarray) -> np.ndarray:
     """Timm & Barth objective at centres (cxs, cys) for unit gradients (ux, uy) at (gxs, gys):
-    mean of max(0, d . g)^2 / |d|^2 with d the displacement centre -> gradient pixel."""
+    mean of max(0, d . g)^2 / |d|^2 with d the displacement centre -> gradient pixel (float32;
+    the sum over the gradients in SIMD lanes)."""
     n = cxs.shape[0]
     m = gxs.shape[0]
     out = np.empty(n, np.float32)
     eps = np.float32(1e-6)
+    zero = np.float32(0.0)
     for i in range(n):
         cx = cxs[i]
         cy = cys[i]
-        acc = 0.0
+        acc = np.float32(0.0)
         for j in range(m):
             dx = gxs[j] - cx
             dy = gys[j] - cy
             dot = dx * ux[j] + dy * uy[j]
-            if dot > 0:
-                acc += dot * dot / (dx * dx + dy * dy + eps)
-        out[i] = np.float32(acc) / np.float32(m)
+            dot = dot if dot > zero else zero
+            acc += dot * dot / (dx * dx + dy * dy + eps)
+        out[i] = acc / np.float32(m)
     return out
 
 
@@ -495,6 +497,43 @@ def fill_background(lab: np.ndarray, grown: np.ndarray) -> None:
                 lab[y, x] = grown[y, x]
 
 
+@njit
+def pair_rating(xr: np.ndarray, xl: np.ndarray, sr: np.ndarray, sl: np.ndarray, bw: float, ipd_ref: float,
+                sig_ipd: float, roll_ref: float, sig_roll: float) -> tuple[int, int, float, float, float, float, float]:
+    """The two-eye check (``pupils.PupilDetector.detect_pair``): of every pair of the right eye's
+    candidates ``xr`` (k x 2, image px, ratings ``sr`` best first) and the left eye's, the one
+    with the best product of the two relative ratings and the consistency (inter-pupil distance
+    in face-box widths ``bw`` near ``ipd_ref``, log-normal ``sig_ipd``; pupil line near
+    ``roll_ref``, normal ``sig_roll``).  Returns (i, j, consistency, distance / bw, angle,
+    dx, dy) of that pair (float32 arithmetic, as the numpy version's)."""
+    two_pi = np.float32(2.0 * math.pi)
+    pi = np.float32(math.pi)
+    fbw = np.float32(bw)
+    fref = np.float32(ipd_ref)
+    fsi = np.float32(sig_ipd)
+    froll = np.float32(roll_ref)
+    fsr = np.float32(sig_roll)
+    half = np.float32(0.5)
+    tiny = np.float32(1e-6)
+    best = np.float32(-1.0)
+    bi, bj = 0, 0
+    bc = bd = ba = bx = by = np.float32(0.0)
+    for i in range(xr.shape[0]):
+        for j in range(xl.shape[0]):
+            dx = xl[j, 0] - xr[i, 0]
+            dy = xl[j, 1] - xr[i, 1]
+            dist = np.float32(math.hypot(dx, dy)) / fbw
+            ang = np.float32(math.atan2(dy, dx))
+            dr = (ang - froll + pi) % two_pi - pi
+            q = np.float32(math.log(max(dist, tiny) / fref)) / fsi
+            e = dr / fsr
+            cons = np.float32(math.exp(-half * q * q - half * e * e))
+            r = (sr[i] / sr[0]) * (sl[j] / sl[0]) * cons
+            if r > best:
+                best, bi, bj, bc, bd, ba, bx, by = r, i, j, cons, dist, ang, dx, dy
+    return bi, bj, float(bc), float(bd), float(ba), float(bx), float(by)
+
+
 def warm_up() -> None:
     """Compile every kernel on tiny inputs (the first tracked frame then runs at full speed)."""
     b = np.full((8, 8), 200, np.uint8)
@@ -521,6 +560,9 @@ def warm_up() -> None:
     top = np.zeros(1, np.float32)
     factors(b, fm, np.ones(8, np.float32), lab, top, False, 0, 3.0, 0.05, 1, 10.0, 0.5, 0.8, 0.2, fm)
     factors(b, fm, np.ones(8, np.float32), lab.astype(np.int32), top, True, 0, 3.0, 0.05, 1, 10.0, 0.5, 0.8, 0.2, fm)
+    p2 = np.array([[1.0, 2.0], [3.0, 2.5]], np.float32)
+    pair_rating(p2, p2 + 30, np.array([2.0, 1.0], np.float32), np.array([2.0, 1.0], np.float32), 80.0, 0.37, 0.1,
+                0.0, 0.1)
     from .pupils import REFINE_DARK_POW, _refiner
     rf = _refiner()
     crop = np.full((rf.n, rf.n), 128, np.uint8)

@@ -460,9 +460,6 @@ class PupilDetector:
                     if out[side].conf >= WILD_CONF and bw > 1:
                         self._held_at[side == "r"] = (float(box[0]) + 0.5 * bw, float(box[1]) + 0.5 * float(box[3]))
             return out
-        d = cl.xy[None, :, :] - cr.xy[:, None, :]            # (kr, kl, 2): pupil_r -> pupil_l
-        dist = np.hypot(d[..., 0], d[..., 1]) / bw
-        ang = np.arctan2(d[..., 1], d[..., 0])
         settled = self._pairs >= PAIR_SETTLE
         ipd_ref = self._ipd_w if self._ipd_w > 0 else IPD_BOX
         sig_ipd = IPD_SIGMA if settled else 2.0 * IPD_SIGMA
@@ -471,19 +468,17 @@ class PupilDetector:
         # may have rolled since (a random walk: sigma grows with the root of the frames)
         sig_roll = math.radians(ROLL_SIGMA_DEG * math.sqrt(1.0 + ROLL_AGE * self._since)
                                 if self._roll is not None else ROLL_SIGMA0_DEG)
-        dr = (ang - roll_ref + math.pi) % (2.0 * math.pi) - math.pi
-        cons = np.exp(-0.5 * (np.log(np.maximum(dist, 1e-6) / ipd_ref) / sig_ipd) ** 2
-                      - 0.5 * (dr / sig_roll) ** 2)
-        rate = (cr.score / cr.score[0])[:, None] * (cl.score / cl.score[0])[None, :] * cons
-        i, j = np.unravel_index(int(np.argmax(rate)), rate.shape)
-        ok = float(cons[i, j])
+        # the best-rated consistent pair: its consistency, distance (box widths), angle, vector
+        i, j, ok, dist_ij, ang_ij, dx_ij, dy_ij = K.pair_rating(cr.xy, cl.xy, cr.score, cl.score, bw, ipd_ref,
+                                                                sig_ipd, roll_ref, sig_roll)
+        d_ij = (dx_ij, dy_ij)
         both_open = min(self._open(True, cr, int(i)), self._open(False, cl, int(j))) >= 1.0
         if ok >= PAIR_OK and both_open:
             self._since = 0
             self._pairs += 1
             a = max(1.0 / self._pairs, IPD_ALPHA)
-            self._ipd_w = float(dist[i, j]) if self._ipd_w <= 0 else self._ipd_w + a * (float(dist[i, j]) - self._ipd_w)
-            self._roll = self.pair_roll = float(ang[i, j])
+            self._ipd_w = dist_ij if self._ipd_w <= 0 else self._ipd_w + a * (dist_ij - self._ipd_w)
+            self._roll = self.pair_roll = ang_ij
         else:
             self._since += 1
         for side, c, k in (("r", cr, int(i)), ("l", cl, int(j))):
@@ -502,7 +497,7 @@ class PupilDetector:
                 theirs = float(other.score[ko]) / max(self._typ.get(side != "r", float(other.score[ko])), 1e-9)
                 if mine <= theirs:
                     prior_conf = conf * ok / PAIR_OK
-                    if self._hold_better(side == "r", d[i, j], ipd_ref * bw, roll_ref, box):
+                    if self._hold_better(side == "r", d_ij, ipd_ref * bw, roll_ref, box):
                         conf = prior_conf
                         vouched = False
             if prior_conf >= WILD_CONF:
@@ -513,7 +508,7 @@ class PupilDetector:
             out[side] = EyeObs(self._refine(gray, rois[f"eye_{side}"], c, k), float(conf), valid=vouched)
         return out
 
-    def _hold_better(self, key: bool, d: np.ndarray, ipd_px: float, roll: float,
+    def _hold_better(self, key: bool, d: tuple[float, float], ipd_px: float, roll: float,
                      box: tuple[float, float, float, float]) -> bool:
         """Whether holding this eye's last confident pupil (what a low confidence makes the
         post-processor do) is expected to be closer than its inconsistent detection: the
