@@ -73,6 +73,8 @@ def warm_up() -> None:
                     "far slower than real time", _WHY)
         return
     from . import image_kernels, pupil_kernels
+    from .processing import motion_kernels
 
     image_kernels.warm_up()
     pupil_kernels.warm_up()
+    motion_kernels.warm_up()

@@ -21,9 +21,11 @@ Transforms are 2x3 float arrays ``M`` acting on row vectors: ``p' = p @ M[:, :2]
 from __future__ import annotations
 
 import math
-from itertools import compress
 
 import numpy as np
+
+from .motion_kernels import head_motion as _head_motion
+from .motion_kernels import lmeds_params
 
 IDENTITY = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 
@@ -35,17 +37,6 @@ OUTLIER_FACTOR = 3.0
 #: rotation above MAX_ROT_RAD
 MAX_SCALE_STEP = 0.25
 MAX_ROT_RAD = math.radians(20.0)
-
-
-_PAIRS: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-
-
-def _pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
-    """``np.triu_indices(n, 1)``, cached per n (n is a face's point count: a handful of sizes)."""
-    p = _PAIRS.get(n)
-    if p is None:
-        p = _PAIRS[n] = np.triu_indices(n, 1)
-    return p
 
 
 def apply(m: np.ndarray, xy: np.ndarray) -> np.ndarray:
@@ -99,38 +90,13 @@ def _lmeds_params(a: np.ndarray, b: np.ndarray,
     """:func:`_lmeds` as ``(re, im, tx, ty)``; ``start`` is the least-squares fit of all rows.
 
     Points as complex numbers ``x + iy``: the pair fit is ``z = db conj(da) / |da|^2`` (the
-    real formula of :func:`_fit` term by term), a candidate maps ``p`` to ``z p + t``.
+    real formula of :func:`_fit` term by term), a candidate maps ``p`` to ``z p + t``; exact-fit
+    ties (n = 3, duplicated points: several candidates fit all but one row, their medians differ
+    only by rounding) go to the first candidate, not to the rounding noise (compiled:
+    :func:`server.tracking.processing.motion_kernels.lmeds_params`).
     """
-    n = len(a)
-    i, j = _pairs(n)
-    ab = np.concatenate((a, b), axis=1).view(np.complex128)  # (n, 2): a, b
-    abi = ab.take(i, axis=0)
-    d = ab.take(j, axis=0) - abi
-    da = d[:, 0]
-    dac = da.conj()
-    den = (da * dac).real  # |da|^2 (the real part of a z conj(z) is exactly re^2 + im^2)
-    ok = den > 1e-6
-    if np.count_nonzero(ok) < len(ok):
-        abi, d, dac, den = abi[ok], d[ok], dac[ok], den[ok]
-    z = np.empty(len(den) + 1, dtype=np.complex128)  # candidate 0: the least-squares fit
-    t = np.empty(len(den) + 1, dtype=np.complex128)
-    z[0], t[0] = complex(start[0], start[1]), complex(start[2], start[3])
-    zk = z[1:]
-    np.multiply(d[:, 1], dac, out=zk)
-    zk /= den
-    np.subtract(abi[:, 1], zk * abi[:, 0], out=t[1:])
-    err = np.multiply.outer(z, ab[:, 0])
-    err += t[:, None]
-    err -= ab[:, 1]
-    sq = (err * err.conj()).real
-    sq.sort(axis=1)
-    h = n // 2
-    med = sq[:, h] if n % 2 else sq[:, h - 1] + sq[:, h]  # (twice) the median: only its argmin counts
-    # exact-fit ties (n = 3, duplicated points: several candidates fit all but one row, their
-    # medians differ only by rounding) go to the first candidate, not to the rounding noise
-    best = int(np.argmax(med <= med.min() + (1e-9 if n % 2 else 2e-9)))  # (1e-9 px^2 on the median)
-    zb, tb = complex(z[best]), complex(t[best])
-    return zb.real, zb.imag, tb.real, tb.imag
+    return lmeds_params(np.ascontiguousarray(a, dtype=np.float64), np.ascontiguousarray(b, dtype=np.float64),
+                        float(start[0]), float(start[1]), float(start[2]), float(start[3]))
 
 
 def box_motion(prev: tuple[float, float, float, float] | None,
@@ -144,71 +110,22 @@ def box_motion(prev: tuple[float, float, float, float] | None,
     return np.array([[s, 0.0, ccx - s * pcx], [0.0, s, ccy - s * pcy]])
 
 
-def _residuals(m: tuple[float, float, float, float], ax: list[float], ay: list[float], bx: list[float],
-               by: list[float]) -> list[float]:
-    re, im, tx, ty = m
-    hyp = math.hypot
-    return [hyp(re * x - im * y + tx - u, im * x + re * y + ty - v) for x, y, u, v in zip(ax, ay, bx, by)]
-
-
-def _median(values: list[float]) -> float:
-    s = sorted(values)
-    h = len(s) // 2
-    return s[h] if len(s) % 2 else (s[h - 1] + s[h]) / 2.0
-
-
 def head_motion(prev: np.ndarray, cur: np.ndarray, noise_sigmas: float = 2.0) -> np.ndarray | None:
     """Robust similarity taking ``prev`` (n, 2) to ``cur`` (n, 2) (rows = the same points).
 
     None when fewer than :data:`MIN_POINTS` rows or the fit is implausible.  The result is
-    shrunk towards the identity by ``noise_sigmas`` standard errors (see module docstring).
+    shrunk towards the identity by ``noise_sigmas`` standard errors (see module docstring):
+    the LMedS start (:func:`_lmeds`), then least squares on its inliers (residual at most
+    OUTLIER_FACTOR x the median residual) and once more on the refit's inliers; the noise per
+    coordinate comes from the kept rows' residuals (2k equations, 4 parameters), the standard
+    error of a 2-D displacement from k points (compiled:
+    :func:`server.tracking.processing.motion_kernels.head_motion`).
     """
-    n = len(prev)
-    if n < MIN_POINTS:
+    if len(prev) < MIN_POINTS:
         return None
-    ax, ay = prev.T.tolist()
-    bx, by = cur.T.tolist()
-    start = _fit_lists(ax, ay, bx, by)
-    m = _lmeds_params(prev, cur, start)
-    kx, ky, ku, kv = ax, ay, bx, by  # the rows kept
-    k = n
-    res = _residuals(m, ax, ay, bx, by)
-    last_keep: list[bool] | None = None
-    for it in range(2):  # inliers of the robust start, then of their least-squares fit
-        if it:
-            res = _residuals(m, ax, ay, bx, by)
-        lim = OUTLIER_FACTOR * _median(res) + 1e-9
-        keep = [r <= lim for r in res]
-        nk = sum(keep)
-        if nk < MIN_POINTS:
-            kx, ky, k = ax, ay, n
-            break
-        if keep == last_keep:  # the same rows: their fit is ``m`` already, its residuals are ``res``
-            res = list(compress(res, keep))
-            break
-        last_keep = keep
-        k = nk
-        if nk == n:  # every row: the least-squares start
-            kx, ky, ku, kv = ax, ay, bx, by
-            m = start
-            continue
-        kx, ky = list(compress(ax, keep)), list(compress(ay, keep))
-        ku, kv = list(compress(bx, keep)), list(compress(by, keep))
-        m = _fit_lists(kx, ky, ku, kv)
-    else:
-        res = _residuals(m, kx, ky, ku, kv)
-    re, im, tx, ty = m
-    if abs(math.hypot(re, im) - 1.0) > MAX_SCALE_STEP or abs(math.atan2(im, re)) > MAX_ROT_RAD:
+    ok, re, im, tx, ty = _head_motion(np.ascontiguousarray(prev, dtype=np.float64),
+                                      np.ascontiguousarray(cur, dtype=np.float64), OUTLIER_FACTOR, MIN_POINTS,
+                                      MAX_SCALE_STEP, MAX_ROT_RAD, float(noise_sigmas))
+    if not ok:
         return None
-    if noise_sigmas <= 0:
-        return np.array([[re, -im, tx], [im, re, ty]])
-    # noise per coordinate from the residuals (2k equations, 4 parameters), then the standard
-    # error of a 2-D displacement estimated from k points
-    var = sum(r * r for r in res) / max(2 * k - 4, 1)
-    se = math.sqrt(2.0 * var / k)
-    msq = sum((re * x - im * y + tx - x) ** 2 + (im * x + re * y + ty - y) ** 2 for x, y in zip(kx, ky))
-    shift = math.sqrt(msq / len(kx))  # rms induced move
-    if shift <= 1e-12:
-        return np.array([[re, -im, tx], [im, re, ty]])
-    f = max(0.0, 1.0 - noise_sigmas * se / shift)
-    return np.array([[1.0 + f * (re - 1.0), f * -im, f * tx], [f * im, 1.0 + f * (re - 1.0), f * ty]])
+    return np.array([[re, -im, tx], [im, re, ty]])
