@@ -417,3 +417,39 @@ def test_pair_rating_matches_numpy(seed: int) -> None:
     assert dist == pytest.approx(float(rd[ri, rj]), rel=1e-6)
     assert ang == pytest.approx(float(ra[ri, rj]), abs=1e-6)
     assert (dx, dy) == (float(d[ri, rj, 0]), float(d[ri, rj, 1]))
+
+
+_FALLBACK_SCRIPT = """
+import json, sys
+from server.sources.synthetic import SyntheticActor
+from server.tracking import jit
+from server.tracking.pipeline import Tracker
+actor, tracker, out = SyntheticActor(), Tracker(), []
+for i in range(4):
+    r = tracker.process(actor.render(i)[0], i / actor.fps)
+    out.append({k: [p.x, p.y] for k, p in r.points.items()})
+print(json.dumps({"compiled": jit.COMPILED, "points": out}))
+"""
+
+
+def test_without_numba_the_kernels_run_as_python_and_agree() -> None:
+    """FACERELAY_NO_JIT=1 (or no numba): the same functions as plain Python, the same points."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    runs = {}
+    for flag in ("1", "0"):
+        env = {**os.environ, "FACERELAY_NO_JIT": flag}
+        done = subprocess.run([sys.executable, "-c", _FALLBACK_SCRIPT], capture_output=True, text=True,
+                              env=env, timeout=240, check=True)
+        runs[flag] = json.loads(done.stdout.strip().splitlines()[-1])
+        if flag == "1":
+            assert "numba is not available" in done.stderr  # logged once, as a warning
+    assert runs["1"]["compiled"] is False and runs["0"]["compiled"] is True
+    assert len(runs["1"]["points"]) == 4 and runs["1"]["points"][-1]
+    for a, b in zip(runs["1"]["points"], runs["0"]["points"]):
+        assert a.keys() == b.keys()
+        for name in a:
+            assert abs(a[name][0] - b[name][0]) < 1e-3 and abs(a[name][1] - b[name][1]) < 1e-3, name

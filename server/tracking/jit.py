@@ -8,10 +8,11 @@ numba (a well-kept JIT compiler for numpy code, with wheels for every platform w
 OpenCV keeps the filters it does best (resize, blur, Sobel, morphology, labelling).
 
 ``njit`` caches the machine code next to the module (``__pycache__``; numba falls back to a
-per-user cache where that is read-only), so only the first run on a machine compiles (about a
-second per kernel module).  :func:`warm_up` compiles everything at start-up instead of on the
-first tracked frame.  Without numba (``FACERELAY_NO_JIT=1``, or a platform without its wheels)
-the same functions run as Python loops: correct, far too slow for live use, and logged once.
+per-user cache where that is read-only), so only the first run on a machine compiles (about
+8 s for all of them; a cached start loads them in about 0.25 s).  :func:`warm_up` compiles
+everything at start-up instead of on the first tracked frame.  Without numba
+(``FACERELAY_NO_JIT=1``, or a platform without its wheels) the same functions run as Python
+loops: correct, far too slow for live use, and logged once.
 """
 
 from __future__ import annotations
@@ -72,9 +73,15 @@ def warm_up() -> None:
         log.warning("numba is not available (%s): the tracking kernels run as plain Python, "
                     "far slower than real time", _WHY)
         return
+    import time
+
     from . import image_kernels, pupil_kernels
     from .processing import motion_kernels
 
+    t0 = time.perf_counter()
     image_kernels.warm_up()
     pupil_kernels.warm_up()
     motion_kernels.warm_up()
+    took = time.perf_counter() - t0
+    if took > 1.0:  # a first run: numba compiled them (a cached start takes a fraction of a second)
+        log.info("compiled the tracking kernels in %.1f s (cached for the next start)", took)
