@@ -36,7 +36,8 @@ Per eye ROI (which also holds the brow and, at the top, maybe hair):
    (:meth:`PupilDetector._refine`); x, the pair check and the next frame's prior stay the
    work image's.
 
-At the 48-px work size the iris radius is ~5 px, so the whole stage costs ~0.5 ms per eye.
+At the 48-px work size the iris radius is ~5 px; the per-pixel steps are compiled
+(:mod:`server.tracking.pupil_kernels`), and the whole stage costs ~0.2 ms per eye.
 
 Eye corners are not measured here: the dark blob through the pupil moved with the pupil
 (gaze ~0).  They are head-fixed, see :mod:`server.tracking.eyes`; ``EyeObs.inner/outer``

@@ -12,10 +12,14 @@ from ..jit import njit
 @njit
 def lmeds_params(a: np.ndarray, b: np.ndarray, re0: float, im0: float, tx0: float, ty0: float
                  ) -> tuple[float, float, float, float]:
-    """:func:`server.tracking.processing.motion._lmeds_params`: of the least-squares similarity
+    """Least-median-of-squares similarity: of the least-squares similarity
     ``(re0, im0, tx0, ty0)`` and the exact fits to every pair of rows (``p' = z p + t`` in complex
     numbers, ``z = db conj(da) / |da|^2``; pairs with ``|da|^2 <= 1e-6`` skipped), the one whose
-    median squared residual over the rows is smallest (the first within 1e-9 px^2 of it)."""
+    median squared residual over the rows is smallest (the first within 1e-9 px^2 of it: exact-fit
+    ties, n = 3 or duplicated points, go to the first candidate, not to the rounding noise).  A
+    least-squares start is dragged by a gross glitch (a brow detector 400 px off, two brows
+    flipped in a fast head move); a pair of good rows gives the right motion whatever the others
+    do, as long as fewer than half are bad."""
     n = a.shape[0]
     m = 1 + n * (n - 1) // 2
     zr = np.empty(m)
@@ -66,7 +70,8 @@ def lmeds_params(a: np.ndarray, b: np.ndarray, re0: float, im0: float, tx0: floa
 @njit
 def fit(ax: np.ndarray, ay: np.ndarray, bx: np.ndarray, by: np.ndarray, keep: np.ndarray
         ) -> tuple[float, float, float, float]:
-    """Least-squares similarity of the kept rows (``motion._fit_lists``): ``(re, im, tx, ty)``."""
+    """Least-squares similarity (Umeyama without reflection) taking the kept rows of ``a`` to
+    ``b``'s: ``(re, im, tx, ty)``, ``p' = (re x - im y + tx, im x + re y + ty)``."""
     n = 0
     cax = cay = cbx = cby = 0.0
     for q in range(ax.shape[0]):
