@@ -453,3 +453,33 @@ def test_without_numba_the_kernels_run_as_python_and_agree() -> None:
         assert a.keys() == b.keys()
         for name in a:
             assert abs(a[name][0] - b[name][0]) < 1e-3 and abs(a[name][1] - b[name][1]) < 1e-3, name
+
+
+def test_warm_up_compiles_what_tracking_calls() -> None:
+    """Every kernel signature a tracker uses (both modes, a tilted head) is compiled by warm_up,
+    so no frame waits for the compiler (a view where warm_up passed a whole array is another
+    signature: face._integral's reused buffer once was)."""
+    from server.sources.synthetic import SyntheticActor
+    from server.tracking import image_kernels, pupil_kernels
+    from server.tracking.config import TrackerConfig
+    from server.tracking.pipeline import Tracker
+    from server.tracking.processing import motion_kernels
+
+    def signatures() -> dict[str, set[str]]:
+        return {f"{m.__name__}.{n}": set(map(str, getattr(m, n).signatures))
+                for m in (pupil_kernels, image_kernels, motion_kernels) for n in dir(m)
+                if hasattr(getattr(m, n), "signatures")}
+
+    jit.warm_up()
+    before = signatures()
+    for mode, actor in (("markerless", SyntheticActor()), ("markers", SyntheticActor(markers="blue"))):
+        tracker = Tracker(TrackerConfig(mode=mode))
+        for i in range(8):
+            frame = actor.render(i)[0]
+            if i >= 5:  # a tilted head: the upright frame's warp
+                h, w = frame.shape[:2]
+                frame = cv2.warpAffine(frame, cv2.getRotationMatrix2D((w / 2, h / 2), 25, 1.0), (w, h))
+            tracker.process(frame, i / actor.fps)
+    after = signatures()
+    assert after, "no compiled kernels found"
+    assert {k: v - before.get(k, set()) for k, v in after.items() if v - before.get(k, set())} == {}

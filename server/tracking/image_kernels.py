@@ -73,7 +73,7 @@ def strided_min(img: np.ndarray, step: int) -> int:
 
 def warm_up() -> None:
     """Compile every kernel on a tiny input."""
-    integ = np.zeros((9, 9), np.int32)
-    area_cells(integ, 8, 8, 3, 3, 8 / 3)
+    integ = np.zeros((12, 12), np.int32)
+    area_cells(integ[:9, :9], 8, 8, 3, 3, 8 / 3)  # (a view: face._integral's reused buffer is one)
     fixed_point_u8(np.zeros((4, 4), np.float32))
     strided_min(np.zeros((4, 4, 3), np.uint8), 2)
