@@ -483,3 +483,47 @@ def test_warm_up_compiles_what_tracking_calls() -> None:
     after = signatures()
     assert after, "no compiled kernels found"
     assert {k: v - before.get(k, set()) for k, v in after.items() if v - before.get(k, set())} == {}
+
+
+_BOUNDS_SCRIPT = """
+import cv2, numpy as np
+from server.sources.synthetic import SyntheticActor
+from server.tracking.config import TrackerConfig
+from server.tracking.pipeline import Tracker
+rng = np.random.default_rng(0)
+n = 0
+for (w, h), mode, rot in (((160, 120), "markerless", 0), ((333, 777), "markerless", 30), ((1280, 720), "markers", -25),
+                          ((640, 480), "markers", 0)):
+    actor = SyntheticActor(width=w, height=h, markers="blue" if mode == "markers" else False)
+    tracker = Tracker(TrackerConfig(mode=mode))
+    for i in range(12):
+        frame = actor.render(i)[0]
+        if rot:
+            frame = cv2.warpAffine(frame, cv2.getRotationMatrix2D((w / 2, h / 2), rot, 1.0), (w, h))
+        if i % 5 == 4:  # the face cut by the frame's border
+            frame = np.ascontiguousarray(frame[:, w // 3:])
+        tracker.process(frame, i / 30.0)
+        n += 1
+tracker = Tracker()
+for i in range(20):
+    h, w = (int(v) for v in rng.integers(20, 300, 2))
+    tracker.process(rng.integers(0, 256, (h, w, 3)).astype(np.uint8), i / 30.0)
+    n += 1
+print("frames", n)
+"""
+
+
+@pytest.mark.slow
+def test_kernels_stay_in_bounds(tmp_path: object) -> None:
+    """numba does not check indices (a bad one corrupts memory instead of raising): tracking odd
+    frame sizes, tilted and border-cut faces, both modes and noise frames with NUMBA_BOUNDSCHECK=1
+    (compiled afresh into a scratch cache) raises no IndexError."""
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "NUMBA_BOUNDSCHECK": "1", "NUMBA_CACHE_DIR": str(tmp_path), "FACERELAY_NO_JIT": "0"}
+    done = subprocess.run([sys.executable, "-c", _BOUNDS_SCRIPT], capture_output=True, text=True, env=env,
+                          timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert done.stdout.strip().endswith("frames 68")
