@@ -527,3 +527,27 @@ def test_kernels_stay_in_bounds(tmp_path: object) -> None:
                           timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
     assert done.stdout.strip().endswith("frames 68")
+
+
+def test_a_slow_warm_up_says_so_while_it_runs(monkeypatch: pytest.MonkeyPatch,
+                                               caplog: pytest.LogCaptureFixture) -> None:
+    """A first run compiles for several seconds: warm_up logs that it is compiling while it
+    does (after 1 s), then how long it took; a cached start (fast) logs nothing."""
+    import logging
+    import time
+
+    from server.tracking import pupil_kernels
+
+    real = pupil_kernels.warm_up
+    monkeypatch.setattr(jit, "_warm", False)
+    monkeypatch.setattr(pupil_kernels, "warm_up", lambda: (time.sleep(1.4), real()))
+    with caplog.at_level(logging.INFO, logger="server.tracking.jit"):
+        jit.warm_up()
+    text = caplog.text
+    assert "compiling the tracking kernels" in text and "compiled the tracking kernels in" in text
+    caplog.clear()
+    monkeypatch.setattr(jit, "_warm", False)
+    monkeypatch.setattr(pupil_kernels, "warm_up", real)
+    with caplog.at_level(logging.INFO, logger="server.tracking.jit"):
+        jit.warm_up()
+    assert "tracking kernels" not in caplog.text

@@ -73,15 +73,25 @@ def warm_up() -> None:
         log.warning("numba is not available (%s): the tracking kernels run as plain Python, "
                     "far slower than real time", _WHY)
         return
+    import threading
     import time
 
     from . import image_kernels, pupil_kernels
     from .processing import motion_kernels
 
+    # a cached start takes a fraction of a second; a first run on a machine compiles for several
+    # seconds, and says so while it does (not only afterwards)
+    notice = threading.Timer(1.0, log.info, ("compiling the tracking kernels (the first run on this machine "
+                                             "only, about 10 s)...",))
+    notice.daemon = True
+    notice.start()
     t0 = time.perf_counter()
-    image_kernels.warm_up()
-    pupil_kernels.warm_up()
-    motion_kernels.warm_up()
+    try:
+        image_kernels.warm_up()
+        pupil_kernels.warm_up()
+        motion_kernels.warm_up()
+    finally:
+        notice.cancel()
     took = time.perf_counter() - t0
-    if took > 1.0:  # a first run: numba compiled them (a cached start takes a fraction of a second)
+    if took > 1.0:
         log.info("compiled the tracking kernels in %.1f s (cached for the next start)", took)
