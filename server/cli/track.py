@@ -540,6 +540,12 @@ def run(args: argparse.Namespace) -> int:
     progress = not args.quiet and sys.stderr.isatty()
     failed = 0
     total = Summary(markers=args.mode == "markers", expect=expect)
+    # the compiled kernels before the first input's clock starts (a first run on a machine
+    # compiles for several seconds, and says so unless --quiet)
+    from server.tracking import jit
+
+    logging.getLogger(jit.__name__).setLevel(logging.WARNING if args.quiet else logging.INFO)
+    jit.warm_up()
     for inp in args.inputs:
         dest = output_path(inp, args.out, single)
         s = Summary(markers=args.mode == "markers", expect=expect)
