@@ -13,8 +13,8 @@ Per eye ROI (which also holds the brow and, at the top, maybe hair):
 5. best-rated candidates: the CDF blobs grown by half an iris radius (a pale iris is wider
    than its dark blob) plus a window of an iris radius around the last pupil, on a 2-px
    lattice, are rated by the Timm & Barth (2011) gradient objective (evaluated only at
-   those pixels: displacement unit vectors x the strongest gradients, one matrix
-   expression) x darkness x a soft temporal prior x a ROI-side factor (hair or background
+   those pixels: displacement unit vectors x the strongest gradients, a compiled loop,
+   :mod:`server.tracking.pupil_kernels`) x darkness x a soft temporal prior x a ROI-side factor (hair or background
    at the ROI's side is never an iris) x a brow factor (a candidate with something about as
    dark 0.75-2.25 iris diameters *below* it is the brow above the eye, not the iris: below an
    iris lie lid and cheek skin); the best few an iris diameter apart are refined on
@@ -600,6 +600,9 @@ class PupilDetector:
         prev = self._prev.get(inner_right)
         px, py = (prev[0] * w, prev[1] * w) if prev is not None else (0.0, 0.0)
         cxs, cys = K.lattice(cand, region, px, py, prev is not None, ri * ri)
+        # the rating's temporal prior (the pupil moved little since the last frame, ROI-relative):
+        # around (px, py), weight, 2 sigma^2 in work pixels
+        prior = (px, py, prev is not None and PRIOR_WEIGHT > 0, PRIOR_WEIGHT, 2.0 * (PRIOR_SIGMA * w) ** 2)
         g = _gradients(img, region, sigma, MAX_GRAD)
         if g is None:
             return None
@@ -618,14 +621,13 @@ class PupilDetector:
                 yy, xx = self._grid(h, w)
                 near = (xx[by0:by1, bx0:bx1] - wx) ** 2 + (yy[by0:by1, bx0:bx1] - wy) ** 2 <= wr * wr
                 sub[near] *= AVOID_FACTOR
-        score = self._rate(g, cxs, cys, fmap, prev, w)
+        # the rating: objective x the per-pixel factors (_factors) x the temporal prior
+        score = K.rate(*g, cxs, cys, fmap, *prior)
         # the best few, an iris diameter apart (non-maximum suppression); sub-pixel: the rating
         # on the 5x5 pixels around each lattice maximum (one evaluation for all picks), the best
         # of them refined by a parabola through its neighbours
-        has = prev is not None and PRIOR_WEIGHT > 0
-        xy, work, best = K.best_candidates(*g, cxs, cys, score, np.argsort(-score)[: 4 * TOP_K], fmap, px, py, has,
-                                           PRIOR_WEIGHT, 2.0 * (PRIOR_SIGMA * w) ** 2, 4.0 * ri * ri, TOP_K,
-                                           x0, y0, s)
+        xy, work, best = K.best_candidates(*g, cxs, cys, score, np.argsort(-score)[: 4 * TOP_K], fmap, *prior,
+                                           4.0 * ri * ri, TOP_K, x0, y0, s)
         if not len(best):
             return None
         contrast = (vmax - med) / 255.0
@@ -662,14 +664,6 @@ class PupilDetector:
             e = np.minimum(xs, (w - 1) - xs) / (BORDER_IRIS * ri)
             e = self._edge_cache[(w, ri)] = np.minimum(np.maximum(e, 0.0), 1.0).astype(np.float32)
         return e
-
-    def _rate(self, g: tuple[np.ndarray, ...], xs: np.ndarray, ys: np.ndarray, fmap: np.ndarray,
-              prev: tuple[float, float] | None, w: int) -> np.ndarray:
-        """Objective x the per-pixel factors (:meth:`_factors`) x temporal prior (the pupil moved
-        little since the last frame, ROI-relative) at the given whole pixels (integer arrays)."""
-        has = prev is not None and PRIOR_WEIGHT > 0
-        px, py = (prev[0] * w, prev[1] * w) if prev is not None else (0.0, 0.0)
-        return K.rate(*g, xs, ys, fmap, px, py, has, PRIOR_WEIGHT, 2.0 * (PRIOR_SIGMA * w) ** 2)
 
     def _below(self, blurred: np.ndarray, ri: float) -> np.ndarray:
         """Per pixel: the maximum darkness (255 - ``blurred``) BELOW_FROM..BELOW_TO iris radii
