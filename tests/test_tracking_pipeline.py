@@ -167,8 +167,8 @@ def test_an_eye_the_detector_does_not_vouch_for_is_held(actor: SyntheticActor, m
     real = PupilDetector.detect_pair
     wild = {"on": False}
 
-    def detect_pair(self, gray, rois, box, avoid=None):  # type: ignore[no-untyped-def]
-        out = real(self, gray, rois, box, avoid)
+    def detect_pair(self, gray, rois, box, avoid=None, roll_hint=None):  # type: ignore[no-untyped-def]
+        out = real(self, gray, rois, box, avoid, roll_hint)
         e = out["l"]
         if wild["on"] and e.pupil is not None:  # 30 px off, not vouched for
             out["l"] = EyeObs((e.pupil[0], e.pupil[1] - 30.0), e.conf, valid=False)

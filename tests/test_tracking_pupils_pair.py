@@ -44,6 +44,17 @@ def _truth() -> dict[str, tuple[float, float]]:
     return out
 
 
+def _settled() -> tuple[PupilDetector, dict[str, tuple[float, float]], dict, float]:
+    """A pupil detector that has tracked the level synthetic face for 15 frames (its IPD, pupil
+    line and typical ratings settled), the truth, the ROIs and the IPD (px)."""
+    det = PupilDetector()
+    truth = _truth()
+    rois = select_rois(BOX, 440, 440)
+    for _ in range(15):
+        det.detect_pair(_face(truth), rois, BOX)
+    return det, truth, rois, truth["l"][0] - truth["r"][0]
+
+
 def test_candidate_objective_equals_the_full_map() -> None:
     img = np.full((40, 48), 200, np.uint8)
     cv2.circle(img, (22, 21), 5, 60, -1)
@@ -76,17 +87,12 @@ def test_pupils_found_to_sub_pixel(dx: float, dy: float) -> None:
 
 
 def test_wild_single_eye_is_rejected_by_the_two_eye_check() -> None:
-    det = PupilDetector()
-    truth = _truth()
-    rois = select_rois(BOX, 440, 440)
-    for _ in range(15):  # settle IPD, pupil line and the typical ratings
-        det.detect_pair(_face(truth), rois, BOX)
+    det, truth, rois, ipd = _settled()
     # a darker iris-sized blob low in the right eye's ROI: alone it out-rates the iris (the
     # single-eye detector takes it); as a pair it breaks the pupil line and the IPD
     x0, y0, rw, rh = rois["eye_r"]
     blob = (int(x0 + 0.3 * rw), int(y0 + 0.93 * rh))
     frame = _face(truth, extra=[(blob, 11)])
-    ipd = truth["l"][0] - truth["r"][0]
     s = PupilDetector().detect(frame, rois["eye_r"], True)  # one eye alone, no history
     assert s.pupil is not None and np.hypot(s.pupil[0] - blob[0], s.pupil[1] - blob[1]) < 0.05 * ipd
     out = det.detect_pair(frame, rois, BOX)
@@ -133,12 +139,7 @@ def test_pupil_line_reference_catches_up_with_a_real_head_roll() -> None:
     """A head roll of ~12 deg between two frames breaks the pupil-line check once; the
     reference (the last accepted pair's line) ages, so the new line is accepted within a
     few frames instead of one eye being held (low confidence) for ever."""
-    det = PupilDetector()
-    truth = _truth()
-    rois = select_rois(BOX, 440, 440)
-    for _ in range(15):
-        det.detect_pair(_face(truth), rois, BOX)
-    ipd = truth["l"][0] - truth["r"][0]
+    det, truth, rois, ipd = _settled()
     dy = 0.5 * ipd * np.tan(np.radians(12.0))
     rolled = {"r": (truth["r"][0], truth["r"][1] - dy), "l": (truth["l"][0], truth["l"][1] + dy)}
     frame = _face(rolled)
@@ -164,12 +165,7 @@ def test_inconsistent_pair_is_held_only_when_a_hold_is_closer(jump: tuple[int, i
     which is where the head still is); after a fast head move (the face box jumped by more
     than the pair's miss) a hold would be further off than the detection, so both eyes
     keep their confidence - but the doubtful eye is not the next frame's prior."""
-    det = PupilDetector()
-    truth = _truth()
-    rois = select_rois(BOX, 440, 440)
-    for _ in range(15):
-        det.detect_pair(_face(truth), rois, BOX)
-    ipd = truth["l"][0] - truth["r"][0]
+    det, truth, rois, ipd = _settled()
     prev = dict(det._prev)
     wide = {"r": (truth["r"][0] - 0.2 * ipd, truth["r"][1]), "l": (truth["l"][0] + 0.2 * ipd, truth["l"][1])}
     dx, dy = jump
@@ -186,3 +182,21 @@ def test_inconsistent_pair_is_held_only_when_a_hold_is_closer(jump: tuple[int, i
         assert weak >= 0.2, out
     # the doubtful eye (the one whose confidence the inconsistency lowers) keeps its prior
     assert any(det._prev[key] == prev[key] for key in (True, False)), (det._prev, prev)
+
+
+@pytest.mark.parametrize("hint_deg", [0.0, 12.0])
+def test_roll_hint_decides_between_two_iris_like_candidates(hint_deg: float) -> None:
+    """Two equally dark iris-sized blobs in the right eye, one at the pupil and one lower, where the
+    pupil line would turn by 12 deg: the pair check's roll hint (an independent estimate of the
+    pupil line, the pipeline's from the mouth corners) picks the pair that agrees with it."""
+    det, truth, rois, ipd = _settled()
+    low = (truth["r"][0], truth["r"][1] + ipd * np.tan(np.radians(12.0)))  # the line r -> l rises by 12 deg
+    frame = _face(truth)
+    x0, y0, rw, _ = rois["eye_r"]
+    cv2.circle(frame, (int(round(low[0])), int(round(low[1]))), int(0.11 * rw), 55, -1, lineType=cv2.LINE_AA)
+    frame = cv2.GaussianBlur(frame, (0, 0), 0.8)
+    out = det.detect_pair(frame, rois, BOX, roll_hint=(np.radians(-hint_deg), np.radians(1.0)))
+    p = out["r"].pupil
+    assert p is not None
+    want = truth["r"] if hint_deg == 0.0 else low
+    assert np.hypot(p[0] - want[0], p[1] - want[1]) < 0.04 * ipd, (p, want)

@@ -15,7 +15,9 @@ from server.tracking.config import TrackerConfig
 from server.tracking.face import ACQUIRE_ROLL, FaceTracker
 from server.tracking.pipeline import Tracker
 from server.tracking.result import PointObs
-from server.tracking.upright import MOUTH_ON, REGION, ROLL_OFF, ROLL_ON, RollTracker, Turn, UprightCanvas, turn_point
+from server.tracking import upright
+from server.tracking.upright import (MOUTH_HINT_SIGMA_DEG, MOUTH_OFFSET_MIN, MOUTH_ON, REGION, ROLL_OFF, ROLL_ON,
+                                      RollTracker, Turn, UprightCanvas, turn_point)
 
 FPS = 30.0
 ROOT = Path(__file__).resolve().parent.parent
@@ -106,6 +108,80 @@ def test_roll_tracker_forgets_a_face_gone_for_a_second() -> None:
     assert rt.upright
     rt.lost(1.6)
     assert not rt.upright and rt.roll == 0.0
+
+
+# -- the mouth corners' line as a second opinion on the pupil line ----------------------------------
+
+def test_roll_hint_is_the_mouth_line_plus_the_learnt_offset() -> None:
+    rt = RollTracker()
+    assert rt.hint(0.0) is None  # nothing seen
+    for k in range(MOUTH_OFFSET_MIN - 1):  # this face's mouth line sits 2 deg below its pupil line
+        rt.update(math.radians(3.0), math.radians(1.0), k / FPS)
+    assert rt.hint(0.0) is None  # the offset is not learnt yet
+    rt.update(math.radians(3.0), math.radians(1.0), MOUTH_OFFSET_MIN / FPS)
+    hint = rt.hint(0.0)
+    assert hint is not None
+    assert math.degrees(hint[0]) == pytest.approx(3.0, abs=1e-6)
+    assert math.degrees(hint[1]) == pytest.approx(MOUTH_HINT_SIGMA_DEG)
+    # in a detection frame turned by 20 deg, the same line reads 20 deg less
+    turned = rt.hint(math.radians(20.0))
+    assert turned is not None and math.degrees(turned[0]) == pytest.approx(-17.0, abs=1e-6)
+    # a frame without an accepted pair (a blink) leaves the offset; the mouth line moves on (it
+    # follows each line by half: 1 -> 3 deg), and the hint with it (3 + the offset 2)
+    rt.update(None, math.radians(5.0), 1.0)
+    moved = rt.hint(0.0)
+    assert moved is not None and math.degrees(moved[0]) == pytest.approx(5.0, abs=1e-6)
+
+
+def test_roll_hint_offset_ignores_a_lopsided_mouth_and_follows_a_slow_change() -> None:
+    rt = RollTracker()
+    k = 0
+    for k in range(30):
+        rt.update(0.0, 0.0, k / FPS)
+    # one frame of a lopsided smile (the mouth line 25 deg off the pupil line): beyond 3 sigma,
+    # not learnt as this face's offset
+    rt.update(0.0, math.radians(-25.0), (k + 1) / FPS)
+    assert rt._offset == 0.0
+    # a slow change of the face's offset (4 deg, within 3 sigma) is followed in a few seconds
+    for j in range(k + 2, k + 2 + int(8 * FPS)):
+        rt.update(math.radians(4.0), 0.0, j / FPS)
+    hint = rt.hint(0.0)
+    assert hint is not None and math.degrees(hint[0]) == pytest.approx(4.0, abs=0.1)
+    rt.reset()
+    assert rt.hint(0.0) is None
+
+
+def test_roll_hint_off_and_without_a_mouth(monkeypatch: pytest.MonkeyPatch) -> None:
+    rt = RollTracker()
+    for k in range(20):  # pupils only (marker-less mouth not found): no mouth line, no hint
+        rt.update(0.0, None, k / FPS)
+    assert rt.hint(0.0) is None
+    for k in range(20, 40):
+        rt.update(0.0, 0.0, k / FPS)
+    assert rt.hint(0.0) is not None
+    monkeypatch.setattr(upright, "MOUTH_HINT_SIGMA_DEG", 0.0)
+    assert rt.hint(0.0) is None
+
+
+def test_tracker_passes_the_mouth_hint_to_the_pupil_pair_check(actor: SyntheticActor,
+                                                             monkeypatch: pytest.MonkeyPatch) -> None:
+    hints: list[tuple[float, float] | None] = []
+    tracker = Tracker(TrackerConfig())
+    pair = tracker.pupils.detect_pair
+
+    def spy(gray, rois, box, avoid=None, roll_hint=None):  # type: ignore[no-untyped-def]
+        hints.append(roll_hint)
+        return pair(gray, rois, box, avoid, roll_hint)
+
+    monkeypatch.setattr(tracker.pupils, "detect_pair", spy)
+    for i in range(MOUTH_OFFSET_MIN + 10):
+        img, _ = actor.render_params({}, i)
+        tracker.process(img, i / FPS)
+    assert hints[0] is None  # the first frames: no offset learnt yet
+    late = [h for h in hints[-5:] if h is not None]
+    assert len(late) == 5  # once learnt, every frame with a mouth has one
+    for angle, sigma in late:  # an upright synthetic head: the pupil line is level
+        assert abs(math.degrees(angle)) < 2.0 and math.degrees(sigma) == pytest.approx(MOUTH_HINT_SIGMA_DEG)
 
 
 # -- the face tracker's turned searches -----------------------------------------------------------

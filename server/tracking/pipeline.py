@@ -330,7 +330,8 @@ class Tracker:
         # both eyes at once: the two-eye check (IPD, pupil line) rejects a wild single eye
         pupils = d.pupils if markers_on else d.points
         avoid = self._markers.stickers(turn) if markers_on else None
-        for side, eye in self.pupils.detect_pair(gray, rois, box, avoid).items():
+        hint = self.roll.hint(0.0 if turn is None else turn.roll)
+        for side, eye in self.pupils.detect_pair(gray, rois, box, avoid, hint).items():
             if eye.pupil is not None:
                 # marker mode: the prior checks the pupils against the brow markers (holding the
                 # eyes the detector does not vouch for cost its brow and mouth_wide)

@@ -432,7 +432,8 @@ class PupilDetector:
     # -- both eyes -------------------------------------------------------------------------------
     def detect_pair(self, gray: np.ndarray, rois: dict[str, Rect],
                     box: tuple[float, float, float, float],
-                    avoid: list[tuple[float, float, float]] | None = None) -> dict[str, EyeObs]:
+                    avoid: list[tuple[float, float, float]] | None = None,
+                    roll_hint: tuple[float, float] | None = None) -> dict[str, EyeObs]:
         """Pupils of ``eye_r`` (image left) and ``eye_l`` (image right) from their ROIs.
 
         Each eye gives its best few candidates; the pair that is best rated *and*
@@ -445,6 +446,12 @@ class PupilDetector:
         ``avoid``: ``(x, y, radius)`` discs of ``gray`` that are no pupil (marker mode: the
         stickers on the brows, which are dark blobs on a pale face, and a low brow brings them
         into the eye's region); a candidate within one is rated AVOID_FACTOR as high.
+
+        ``roll_hint``: ``(angle, sigma)``, radians in ``gray``'s axes, an independent estimate
+        of the pupil line (the pipeline's, from the mouth corners' line:
+        :meth:`~server.tracking.upright.RollTracker.hint`).  It is combined with the last pair's
+        line as two independent normal estimates (precision-weighted), so a pupil line that
+        drifts away from the head's over several frames, one small step at a time, is caught.
         """
         self.pair_roll = None
         cands = {side: self._candidates(gray, rois[f"eye_{side}"], side == "r", avoid) for side in ("r", "l")}
@@ -469,6 +476,10 @@ class PupilDetector:
         # may have rolled since (a random walk: sigma grows with the root of the frames)
         sig_roll = math.radians(ROLL_SIGMA_DEG * math.sqrt(1.0 + ROLL_AGE * self._since)
                                 if self._roll is not None else ROLL_SIGMA0_DEG)
+        if roll_hint is not None and self._roll is not None:
+            wa, wb = 1.0 / (sig_roll * sig_roll), 1.0 / (roll_hint[1] * roll_hint[1])
+            roll_ref += wb / (wa + wb) * ((roll_hint[0] - roll_ref + math.pi) % (2.0 * math.pi) - math.pi)
+            sig_roll = 1.0 / math.sqrt(wa + wb)
         # the best-rated consistent pair: its consistency, distance (box widths), angle, vector
         i, j, ok, dist_ij, ang_ij, dx_ij, dy_ij = K.pair_rating(cr.xy, cl.xy, cr.score, cl.score, bw, ipd_ref,
                                                                 sig_ipd, roll_ref, sig_roll)

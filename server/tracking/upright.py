@@ -47,6 +47,13 @@ REGION = (-0.1, -0.1, 1.1, 1.35)
 ROLL_GAIN = 0.5
 #: a face gone this long (seconds) takes its roll with it: the next one is searched upright first
 FORGET_S = 1.0
+#: the mouth corners' line as a second opinion on the pupil line (``RollTracker.hint``): its
+#: scatter about the head's roll (degrees; the dev clips' corners' line against the reference
+#: pupil line: sd 1.4-3.2 deg, after the clip's own constant offset), the time constant of that
+#: learnt offset (seconds), and the accepted pairs it needs first.  0 = no hint.
+MOUTH_HINT_SIGMA_DEG = 6.0
+MOUTH_OFFSET_TAU_S = 2.0
+MOUTH_OFFSET_MIN = 10
 
 
 def _wrap(a: float) -> float:
@@ -77,9 +84,27 @@ class RollTracker:
         self.upright = False
         self.mouth: float | None = None  # the mouth corners' line (radians, image axes)
         self._seen: float | None = None
+        # the pupil line's angle minus the mouth corners' (radians; a face's own, learnt) and
+        # the accepted pairs it was learnt from, and when it was last updated
+        self._offset = 0.0
+        self._offset_n = 0
+        self._offset_t: float | None = None
 
     def reset(self) -> None:
         self.roll, self.upright, self.mouth, self._seen = 0.0, False, None, None
+        self._offset, self._offset_n, self._offset_t = 0.0, 0, None
+
+    def hint(self, turned: float) -> tuple[float, float] | None:
+        """The pupil line's angle that the mouth corners' line predicts, in the detection frame
+        (turned by ``turned`` radians), and its sigma (radians); None before the offset between
+        the two lines is learnt, without a mouth line, or with the hint off.  The pupil
+        detector's two-eye check combines it with its own reference (the last accepted pair's
+        line), which alone lets a pupil that slides onto a shadowed lid over several frames
+        turn the line with it (lp_d3 frames 257-270: the pupil line at -14 deg, the mouth's and
+        the head's at -5)."""
+        if (MOUTH_HINT_SIGMA_DEG <= 0 or self.mouth is None or self._offset_n < MOUTH_OFFSET_MIN):
+            return None
+        return (_wrap(self.mouth + self._offset - turned), math.radians(MOUTH_HINT_SIGMA_DEG))
 
     @property
     def detect_roll(self) -> float:
@@ -114,12 +139,30 @@ class RollTracker:
             self.mouth = mouth_line if self.mouth is None else self.mouth + ROLL_GAIN * _wrap(mouth_line - self.mouth)
         if pupil_line is None:
             return
+        if mouth_line is not None:
+            self._learn_offset(_wrap(pupil_line - mouth_line), t)
         self.roll += ROLL_GAIN * _wrap(pupil_line - self.roll)
         if self.upright and abs(self.roll) < ROLL_OFF:
             self.upright = False
         elif (not self.upright and abs(self.roll) >= ROLL_ON and self.mouth is not None
               and self.mouth * self.roll > 0 and abs(self.mouth) >= MOUTH_ON):
             self.upright = True
+
+    def _learn_offset(self, diff: float, t: float) -> None:
+        """The pupil line minus the mouth corners' line of an accepted pair: a running mean
+        (time constant MOUTH_OFFSET_TAU_S; the first MOUTH_OFFSET_MIN a plain mean), which
+        skips a difference beyond 3 sigma of the hint once it is learnt (a lopsided smile, a
+        wrong corner)."""
+        if self._offset_n >= MOUTH_OFFSET_MIN:
+            if abs(_wrap(diff - self._offset)) > 3.0 * math.radians(MOUTH_HINT_SIGMA_DEG):
+                return
+            dt = 0.0 if self._offset_t is None else max(0.0, t - self._offset_t)
+            a = 1.0 - math.exp(-dt / MOUTH_OFFSET_TAU_S) if dt > 0 else 1.0 / (self._offset_n + 1)
+        else:
+            a = 1.0 / (self._offset_n + 1)
+        self._offset += a * _wrap(diff - self._offset)
+        self._offset_n += 1
+        self._offset_t = t
 
 
 @dataclass(slots=True)
