@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from server.tracking.markers.pupil_prior import PupilPrior
+from server.tracking.markers.pupil_prior import RELEARN_FRAMES, RELEARN_SHARE, PupilPrior
 from server.tracking.result import PointObs
 
 IPD = 90.0
@@ -173,6 +173,58 @@ def test_bad_arguments_raise() -> None:
         PupilPrior(gate=0.0)
     with pytest.raises(ValueError):
         PupilPrior(history=0)
+    with pytest.raises(ValueError):
+        PupilPrior(relearn_frames=0)
+
+
+def test_a_prior_learnt_on_a_wrong_eye_relearns_once_the_detector_is_right() -> None:
+    """The stream starts with the right pupil on a hair strand 0.45 IPD outward (the detector
+    fooled for the first second): the prior learns that as the eye's place.  When the detector
+    finds the eye, every frame is an outlier against the learnt place; without relearning the
+    prior would rebuild the correct pupil into the wrong place for good.  After RELEARN_FRAMES
+    outlier frames in a row it forgets and learns again, and the correct pupils pass."""
+    rng = np.random.default_rng(9)
+    prior = PupilPrior()
+    for i in range(40):
+        truth, brows = _face(320 + i, 240, roll_deg=3.0)
+        meas = _noisy(truth, rng, 1.0)
+        meas["pupil_r"] = PointObs(meas["pupil_r"].x - 0.45 * IPD, meas["pupil_r"].y)
+        prior.update(meas, brows)
+    errs = []
+    for i in range(40, 40 + RELEARN_FRAMES + 40):
+        truth, brows = _face(320 + i, 240, roll_deg=3.0)
+        out = prior.update(_noisy(truth, rng, 1.0), brows)
+        errs.append(_err(out, truth, "pupil_r"))
+    # at first the learnt (wrong) place wins: the correct detection is rebuilt 0.45 IPD off (the
+    # odd frame that the noise lets pass as consistent is pushed 0.2 IPD off by the wrong ratio)
+    assert np.median(errs[: RELEARN_FRAMES - 1]) > 0.4
+    assert prior.relearned == 1
+    # within about a second the detector's pupils pass and are learnt as the place
+    late = errs[int(RELEARN_FRAMES / RELEARN_SHARE) + 1:]
+    assert len(late) > 20 and max(late) < 0.05, errs
+    assert prior.state() is not None
+
+
+def test_a_detector_error_shorter_than_relearn_frames_keeps_the_medians() -> None:
+    rng = np.random.default_rng(10)
+    prior = PupilPrior()
+    _warm(prior, rng)
+    st = prior.state()
+    run = int(RELEARN_SHARE * RELEARN_FRAMES) - 1  # a pupil on the lid for 23 frames (0.77 s at 30 fps)
+    for i in range(run):
+        truth, brows = _face(400, 240, roll_deg=3.0)
+        meas = dict(truth)
+        meas["pupil_l"] = PointObs(truth["pupil_l"].x, truth["pupil_l"].y + 0.15 * IPD)
+        out = prior.update(meas, brows)
+        assert _err(out, truth, "pupil_l") < 0.03  # rebuilt from the other eye every frame
+    assert prior.relearned == 0 and prior.state() == st
+    for _ in range(RELEARN_FRAMES):
+        prior.update(truth, brows)
+    # a shadowed stretch of the dev clips' kind: runs of lid-following frames between consistent
+    # ones, under RELEARN_SHARE of any RELEARN_FRAMES window
+    for k in range(4 * RELEARN_FRAMES):
+        prior.update(meas if k % 10 < 6 else truth, brows)
+    assert prior.relearned == 0 and prior.state() is not None
 
 
 # -- learnt over a whole input (offline tracking's first pass) ----------------------------------

@@ -315,3 +315,27 @@ def test_single_stickers_are_not_split() -> None:
     stats = BlobStats()
     blobs, _ = find_blobs(frame, (0, 0), 250.0, load_profile("blue"), stats)
     assert stats.split == 0 and len(blobs) == len(pos)
+
+
+def test_pupil_detector_keeps_off_named_brow_stickers_only(blue_actor: SyntheticActor) -> None:
+    """``last_stickers`` (the pupil detector's ``avoid`` discs) holds the blobs named as brow
+    markers, not every marker-coloured blob: an unnamed one at the eye may be the eye itself (a
+    blue iris, a blue light on the face), and keeping the pupils off it put them on the lids."""
+    import cv2
+
+    tracker = MarkerTracker(load_profile("blue"))
+    frame, truth = blue_actor.render(0)
+    frame = frame.copy()
+    bx, by = truth.markers["brow_l_mid"]
+    colour = tuple(int(v) for v in frame[int(round(by)), int(round(bx))])  # a sticker's own colour
+    px, py = truth.points["pupil_r"]
+    cv2.circle(frame, (int(round(px)), int(round(py))), 5, colour, -1, lineType=cv2.LINE_AA)
+    det = tracker.detect(frame, truth.face_box, None, None)
+    _check_exact(truth, det, MARKER_POINTS)
+    unnamed = [m for m in det.markers if m.name is None]
+    assert any(math.hypot(m.x - px, m.y - py) < 2.0 for m in unnamed)  # the "iris" was seen, not named
+    brows = [n for n in truth.markers if n.startswith("brow_")]
+    assert len(tracker.last_stickers) == len(brows)
+    for x, y, d in tracker.last_stickers:
+        assert math.hypot(x - px, y - py) > 2.0 * d  # no disc near the pupil
+        assert min(math.hypot(x - truth.markers[n][0], y - truth.markers[n][1]) for n in brows) < TOL_PX

@@ -62,6 +62,11 @@ BROW_L_NAMES = ("brow_l_inner", "brow_l_mid", "brow_l_outer")
 BROW_R_NAMES = ("brow_r_inner", "brow_r_mid", "brow_r_outer")
 #: frames of the running medians (10 s at 30 fps): follows yaw, outlasts a detector's error episode
 HISTORY = 300
+#: the medians are learnt again when at least RELEARN_SHARE of the last RELEARN_FRAMES checked
+#: frames (1 s at 30 fps) were outliers: the dev marker clips' worst second has 15-19 (lp_d3's
+#: shadowed eye looking down, one run of 15), a prior learnt on a wrong eye all but the odd one
+RELEARN_FRAMES = 30
+RELEARN_SHARE = 0.8
 
 
 @dataclass(frozen=True)
@@ -104,10 +109,12 @@ class PupilPrior:
 
     def __init__(self, history: int = HISTORY, min_frames: int = 15, gate: float = 0.08,
                  gate_across: float = 0.3, separation_weight: float = 0.8, gate_conj: float = 0.2,
-                 gate_sep: float = 0.1) -> None:
+                 gate_sep: float = 0.1, relearn_frames: int = RELEARN_FRAMES) -> None:
         if (history < 1 or min_frames < 1 or gate <= 0 or gate_across <= 0 or gate_conj <= 0 or gate_sep <= 0
-                or not 0 <= separation_weight <= 1):
-            raise ValueError("history and min_frames must be >= 1, gates > 0, separation_weight in [0, 1]")
+                or not 0 <= separation_weight <= 1 or relearn_frames < 1):
+            raise ValueError("history, min_frames and relearn_frames must be >= 1, gates > 0, "
+                             "separation_weight in [0, 1]")
+        self.relearn_frames = relearn_frames
         self.history, self.min_frames, self.gate, self.gate_across = history, min_frames, gate, gate_across
         self.gate_conj, self.gate_sep = gate_conj, gate_sep
         self.separation_weight = separation_weight
@@ -115,6 +122,12 @@ class PupilPrior:
 
     def reset(self) -> None:
         """Forget everything (a new stream)."""
+        self._forget()
+        self.relearned = 0    # times the medians were dropped and learnt again (_relearn)
+        self.rewind()
+
+    def _forget(self) -> None:
+        """Drop the medians: the next ``min_frames`` consistent frames are learnt again."""
         n = self.history
         self._ratio = _RunningMedian(n)   # IPD / brow span
         self._angle = _RunningMedian(n)   # pupil line angle - brow line angle, rad
@@ -123,7 +136,6 @@ class PupilPrior:
         self._hr = _RunningMedian(n)
         self._ul = _RunningMedian(n)      # left pupil across-offset from left brows
         self._ur = _RunningMedian(n)
-        self.rewind()
 
     def rewind(self) -> None:
         """Start the stream again from its first frame, keeping what was learnt (the medians): the
@@ -133,6 +145,7 @@ class PupilPrior:
         self.outliers = 0     # frames where an eye was off its place (rebuilt or dropped)
         self.rejected = 0     # frames where both pupils were off their place: dropped
         self._c_last = 0.0    # common height departure (brow motion) of the last consistent frame
+        self._recent: deque[bool] = deque(maxlen=self.relearn_frames)  # checked frames: outlier?
 
     def state(self) -> PriorState | None:
         """The medians learnt so far (over the last ``history`` consistent frames); None before
@@ -182,6 +195,8 @@ class PupilPrior:
                                          and min(abs(dul), abs(dur)) > self.gate_sep * k)
         if off_l or off_r or both_off:
             self.outliers += 1
+            if self._relearn():
+                return dict(pupils)
             if both_off:
                 self.rejected += 1
                 return {n: v for n, v in pupils.items() if n not in ("pupil_l", "pupil_r")}
@@ -197,6 +212,8 @@ class PupilPrior:
         dev = (hl - hr) - self._dh.median()
         if abs(dev) > self.gate * k:                     # gate is in IPD = k spans
             self.outliers += 1
+            if self._relearn():
+                return dict(pupils)
             dep_l, dep_r = hl - self._hl.median(), hr - self._hr.median()
             if abs(dep_l - self._c_last) > abs(dep_r - self._c_last):
                 x, y = pr + link
@@ -206,6 +223,7 @@ class PupilPrior:
                 out["pupil_r"] = PointObs(float(x), float(y), pr_o.conf, pr_o.valid)
             return out
         # 3. consistent eyes: the separation from the brows, about the measured midpoint
+        self._recent.append(False)
         self.constrained += 1
         self._c_last = 0.5 * ((hl - self._hl.median()) + (hr - self._hr.median()))
         wsep = self.separation_weight
@@ -215,6 +233,21 @@ class PupilPrior:
         out["pupil_r"] = PointObs(float(m[0] - half[0]), float(m[1] - half[1]), pr_o.conf, pr_o.valid)
         self._remember(ratio, angle, hl, hr, ul, ur)
         return out
+
+    def _relearn(self) -> bool:
+        """One more outlier frame; when RELEARN_SHARE of the last ``relearn_frames`` checked frames
+        were outliers, the medians are dropped and learnt again (True: this frame passes
+        through).  Outlier frames do not update the medians, so a prior that learnt a wrong
+        relation (the detector on a hair strand or a sticker in the stream's first frames) would
+        otherwise rebuild every correct detection into the wrong place for as long as the brow
+        markers are seen.  A real detector error is shorter (see RELEARN_FRAMES)."""
+        self._recent.append(True)
+        if len(self._recent) < self.relearn_frames or sum(self._recent) < RELEARN_SHARE * self.relearn_frames:
+            return False
+        self._forget()
+        self._recent.clear()
+        self.relearned += 1
+        return True
 
     def _remember(self, ratio: float, angle: float, hl: float, hr: float, ul: float, ur: float) -> None:
         self._ul.append(ul)

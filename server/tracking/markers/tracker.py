@@ -11,7 +11,7 @@ import numpy as np
 from server.tracking.frames import black_level
 from server.tracking.markers.blobs import Blob, BlobStats, find_blobs
 from server.tracking.markers.layout import BROW_L, BROW_R
-from server.tracking.markers.naming import BOX_EYE_X, BOX_EYE_Y, FaceFrame, MarkerNamer
+from server.tracking.markers.naming import FaceFrame, MarkerNamer
 from server.tracking.markers.profile import MarkerProfile
 from server.tracking.markers.pupil_prior import PupilPrior
 from server.tracking.result import Marker, PointObs
@@ -140,7 +140,11 @@ class MarkerTracker:
             det.pupils = self.pupil_prior.update(pupils, det.points)
             self._prior_ran = True
         self._last_brows = {n: (p.x, p.y) for n, p in det.points.items() if n.startswith("brow_")}
-        self.last_stickers = [(b.x, b.y, b.diameter) for b in blobs if b.role != "mouth"]
+        # only the blobs named as brow markers: an unnamed marker-coloured blob at the eye may be
+        # the eye itself (a blue iris, a blue light on the face), and keeping the pupil detector off
+        # it put the pupils 0.1 IPD off on such a face
+        self.last_stickers = [(blobs[j].x, blobs[j].y, blobs[j].diameter) for n, j in assign.items()
+                              if n.startswith("brow_")]
         self._last_xy = [(p.x, p.y) for p in det.points.values()]
         self._last_named = {n: (p.x, p.y) for n, p in det.points.items()}
         return det
