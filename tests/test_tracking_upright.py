@@ -16,7 +16,7 @@ from server.tracking.face import ACQUIRE_ROLL, FaceTracker
 from server.tracking.pipeline import Tracker
 from server.tracking.result import PointObs
 from server.tracking import upright
-from server.tracking.upright import (MOUTH_HINT_SIGMA_DEG, MOUTH_OFFSET_MIN, MOUTH_ON, REGION, ROLL_OFF, ROLL_ON,
+from server.tracking.upright import (MOUTH_HINT_MAX_AGE_S, MOUTH_HINT_SIGMA_DEG, MOUTH_OFFSET_MIN, MOUTH_ON, REGION, ROLL_OFF, ROLL_ON,
                                       RollTracker, Turn, UprightCanvas, turn_point)
 
 FPS = 30.0
@@ -114,23 +114,33 @@ def test_roll_tracker_forgets_a_face_gone_for_a_second() -> None:
 
 def test_roll_hint_is_the_mouth_line_plus_the_learnt_offset() -> None:
     rt = RollTracker()
-    assert rt.hint(0.0) is None  # nothing seen
+    assert rt.hint(0.0, 0.0) is None  # nothing seen
     for k in range(MOUTH_OFFSET_MIN - 1):  # this face's mouth line sits 2 deg below its pupil line
         rt.update(math.radians(3.0), math.radians(1.0), k / FPS)
-    assert rt.hint(0.0) is None  # the offset is not learnt yet
-    rt.update(math.radians(3.0), math.radians(1.0), MOUTH_OFFSET_MIN / FPS)
-    hint = rt.hint(0.0)
+    assert rt.hint(0.0, MOUTH_OFFSET_MIN / FPS) is None  # the offset is not learnt yet
+    now = MOUTH_OFFSET_MIN / FPS
+    rt.update(math.radians(3.0), math.radians(1.0), now)
+    hint = rt.hint(0.0, now)
     assert hint is not None
     assert math.degrees(hint[0]) == pytest.approx(3.0, abs=1e-6)
     assert math.degrees(hint[1]) == pytest.approx(MOUTH_HINT_SIGMA_DEG)
     # in a detection frame turned by 20 deg, the same line reads 20 deg less
-    turned = rt.hint(math.radians(20.0))
+    turned = rt.hint(math.radians(20.0), now)
     assert turned is not None and math.degrees(turned[0]) == pytest.approx(-17.0, abs=1e-6)
     # a frame without an accepted pair (a blink) leaves the offset; the mouth line moves on (it
     # follows each line by half: 1 -> 3 deg), and the hint with it (3 + the offset 2)
-    rt.update(None, math.radians(5.0), 1.0)
-    moved = rt.hint(0.0)
+    rt.update(None, math.radians(5.0), now + 1.0 / FPS)
+    moved = rt.hint(0.0, now + 2.0 / FPS)
     assert moved is not None and math.degrees(moved[0]) == pytest.approx(5.0, abs=1e-6)
+    # frames without a mouth line (a hand over the mouth): the hint lasts MOUTH_HINT_MAX_AGE_S,
+    # then a stale line gives none, whatever the head does meanwhile
+    last = now + 1.0 / FPS
+    for k in range(2, 30):
+        rt.update(math.radians(10.0), None, now + k / FPS)
+    assert rt.hint(0.0, last + 0.5 * MOUTH_HINT_MAX_AGE_S) is not None
+    assert rt.hint(0.0, last + 1.5 * MOUTH_HINT_MAX_AGE_S) is None
+    rt.update(math.radians(10.0), math.radians(8.0), now + 30 / FPS)  # the mouth is back
+    assert rt.hint(0.0, now + 30 / FPS) is not None
 
 
 def test_roll_hint_offset_ignores_a_lopsided_mouth_and_follows_a_slow_change() -> None:
@@ -145,22 +155,22 @@ def test_roll_hint_offset_ignores_a_lopsided_mouth_and_follows_a_slow_change() -
     # a slow change of the face's offset (4 deg, within 3 sigma) is followed in a few seconds
     for j in range(k + 2, k + 2 + int(8 * FPS)):
         rt.update(math.radians(4.0), 0.0, j / FPS)
-    hint = rt.hint(0.0)
+    hint = rt.hint(0.0, j / FPS)
     assert hint is not None and math.degrees(hint[0]) == pytest.approx(4.0, abs=0.1)
     rt.reset()
-    assert rt.hint(0.0) is None
+    assert rt.hint(0.0, j / FPS) is None
 
 
 def test_roll_hint_off_and_without_a_mouth(monkeypatch: pytest.MonkeyPatch) -> None:
     rt = RollTracker()
     for k in range(20):  # pupils only (marker-less mouth not found): no mouth line, no hint
         rt.update(0.0, None, k / FPS)
-    assert rt.hint(0.0) is None
+    assert rt.hint(0.0, 20 / FPS) is None
     for k in range(20, 40):
         rt.update(0.0, 0.0, k / FPS)
-    assert rt.hint(0.0) is not None
+    assert rt.hint(0.0, 40 / FPS) is not None
     monkeypatch.setattr(upright, "MOUTH_HINT_SIGMA_DEG", 0.0)
-    assert rt.hint(0.0) is None
+    assert rt.hint(0.0, 40 / FPS) is None
 
 
 def test_tracker_passes_the_mouth_hint_to_the_pupil_pair_check(actor: SyntheticActor,

@@ -330,7 +330,7 @@ class Tracker:
         # both eyes at once: the two-eye check (IPD, pupil line) rejects a wild single eye
         pupils = d.pupils if markers_on else d.points
         avoid = self._markers.stickers(turn) if markers_on else None
-        hint = self.roll.hint(0.0 if turn is None else turn.roll)
+        hint = self.roll.hint(0.0 if turn is None else turn.roll, t)
         for side, eye in self.pupils.detect_pair(gray, rois, box, avoid, hint).items():
             if eye.pupil is not None:
                 # marker mode: the prior checks the pupils against the brow markers (holding the

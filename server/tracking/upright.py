@@ -54,6 +54,9 @@ FORGET_S = 1.0
 MOUTH_HINT_SIGMA_DEG = 6.0
 MOUTH_OFFSET_TAU_S = 2.0
 MOUTH_OFFSET_MIN = 10
+#: a mouth line older than this (seconds: a few frames) gives no hint (a hand over the mouth
+#: while the head rolls would leave a stale line)
+MOUTH_HINT_MAX_AGE_S = 0.2
 
 
 def _wrap(a: float) -> float:
@@ -89,20 +92,23 @@ class RollTracker:
         self._offset = 0.0
         self._offset_n = 0
         self._offset_t: float | None = None
+        self._mouth_t: float | None = None  # when the mouth line was last seen
 
     def reset(self) -> None:
         self.roll, self.upright, self.mouth, self._seen = 0.0, False, None, None
-        self._offset, self._offset_n, self._offset_t = 0.0, 0, None
+        self._offset, self._offset_n, self._offset_t, self._mouth_t = 0.0, 0, None, None
 
-    def hint(self, turned: float) -> tuple[float, float] | None:
+    def hint(self, turned: float, t: float) -> tuple[float, float] | None:
         """The pupil line's angle that the mouth corners' line predicts, in the detection frame
-        (turned by ``turned`` radians), and its sigma (radians); None before the offset between
-        the two lines is learnt, without a mouth line, or with the hint off.  The pupil
+        (turned by ``turned`` radians) at time ``t``, and its sigma (radians); None before the
+        offset between the two lines is learnt, without a mouth line in the last
+        MOUTH_HINT_MAX_AGE_S, or with the hint off.  The pupil
         detector's two-eye check combines it with its own reference (the last accepted pair's
         line), which alone lets a pupil that slides onto a shadowed lid over several frames
         turn the line with it (lp_d3 frames 257-270: the pupil line at -14 deg, the mouth's and
         the head's at -5)."""
-        if (MOUTH_HINT_SIGMA_DEG <= 0 or self.mouth is None or self._offset_n < MOUTH_OFFSET_MIN):
+        if (MOUTH_HINT_SIGMA_DEG <= 0 or self.mouth is None or self._offset_n < MOUTH_OFFSET_MIN
+                or self._mouth_t is None or t - self._mouth_t > MOUTH_HINT_MAX_AGE_S):
             return None
         return (_wrap(self.mouth + self._offset - turned), math.radians(MOUTH_HINT_SIGMA_DEG))
 
@@ -137,6 +143,7 @@ class RollTracker:
         self._seen = t
         if mouth_line is not None:
             self.mouth = mouth_line if self.mouth is None else self.mouth + ROLL_GAIN * _wrap(mouth_line - self.mouth)
+            self._mouth_t = t
         if pupil_line is None:
             return
         if mouth_line is not None:
