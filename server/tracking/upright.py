@@ -102,11 +102,10 @@ class RollTracker:
         """The pupil line's angle that the mouth corners' line predicts, in the detection frame
         (turned by ``turned`` radians) at time ``t``, and its sigma (radians); None before the
         offset between the two lines is learnt, without a mouth line in the last
-        MOUTH_HINT_MAX_AGE_S, or with the hint off.  The pupil
-        detector's two-eye check combines it with its own reference (the last accepted pair's
-        line), which alone lets a pupil that slides onto a shadowed lid over several frames
-        turn the line with it (lp_d3 frames 257-270: the pupil line at -14 deg, the mouth's and
-        the head's at -5)."""
+        MOUTH_HINT_MAX_AGE_S, or with the hint off.  The pupil detector's two-eye check combines
+        it with its own reference (the last accepted pair's line), which alone lets a pupil that
+        slides onto a shadowed lid over several frames turn the line with it (lp_d3 frames
+        257-270: the pupil line at -14 deg, the mouth's and the head's at -5)."""
         if (MOUTH_HINT_SIGMA_DEG <= 0 or self.mouth is None or self._offset_n < MOUTH_OFFSET_MIN
                 or self._mouth_t is None or t - self._mouth_t > MOUTH_HINT_MAX_AGE_S):
             return None
