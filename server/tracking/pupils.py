@@ -57,6 +57,7 @@ from . import pupil_kernels as K
 from .image_kernels import fixed_point_u8
 from .config import PupilConfig
 from .rois import Rect
+from .upright import wrap_angle
 
 
 #: Gaussian sigma of the pupil blur as a fraction of the eye ROI width: a quarter of the
@@ -478,7 +479,7 @@ class PupilDetector:
                                 if self._roll is not None else ROLL_SIGMA0_DEG)
         if roll_hint is not None and self._roll is not None:
             wa, wb = 1.0 / (sig_roll * sig_roll), 1.0 / (roll_hint[1] * roll_hint[1])
-            roll_ref += wb / (wa + wb) * ((roll_hint[0] - roll_ref + math.pi) % (2.0 * math.pi) - math.pi)
+            roll_ref += wb / (wa + wb) * wrap_angle(roll_hint[0] - roll_ref)
             sig_roll = 1.0 / math.sqrt(wa + wb)
         # the best-rated consistent pair: its consistency, distance (box widths), angle, vector
         i, j, ok, dist_ij, ang_ij, dx_ij, dy_ij = K.pair_rating(cr.xy, cl.xy, cr.score, cl.score, bw, ipd_ref,

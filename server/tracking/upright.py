@@ -59,7 +59,8 @@ MOUTH_OFFSET_MIN = 10
 MOUTH_HINT_MAX_AGE_S = 0.2
 
 
-def _wrap(a: float) -> float:
+def wrap_angle(a: float) -> float:
+    """``a`` (radians) wrapped to [-pi, pi)."""
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
@@ -83,20 +84,19 @@ class RollTracker:
     should run in the upright frame (hysteresis between :data:`ROLL_OFF` and :data:`ROLL_ON`)."""
 
     def __init__(self) -> None:
+        self.reset()
+
+    def reset(self) -> None:
         self.roll = 0.0
         self.upright = False
         self.mouth: float | None = None  # the mouth corners' line (radians, image axes)
         self._seen: float | None = None
-        # the pupil line's angle minus the mouth corners' (radians; a face's own, learnt) and
-        # the accepted pairs it was learnt from, and when it was last updated
+        self._mouth_t: float | None = None  # when the mouth line was last seen
+        # the pupil line's angle minus the mouth corners' (radians; a face's own, learnt), the
+        # accepted pairs it was learnt from, and when it was last updated
         self._offset = 0.0
         self._offset_n = 0
         self._offset_t: float | None = None
-        self._mouth_t: float | None = None  # when the mouth line was last seen
-
-    def reset(self) -> None:
-        self.roll, self.upright, self.mouth, self._seen = 0.0, False, None, None
-        self._offset, self._offset_n, self._offset_t, self._mouth_t = 0.0, 0, None, None
 
     def hint(self, turned: float, t: float) -> tuple[float, float] | None:
         """The pupil line's angle that the mouth corners' line predicts, in the detection frame
@@ -109,7 +109,7 @@ class RollTracker:
         if (MOUTH_HINT_SIGMA_DEG <= 0 or self.mouth is None or self._offset_n < MOUTH_OFFSET_MIN
                 or self._mouth_t is None or t - self._mouth_t > MOUTH_HINT_MAX_AGE_S):
             return None
-        return (_wrap(self.mouth + self._offset - turned), math.radians(MOUTH_HINT_SIGMA_DEG))
+        return (wrap_angle(self.mouth + self._offset - turned), math.radians(MOUTH_HINT_SIGMA_DEG))
 
     @property
     def detect_roll(self) -> float:
@@ -141,13 +141,13 @@ class RollTracker:
         alone steer it (the mouth's line is the less reliable one: lp_d12's pale, open mouth)."""
         self._seen = t
         if mouth_line is not None:
-            self.mouth = mouth_line if self.mouth is None else self.mouth + ROLL_GAIN * _wrap(mouth_line - self.mouth)
+            self.mouth = mouth_line if self.mouth is None else self.mouth + ROLL_GAIN * wrap_angle(mouth_line - self.mouth)
             self._mouth_t = t
         if pupil_line is None:
             return
         if mouth_line is not None:
-            self._learn_offset(_wrap(pupil_line - mouth_line), t)
-        self.roll += ROLL_GAIN * _wrap(pupil_line - self.roll)
+            self._learn_offset(wrap_angle(pupil_line - mouth_line), t)
+        self.roll += ROLL_GAIN * wrap_angle(pupil_line - self.roll)
         if self.upright and abs(self.roll) < ROLL_OFF:
             self.upright = False
         elif (not self.upright and abs(self.roll) >= ROLL_ON and self.mouth is not None
@@ -160,13 +160,13 @@ class RollTracker:
         skips a difference beyond 3 sigma of the hint once it is learnt (a lopsided smile, a
         wrong corner)."""
         if self._offset_n >= MOUTH_OFFSET_MIN:
-            if abs(_wrap(diff - self._offset)) > 3.0 * math.radians(MOUTH_HINT_SIGMA_DEG):
+            if abs(wrap_angle(diff - self._offset)) > 3.0 * math.radians(MOUTH_HINT_SIGMA_DEG):
                 return
             dt = 0.0 if self._offset_t is None else max(0.0, t - self._offset_t)
             a = 1.0 - math.exp(-dt / MOUTH_OFFSET_TAU_S) if dt > 0 else 1.0 / (self._offset_n + 1)
         else:
             a = 1.0 / (self._offset_n + 1)
-        self._offset += a * _wrap(diff - self._offset)
+        self._offset += a * wrap_angle(diff - self._offset)
         self._offset_n += 1
         self._offset_t = t
 

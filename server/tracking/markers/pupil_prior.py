@@ -55,6 +55,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from server.tracking.result import PointObs
+from server.tracking.upright import wrap_angle
 
 #: brow pairs (actor's left, actor's right) whose span is expression-stable (not the inner pair)
 SPAN_PAIRS = (("brow_l_mid", "brow_r_mid"), ("brow_l_outer", "brow_r_outer"))
@@ -123,7 +124,7 @@ class PupilPrior:
     def reset(self) -> None:
         """Forget everything (a new stream)."""
         self._forget()
-        self.relearned = 0    # times the medians were dropped and learnt again (_relearn)
+        self.relearned = 0    # times the medians were dropped and learnt again (_outlier)
         self.rewind()
 
     def _forget(self) -> None:
@@ -172,7 +173,7 @@ class PupilPrior:
         if sep < 1e-6:
             return dict(pupils)
         ratio = sep / span
-        angle = _wrap(math.atan2(d[1], d[0]) - ab)
+        angle = wrap_angle(math.atan2(d[1], d[0]) - ab)
         hl = float((pl - left_c) @ up) / span
         hr = float((pr - right_c) @ up) / span
         ul = float((pl - left_c) @ ax) / span           # across: gaze moves it, < 0.15 IPD
@@ -194,8 +195,7 @@ class PupilPrior:
                                          and abs(dul - dur) > self.gate_sep * k
                                          and min(abs(dul), abs(dur)) > self.gate_sep * k)
         if off_l or off_r or both_off:
-            self.outliers += 1
-            if self._relearn():
+            if self._outlier():
                 return dict(pupils)
             if both_off:
                 self.rejected += 1
@@ -211,8 +211,7 @@ class PupilPrior:
         #    error hypothesis keeps the common brow motion continuous from the other one
         dev = (hl - hr) - self._dh.median()
         if abs(dev) > self.gate * k:                     # gate is in IPD = k spans
-            self.outliers += 1
-            if self._relearn():
+            if self._outlier():
                 return dict(pupils)
             dep_l, dep_r = hl - self._hl.median(), hr - self._hr.median()
             if abs(dep_l - self._c_last) > abs(dep_r - self._c_last):
@@ -234,13 +233,14 @@ class PupilPrior:
         self._remember(ratio, angle, hl, hr, ul, ur)
         return out
 
-    def _relearn(self) -> bool:
-        """One more outlier frame; when RELEARN_SHARE of the last ``relearn_frames`` checked frames
-        were outliers, the medians are dropped and learnt again (True: this frame passes
+    def _outlier(self) -> bool:
+        """Counts an outlier frame; when RELEARN_SHARE of the last ``relearn_frames`` checked
+        frames were outliers, the medians are dropped and learnt again (True: this frame passes
         through).  Outlier frames do not update the medians, so a prior that learnt a wrong
         relation (the detector on a hair strand or a sticker in the stream's first frames) would
         otherwise rebuild every correct detection into the wrong place for as long as the brow
         markers are seen.  A real detector error is shorter (see RELEARN_FRAMES)."""
+        self.outliers += 1
         self._recent.append(True)
         if len(self._recent) < self.relearn_frames or sum(self._recent) < RELEARN_SHARE * self.relearn_frames:
             return False
@@ -306,6 +306,3 @@ def _mean2(pts: list[tuple[float, float]]) -> tuple[float, float]:
     n = len(pts)
     return sum(float(p[0]) for p in pts) / n, sum(float(p[1]) for p in pts) / n
 
-
-def _wrap(a: float) -> float:
-    return (a + math.pi) % (2 * math.pi) - math.pi
