@@ -70,8 +70,10 @@ def read_frames(path: Path, n: int | None = None) -> list[np.ndarray]:
 
 
 def score_clips(shared_data: Path, shared_eval: Path, n_frames: int, make_tracker: Callable[[], Tracker],
-                predict: Predict = row_prediction) -> Iterator[dict[str, Any]]:
-    """``score.score_clip`` of each clip (name order) on its first ``n_frames`` frames, a fresh tracker each."""
+                predict: Predict = row_prediction,
+                frame_fn: Callable[[np.ndarray], np.ndarray] | None = None) -> Iterator[dict[str, Any]]:
+    """``score.score_clip`` of each clip (name order) on its first ``n_frames`` frames, a fresh tracker each
+    (``frame_fn``: a change made to every frame first, e.g. a grey copy)."""
     score = load_scorer(shared_eval)
     for ref_path in sorted((shared_data / "reference").glob("*.json")):
         ref = json.loads(ref_path.read_text())
@@ -83,6 +85,8 @@ def score_clips(shared_data: Path, shared_eval: Path, n_frames: int, make_tracke
             ok, frame = cap.read()
             if not ok:
                 break
+            if frame_fn is not None:
+                frame = frame_fn(frame)
             pred[i] = predict(i, tracker.process(frame, i / ref["fps"]))
         cap.release()
         yield score.score_clip(ref, pred)

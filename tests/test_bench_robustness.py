@@ -85,7 +85,7 @@ def test_photometric_keeps_size_dtype_and_dot(name: str) -> None:
     src = dot_image(70.0, 50.0)
     out = t.apply(src, 3)
     assert out.shape == src.shape and out.dtype == np.uint8
-    assert not np.array_equal(out, src) or name == "fps/2"
+    assert not np.array_equal(out, src) or name in ("fps/2", "mono")  # (the dot image is grey already)
     # the dot is still the brightest blob at the same place
     g = cv2.GaussianBlur(out[..., 1], (0, 0), 2.0)
     y, x = np.unravel_index(int(np.argmax(g)), g.shape)
@@ -181,12 +181,22 @@ def test_transform_reference_keeps_format_and_temporal_subsets() -> None:
     assert ref["frames"][0]["points"] is pts  # the input is not modified
 
 
+def test_mono_is_a_grey_image_of_the_frame() -> None:
+    rng = np.random.default_rng(0)
+    frame = rng.integers(0, 256, (12, 16, 3), dtype=np.uint8)
+    out = TRANSFORMS["mono"].apply(frame, 0)
+    assert out.shape == frame.shape and out.dtype == np.uint8
+    assert (out[..., 0] == out[..., 1]).all() and (out[..., 1] == out[..., 2]).all()
+    np.testing.assert_array_equal(out[..., 0], cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY))
+
+
 def test_parse_names() -> None:
     tilt = list(TILT_TRANSFORMS)
-    assert parse_names("all", TRANSFORMS) == [n for n in TRANSFORMS if n not in tilt]
+    assert parse_names("all", TRANSFORMS) == [n for n in TRANSFORMS if n not in tilt and n != "mono"]
     assert len(parse_names("all", TRANSFORMS)) == 20 and parse_names(None, TRANSFORMS) == parse_names("all", TRANSFORMS)
     assert parse_names("tilt", TRANSFORMS) == ["baseline", *tilt]
-    assert parse_names("all,tilt", TRANSFORMS) == list(TRANSFORMS)
+    assert parse_names("all,tilt", TRANSFORMS) == [n for n in TRANSFORMS if n != "mono"]
+    assert parse_names("mono", TRANSFORMS) == ["baseline", "mono"]  # by name only
     assert parse_names("rot+30,mirror", TRANSFORMS) == ["baseline", "rot+30", "mirror"]
     assert parse_names("mirror,jpeg30", TRANSFORMS) == ["baseline", "mirror", "jpeg30"]
     with pytest.raises(ValueError, match="unknown transform"):

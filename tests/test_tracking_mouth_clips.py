@@ -10,6 +10,7 @@ was 0.0565 / 0.79 / 0.68 before the dark-mouth-line corners and the cavity inter
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
@@ -36,3 +37,30 @@ def test_mouth_accuracy_floors_on_real_clips(shared_data, shared_eval) -> None:
     assert nme < 0.045, nme
     assert r_open and float(np.mean(r_open)) > 0.87, r_open
     assert r_wide and float(np.mean(r_wide)) > 0.66, r_wide
+
+
+def _grey(frame: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY), cv2.COLOR_GRAY2BGR)
+
+
+@pytest.mark.data
+def test_grey_clips_give_the_mouth_corners(shared_data, shared_eval) -> None:
+    """A monochrome camera: no lip colour, so the corners come from the dark mouth line alone
+    (top and bottom are not reported).  Measured on these frames: corner NME 0.041, corners on
+    0.60 of the face frames (lp_d0's teeth smile and wide-open mouths give none), mean r
+    mouth_wide 0.591 (lp_d3's -0.01 included); before the mouth line: no mouth at all."""
+    errs: list[float] = []
+    given = faces = 0
+    r_wide: list[float] = []
+    for c in score_clips(shared_data, shared_eval, N_FRAMES, lambda: Tracker(TrackerConfig(postprocess=False)),
+                         frame_fn=_grey):
+        errs += c["errs"]["mouth"]
+        given += c["given"]["mouth"]
+        faces += c["ref_face"]
+        if c["r"]["mouth_wide"] is not None:
+            r_wide.append(c["r"]["mouth_wide"])
+    assert errs, "no mouth corners on grey frames"
+    nme = float(np.mean(errs))
+    assert nme < 0.05, nme
+    assert given / 2 / faces > 0.5, given / 2 / faces  # corners only: 2 of the group's points
+    assert r_wide and float(np.mean(r_wide)) > 0.5, r_wide

@@ -192,6 +192,10 @@ def _low_light(gain: float, sigma: float) -> Callable[[Frame, int], Frame]:
     return run
 
 
+def _mono(frame: Frame, _i: int) -> Frame:
+    return cv2.cvtColor(cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY), cv2.COLOR_GRAY2BGR)
+
+
 def _blur(sigma: float) -> Callable[[Frame, int], Frame]:
     return lambda frame, _i: cv2.GaussianBlur(frame, (0, 0), sigma)
 
@@ -241,6 +245,9 @@ def build_transforms() -> dict[str, Transform]:
         Transform("fps/2", "every 2nd frame only (half the frame rate, real timestamps)", _identity,
                   keep_every=2),
     ]
+    # a monochrome camera (an IR webcam, a grey video): no lip colour at all; not in "all"
+    # either (EXTRA_TRANSFORMS), selected by name
+    ts.append(Transform("mono", "grey image (B = G = R = its luma): a monochrome camera", _mono))
     # the tilted head: beyond the rot+-8 rows, where the frontal cascade and the upright ROIs
     # give out without the tracker's upright frame (server/tracking/upright.py); not in "all"
     # (its 20 rows are the means quoted since the eleventh session), selected by "tilt"
@@ -255,6 +262,8 @@ def build_transforms() -> dict[str, Transform]:
 TILT_DEGREES = (15, -15, 22, -22, 30, -30)
 TILT_TRANSFORMS: tuple[str, ...] = tuple(f"rot{d:+d}" for d in TILT_DEGREES)
 TRANSFORMS: dict[str, Transform] = build_transforms()
+#: rows selected by name only, in neither "all" nor "tilt"
+EXTRA_TRANSFORMS: tuple[str, ...] = ("mono",)
 FLOOR_TRANSFORMS: tuple[str, ...] = tuple(f"shift{dx}x{dy}" for dx, dy in FLOOR_SHIFTS)
 
 
@@ -362,9 +371,10 @@ def transform_reference(ref: dict, t: Transform,
 
 
 def parse_names(text: str | None, known: Mapping[str, Transform]) -> list[str]:
-    """``--transforms a,b`` -> names; ``all`` (or None) = every one but the tilt rows, ``tilt`` =
-    the tilt rows (:data:`TILT_TRANSFORMS`), both usable in the list; ValueError on unknown names."""
-    default = [n for n in known if n not in TILT_TRANSFORMS]
+    """``--transforms a,b`` -> names; ``all`` (or None) = every one but the tilt rows and the
+    :data:`EXTRA_TRANSFORMS`, ``tilt`` = the tilt rows (:data:`TILT_TRANSFORMS`), both usable in
+    the list; ValueError on unknown names."""
+    default = [n for n in known if n not in TILT_TRANSFORMS and n not in EXTRA_TRANSFORMS]
     if text is None or text.strip() in ("", "all"):
         return default
     groups = {"all": default, "tilt": [n for n in TILT_TRANSFORMS if n in known]}

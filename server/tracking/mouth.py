@@ -15,7 +15,9 @@
    bounded to ``[Z_LOW, Z_SEED]`` skin spreads, with hysteresis (a blob is kept only if it
    holds a clearly-lip seed pixel, ``z > Z_SEED``), so pale lips and noisy skin both work;
    with no seed pixel at all, teeth (bright, low-chroma pixels) with blobs right above and
-   below them seed those blobs (pale lips around a teeth smile);
+   below them seed those blobs (pale lips around a teeth smile); with neither (a monochrome
+   camera, lips as pale as the skin) the corners alone come from the dark mouth line
+   (:meth:`MouthDetector._line_mouth`), and top / bottom are not reported;
 4. contours; lip blobs = the blobs near the expected mouth centre, nostril-like blobs (narrower
    than the nose base, above the mouth centre) rejected, the pieces of a split lip merged;
 5. the convex hull smooths the rugged contour; its boundary on the middle column brackets
@@ -144,6 +146,13 @@ FOLLOW_EDGE = DARK_REACH
 #: spot): a colour corner more than DARK_REACH beyond its end is pulled back to it (0.3-0.5
 #: alike on the clips, 0.7 too strict)
 DARK_SPAN = 0.5
+#: no lip colour in the window (a monochrome camera, lips as pale as the skin): the corners are
+#: the ends of a dark mouth line at least LINE_MIN_W (W) wide, at most LINE_MAX_ASPECT as tall
+#: as wide, centred within LINE_MAX_DX (W) of the expected centre across the face (a closed
+#: mouth is 0.35-0.45 W wide; a smile's curved line that breaks into one half, or the chin's
+#: fold beside it, lies off the face's middle: at 0.2 W and no centre test, 3 of the 6 colourless
+#: unseen faces got a "mouth" 0.15-0.44 IPD off)
+LINE_MIN_W, LINE_MAX_ASPECT, LINE_MAX_DX = 0.25, 0.5, 0.08
 #: ... and with lip colour on the line or DARK_K rows beside it (z above the lip threshold's
 #: lower bound): the lips meet at the corner, while a skin crease continuing the mouth line
 #: has skin on both sides
@@ -292,7 +301,10 @@ class MouthDetector:
             cxm, cym = 0.5 * (out["mouth_l"].x + out["mouth_r"].x), 0.5 * (out["mouth_l"].y + out["mouth_r"].y)
             if self._last is not None and math.hypot(cxm - self._last[0], cym - self._last[1]) > FOLLOW_MAX * fw:
                 self._heights = None  # a different mouth (another face, a re-detection): no history
-            out = self._rate_limit(out, fw)
+            if "mouth_top" in out:
+                out = self._rate_limit(out, fw)
+            else:  # corners only (the mouth line without lip colour): no heights to limit
+                self._heights = None
             self._last = (0.5 * (out["mouth_l"].x + out["mouth_r"].x), 0.5 * (out["mouth_l"].y + out["mouth_r"].y),
                           out["mouth_l"].x, out["mouth_r"].x)
         else:
@@ -376,8 +388,8 @@ class MouthDetector:
         mask = (z > zt).astype(np.uint8)
         mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, _OPEN_2X2)
         n, labels, stats, cents = cv2.connectedComponentsWithStats(mask, connectivity=8)
-        if n <= 1:
-            return {}
+        if n <= 1:  # no lip colour at all (a grey image): the mouth line alone
+            return self._line_mouth(fsum, wx0, wy0, wx1, wy1, ex - wx0, ey - wy0, U, x0, y0, s)
         seeds = np.zeros(n, bool)
         seeds[labels[z > Z_SEED]] = True
         if not seeds[1:].any():
@@ -406,6 +418,8 @@ class MouthDetector:
             if cost < best_cost:
                 best, best_cost = k, cost
         if best < 0:
+            if not any(sd[1:]):  # no lip-coloured seed and no teeth: the mouth line alone
+                return self._line_mouth(fsum, wx0, wy0, wx1, wy1, lex, ley, U, x0, y0, s)
             return {}
         bx, by, bw, bh, _ = st[best]
         keep = [best]
@@ -828,6 +842,45 @@ class MouthDetector:
             else:
                 out.append(p)
         return out[0], out[1]
+
+    def _line_mouth(self, fsum: np.ndarray, wx0: int, wy0: int, wx1: int, wy1: int, lex: float, ley: float,
+                    U: float, x0: int, y0: int, s: float) -> dict[str, PointObs]:
+        """The corners from the dark mouth line alone, when the window holds no lip colour (a
+        monochrome camera, a grey image, lips as pale as the skin): the ends of the widest dark
+        line (darker than both neighbours DARK_K rows above and below, as in :meth:`_dark_extend`)
+        at least LINE_MIN_W wide, flat (at most LINE_MAX_ASPECT as tall as wide), centred within
+        LINE_MAX_DX of the expected mouth centre across the face and not nostril-like, nearest
+        the expected centre.  Top and bottom need the lip colour's edges and are not reported;
+        the confidence is half the colour mouth's.  ``fsum``: the work image's brightness;
+        ``lex``, ``ley``: the expected centre in window pixels."""
+        g = cv2.GaussianBlur(fsum, (3, 3), 0)
+        k = DARK_K
+        r0, r1 = max(k, wy0), min(g.shape[0] - k, wy1)
+        if r1 - r0 < 3:
+            return {}
+        sub = g[r0 - k:r1 + k, wx0:wx1]
+        nb = np.minimum(sub[:-2 * k], sub[2 * k:])
+        dark = ((nb - sub[k:-k]) > DARK_C * (nb + 1.0)).astype(np.uint8)
+        n, lab, stats, cents = cv2.connectedComponentsWithStats(cv2.dilate(dark, _DIL_3X3), connectivity=8)
+        best, best_cost = -1, math.inf
+        for i, ((bx, _by, bw, bh, _area), (cx, cy)) in enumerate(zip(stats.tolist(), cents.tolist())):
+            if i == 0 or bw < LINE_MIN_W * U or bh > LINE_MAX_ASPECT * bw:
+                continue
+            cy += r0 - wy0  # window rows
+            if abs(bx + 0.5 * bw - lex) > LINE_MAX_DX * U or _nose_like(cy, bw, ley, U):
+                continue
+            cost = math.hypot((cx - lex) / U, (cy - ley) / U) - bw / U
+            if cost < best_cost:
+                best, best_cost = i, cost
+        if best < 0:
+            return {}
+        ys, xs = np.nonzero((lab == best) & (dark > 0))
+        if xs.size < 6:
+            return {}
+        left, right = self._extremes(np.stack([xs + wx0, ys + r0], axis=1).astype(np.float64))
+        conf = 0.5 * float(max(0.0, min(1.0, (right[0] - left[0]) / U * 4.0)))
+        return {"mouth_r": PointObs(x0 + (left[0] + 0.5) / s - 0.5, y0 + (left[1] + 0.5) / s - 0.5, conf),
+                "mouth_l": PointObs(x0 + (right[0] + 0.5) / s - 0.5, y0 + (right[1] + 0.5) / s - 0.5, conf)}
 
     @staticmethod
     def _corners_on_line(gray: np.ndarray, left: np.ndarray, right: np.ndarray, band: float
