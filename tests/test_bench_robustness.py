@@ -190,12 +190,20 @@ def test_mono_is_a_grey_image_of_the_frame() -> None:
     np.testing.assert_array_equal(out[..., 0], cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY))
 
 
+def test_sidelight_falls_off_to_the_right() -> None:
+    flat = np.full((4, 11, 3), 200, np.uint8)
+    out = TRANSFORMS["sidelight"].apply(flat, 0)
+    assert out.dtype == np.uint8 and out.shape == flat.shape
+    assert (out[:, 0] == 200).all() and (out[:, -1] == 100).all()
+    assert (np.diff(out[0, :, 1].astype(int)) <= 0).all()
+
+
 def test_parse_names() -> None:
     tilt = list(TILT_TRANSFORMS)
-    assert parse_names("all", TRANSFORMS) == [n for n in TRANSFORMS if n not in tilt and n != "mono"]
+    assert parse_names("all", TRANSFORMS) == [n for n in TRANSFORMS if n not in tilt and n not in ("mono", "sidelight")]
     assert len(parse_names("all", TRANSFORMS)) == 20 and parse_names(None, TRANSFORMS) == parse_names("all", TRANSFORMS)
     assert parse_names("tilt", TRANSFORMS) == ["baseline", *tilt]
-    assert parse_names("all,tilt", TRANSFORMS) == [n for n in TRANSFORMS if n != "mono"]
+    assert parse_names("all,tilt", TRANSFORMS) == [n for n in TRANSFORMS if n not in ("mono", "sidelight")]
     assert parse_names("mono", TRANSFORMS) == ["baseline", "mono"]  # by name only
     assert parse_names("rot+30,mirror", TRANSFORMS) == ["baseline", "rot+30", "mirror"]
     assert parse_names("mirror,jpeg30", TRANSFORMS) == ["baseline", "mirror", "jpeg30"]

@@ -1,8 +1,9 @@
 """Mouth detector accuracy floors on the real clips (a subset of frames), scored with ../shared/eval.
 
 The detector's raw output (no smoothing / fixation) is scored, so these floors catch
-regressions of the mouth detector itself.  Measured on these frames: NME mouth 0.0401,
-r mouth_open 0.903, r mouth_wide 0.716 (targets 0.05 / 0.95 / 0.85: open and wide not met yet;
+regressions of the mouth detector itself.  Measured on these frames: NME mouth 0.0392,
+r mouth_open 0.920, r mouth_wide 0.738 (targets 0.05 / 0.95 / 0.85: open and wide not met yet;
+was 0.0401 / 0.903 / 0.716 before the line at the corners and the lower lip's bound;
 was 0.0565 / 0.79 / 0.68 before the dark-mouth-line corners and the cavity interior, 0.0455 /
 0.88 / 0.68 before the dark-line top bound, the nose base width and the dark lower lip, 0.0415 /
 0.914 / 0.696 before the window kept the last mouth).
@@ -34,9 +35,9 @@ def test_mouth_accuracy_floors_on_real_clips(shared_data, shared_eval) -> None:
         if c["r"]["mouth_wide"] is not None:
             r_wide.append(c["r"]["mouth_wide"])
     nme = float(np.mean(errs))
-    assert nme < 0.045, nme
-    assert r_open and float(np.mean(r_open)) > 0.87, r_open
-    assert r_wide and float(np.mean(r_wide)) > 0.66, r_wide
+    assert nme < 0.043, nme
+    assert r_open and float(np.mean(r_open)) > 0.89, r_open
+    assert r_wide and float(np.mean(r_wide)) > 0.70, r_wide
 
 
 def _grey(frame: np.ndarray) -> np.ndarray:

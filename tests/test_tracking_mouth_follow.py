@@ -84,20 +84,34 @@ def _bottom_err(det: MouthDetector, img: np.ndarray, truth: dict, box: tuple, ip
     return (pts["mouth_bottom"].y - truth["mouth_bottom"][1]) / ipd
 
 
-def test_a_one_frame_jump_of_the_bottom_is_rate_limited(scene) -> None:
-    """A red chin patch joined to the lip blob for one frame: without history the bottom jumps
-    to it; after a good frame it moves by at most MAX_STEP (W)."""
-    from server.tracking.mouth import MAX_STEP
+def test_a_red_chin_patch_joined_to_the_lips_is_not_the_lower_lip(scene) -> None:
+    """A red chin patch joined to the lip blob: the lower lip is at most LOWER_LIP_MAX thick below
+    the line between the lips, so the bottom stays on the lip even without history (0.68 IPD low
+    before the interior rows needed lip below them, 0.355 before the bound)."""
     img, truth, box, ipd = scene
     bx, by = truth["mouth_bottom"]
     chin = img.copy()
     cv2.ellipse(chin, (int(bx), int(by + 0.25 * ipd)), (int(0.2 * ipd), int(0.22 * ipd)), 0, 0, 360,
                 (80, 62, 178), -1)
-    # (0.68 IPD low before the interior rows needed lip below them, 0.355 since)
-    assert _bottom_err(MouthDetector(), chin, truth, box, ipd) > 0.3
+    assert abs(_bottom_err(MouthDetector(), chin, truth, box, ipd)) < 0.1
+
+
+def test_a_one_frame_jump_of_the_bottom_is_rate_limited(scene) -> None:
+    """After a good frame the bottom (and top) move by at most MAX_STEP (W) against the corners'
+    line, however far this frame's edge jumped."""
+    from server.tracking.mouth import MAX_STEP, PointObs
+    img, truth, box, ipd = scene
     det = MouthDetector()
-    assert abs(_bottom_err(det, img, truth, box, ipd)) < 0.05
-    assert _bottom_err(det, chin, truth, box, ipd) < MAX_STEP * box[2] / ipd + 0.05
+    good = det.detect(img, select_rois(box, 640, 480)["mouth"], box)
+    assert abs(good["mouth_bottom"].y - truth["mouth_bottom"][1]) / ipd < 0.05
+    fw = box[2]
+    jumped = dict(good)
+    b, t = good["mouth_bottom"], good["mouth_top"]
+    jumped["mouth_bottom"] = PointObs(b.x, b.y + 0.4 * fw, b.conf)
+    jumped["mouth_top"] = PointObs(t.x, t.y - 0.3 * fw, t.conf)
+    out = det._rate_limit(jumped, fw)
+    assert out["mouth_bottom"].y - b.y == pytest.approx(MAX_STEP * fw, abs=1e-6 * fw)
+    assert t.y - out["mouth_top"].y == pytest.approx(MAX_STEP * fw, abs=1e-6 * fw)
 
 
 def test_a_real_opening_is_followed_frame_by_frame() -> None:

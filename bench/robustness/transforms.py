@@ -196,6 +196,19 @@ def _mono(frame: Frame, _i: int) -> Frame:
     return cv2.cvtColor(cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY), cv2.COLOR_GRAY2BGR)
 
 
+def _side_light(far: float) -> Callable[[Frame, int], Frame]:
+    """Light falling off across the frame: the left column as is, the right one x ``far``."""
+    ramps: dict[int, np.ndarray] = {}
+
+    def run(frame: Frame, _i: int) -> Frame:
+        w = frame.shape[1]
+        ramp = ramps.get(w)
+        if ramp is None:
+            ramp = ramps[w] = np.linspace(1.0, far, w, dtype=np.float32)[None, :, None]
+        return np.clip(frame * ramp, 0, 255).astype(np.uint8)
+    return run
+
+
 def _blur(sigma: float) -> Callable[[Frame, int], Frame]:
     return lambda frame, _i: cv2.GaussianBlur(frame, (0, 0), sigma)
 
@@ -245,9 +258,12 @@ def build_transforms() -> dict[str, Transform]:
         Transform("fps/2", "every 2nd frame only (half the frame rate, real timestamps)", _identity,
                   keep_every=2),
     ]
-    # a monochrome camera (an IR webcam, a grey video): no lip colour at all; not in "all"
-    # either (EXTRA_TRANSFORMS), selected by name
+    # a monochrome camera (an IR webcam, a grey video): no lip colour at all; and a lamp to one
+    # side; not in "all" either (EXTRA_TRANSFORMS), selected by name
     ts.append(Transform("mono", "grey image (B = G = R = its luma): a monochrome camera", _mono))
+    # a lamp to one side: the light falls off across the face
+    ts.append(Transform("sidelight", "brightness x 1 at the left edge falling to x 0.5 at the right (a lamp "
+                        "to one side)", _side_light(0.5)))
     # the tilted head: beyond the rot+-8 rows, where the frontal cascade and the upright ROIs
     # give out without the tracker's upright frame (server/tracking/upright.py); not in "all"
     # (its 20 rows are the means quoted since the eleventh session), selected by "tilt"
@@ -263,7 +279,7 @@ TILT_DEGREES = (15, -15, 22, -22, 30, -30)
 TILT_TRANSFORMS: tuple[str, ...] = tuple(f"rot{d:+d}" for d in TILT_DEGREES)
 TRANSFORMS: dict[str, Transform] = build_transforms()
 #: rows selected by name only, in neither "all" nor "tilt"
-EXTRA_TRANSFORMS: tuple[str, ...] = ("mono",)
+EXTRA_TRANSFORMS: tuple[str, ...] = ("mono", "sidelight")
 FLOOR_TRANSFORMS: tuple[str, ...] = tuple(f"shift{dx}x{dy}" for dx, dy in FLOOR_SHIFTS)
 
 

@@ -117,6 +117,11 @@ NOSTRIL_UP, NOSTRIL_W = 0.05, 0.25
 LAST_NEAR_Y, LAST_NEAR_X = 0.03, 0.05
 #: outer top/bottom edge search: column band half width and reach beyond the hull, in W
 EDGE_BAND, EDGE_REACH = 0.04, 0.05
+#: the lower lip is at most this thick (W) below the mouth's interior or the line between closed
+#: lips: the reference lower lip (outer minus inner bottom) is at most 0.24 IPD thick on the dev
+#: clips and 0.27 on the 27 unseen faces (99th percentiles 0.21 / 0.23), 0.14 W is ~0.35 IPD; an
+#: edge farther down is a flushed chin that joined the lip blob
+LOWER_LIP_MAX = 0.14
 #: the corners are taken from the lip pixels within this distance (W) of the mouth's middle
 #: line (half way between the outer top and bottom): the corners lie on that line, while a
 #: flushed cheek or a moustache joins the lip blob above or below it
@@ -473,7 +478,8 @@ class MouthDetector:
         gm = gw[:, max(0, c - TEETH_COLS):c + TEETH_COLS + 1]
         kk = gm.shape[1] // 2
         teeth = teeth | (np.partition(gm, kk, axis=1)[:, kk] < CAVITY_DARK * g_lip)
-        ytop, ybot = self._edges(maps, z, midx, ytop, ybot, wx0, wy0, U, teeth, fsum[wy0:wy1], l_skin)
+        ytop, ybot = self._edges(maps, z, midx, ytop, ybot, wx0, wy0, U, teeth, fsum[wy0:wy1], l_skin,
+                                 0.5 * (left[1] + right[1]))
         near = np.abs(allp[:, 1] - 0.5 * (ytop + ybot)) < CORNER_BAND * U + 0.5 * max(0.0, ybot - ytop) * 0.5
         if near.sum() >= 6:
             band = allp[near]
@@ -530,7 +536,8 @@ class MouthDetector:
     @staticmethod
     def _edges(maps: tuple[np.ndarray, float, np.ndarray, float], z: np.ndarray, midx: float, ytop: float,
                ybot: float, wx0: int, wy0: int, U: float, teeth: np.ndarray | None = None,
-               gray: np.ndarray | None = None, l_skin: float | None = None) -> tuple[float, float]:
+               gray: np.ndarray | None = None, l_skin: float | None = None,
+               corner_y: float | None = None) -> tuple[float, float]:
         """Outer lip edges on the vertical profile of the colour map through the mouth middle.
 
         ``maps`` = (a*, 1 / its skin spread, L, 1 / its skin spread) over the window's rows:
@@ -608,9 +615,17 @@ class MouthDetector:
             # too: its upper wall (DARK_K rows, the valley test's reach) is a strong rise of a*
             # minus lightness that outdoes a pale upper lip's outer edge, so the top is searched
             # above the wall
-            line = MouthDetector._line_start(gray[:, c0:c1].sum(axis=1) * inv_n, ytop - wy0, ybot - wy0, mid,
-                                             INTERIOR_REACH * U)
+            gp = gray[:, c0:c1].sum(axis=1) * inv_n
+            line = MouthDetector._line_start(gp, ytop - wy0, ybot - wy0, mid, INTERIOR_REACH * U)
+            if line is None and not found and corner_y is not None:
+                # the hull's middle is far from the line when a flushed chin joined the lip blob:
+                # the blob's corners (where the lips meet) still lie by the line
+                line = MouthDetector._line_start(gp, ytop - wy0, ybot - wy0, corner_y - wy0, INTERIOR_REACH * U)
             if line is not None:
+                if not found:
+                    # no other interior: the lower lip starts below the line (the hull's middle
+                    # lies lower when a flushed chin joined the blob)
+                    bot_start = min(bot_start, line + DARK_K)
                 top_end = min(top_end, line - DARK_K)
                 # ... and it is the mouth interior for the lip colour check too: with no other
                 # interior (a closed mouth whose hull also took the nose base's shade, so the
@@ -633,6 +648,11 @@ class MouthDetector:
             trough &= cs[np.maximum(yi - 2, 0)] - cs[bs] <= 0
         up = (ys >= ytop - wy0 - reach) & (ys <= top_end)
         dn = (ys >= bot_start) & (ys <= ybot - wy0 + reach)
+        if found:
+            # the lower lip is at most LOWER_LIP_MAX thick below the mouth's interior (or the
+            # line between closed lips): an edge farther down is the chin's, whatever joined
+            # the lip blob
+            dn &= ys <= bot_start + LOWER_LIP_MAX * U
         if up.any():
             cand = up & peak & (grad >= EDGE_MIN) & (grad >= OUTER_FRAC * grad[up].max())
             ytop = wy0 + _vertex(grad, int(ys[cand][0] if cand.any() else ys[up][np.argmax(grad[up])]))
