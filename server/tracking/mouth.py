@@ -234,6 +234,14 @@ def _nose_like(cy: float, width: float, ley: float, U: float) -> bool:
     return cy < ley - NOSTRIL_UP * U and width < NOSTRIL_W * U
 
 
+def _darker_than_neighbours(g: np.ndarray, k: int) -> np.ndarray:
+    """Rows ``k .. -k`` of ``g`` (a grey profile or image): darker than both their neighbours
+    ``k`` rows above and below by DARK_C of the lighter neighbour's brightness (the dark mouth
+    line or cavity; a boolean array ``2 k`` rows shorter than ``g``)."""
+    nb = np.minimum(g[:-2 * k], g[2 * k:])
+    return (nb - g[k:-k]) > DARK_C * (nb + 1.0)
+
+
 def _vertex(g: np.ndarray, i: int) -> float:
     """Sub-pixel position of the extremum of ``g`` at index ``i`` (parabola through 3 samples)."""
     if i <= 0 or i >= g.size - 1:
@@ -743,9 +751,8 @@ class MouthDetector:
         k = DARK_K
         if gp.size <= 2 * k:
             return None
-        nb = np.minimum(gp[:-2 * k], gp[2 * k:])
         runs: list[list[int]] = []  # (a handful of rows: plain Python beats numpy's per-call cost)
-        for y in (np.flatnonzero((nb - gp[k:-k]) > DARK_C * (nb + 1.0)) + k).tolist():
+        for y in (np.flatnonzero(_darker_than_neighbours(gp, k)) + k).tolist():
             if lo < y < hi:
                 if runs and y == runs[-1][1] + 1:
                     runs[-1][1] = y
@@ -818,8 +825,7 @@ class MouthDetector:
         if r1 - r0 < 2:
             return left, right
         g = gray[r0 - k:r1 + k, wx0:wx1]
-        nb = np.minimum(g[:-2 * k], g[2 * k:])
-        dark = (nb - g[k:-k]) > DARK_C * (nb + 1.0)
+        dark = _darker_than_neighbours(g, k)
         # the lips meet at the corner: lip colour on the line or beside it (a skin crease that
         # continues the mouth line has skin on both sides)
         zr = z[max(0, r0 - k - wy0):r1 + k - wy0]
@@ -863,7 +869,8 @@ class MouthDetector:
                 out.append(p)
         return out[0], out[1]
 
-    def _line_mouth(self, fsum: np.ndarray, wx0: int, wy0: int, wx1: int, wy1: int, lex: float, ley: float,
+    @classmethod
+    def _line_mouth(cls, fsum: np.ndarray, wx0: int, wy0: int, wx1: int, wy1: int, lex: float, ley: float,
                     U: float, x0: int, y0: int, s: float) -> dict[str, PointObs]:
         """The corners from the dark mouth line alone, when the window holds no lip colour (a
         monochrome camera, a grey image, lips as pale as the skin): the ends of the widest dark
@@ -878,9 +885,7 @@ class MouthDetector:
         r0, r1 = max(k, wy0), min(g.shape[0] - k, wy1)
         if r1 - r0 < 3:
             return {}
-        sub = g[r0 - k:r1 + k, wx0:wx1]
-        nb = np.minimum(sub[:-2 * k], sub[2 * k:])
-        dark = ((nb - sub[k:-k]) > DARK_C * (nb + 1.0)).astype(np.uint8)
+        dark = _darker_than_neighbours(g[r0 - k:r1 + k, wx0:wx1], k).astype(np.uint8)
         n, lab, stats, cents = cv2.connectedComponentsWithStats(cv2.dilate(dark, _DIL_3X3), connectivity=8)
         best, best_cost = -1, math.inf
         for i, ((bx, _by, bw, bh, _area), (cx, cy)) in enumerate(zip(stats.tolist(), cents.tolist())):
@@ -897,7 +902,7 @@ class MouthDetector:
         ys, xs = np.nonzero((lab == best) & (dark > 0))
         if xs.size < 6:
             return {}
-        left, right = self._extremes(np.stack([xs + wx0, ys + r0], axis=1).astype(np.float64))
+        left, right = cls._extremes(np.stack([xs + wx0, ys + r0], axis=1).astype(np.float64))
         conf = 0.5 * float(max(0.0, min(1.0, (right[0] - left[0]) / U * 4.0)))
         return {"mouth_r": PointObs(x0 + (left[0] + 0.5) / s - 0.5, y0 + (left[1] + 0.5) / s - 0.5, conf),
                 "mouth_l": PointObs(x0 + (right[0] + 0.5) / s - 0.5, y0 + (right[1] + 0.5) / s - 0.5, conf)}
