@@ -114,6 +114,11 @@ def test_bad_rois_give_nothing(actor: SyntheticActor) -> None:
     assert det.detect(flat, (20, 100, 160, 100), (20.0, 30.0, 160.0, 160.0)) == {}
     # a face box far from the ROI: the window is empty, not an exception
     assert det.detect(img, (0, 0, 40, 40), (600.0, 400.0, 300.0, 300.0)) == {}
+    # a ROI reaching beyond the image (a caller's, not select_rois'): cut to it, not an exception
+    assert det.detect(img, (590, 328, 215, 289), (464.4, 311.5, 289.6, 322.3)) == {}
+    h, w = img.shape[:2]
+    for box in ((w - 150.0, h - 150.0, 300.0, 300.0), (-100.0, -100.0, 300.0, 300.0)):
+        assert isinstance(det.detect(img, (int(box[0]), int(box[1]), 400, 400), box), dict)
 
 
 @pytest.mark.parametrize("mouth_open", [0.6, 1.0])

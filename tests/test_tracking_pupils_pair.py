@@ -130,6 +130,10 @@ def test_bad_rois_give_no_pupil_not_an_error() -> None:
     img = np.full((100, 100), 128, np.uint8)
     out = det.detect_pair(img, {"eye_r": (0, 0, 4, 4), "eye_l": (90, 90, 0, 0)}, (0.0, 0.0, 50.0, 50.0))
     assert out["r"].pupil is None and out["l"].pupil is None
+    # ROIs reaching beyond the image (a caller's, not select_rois'): cut to it, not an exception
+    out = det.detect_pair(img, {"eye_r": (95, 40, 280, 212), "eye_l": (-30, -20, 60, 60)}, (20.0, 20.0, 60.0, 60.0))
+    assert out["r"].pupil is None  # 5 columns left inside the image
+    assert out["l"].pupil is None or (0 <= out["l"].pupil[0] < 30 and 0 <= out["l"].pupil[1] < 40)
     flat = det.detect_pair(img, select_rois((10.0, 10.0, 80.0, 80.0), 100, 100), (10.0, 10.0, 80.0, 80.0))
     for side in ("r", "l"):  # a flat image: maybe a guess, never a confident one
         assert flat[side].pupil is None or flat[side].conf < 0.2

@@ -358,10 +358,12 @@ class MouthDetector:
         pad = 2.0 / s
         lo_src = ex_src if other_x is None else min(ex_src, other_x)
         hi_src = ex_src if other_x is None else max(ex_src, other_x)
-        x0 = int(max(bx0, math.floor(lo_src - WIN_HALF_W * fw - pad)))
-        x1 = int(min(bx0 + bw_, math.ceil(hi_src + WIN_HALF_W * fw + pad)))
-        y0 = int(max(by0, math.floor(ey_src - WIN_UP * fw - pad)))
-        y1 = int(min(by0 + bh_, math.ceil(ey_src + WIN_DOWN * fw + pad)))
+        # (within the frame too: a caller's ROI may reach beyond it)
+        fh, fw_img = frame.shape[:2]
+        x0 = int(max(bx0, 0, math.floor(lo_src - WIN_HALF_W * fw - pad)))
+        x1 = int(min(bx0 + bw_, fw_img, math.ceil(hi_src + WIN_HALF_W * fw + pad)))
+        y0 = int(max(by0, 0, math.floor(ey_src - WIN_UP * fw - pad)))
+        y1 = int(min(by0 + bh_, fh, math.ceil(ey_src + WIN_DOWN * fw + pad)))
         if x1 - x0 < 12 or y1 - y0 < 12:
             return {}
         crop = frame[y0:y1, x0:x1]

@@ -580,9 +580,11 @@ class PupilDetector:
     def _candidates(self, gray: np.ndarray, roi: Rect, inner_right: bool,
                     avoid: list[tuple[float, float, float]] | None = None) -> _Cands | None:
         x0, y0, rw, rh = roi
+        x0, y0 = max(0, x0), max(0, y0)  # (a caller's ROI may reach beyond the image: cut to it)
+        crop = gray[y0:y0 + rh, x0:x0 + rw]
+        rh, rw = crop.shape[:2]
         if rw < 8 or rh < 8:
             return None
-        crop = gray[y0:y0 + rh, x0:x0 + rw]
         s = min(1.0, self.cfg.work_px / rw)
         img = crop if s >= 1.0 else cv2.resize(crop, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
         h, w = img.shape
