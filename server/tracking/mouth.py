@@ -156,7 +156,8 @@ DARK_SPAN = 0.5
 #: as wide, centred within LINE_MAX_DX (W) of the expected centre across the face (a closed
 #: mouth is 0.35-0.45 W wide; a smile's curved line that breaks into one half, or the chin's
 #: fold beside it, lies off the face's middle: at 0.2 W and no centre test, 3 of the 6 colourless
-#: unseen faces got a "mouth" 0.15-0.44 IPD off)
+#: unseen faces got a "mouth" 0.15-0.44 IPD off; at 0.2 W with it, one piece of a grey teeth smile
+#: passed, lp_d0 grey r mouth_wide 0.70 -> -0.73, the unseen mouth NME 0.098 -> 0.108)
 LINE_MIN_W, LINE_MAX_ASPECT, LINE_MAX_DX = 0.25, 0.5, 0.08
 #: ... and with lip colour on the line or DARK_K rows beside it (z above the lip threshold's
 #: lower bound): the lips meet at the corner, while a skin crease continuing the mouth line
