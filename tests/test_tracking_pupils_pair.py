@@ -134,6 +134,12 @@ def test_bad_rois_give_no_pupil_not_an_error() -> None:
     out = det.detect_pair(img, {"eye_r": (95, 40, 280, 212), "eye_l": (-30, -20, 60, 60)}, (20.0, 20.0, 60.0, 60.0))
     assert out["r"].pupil is None  # 5 columns left inside the image
     assert out["l"].pupil is None or (0 <= out["l"].pupil[0] < 30 and 0 <= out["l"].pupil[1] < 40)
+    # ... cut at the ROI's own far edges: an iris beyond them is not this ROI's
+    iris = np.full((100, 100), 200, np.uint8)
+    cv2.circle(iris, (45, 30), 5, 20, -1)  # (found there by the uncut crop of 0..60 x 0..60)
+    far = PupilDetector().detect_pair(iris, {"eye_r": (-30, -20, 60, 60), "eye_l": (60, 60, 30, 30)},
+                                      (0.0, 0.0, 90.0, 90.0))["r"].pupil
+    assert far is None or far[0] < 30
     flat = det.detect_pair(img, select_rois((10.0, 10.0, 80.0, 80.0), 100, 100), (10.0, 10.0, 80.0, 80.0))
     for side in ("r", "l"):  # a flat image: maybe a guess, never a confident one
         assert flat[side].pupil is None or flat[side].conf < 0.2

@@ -580,8 +580,10 @@ class PupilDetector:
     def _candidates(self, gray: np.ndarray, roi: Rect, inner_right: bool,
                     avoid: list[tuple[float, float, float]] | None = None) -> _Cands | None:
         x0, y0, rw, rh = roi
-        x0, y0 = max(0, x0), max(0, y0)  # (a caller's ROI may reach beyond the image: cut to it)
-        crop = gray[y0:y0 + rh, x0:x0 + rw]
+        # (a caller's ROI may reach beyond the image: cut to it, its far edges kept)
+        x1, y1 = x0 + rw, y0 + rh
+        x0, y0 = max(0, x0), max(0, y0)
+        crop = gray[y0:max(y0, y1), x0:max(x0, x1)]
         rh, rw = crop.shape[:2]
         if rw < 8 or rh < 8:
             return None
