@@ -51,10 +51,11 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, *, exiting: bool = False) -> int:
     """Run a command.  Ctrl-C / SIGTERM during start-up are deferred (``server.cli.signals``): the
     live server stops cleanly once it can, the other commands exit 130, never with a traceback
-    from whatever was being imported."""
+    from whatever was being imported.  ``exiting``: the caller exits right after (see :func:`cli`);
+    otherwise the signal handlers are put back as they were, for a program calling this in-process."""
     previous = signals.defer()
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or (argv[0] not in COMMANDS and argv[0] not in ("-h", "--help")):
@@ -72,8 +73,16 @@ def main(argv: list[str] | None = None) -> int:
         sys.stderr.write(f"{_prog()}: {what}\n")
         return 130
     finally:
-        signals.reinstate(previous)
+        if not exiting:
+            signals.reinstate(previous)
+
+
+def cli() -> int:
+    """The program's entry (``python -m server``, the ``facerelay`` script): :func:`main` for a
+    process about to exit, so the signal handling it set up stays to the end (a stopped server
+    ignores a second SIGTERM through the interpreter's exit, instead of dying of it)."""
+    return main(exiting=True)
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(cli())

@@ -443,8 +443,14 @@ async def serve(settings: ServerSettings, stop: asyncio.Event | None = None, **k
         await server.serve_until(stop)
         return 0
     finally:
-        for sig in installed:
-            loop.remove_signal_handler(sig)
+        def remove() -> None:
+            for sig in installed:
+                loop.remove_signal_handler(sig)
+
+        if signal.SIGTERM in installed:
+            signals.ignore_terminate_while(remove)  # stopped: a second SIGTERM is not fatal
+        else:
+            remove()
 
 
 def run(settings: ServerSettings, **kwargs: Any) -> int:

@@ -55,8 +55,9 @@ def start_server(*args: str) -> tuple[subprocess.Popen[str], int, int]:
     raise AssertionError("server did not start listening")
 
 
-def stop(proc: subprocess.Popen[str]) -> tuple[int, str]:
-    if proc.poll() is None:
+def stop(proc: subprocess.Popen[str], signalled: bool = False) -> tuple[int, str]:
+    """SIGTERM the server (unless the test has ``signalled`` it already) and wait for its exit."""
+    if not signalled and proc.poll() is None:
         proc.send_signal(signal.SIGTERM)
     try:
         out, _ = proc.communicate(timeout=15)
@@ -148,15 +149,32 @@ def test_sigterm_sends_closing_state_and_exits_0() -> None:
     except socket.timeout:
         pass
     assert udp_last is not None and udp_last["state"] == "closing"
-    code, out = stop(proc)
+    code, out = stop(proc, signalled=True)  # it exits by itself: no second SIGTERM
     assert code == 0, out
     assert "shutting down" in out and "stopped" in out
+
+
+def test_repeated_sigterm_still_exits_0() -> None:
+    """A supervisor (or an impatient user) that sends SIGTERM again and again while the server
+    stops: the first one stops it; the later ones, down to the interpreter's exit, must not turn
+    the clean exit 0 into "killed by SIGTERM" (-15)."""
+    proc, _, _ = start_server("--source", "synthetic", "--tracker", "none")
+    sent = 0
+    deadline = time.monotonic() + 30
+    while proc.poll() is None and time.monotonic() < deadline:
+        proc.send_signal(signal.SIGTERM)
+        sent += 1
+        time.sleep(0.002)
+    code, out = stop(proc, signalled=True)
+    assert sent > 1, "the server exited on the first SIGTERM before a second one could be sent"
+    assert code == 0, out
+    assert "stopped" in out
 
 
 def test_sigint_exits_0() -> None:
     proc, _, _ = start_server("--source", "synthetic", "--tracker", "none")
     proc.send_signal(signal.SIGINT)
-    code, out = stop(proc)
+    code, out = stop(proc, signalled=True)
     assert code == 0, out
 
 

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import signal
 import threading
-from typing import Any
+from typing import Any, Callable
 
 _pending: list[int] = []
 
@@ -32,6 +32,26 @@ def _note(signum: int, frame: Any) -> None:
 
 def _terminate(signum: int, frame: Any) -> None:
     raise Terminated()
+
+
+def ignore_terminate_while(remove: Callable[[], None]) -> None:
+    """Call ``remove`` (which takes the live server's handlers off, putting back SIG_DFL) and leave
+    SIGTERM *ignored* for the rest of the process: the server has stopped, so a SIGTERM during the
+    rest of the teardown (asyncio's clean-up, the executor's threads, the interpreter's exit) asks
+    for what is already happening.  A supervisor or user that sends it twice gets the clean exit
+    0, not "killed by SIGTERM" (-15).  SIGTERM is blocked meanwhile, so none meets SIG_DFL in
+    between; a plain ignore (not a Python handler) because the interpreter's exit resets Python
+    handlers to SIG_DFL.  Ctrl-C keeps Python's default: a second Ctrl-C still breaks a teardown
+    that hangs.  Off the main thread or without ``pthread_sigmask``: just ``remove``."""
+    if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "pthread_sigmask"):
+        remove()
+        return
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})
+    try:
+        remove()
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    finally:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGTERM})
 
 
 def defer() -> tuple[Any, Any] | None:
