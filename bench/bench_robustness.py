@@ -284,7 +284,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--transforms", default="all",
                     help="comma list (baseline always added); 'all' = the 20 standard rows, 'tilt' = the tilted-head "
-                         f"rows ({', '.join(TILT_TRANSFORMS)}); by name only: mono (a monochrome camera), sidelight: {', '.join(TRANSFORMS)}")
+                         f"rows ({', '.join(TILT_TRANSFORMS)}); by name only: mono (a monochrome camera), sidelight, autoexposure: {', '.join(TRANSFORMS)}")
     ap.add_argument("--clips", default=None, help="comma list of clip names (default: every reference)")
     ap.add_argument("--mode", choices=("markerless", "markers", "both"), default="markerless")
     ap.add_argument("--markers", default="blue", help="marker profile for --mode markers (default blue)")

@@ -17,6 +17,7 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 from robustness.scoring import load_scorer, pool, pred_frame  # noqa: E402
 from robustness.transforms import (  # noqa: E402
+    EXTRA_TRANSFORMS,
     TILT_TRANSFORMS,
     TRANSFORMS,
     Transform,
@@ -198,12 +199,22 @@ def test_sidelight_falls_off_to_the_right() -> None:
     assert (np.diff(out[0, :, 1].astype(int)) <= 0).all()
 
 
+def test_autoexposure_swings_the_gain_over_time() -> None:
+    flat = np.full((3, 5, 3), 200, np.uint8)
+    t = TRANSFORMS["autoexposure"]
+    levels = [int(t.apply(flat, i)[0, 0, 0]) for i in range(101)]
+    assert levels[0] == levels[50] == levels[100] == 200  # full gain at the period's ends
+    assert levels[25] == levels[75] == 140                # x 0.7 half way
+    assert all(a >= b for a, b in zip(levels[:26], levels[1:26]))  # falls, then rises
+    assert all(a <= b for a, b in zip(levels[25:50], levels[26:51]))
+
+
 def test_parse_names() -> None:
     tilt = list(TILT_TRANSFORMS)
-    assert parse_names("all", TRANSFORMS) == [n for n in TRANSFORMS if n not in tilt and n not in ("mono", "sidelight")]
+    assert parse_names("all", TRANSFORMS) == [n for n in TRANSFORMS if n not in tilt and n not in EXTRA_TRANSFORMS]
     assert len(parse_names("all", TRANSFORMS)) == 20 and parse_names(None, TRANSFORMS) == parse_names("all", TRANSFORMS)
     assert parse_names("tilt", TRANSFORMS) == ["baseline", *tilt]
-    assert parse_names("all,tilt", TRANSFORMS) == [n for n in TRANSFORMS if n not in ("mono", "sidelight")]
+    assert parse_names("all,tilt", TRANSFORMS) == [n for n in TRANSFORMS if n not in EXTRA_TRANSFORMS]
     assert parse_names("mono", TRANSFORMS) == ["baseline", "mono"]  # by name only
     assert parse_names("rot+30,mirror", TRANSFORMS) == ["baseline", "rot+30", "mirror"]
     assert parse_names("mirror,jpeg30", TRANSFORMS) == ["baseline", "mirror", "jpeg30"]

@@ -209,6 +209,15 @@ def _side_light(far: float) -> Callable[[Frame, int], Frame]:
     return run
 
 
+def _auto_exposure(low: float, period: int) -> Callable[[Frame, int], Frame]:
+    """A webcam's auto exposure hunting: the gain swings between ``low`` and 1 and back, a sine
+    of ``period`` frames (frame ``i``'s gain: 1 - (1 - low) (1 - cos(2 pi i / period)) / 2)."""
+    def run(frame: Frame, i: int) -> Frame:
+        g = 1.0 - (1.0 - low) * 0.5 * (1.0 - math.cos(2.0 * math.pi * i / period))
+        return cv2.convertScaleAbs(frame, alpha=g)
+    return run
+
+
 def _blur(sigma: float) -> Callable[[Frame, int], Frame]:
     return lambda frame, _i: cv2.GaussianBlur(frame, (0, 0), sigma)
 
@@ -264,6 +273,9 @@ def build_transforms() -> dict[str, Transform]:
     # a lamp to one side: the light falls off across the face
     ts.append(Transform("sidelight", "brightness x 1 at the left edge falling to x 0.5 at the right (a lamp "
                         "to one side)", _side_light(0.5)))
+    # a webcam's auto exposure hunting (2 s at 25 fps), a change over time, not over the frame
+    ts.append(Transform("autoexposure", "gain swinging between x 1 and x 0.7 and back every 50 frames "
+                        "(a webcam's auto exposure hunting)", _auto_exposure(0.7, 50)))
     # the tilted head: beyond the rot+-8 rows, where the frontal cascade and the upright ROIs
     # give out without the tracker's upright frame (server/tracking/upright.py); not in "all"
     # (its 20 rows are the means quoted since the eleventh session), selected by "tilt"
@@ -279,7 +291,7 @@ TILT_DEGREES = (15, -15, 22, -22, 30, -30)
 TILT_TRANSFORMS: tuple[str, ...] = tuple(f"rot{d:+d}" for d in TILT_DEGREES)
 TRANSFORMS: dict[str, Transform] = build_transforms()
 #: rows selected by name only, in neither "all" nor "tilt"
-EXTRA_TRANSFORMS: tuple[str, ...] = ("mono", "sidelight")
+EXTRA_TRANSFORMS: tuple[str, ...] = ("mono", "sidelight", "autoexposure")
 FLOOR_TRANSFORMS: tuple[str, ...] = tuple(f"shift{dx}x{dy}" for dx, dy in FLOOR_SHIFTS)
 
 
