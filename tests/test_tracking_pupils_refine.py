@@ -68,7 +68,7 @@ def test_refined_pupil_follows_sub_pixel_motion_better_than_the_work_image(
     for dy in np.arange(0.0, 3.0, 0.25):
         truth = _centres(float(dy))
         img = _face(truth, lid)
-        w = _detect(img, monkeypatch, refine=lambda gray, roi, xy: xy)
+        w = _detect(img, monkeypatch, refine=lambda gray, roi, xy, gain=1.0: xy)
         r = _detect(img, monkeypatch)
         work.append(w["r"][1] - truth["r"][1])
         refined.append(r["r"][1] - truth["r"][1])
@@ -89,7 +89,7 @@ def test_refined_pupil_follows_sub_pixel_motion_better_than_the_work_image(
 
 def test_refinement_moves_only_the_vertical(monkeypatch: pytest.MonkeyPatch) -> None:
     img = _face(_centres(0.4), 0.1)
-    w = _detect(img, monkeypatch, refine=lambda gray, roi, xy: xy)
+    w = _detect(img, monkeypatch, refine=lambda gray, roi, xy, gain=1.0: xy)
     r = _detect(img, monkeypatch)
     for s in ("r", "l"):
         assert r[s][0] == w[s][0]
@@ -120,7 +120,7 @@ def test_refinement_repeats_when_its_best_row_is_at_the_grid_edge(off: float) ->
     roi = select_rois(BOX, 440, 440)["eye_r"]
     start = (truth["r"][0], truth["r"][1] + off * roi[2] / 48.0)  # off work pixels vertically
     once = refine_pupil(img, roi, start)
-    repeated = PupilDetector()._refine(img, roi, SimpleNamespace(xy=np.array([start])), 0)
+    repeated = PupilDetector()._refine(img, roi, SimpleNamespace(xy=np.array([start]), gain=1.0), 0)
     assert abs(once[1] - truth["r"][1]) > 1.5          # px: stopped near its grid's edge (2.7-4.3)
     assert abs(repeated[1] - truth["r"][1]) < 0.5      # px; measured 0.01-0.3
     assert repeated[0] == start[0]                     # only y is refined

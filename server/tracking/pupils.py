@@ -70,6 +70,22 @@ EYE_TOP_FRAC = 0.45
 REACH_MARGIN = 0.33
 
 
+#: exposure: the eye ROI is brought to a fixed brightness before anything else, so the ratings'
+#: darkness (255 - grey, squared in the refinement) and the eye's contrast do not change with
+#: the camera's gain.  The ROI's EXPOSURE_PCT percentile (its bright part: skin and sclera, which
+#: dark brows, lashes and the iris moving in and out of the ROI barely change, unlike the median)
+#: is scaled to EXPOSURE_LEVEL (mid grey; the dev clips' eye ROIs sit at 115-154, the unseen
+#: faces' at 118-161), through a level low-passed over frames (EXPOSURE_ALPHA per frame, ~10
+#: frames: a webcam's auto exposure hunts over a second or two, a blink or a frown changes the
+#: ROI within a frame or two), the gain capped at EXPOSURE_GAIN_MAX either way.  Measured over
+#: the 20 robustness rows (twenty-first session): markers r brow 0.8662 -> 0.8716, NME pupils
+#: 0.0294 -> 0.0291 (16 rows better, 3 worse), r roll 0.9180 -> 0.9229; marker-less r roll
+#: 0.8800 -> 0.8836, NME pupils 0.0323 -> 0.0321, r brow 0.7494 -> 0.7490; on the gain rows
+#: (x 0.7, x 0.85, the auto exposure swing, the side light) markers r brow 0.8180 -> 0.8432
+EXPOSURE_LEVEL = 128.0
+EXPOSURE_PCT = 75.0
+EXPOSURE_ALPHA = 0.1
+EXPOSURE_GAIN_MAX = 3.0
 #: temporal prior: weight (the rest is flat) and sigma (fraction of the eye ROI width, ~0.2
 #: IPD: a saccade moves the iris at most about its own diameter between frames)
 PRIOR_WEIGHT = 0.5
@@ -186,6 +202,7 @@ class _Cands:
     score: np.ndarray     # (k,) objective x darkness x priors
     conf: float           # darkness contrast of the eye (0..1)
     w: int                # work-image width (ROI-relative units for the prior)
+    gain: float = 1.0     # the exposure gain applied to the ROI (see EXPOSURE_LEVEL)
 
 
 _K3 = np.ones((3, 3), np.uint8)
@@ -272,7 +289,7 @@ def timm_barth(img: np.ndarray, region: np.ndarray, sigma: float, darkf: np.ndar
     return out
 
 
-def refine_pupil(gray: np.ndarray, roi: Rect, xy: tuple[float, float]) -> tuple[float, float]:
+def refine_pupil(gray: np.ndarray, roi: Rect, xy: tuple[float, float], gain: float = 1.0) -> tuple[float, float]:
     """The pupil ``xy`` (image pixels) re-rated at a finer resolution than the work image.
 
     The detector chooses its candidates on a work image of ``work_px`` (48) columns, where one
@@ -303,6 +320,8 @@ def refine_pupil(gray: np.ndarray, roi: Rect, xy: tuple[float, float]) -> tuple[
         return xy
     k = n / src
     crop = cv2.resize(gray[ya:ya + src, xa:xa + src], (n, n), interpolation=cv2.INTER_LINEAR)
+    if gain != 1.0:  # the candidates' exposure gain (PupilDetector._exposure_gain)
+        crop = cv2.convertScaleAbs(crop, alpha=gain)
     # strong gradients in the window (as :func:`_gradients`, on the fixed disc, but all of them
     # above the threshold, not only the strongest few: the strongest are the lash line's and a
     # glint's, the iris rim's weaker ones then decide less): the blur and the Sobel in one
@@ -392,6 +411,8 @@ class PupilDetector:
         self._mgrid: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
         #: last accepted pupil per eye (inner_right) in work-width units from the ROI's top-left
         self._prev: dict[bool, tuple[float, float]] = {}
+        #: per eye: the low-passed bright level of its ROI (see EXPOSURE_LEVEL)
+        self._level: dict[bool, float] = {}
         #: pair state: long-term IPD in face-box widths (0 = unknown), last pupil-line angle
         self._ipd_w = 0.0
         self._pairs = 0
@@ -408,6 +429,7 @@ class PupilDetector:
 
     def reset(self) -> None:
         self._prev.clear()
+        self._level.clear()
         self._typ.clear()
         self._held_at.clear()
         self._ipd_w, self._pairs, self._roll = 0.0, 0, None
@@ -541,12 +563,12 @@ class PupilDetector:
         at or beyond the grid's edge.  The work-image position stays the next frame's prior and
         the pair check's input."""
         prev = (float(c.xy[k, 0]), float(c.xy[k, 1]))
-        xy = refine_pupil(gray, roi, prev)
+        xy = refine_pupil(gray, roi, prev, c.gain)
         edge = REFINE_EDGE * REFINE_GRID * float(roi[2]) / REFINE_PX  # source px
         for _ in range(REFINE_STEPS):
             if abs(xy[1] - prev[1]) < edge:
                 break
-            prev, xy = xy, refine_pupil(gray, roi, xy)
+            prev, xy = xy, refine_pupil(gray, roi, xy, c.gain)
         return xy
 
     def _open(self, key: bool, c: _Cands, k: int) -> float:
@@ -589,6 +611,9 @@ class PupilDetector:
             return None
         s = min(1.0, self.cfg.work_px / rw)
         img = crop if s >= 1.0 else cv2.resize(crop, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
+        gain = self._exposure_gain(img, inner_right)
+        if gain != 1.0:
+            img = cv2.convertScaleAbs(img, alpha=gain)  # (a new image: ``gray`` is never written)
         h, w = img.shape
         # blur at the iris' scale (diameter ~0.2 IPD ~ 0.22 of the eye ROI width), invert:
         # the darkness maximum is then the iris centre, not a lash or a lid shadow
@@ -647,7 +672,18 @@ class PupilDetector:
         if not len(best):
             return None
         contrast = (vmax - med) / 255.0
-        return _Cands(xy, work, best, float(min(1.0, contrast * 4.0)), w)
+        return _Cands(xy, work, best, float(min(1.0, contrast * 4.0)), w, gain)
+
+    def _exposure_gain(self, img: np.ndarray, key: bool) -> float:
+        """The gain that brings this eye's low-passed bright level to EXPOSURE_LEVEL (see there)."""
+        level = float(np.percentile(img, EXPOSURE_PCT))
+        last = self._level.get(key)
+        if last is not None:
+            level = last + EXPOSURE_ALPHA * (level - last)
+        self._level[key] = level
+        if level <= 0.0:
+            return EXPOSURE_GAIN_MAX
+        return min(EXPOSURE_GAIN_MAX, max(1.0 / EXPOSURE_GAIN_MAX, EXPOSURE_LEVEL / level))
 
     def _factors(self, blurred: np.ndarray, above: np.ndarray, med: float, ri: float,
                  w: int, h: int) -> np.ndarray:
