@@ -62,6 +62,14 @@ def test_the_level_follows_an_exposure_change_over_frames_not_within_one() -> No
     assert det._level == {}
 
 
+def test_percentile_u8_is_numpys() -> None:
+    rng = np.random.default_rng(3)
+    for shape in ((1, 1), (1, 2), (7, 5), (40, 48), (37, 51)):
+        img = rng.integers(0, 256, shape, dtype=np.uint8)
+        for q in (0.0, 10.0, 50.0, 75.0, 90.0, 100.0):
+            assert P.percentile_u8(img, q) == float(np.percentile(img, q))
+
+
 def test_the_gain_is_capped_and_the_frame_is_not_written() -> None:
     det = PupilDetector()
     black = np.zeros((40, 48), np.uint8)

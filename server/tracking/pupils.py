@@ -289,6 +289,20 @@ def timm_barth(img: np.ndarray, region: np.ndarray, sigma: float, darkf: np.ndar
     return out
 
 
+def percentile_u8(img: np.ndarray, q: float) -> float:
+    """``np.percentile(img, q)`` (its default linear method, the same float), from one partial
+    sort: numpy's percentile costs ~60 us on an eye's work image, this ~5 us."""
+    a = img.ravel()
+    pos = q / 100.0 * (a.size - 1)
+    lo = int(math.floor(pos))
+    hi = min(lo + 1, a.size - 1)
+    part = np.partition(a, (lo, hi))
+    va, vb = float(part[lo]), float(part[hi])
+    t = pos - lo
+    d = vb - va
+    return vb - d * (1.0 - t) if t >= 0.5 else va + d * t
+
+
 def refine_pupil(gray: np.ndarray, roi: Rect, xy: tuple[float, float], gain: float = 1.0) -> tuple[float, float]:
     """The pupil ``xy`` (image pixels) re-rated at a finer resolution than the work image.
 
@@ -676,7 +690,7 @@ class PupilDetector:
 
     def _exposure_gain(self, img: np.ndarray, key: bool) -> float:
         """The gain that brings this eye's low-passed bright level to EXPOSURE_LEVEL (see there)."""
-        level = float(np.percentile(img, EXPOSURE_PCT))
+        level = percentile_u8(img, EXPOSURE_PCT)
         last = self._level.get(key)
         if last is not None:
             level = last + EXPOSURE_ALPHA * (level - last)
