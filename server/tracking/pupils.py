@@ -2,7 +2,9 @@
 
 Per eye ROI (which also holds the brow and, at the top, maybe hair):
 
-1. the ROI is scaled to a small work size, blurred and inverted (dark = high);
+1. the ROI is scaled to a small work size, brought to a fixed brightness (its bright part at
+   mid grey, through a level low-passed over frames: ``EXPOSURE_LEVEL``; the camera's gain then
+   changes neither the ratings nor the confidence), blurred and inverted (dark = high);
 2. *restrict to the eye*: a disc grows from the ROI's lower inner corner (nose side, bare
    skin).  For every radius the maximum darkness on that ring is measured; the first
    ring-maximum that stands out (the eye: iris/pupil) stops the growth, so the brow and
