@@ -57,6 +57,7 @@ def main(argv: list[str] | None = None, *, exiting: bool = False) -> int:
     from whatever was being imported.  ``exiting``: the caller exits right after (see :func:`cli`);
     otherwise the signal handlers are put back as they were, for a program calling this in-process."""
     previous = signals.defer()
+    signals.set_exiting(exiting)
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or (argv[0] not in COMMANDS and argv[0] not in ("-h", "--help")):
         argv.insert(0, "serve")
@@ -75,6 +76,7 @@ def main(argv: list[str] | None = None, *, exiting: bool = False) -> int:
     finally:
         if not exiting:
             signals.reinstate(previous)
+            signals.set_exiting(False)
 
 
 def cli() -> int:

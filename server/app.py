@@ -16,6 +16,7 @@ import importlib
 import logging
 import signal
 import sys
+import threading
 import time
 from collections import deque
 from typing import Any
@@ -421,6 +422,8 @@ async def serve(settings: ServerSettings, stop: asyncio.Event | None = None, **k
     stop = stop or asyncio.Event()
     loop = asyncio.get_running_loop()
     installed = []
+    on_main = threading.current_thread() is threading.main_thread()
+    previous_term = signal.getsignal(signal.SIGTERM) if on_main else None
     for sig in (signal.SIGINT, signal.SIGTERM):
         try:
             loop.add_signal_handler(sig, stop.set)
@@ -448,7 +451,7 @@ async def serve(settings: ServerSettings, stop: asyncio.Event | None = None, **k
                 loop.remove_signal_handler(sig)
 
         if signal.SIGTERM in installed:
-            signals.ignore_terminate_while(remove)  # stopped: a second SIGTERM is not fatal
+            signals.ignore_terminate_while(remove, previous_term)  # stopped: a second SIGTERM is not fatal
         else:
             remove()
 

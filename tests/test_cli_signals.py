@@ -65,3 +65,26 @@ def test_defer_notes_one_signal_and_a_second_one_interrupts() -> None:
     finally:
         signals.reinstate(old)
     assert signal.getsignal(signal.SIGINT) is old[0]  # type: ignore[index]
+
+
+def test_the_server_run_in_process_gives_sigterm_back_to_its_caller() -> None:
+    """``python -m server`` leaves SIGTERM ignored once stopped (test_server_process.py, repeated
+    SIGTERMs); a program that runs the server in-process gets its own handler back instead."""
+    import asyncio
+
+    from server.app import serve
+    from server.config import load_settings
+
+    def mine(signum: int, frame: object) -> None:  # pragma: no cover - never called
+        pass
+
+    old = signal.signal(signal.SIGTERM, mine)
+    try:
+        settings = load_settings({"source": "synthetic", "ws_port": 0, "udp_port": 0, "status_interval": 0,
+                                  "tracker": "none"})
+        stop = asyncio.Event()
+        stop.set()  # start, then stop at once
+        assert asyncio.run(serve(settings, stop=stop)) == 0
+        assert signal.getsignal(signal.SIGTERM) is mine
+    finally:
+        signal.signal(signal.SIGTERM, old)

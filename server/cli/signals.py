@@ -18,6 +18,14 @@ import threading
 from typing import Any, Callable
 
 _pending: list[int] = []
+#: the process exits when the command returns (set by ``server.__main__.cli``): the live server
+#: then leaves SIGTERM ignored to the end (:func:`ignore_terminate_while`)
+_exiting: list[bool] = [False]
+
+
+def set_exiting(value: bool = True) -> None:
+    """Tell the live server whether the process exits once the command returns."""
+    _exiting[0] = value
 
 
 class Terminated(KeyboardInterrupt):
@@ -34,22 +42,31 @@ def _terminate(signum: int, frame: Any) -> None:
     raise Terminated()
 
 
-def ignore_terminate_while(remove: Callable[[], None]) -> None:
-    """Call ``remove`` (which takes the live server's handlers off, putting back SIG_DFL) and leave
-    SIGTERM *ignored* for the rest of the process: the server has stopped, so a SIGTERM during the
-    rest of the teardown (asyncio's clean-up, the executor's threads, the interpreter's exit) asks
-    for what is already happening.  A supervisor or user that sends it twice gets the clean exit
-    0, not "killed by SIGTERM" (-15).  SIGTERM is blocked meanwhile, so none meets SIG_DFL in
-    between; a plain ignore (not a Python handler) because the interpreter's exit resets Python
-    handlers to SIG_DFL.  Ctrl-C keeps Python's default: a second Ctrl-C still breaks a teardown
-    that hangs.  Off the main thread or without ``pthread_sigmask``: just ``remove``."""
+def ignore_terminate_while(remove: Callable[[], None], previous: Any = None) -> None:
+    """Call ``remove`` (which takes the live server's handlers off, putting back SIG_DFL) with
+    SIGTERM blocked, so that no SIGTERM meets SIG_DFL in between, then:
+
+    * when the process exits after the command (:func:`set_exiting`, ``python -m server``):
+      leave SIGTERM *ignored* to the end.  The server has stopped, so a SIGTERM during the rest
+      of the teardown (asyncio's clean-up, the executor's threads, the interpreter's exit) asks
+      for what is already happening; a supervisor or user that sends it twice gets the clean
+      exit 0, not "killed by SIGTERM" (-15).  A plain ignore, not a Python handler, because the
+      interpreter's exit resets Python handlers to SIG_DFL;
+    * otherwise (a program running the server in-process): put back ``previous``, the handler
+      from before the server started (None: leave SIG_DFL).
+
+    Ctrl-C keeps Python's default either way: a second Ctrl-C still breaks a teardown that
+    hangs.  Off the main thread or without ``pthread_sigmask``: just ``remove``."""
     if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "pthread_sigmask"):
         remove()
         return
     signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})
     try:
         remove()
-        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        if _exiting[0]:
+            signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        elif previous is not None:
+            signal.signal(signal.SIGTERM, previous)
     finally:
         signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGTERM})
 
