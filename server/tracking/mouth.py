@@ -243,6 +243,17 @@ def _darker_than_neighbours(g: np.ndarray, k: int) -> np.ndarray:
     return (nb - g[k:-k]) > DARK_C * (nb + 1.0)
 
 
+def _to_source(x0: int, y0: int, s: float, x: float, y: float) -> tuple[float, float]:
+    """Work-image pixel ``(x, y)`` -> source pixels (the work image is the source crop at
+    ``(x0, y0)`` scaled by ``s``, pixel centres aligned)."""
+    return (x0 + (x + 0.5) / s - 0.5, y0 + (y + 0.5) / s - 0.5)
+
+
+def _width_conf(width: float) -> float:
+    """A mouth's confidence from its width in W: 4 x the width, capped at 1."""
+    return float(max(0.0, min(1.0, width * 4.0)))
+
+
 def _vertex(g: np.ndarray, i: int) -> float:
     """Sub-pixel position of the extremum of ``g`` at index ``i`` (parabola through 3 samples)."""
     if i <= 0 or i >= g.size - 1:
@@ -502,9 +513,6 @@ class MouthDetector:
         left, right = self._dark_extend(gray, z, left, right, ytop, ybot, wx0, wy0, wx1, U)
         left, right = self._corners_on_line(gray, left, right, CORNER_BAND * U)
 
-        def to_src(x: float, y: float) -> tuple[float, float]:
-            return (x0 + (x + 0.5) / s - 0.5, y0 + (y + 0.5) / s - 0.5)
-
         width = (right[0] - left[0]) / U
         # top / bottom x: the lip's midline, from the final corners (the profile's column midx
         # came from the blob's extremes, which a joined cheek patch can pull aside) and the lip
@@ -518,12 +526,12 @@ class MouthDetector:
         n_in = int(np.count_nonzero(inside))
         if n_in > 5:
             cx = 0.5 * (cx + float(allp[inside, 0].sum()) / n_in)
-        conf = float(max(0.0, min(1.0, width * 4.0)))
+        conf = _width_conf(width)
         out = {
-            "mouth_r": PointObs(*to_src(*left), conf),   # actor's right = image left
-            "mouth_l": PointObs(*to_src(*right), conf),
-            "mouth_top": PointObs(*to_src(cx, ytop), conf),
-            "mouth_bottom": PointObs(*to_src(cx, ybot), conf),
+            "mouth_r": PointObs(*_to_source(x0, y0, s, *left), conf),   # actor's right = image left
+            "mouth_l": PointObs(*_to_source(x0, y0, s, *right), conf),
+            "mouth_top": PointObs(*_to_source(x0, y0, s, cx, ytop), conf),
+            "mouth_bottom": PointObs(*_to_source(x0, y0, s, cx, ybot), conf),
         }
         return out
 
@@ -906,9 +914,9 @@ class MouthDetector:
         if xs.size < 6:
             return {}
         left, right = cls._extremes(np.stack([xs + wx0, ys + r0], axis=1).astype(np.float64))
-        conf = 0.5 * float(max(0.0, min(1.0, (right[0] - left[0]) / U * 4.0)))
-        return {"mouth_r": PointObs(x0 + (left[0] + 0.5) / s - 0.5, y0 + (left[1] + 0.5) / s - 0.5, conf),
-                "mouth_l": PointObs(x0 + (right[0] + 0.5) / s - 0.5, y0 + (right[1] + 0.5) / s - 0.5, conf)}
+        conf = 0.5 * _width_conf((right[0] - left[0]) / U)
+        return {"mouth_r": PointObs(*_to_source(x0, y0, s, *left), conf),
+                "mouth_l": PointObs(*_to_source(x0, y0, s, *right), conf)}
 
     @staticmethod
     def _corners_on_line(gray: np.ndarray, left: np.ndarray, right: np.ndarray, band: float
