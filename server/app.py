@@ -16,7 +16,6 @@ import importlib
 import logging
 import signal
 import sys
-import threading
 import time
 from collections import deque
 from typing import Any
@@ -422,8 +421,7 @@ async def serve(settings: ServerSettings, stop: asyncio.Event | None = None, **k
     stop = stop or asyncio.Event()
     loop = asyncio.get_running_loop()
     installed = []
-    on_main = threading.current_thread() is threading.main_thread()
-    previous_term = signal.getsignal(signal.SIGTERM) if on_main else None
+    previous_term = signal.getsignal(signal.SIGTERM)  # given back to an in-process caller
     for sig in (signal.SIGINT, signal.SIGTERM):
         try:
             loop.add_signal_handler(sig, stop.set)
