@@ -61,9 +61,9 @@
    is pale and bright too); a dark lower lip (darker than the skin from the interior down:
    pursed or dark lips, whose a* barely falls at their edge) ends where the lightness rises
    to the skin's, unless a redder band follows (a tongue / shade over the lower lip);
-8. the top / bottom are reported half way between the corners' midpoint and the lip blob's
-   centroid between the corners (with the head turned the one lags the lip centre, the
-   other overshoots it);
+8. the top / bottom are reported half way between the corners' midpoint and the lower lip's
+   lowest point between the corners (with the head turned the one lags the midline, the
+   other stays on it: a turn moves no point up or down);
 9. state over frames (``reset()`` forgets it): the window follows the last mouth sideways
    when the face box lags a fast head turn (FOLLOW_*; widened to keep the box's centre too),
    and the top / bottom move at most
@@ -174,6 +174,11 @@ CAVITY_DARK = 0.5
 #: teeth: middle-column rows (median over 2 TEETH_COLS + 1 columns) brighter than the lips'
 #: median by TEETH_L lightness spreads and below the skin's chroma by TEETH_C chroma spreads
 TEETH_COLS, TEETH_L, TEETH_C = 2, 1.5, 1.5
+#: the lips' midline from the lower lip's lowest point: the columns within the middle LOW_FRAC
+#: of the corners' span whose lowest lip pixel (below the corners' line, averaged over 3 columns)
+#: lies within LOW_TOL work pixels (the mask's resolution) of the lowest one, weighted by how far
+#: within
+LOW_FRAC, LOW_TOL = 0.7, 1.0
 #: eq. 9's divisor is regularised by this fraction of the window's median brightness (above the
 #: black level): dark pixels' colour ratios are noise.  It was an absolute 30 (of 765), which a
 #: darker exposure / gamma turns into a larger share of the skin's brightness, flattening the
@@ -515,17 +520,24 @@ class MouthDetector:
 
         width = (right[0] - left[0]) / U
         # top / bottom x: the lip's midline, from the final corners (the profile's column midx
-        # came from the blob's extremes, which a joined cheek patch can pull aside) and the lip
-        # blob between them.  With the head turned, the corners' midpoint lags the lip centre
-        # (the lips bulge forward, the corners lie back) and the lip area's centroid overshoots
-        # it (the near half shows more lip): half way between the two (measured on the clips:
-        # biases +0.010/-0.012/-0.023/-0.004 IPD and -0.007/+0.019/-0.026/+0.013 -> within 0.005
-        # on three of the four)
+        # came from the blob's extremes, which a joined cheek patch can pull aside) and the lower
+        # lip's lowest point between them (_lower_lip_midline).  With the head turned, the
+        # corners' midpoint lags the midline (the lips bulge forward, the corners lie back); the
+        # lowest point stays on it but is a noisier measurement (the mask's lower edge): half
+        # way between the two.  The least-squares weights of the three estimates (the lip area's
+        # centroid the third), fitted on the dev clips and on the 27 unseen faces separately, are
+        # near (0.5, 0, 0.5) on both.  The error of the top / bottom along the lips, rms: dev
+        # 0.047 -> 0.043 IPD, unseen 0.130 -> 0.115 against the rule before (half way between
+        # the corners' midpoint and the centroid).  Without a lowest point: that rule.
         cx = 0.5 * (left[0] + right[0])
-        inside = (allp[:, 0] > left[0]) & (allp[:, 0] < right[0])
-        n_in = int(np.count_nonzero(inside))
-        if n_in > 5:
-            cx = 0.5 * (cx + float(allp[inside, 0].sum()) / n_in)
+        low = self._lower_lip_midline(sel, wx0, wy0, left, right)
+        if low is not None:
+            cx = 0.5 * (cx + low)
+        else:
+            inside = (allp[:, 0] > left[0]) & (allp[:, 0] < right[0])
+            n_in = int(np.count_nonzero(inside))
+            if n_in > 5:
+                cx = 0.5 * (cx + float(allp[inside, 0].sum()) / n_in)
         conf = _width_conf(width)
         out = {
             "mouth_r": PointObs(*_to_source(x0, y0, s, *left), conf),   # actor's right = image left
@@ -534,6 +546,44 @@ class MouthDetector:
             "mouth_bottom": PointObs(*_to_source(x0, y0, s, cx, ybot), conf),
         }
         return out
+
+    @staticmethod
+    def _lower_lip_midline(sel: np.ndarray, wx0: int, wy0: int, left: np.ndarray, right: np.ndarray
+                           ) -> float | None:
+        """The x (work pixels) of the lower lip's lowest stretch below the corners' line, or None.
+
+        A head turn (yaw) moves no point up or down, so the lowest point of a lower lip, which
+        is the face's midline on a symmetric lip, stays the midline point while the corners'
+        midpoint lags it and the lip area's centroid overshoots it.  A flat lower lip has a
+        broad lowest stretch: the columns within ``LOW_TAU`` of the lowest are weighted by how
+        far within, so a flat stretch gives its middle.  Only the middle ``LOW_FRAC`` of the
+        corners' span counts (a corner drooping into a crease is no midline).  ``sel``: the lip
+        mask of the window whose origin is (wx0, wy0).
+        """
+        lx, ly, rx, ry = float(left[0]), float(left[1]), float(right[0]), float(right[1])
+        wl = rx - lx
+        a, b = math.ceil(lx) - wx0, math.floor(rx) - wx0     # the window columns between the corners
+        if b - a < 8:
+            return None
+        col = sel[::-1, a:b + 1]                              # flipped: argmax is the lowest lip row
+        n = col.shape[1]
+        depth = ((sel.shape[0] - 1 + wy0 - ly) - col.argmax(axis=0)
+                 - (ry - ly) / wl * (np.arange(n) + (a + wx0 - lx)))   # below the corners' line
+        depth[~col.any(axis=0)] = -np.inf
+        depth = (depth[:-2] + depth[1:-1] + depth[2:]) / 3.0  # columns a+1 .. b-1 (an empty one spoils its 3)
+        x_first = a + wx0 + 1
+        c, half = 0.5 * (lx + rx) - x_first, 0.5 * LOW_FRAC * wl
+        i0, i1 = max(0, math.ceil(c - half)), min(n - 3, math.floor(c + half))
+        if i1 < i0:
+            return None
+        d = depth[i0:i1 + 1]
+        dm = float(d.max())
+        if not math.isfinite(dm):
+            return None
+        w = d - (dm - LOW_TOL)
+        np.maximum(w, 0.0, out=w)
+        tot = float(w.sum())
+        return float(w @ np.arange(i0, i1 + 1)) / tot + x_first if tot > 0 else None
 
     @staticmethod
     def _extreme_idx(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
