@@ -17,7 +17,12 @@ from server.tracking.config import TrackerConfig
 from server.tracking.mouth import MouthDetector
 from server.tracking.pipeline import Tracker
 
-midline = MouthDetector._lower_lip_midline
+_midline = MouthDetector._lower_lip_midline
+
+
+def midline(sel, wx0, wy0, left, right, face_w: float = 50.0):
+    """The helper for a face 50 work pixels wide (a tolerance of one pixel)."""
+    return _midline(sel, wx0, wy0, left, right, face_w)
 
 
 def _lip_mask(h: int, w: int, top: float, bottom_of_x) -> np.ndarray:

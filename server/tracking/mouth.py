@@ -176,9 +176,8 @@ CAVITY_DARK = 0.5
 TEETH_COLS, TEETH_L, TEETH_C = 2, 1.5, 1.5
 #: the lips' midline from the lower lip's lowest point: the columns within the middle LOW_FRAC
 #: of the corners' span whose lowest lip pixel (below the corners' line, averaged over 3 columns)
-#: lies within LOW_TOL work pixels (the mask's resolution) of the lowest one, weighted by how far
-#: within
-LOW_FRAC, LOW_TOL = 0.7, 1.0
+#: lies within LOW_TOL (W; ~1.8 work pixels) of the lowest one, weighted by how far within
+LOW_FRAC, LOW_TOL = 0.7, 0.02
 #: eq. 9's divisor is regularised by this fraction of the window's median brightness (above the
 #: black level): dark pixels' colour ratios are noise.  It was an absolute 30 (of 765), which a
 #: darker exposure / gamma turns into a larger share of the skin's brightness, flattening the
@@ -527,10 +526,10 @@ class MouthDetector:
         # way between the two.  The least-squares weights of the three estimates (the lip area's
         # centroid the third), fitted on the dev clips and on the 27 unseen faces separately, are
         # near (0.5, 0, 0.5) on both.  The error of the top / bottom along the lips, rms: dev
-        # 0.047 -> 0.043 IPD, unseen 0.130 -> 0.115 against the rule before (half way between
+        # 0.047 -> 0.043 IPD, unseen 0.130 -> 0.119 against the rule before (half way between
         # the corners' midpoint and the centroid).  Without a lowest point: that rule.
         cx = 0.5 * (left[0] + right[0])
-        low = self._lower_lip_midline(sel, wx0, wy0, left, right)
+        low = self._lower_lip_midline(sel, wx0, wy0, left, right, U)
         if low is not None:
             cx = 0.5 * (cx + low)
         else:
@@ -548,17 +547,21 @@ class MouthDetector:
         return out
 
     @staticmethod
-    def _lower_lip_midline(sel: np.ndarray, wx0: int, wy0: int, left: np.ndarray, right: np.ndarray
-                           ) -> float | None:
-        """The x (work pixels) of the lower lip's lowest stretch below the corners' line, or None.
+    def _lower_lip_midline(sel: np.ndarray, wx0: int, wy0: int, left: np.ndarray, right: np.ndarray,
+                           U: float) -> float | None:
+        """The x (work pixels) of the lower lip's lowest point below the corners' line, or None.
 
         A head turn (yaw) moves no point up or down, so the lowest point of a lower lip, which
-        is the face's midline on a symmetric lip, stays the midline point while the corners'
-        midpoint lags it and the lip area's centroid overshoots it.  A flat lower lip has a
-        broad lowest stretch: the columns within ``LOW_TAU`` of the lowest are weighted by how
-        far within, so a flat stretch gives its middle.  Only the middle ``LOW_FRAC`` of the
-        corners' span counts (a corner drooping into a crease is no midline).  ``sel``: the lip
-        mask of the window whose origin is (wx0, wy0).
+        is the face's midline on a symmetric lip, stays the midline point, while the corners'
+        midpoint lags it (the corners lie back) and the lip area's centroid overshoots it (the
+        near half shows more lip).  The columns within ``LOW_TOL`` (W) of the lowest are
+        weighted by how far within, so a lip bottom flat to about two mask rows gives the middle
+        of its flat part.  (A flat stretch, unlike a lowest point, is squeezed by the turn on
+        one side, but the mask's rows step along a sloped or tilted lip edge: one pixel instead
+        of two gained on the unseen faces and lost on the tilted robustness rows.)  Only the
+        middle ``LOW_FRAC`` of the corners' span counts (a corner drooping into a crease is no
+        midline).  ``sel``: the lip mask of the window whose origin is (wx0, wy0); ``left`` /
+        ``right``: the corners, in work pixels; ``U``: the face width, in work pixels.
         """
         lx, ly, rx, ry = float(left[0]), float(left[1]), float(right[0]), float(right[1])
         wl = rx - lx
@@ -580,7 +583,7 @@ class MouthDetector:
         dm = float(d.max())
         if not math.isfinite(dm):
             return None
-        w = d - (dm - LOW_TOL)
+        w = d - (dm - LOW_TOL * U)
         np.maximum(w, 0.0, out=w)
         tot = float(w.sum())
         return float(w @ np.arange(i0, i1 + 1)) / tot + x_first if tot > 0 else None
