@@ -85,6 +85,18 @@ def test_no_lip_or_a_too_narrow_span_gives_none() -> None:
     assert midline(full, 0, 0, np.array([10.0, 30.0]), np.array([15.0, 30.0])) is None
 
 
+def test_corners_beyond_the_window_are_cut_to_it() -> None:
+    """A corner a few pixels outside the window's columns (the dark line carried it there) does
+    not wrap the column slice around: the lowest point is still found inside."""
+    def bottom(x):
+        b = 30.0 + 9.0 * (1.0 - ((x - 40.0) / 40.0) ** 2)
+        return np.where((x >= 0) & (x <= 79), b, np.nan)
+
+    sel = _lip_mask(50, 80, 22.0, bottom)
+    got = midline(sel, 0, 0, np.array([-4.0, 30.0]), np.array([84.0, 30.0]))
+    assert got is not None and abs(got - 40.0) <= 1.5, got
+
+
 def test_a_corner_drooping_into_a_crease_is_not_the_midline() -> None:
     """The lowest lip pixels at one corner (a drooping corner, a crease joined to the blob) lie
     outside the middle of the corners' span and are not taken."""

@@ -565,7 +565,8 @@ class MouthDetector:
         """
         lx, ly, rx, ry = float(left[0]), float(left[1]), float(right[0]), float(right[1])
         wl = rx - lx
-        a, b = math.ceil(lx) - wx0, math.floor(rx) - wx0     # the window columns between the corners
+        # the window columns between the corners (a corner may lie a little beyond the window)
+        a, b = max(0, math.ceil(lx) - wx0), min(sel.shape[1] - 1, math.floor(rx) - wx0)
         if b - a < 8:
             return None
         col = sel[::-1, a:b + 1]                              # flipped: argmax is the lowest lip row
