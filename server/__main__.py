@@ -76,7 +76,6 @@ def main(argv: list[str] | None = None, *, exiting: bool = False) -> int:
     finally:
         if not exiting:
             signals.reinstate(previous)
-            signals.set_exiting(False)
 
 
 def cli() -> int:
