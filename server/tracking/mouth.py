@@ -571,9 +571,11 @@ class MouthDetector:
             return None
         col = sel[::-1, a:b + 1]                              # flipped: argmax is the lowest lip row
         n = col.shape[1]
-        depth = ((sel.shape[0] - 1 + wy0 - ly) - col.argmax(axis=0)
-                 - (ry - ly) / wl * (np.arange(n) + (a + wx0 - lx)))   # below the corners' line
-        depth[~col.any(axis=0)] = -np.inf
+        cols = np.arange(n)
+        low = col.argmax(axis=0)
+        # the lowest lip pixel's depth below the corners' line
+        depth = (sel.shape[0] - 1 + wy0 - ly) - low - (ry - ly) / wl * (cols + (a + wx0 - lx))
+        depth[~col[low, cols]] = -np.inf                      # (argmax of an empty column: a row without lip)
         depth = (depth[:-2] + depth[1:-1] + depth[2:]) / 3.0  # columns a+1 .. b-1 (an empty one spoils its 3)
         x_first = a + wx0 + 1
         c, half = 0.5 * (lx + rx) - x_first, 0.5 * LOW_FRAC * wl
