@@ -256,7 +256,6 @@ def test_a_folder_with_unreadable_images_ends_incomplete_and_warns_once_per_file
     caplog.set_level("DEBUG", logger="server.sources.folder")
     # through the capture thread with --loop: each pass is incomplete, every loss counted
     cap = None
-    ended = threading.Event()
     seen: list[float] = []
 
     def on_frame() -> None:
