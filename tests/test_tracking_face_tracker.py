@@ -341,6 +341,33 @@ def test_real_clip_face_is_kept_and_every_box_is_on_the_face(shared_data, clip: 
     assert off == 0, (clip, off)
 
 
+@pytest.mark.parametrize("frame", [79, 174])
+def test_a_new_face_the_tracking_size_look_misses_is_confirmed_by_the_closer_look(shared_data, frame: int) -> None:
+    """lp_d12 frames 79 and 174 (glasses, the head pitched and moving): the whole-range search finds
+    the face, but the confirming window search at the tracking size (36 px) does not; the second
+    look at 48 px does, so a fresh tracker has the face on its first frame, and the box holds the
+    reference face's centre."""
+    import json
+
+    ref = json.loads((shared_data / "reference" / "lp_d12.json").read_text())
+    cap = cv2.VideoCapture(str(shared_data / "clips" / "lp_d12.mp4"))
+    cap.set(cv2.CAP_PROP_POS_FRAMES, frame)
+    ok, img = cap.read()
+    cap.release()
+    assert ok
+    ft = FaceTracker()
+    g = _gray(img)
+    cands = ft.detect_full(g)
+    assert cands and ft._confirm(g, cands[0]) is None  # the case this covers: the 36 px look misses
+    obs = ft.update(g, 0.0)
+    assert obs is not None
+    f = next(f for f in ref["frames"] if f["i"] == frame)
+    p = f["points"]
+    cx, cy = np.mean([p[n] for n in ("eye_l_inner", "eye_r_inner", "mouth_l", "mouth_r")], axis=0)
+    x, y, w, h = obs.box
+    assert x < cx < x + w and y < cy < y + h
+
+
 # -- the idle gate: an empty scene is not searched on every frame ------------------------------
 
 def _empty(actor: SyntheticActor, i: int) -> np.ndarray:
