@@ -92,6 +92,9 @@ class BrowConfig(_Section):
 
 class MouthConfig(_Section):
     work_px: int = Field(64, ge=16, le=256)
+    #: move the mouth's top / bottom towards the head's turn, read from the brows' inner ends
+    #: (``server/tracking/yaw.py``); off: the detector's points as they are
+    yaw_parallax: bool = True
 
 
 class TrackerConfig(_Section):

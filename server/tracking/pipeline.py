@@ -29,6 +29,7 @@ from .frames import black_level, frame_problem
 from .jit import warm_up
 from .lids import EyelidDetector
 from .mouth import MouthDetector
+from .yaw import YawParallax
 from .pupils import PupilDetector
 from .result import PointObs, TrackResult
 from .rois import select_rois
@@ -137,6 +138,8 @@ class Tracker:
         self._lid_corners = EyeCornerModel()  # marker mode's eyelid patches (see detect)
         self.brows = BrowDetector(self.config.brows)
         self.mouth = MouthDetector(self.config.mouth)
+        #: the mouth's midline points moved by the head's turn, read from the brows (``yaw.py``)
+        self.yaw = YawParallax()
         self.post = _post_processor(self.config)
         #: the head's roll, and the upright frame the detectors use for a tilted head (upright.py)
         self.roll = RollTracker()
@@ -226,6 +229,7 @@ class Tracker:
         self.corners.reset()
         self._lid_corners.reset()
         self.mouth.reset()
+        self.yaw.reset()
         if hasattr(self.brows, "reset"):
             self.brows.reset()
         if self._markers is not None:
@@ -364,6 +368,8 @@ class Tracker:
             black = None if turn is None else black_level(image)  # (the canvas is not the whole image)
             for name, p in self.mouth.detect(frame, rois["mouth"], box, black).items():
                 d.points[name] = p
+            if self.config.mouth.yaw_parallax:
+                self.yaw.apply(d.points, t)
             timings["mouth"] = (time.perf_counter() - t3) * 1000.0
 
     def finish(self, d: FrameDetection) -> TrackResult:
