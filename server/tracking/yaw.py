@@ -50,7 +50,11 @@ must not move the mouth far: the 31 faces' largest is 0.156, with heads turned p
 
 Brows are not moved by it: the same fit for the brow ends (inner ends with the cue, outer ones
 against it) took the unseen brows 0.103 -> 0.096 but cost the dev clips lp_d0 and lp_d18
-(0.044 -> 0.050, 0.053 -> 0.056): the cue is made of the inner ends' own errors too.
+(0.044 -> 0.050, 0.053 -> 0.056): the cue is made of the inner ends' own errors too.  With the
+mouth's own turn cue added (the detector's top off the corners' midpoint, independent of the
+brows; fitted on both, scored face by face with the gains of the other 30 faces) the brows
+went 0.103 -> 0.099 on the unseen faces and 0.060 -> 0.059 on the dev clips (lp_d0 0.044 ->
+0.048 again); the mouth cue alone, 0.101 and 0.059.  Not worth four more fitted gains.
 
 Marker-less only (markers are where the stickers are).  A handful of float operations a frame.
 """
