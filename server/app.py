@@ -444,14 +444,7 @@ async def serve(settings: ServerSettings, stop: asyncio.Event | None = None, **k
         await server.serve_until(stop)
         return 0
     finally:
-        def remove() -> None:
-            for sig in installed:
-                loop.remove_signal_handler(sig)
-
-        if signal.SIGTERM in installed:
-            signals.ignore_terminate_while(remove, previous_term)  # stopped: a second SIGTERM is not fatal
-        else:
-            remove()
+        signals.stop_loop_handlers(loop, installed, previous_term)  # stopped: a second SIGTERM is not fatal
 
 
 def run(settings: ServerSettings, **kwargs: Any) -> int:

@@ -88,3 +88,44 @@ def test_the_server_run_in_process_gives_sigterm_back_to_its_caller() -> None:
         assert signal.getsignal(signal.SIGTERM) is mine
     finally:
         signal.signal(signal.SIGTERM, old)
+
+
+@pytest.mark.parametrize("exiting", [True, False])
+def test_the_stopped_server_never_leaves_sigterm_at_sig_dfl_on_the_way(monkeypatch: pytest.MonkeyPatch,
+                                                                      exiting: bool) -> None:
+    """Taking the loop's handlers off must not pass SIGTERM through SIG_DFL even for an instant:
+    blocking it protects the main thread only, and a process-directed SIGTERM then goes to any
+    other thread (the executor's) and kills the process (-15 instead of exit 0). Every disposition
+    SIGTERM is given on the way is recorded (asyncio's own calls included)."""
+    import asyncio
+
+    def mine(signum: int, frame: object) -> None:  # pragma: no cover - never called
+        pass
+
+    old = signal.signal(signal.SIGTERM, mine)
+    real = signal.signal
+    seen: list[object] = []
+
+    def recording(sig: int, handler: object) -> object:
+        if sig == signal.SIGTERM:
+            seen.append(handler)
+        return real(sig, handler)  # type: ignore[arg-type]
+
+    loop = asyncio.new_event_loop()
+    try:
+        loop.add_signal_handler(signal.SIGINT, lambda: None)
+        loop.add_signal_handler(signal.SIGTERM, lambda: None)
+        signals.set_exiting(exiting)
+        monkeypatch.setattr(signal, "signal", recording)
+        signals.stop_loop_handlers(loop, [signal.SIGINT, signal.SIGTERM], mine)
+        monkeypatch.setattr(signal, "signal", real)
+        want = signal.SIG_IGN if exiting else mine
+        assert seen == [want], seen
+        assert signal.getsignal(signal.SIGTERM) is want
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+        assert signal.set_wakeup_fd(-1) == -1  # the loop's wake-up pipe was let go too
+    finally:
+        monkeypatch.setattr(signal, "signal", real)
+        signals.set_exiting(False)
+        loop.close()
+        real(signal.SIGTERM, old)

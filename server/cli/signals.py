@@ -15,11 +15,11 @@ from __future__ import annotations
 
 import signal
 import threading
-from typing import Any, Callable
+from typing import Any
 
 _pending: list[int] = []
 #: the process exits when the command returns (set by ``server.__main__.cli``): the live server
-#: then leaves SIGTERM ignored to the end (:func:`ignore_terminate_while`)
+#: then leaves SIGTERM ignored to the end (:func:`stop_loop_handlers`)
 _exiting: list[bool] = [False]
 
 
@@ -42,33 +42,51 @@ def _terminate(signum: int, frame: Any) -> None:
     raise Terminated()
 
 
-def ignore_terminate_while(remove: Callable[[], None], previous: Any = None) -> None:
-    """Call ``remove`` (which takes the live server's handlers off, putting back SIG_DFL) with
-    SIGTERM blocked, so that no SIGTERM meets SIG_DFL in between, then:
+def stop_loop_handlers(loop: Any, installed: list[int], previous: Any = None) -> None:
+    """Take the live server's signal handlers (``loop.add_signal_handler`` for the signals in
+    ``installed``) off its event loop, SIGTERM without ever meeting SIG_DFL on the way:
 
     * when the process exits after the command (:func:`set_exiting`, ``python -m server``):
-      leave SIGTERM *ignored* to the end.  The server has stopped, so a SIGTERM during the rest
+      SIGTERM is left *ignored* to the end.  The server has stopped, so a SIGTERM during the rest
       of the teardown (asyncio's clean-up, the executor's threads, the interpreter's exit) asks
       for what is already happening; a supervisor or user that sends it twice gets the clean
       exit 0, not "killed by SIGTERM" (-15).  A plain ignore, not a Python handler, because the
       interpreter's exit resets Python handlers to SIG_DFL;
-    * otherwise (a program running the server in-process): put back ``previous``, the handler
-      from before the server started (None: leave SIG_DFL).
+    * otherwise (a program running the server in-process): ``previous`` is put back, the handler
+      from before the server started (None: SIG_DFL).
 
-    Ctrl-C keeps Python's default either way: a second Ctrl-C still breaks a teardown that
-    hangs.  Off the main thread or without ``pthread_sigmask``: just ``remove``."""
-    if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "pthread_sigmask"):
-        remove()
-        return
-    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})
+    ``loop.remove_signal_handler`` would set SIG_DFL first, and blocking SIGTERM around that
+    protects the main thread only: a process-directed SIGTERM goes to any thread that does not
+    block it (the tracker's executor, a camera reader), and in that instant it killed the process
+    (``tests/test_server_process.py``, one clean-checkout run in many).  So SIGTERM's disposition
+    goes straight from the loop's handler to the next one, and the loop's own entry is dropped
+    without its SIG_DFL (asyncio's ``_signal_handlers`` table; without such a table, the public
+    call and the disposition set right after it).  Ctrl-C keeps Python's default either way: a
+    second Ctrl-C still breaks a teardown that hangs."""
+    term = signal.SIGTERM in installed
+    main = threading.current_thread() is threading.main_thread()
+    mask = main and hasattr(signal, "pthread_sigmask")
+    after = signal.SIG_IGN if _exiting[0] else (signal.SIG_DFL if previous is None else previous)
+    if mask:
+        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})
     try:
-        remove()
-        if _exiting[0]:
-            signal.signal(signal.SIGTERM, signal.SIG_IGN)
-        elif previous is not None:
-            signal.signal(signal.SIGTERM, previous)
+        table = getattr(loop, "_signal_handlers", None)
+        if term and main and isinstance(table, dict) and signal.SIGTERM in table:
+            signal.signal(signal.SIGTERM, after)
+            del table[signal.SIGTERM]
+            term = False
+        for sig in installed:
+            if sig != signal.SIGTERM:
+                loop.remove_signal_handler(sig)
+        if term:
+            loop.remove_signal_handler(signal.SIGTERM)
+            if main:
+                signal.signal(signal.SIGTERM, after)
+        if isinstance(table, dict) and not table and main:
+            signal.set_wakeup_fd(-1)  # (what asyncio does when its last handler goes)
     finally:
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGTERM})
+        if mask:
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGTERM})
 
 
 def defer() -> tuple[Any, Any] | None:
