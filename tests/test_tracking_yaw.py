@@ -5,9 +5,9 @@ from __future__ import annotations
 import json
 import math
 
-import cv2
 import numpy as np
 import pytest
+from _scoring import read_frames
 
 from server.tracking.config import TrackerConfig
 from server.tracking.pipeline import Tracker
@@ -117,33 +117,24 @@ def test_without_corners_or_pupils_nothing_moves() -> None:
         assert out["mouth_top"] is pts["mouth_top"]
 
 
-def _track(path, config: TrackerConfig) -> list[dict]:
-    cap = cv2.VideoCapture(str(path))
-    fps = cap.get(cv2.CAP_PROP_FPS) or 30.0
+def _track(frames: list[np.ndarray], fps: float, config: TrackerConfig) -> list[dict]:
     tr = Tracker(config)
-    out, i = [], 0
-    while True:
-        ok, frame = cap.read()
-        if not ok:
-            break
-        r = tr.process(frame, i / fps)
-        out.append({k: (p.x, p.y) for k, p in (r.points or {}).items()})
-        i += 1
-    cap.release()
-    return out
+    return [{k: (p.x, p.y) for k, p in (tr.process(f, i / fps).points or {}).items()} for i, f in enumerate(frames)]
 
 
 def test_on_a_turning_head_the_mouth_midline_points_come_nearer_the_reference(shared_data) -> None:
     """lp_d12 (the actress turns her head): the top's and bottom's error along the corners' line
     (against the reference, in IPD) is smaller with the turn read from the brows than without
     (measured 0.051 -> 0.035 RMS, post-processing on; the bound leaves room for noise)."""
-    ref = {f["i"]: f for f in json.loads((shared_data / "reference" / "lp_d12.json").read_text())["frames"]}
+    doc = json.loads((shared_data / "reference" / "lp_d12.json").read_text())
+    ref = {f["i"]: f for f in doc["frames"]}
+    frames = read_frames(shared_data / "clips" / "lp_d12.mp4")
     errs = {}
     for on in (True, False):
         cfg = TrackerConfig()
         cfg.mouth.yaw_parallax = on
         e = []
-        for i, p in enumerate(_track(shared_data / "clips" / "lp_d12.mp4", cfg)):
+        for i, p in enumerate(_track(frames, float(doc["fps"]), cfg)):
             f = ref.get(i)
             if f is None or f["face"] is None or not {"mouth_l", "mouth_r", "mouth_top", "mouth_bottom"} <= set(p):
                 continue
