@@ -147,3 +147,15 @@ def test_on_a_turning_head_the_mouth_midline_points_come_nearer_the_reference(sh
         assert len(e) > 200
         errs[on] = float(np.sqrt(np.mean(np.square(e))))
     assert errs[True] < 0.9 * errs[False], errs
+
+
+def test_after_a_held_gap_the_filter_catches_up_by_the_time_since_the_last_cue() -> None:
+    """The cue measured at 0, then missing for 0.4 s (held), then measured again: the filter
+    moves by the whole gap's weight, not by one frame's."""
+    yp = YawParallax()
+    yp.update(_face(0.0), 0.0)
+    no_brows = {k: v for k, v in _face().items() if not k.startswith("brow")}
+    for i in range(1, 12):
+        yp.update(no_brows, i / 30.0)
+    got = yp.update(_face(0.1), 0.4)
+    assert got == pytest.approx(0.1 * (1.0 - math.exp(-0.4 / TAU_S)), rel=1e-9)

@@ -107,11 +107,10 @@ class YawParallax:
     top_gain: float = TOP_GAIN
     bottom_gain: float = BOTTOM_GAIN
     _cue: float | None = None
-    _t: float | None = None   # the last frame's time
-    _seen: float | None = None  # when the cue was last measured
+    _seen: float | None = None  # when the cue was last measured (s)
 
     def reset(self) -> None:
-        self._cue = self._t = self._seen = None
+        self._cue = self._seen = None
 
     @property
     def cue(self) -> float | None:
@@ -121,16 +120,17 @@ class YawParallax:
     def update(self, points: MutableMapping[str, PointObs], t: float) -> float | None:
         """Feed one frame's points (at time ``t``, s); returns the low-passed cue or None."""
         raw = turn_cue(points)
-        last_t, self._t = self._t, t
+        seen = self._seen
         if raw is None:
-            if self._seen is not None and not (0.0 <= t - self._seen <= HOLD_S):
+            if seen is not None and not (0.0 <= t - seen <= HOLD_S):
                 self._cue = self._seen = None
             return self._cue
         raw = max(-MAX_CUE, min(MAX_CUE, raw))
-        if self._cue is None or last_t is None or t < last_t:
+        if self._cue is None or seen is None or t < seen:
             self._cue = raw  # the first cue, or time went back (a new source): start afresh
-        elif t > last_t:
-            a = 1.0 - math.exp(-(t - last_t) / self.tau_s) if self.tau_s > 0 else 1.0
+        elif t > seen:
+            # the time since the last measured cue: after a held gap the filter catches up
+            a = 1.0 - math.exp(-(t - seen) / self.tau_s) if self.tau_s > 0 else 1.0
             self._cue += a * (raw - self._cue)
         self._seen = t
         return self._cue
