@@ -62,16 +62,18 @@ def stop_loop_handlers(loop: Any, installed: list[int], previous: Any = None) ->
     goes straight from the loop's handler to the next one, and the loop's own entry is dropped
     without its SIG_DFL (asyncio's ``_signal_handlers`` table; without such a table, the public
     call and the disposition set right after it).  Ctrl-C keeps Python's default either way: a
-    second Ctrl-C still breaks a teardown that hangs."""
+    second Ctrl-C still breaks a teardown that hangs.  (``loop.add_signal_handler`` works on the
+    main thread only, so with any handler installed this runs there.)"""
+    if not installed:
+        return
     term = signal.SIGTERM in installed
-    main = threading.current_thread() is threading.main_thread()
-    mask = main and hasattr(signal, "pthread_sigmask")
+    mask = hasattr(signal, "pthread_sigmask")
     after = signal.SIG_IGN if _exiting[0] else (signal.SIG_DFL if previous is None else previous)
     if mask:
         signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})
     try:
         table = getattr(loop, "_signal_handlers", None)
-        if term and main and isinstance(table, dict) and signal.SIGTERM in table:
+        if term and isinstance(table, dict) and signal.SIGTERM in table:
             signal.signal(signal.SIGTERM, after)
             del table[signal.SIGTERM]
             term = False
@@ -80,9 +82,8 @@ def stop_loop_handlers(loop: Any, installed: list[int], previous: Any = None) ->
                 loop.remove_signal_handler(sig)
         if term:
             loop.remove_signal_handler(signal.SIGTERM)
-            if main:
-                signal.signal(signal.SIGTERM, after)
-        if isinstance(table, dict) and not table and main:
+            signal.signal(signal.SIGTERM, after)
+        if isinstance(table, dict) and not table:
             signal.set_wakeup_fd(-1)  # (what asyncio does when its last handler goes)
     finally:
         if mask:

@@ -62,7 +62,7 @@ Marker-less only (markers are where the stickers are).  A handful of float opera
 from __future__ import annotations
 
 import math
-from collections.abc import MutableMapping
+from collections.abc import Mapping, MutableMapping
 from dataclasses import dataclass
 
 from .result import PointObs
@@ -81,7 +81,7 @@ _CUE_POINTS = ("pupil_l", "pupil_r", "brow_l_inner", "brow_r_inner",
                "eye_l_inner", "eye_l_outer", "eye_r_inner", "eye_r_outer")
 
 
-def turn_cue(points: MutableMapping[str, PointObs]) -> float | None:
+def turn_cue(points: Mapping[str, PointObs]) -> float | None:
     """The frame's raw cue (IPD, see the module docstring), or None without its points."""
     p = [points.get(n) for n in _CUE_POINTS]
     if any(q is None for q in p):
@@ -117,7 +117,7 @@ class YawParallax:
         """The current low-passed cue (IPD), None when there is none."""
         return self._cue
 
-    def update(self, points: MutableMapping[str, PointObs], t: float) -> float | None:
+    def update(self, points: Mapping[str, PointObs], t: float) -> float | None:
         """Feed one frame's points (at time ``t``, s); returns the low-passed cue or None."""
         raw = turn_cue(points)
         seen = self._seen
