@@ -13,6 +13,7 @@ from server.sources.synthetic import SyntheticActor
 from server.tracking.config import TrackerConfig
 from server.tracking.markers import ProfileError, load_profile
 from server.tracking.pipeline import Tracker
+from server.tracking.result import HELD_MESSAGE
 
 
 @pytest.fixture(scope="module")
@@ -111,3 +112,42 @@ def test_stats_are_plain_ints(frames: list[np.ndarray]) -> None:
     stats = tracker.post.stats
     assert all(type(v) is int for v in stats.values())
     json.dumps(stats)
+
+
+def test_a_box_the_face_left_is_held_without_measuring(frames: list[np.ndarray]) -> None:
+    """A face that vanishes from its box (a head whip, a cut): nothing observes it, so the box is
+    held for ``hold_s``.  Before (twenty-fifth session), the detectors still ran on the held box
+    and reported whatever was there as the face's points (on a tilted copy of lp_d12, a fast turn
+    gave 6 frames of pupils 0.5-1.2 IPD off, taken for measurements).  Now a held frame measures
+    nothing: the box is kept, with no raw points, the counted reason and a message; the
+    post-processor holds the last points, marked not valid."""
+    tracker = Tracker()
+    t = 0.0
+    for i, f in enumerate(frames[:8]):
+        t = i / 30.0
+        last = tracker.process(f, t)
+    assert last.face is not None and last.points["pupil_l"].valid
+    # the face gone, a textured room in its place (dark blobs a detector could take)
+    rng = np.random.default_rng(1)
+    room = (rng.integers(0, 255, (60, 80, 3), dtype=np.uint8))
+    room = np.repeat(np.repeat(room, 8, axis=0), 8, axis=1)
+    held, lost = [], []
+    for k in range(1, 20):
+        d = tracker.detect(room, t + k / 30.0)
+        raw = tracker.finish_raw(d)
+        out = tracker.post_process(raw)
+        if d.held:
+            held.append((k, d, raw, out))
+        elif out.state == "face_lost":
+            lost.append(k)
+    assert held, "the last box was never held"
+    assert lost, "the face was never let go"
+    assert tracker.dropped["held_box"] == len(held)
+    for _, d, raw, out in held:
+        assert d.points == {} and raw.points == {}
+        assert raw.face is not None and raw.message == HELD_MESSAGE and raw.state == "tracking"
+        assert out.face is not None
+        assert all(not p.valid for p in out.points.values())
+    # held frames come first, then the face is lost, and it is found again when it comes back
+    assert [k for k, *_ in held] == list(range(1, len(held) + 1)) and min(lost) == len(held) + 1
+    assert tracker.process(frames[8], t + 1.0).face is not None or tracker.process(frames[9], t + 1.1).face is not None

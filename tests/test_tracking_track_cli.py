@@ -197,3 +197,26 @@ def test_image_folder_with_an_unreadable_first_image(tmp_path: Path) -> None:
             break
         frames.append(img)
     assert len(frames) == len(rows) and frames[0].max() < 20 < frames[1].max()
+
+
+def test_summary_counts_the_held_unmeasured_frames(tmp_path: Path, capsys) -> None:
+    """A face that vanishes (a cut to a textured room): its last box is held for ``hold_s`` and
+    nothing is measured on it; the summary says how many frames that was."""
+    import numpy as np
+
+    actor = SyntheticActor(320, 240, 25.0, seed=2)
+    room = np.repeat(np.repeat(np.random.default_rng(1).integers(0, 255, (30, 40, 3), dtype=np.uint8), 8, 0), 8, 1)
+    path = tmp_path / "cut.mp4"
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 25.0, (320, 240))
+    for i in range(8):
+        writer.write(actor.render(i)[0])
+    for _ in range(12):
+        writer.write(room)
+    writer.release()
+    out = tmp_path / "out"
+    assert main(["track", str(path), "--out", str(out)]) == 0
+    rows = [json.loads(line) for line in (out / "cut.jsonl").read_text().splitlines()]
+    faces = [r["face"] is not None for r in rows]
+    held = sum(faces[8:])
+    assert all(faces[1:8]) and 0 < held < 12 and not faces[-1]
+    assert f"({held} of them held, unmeasured: the face not seen)" in capsys.readouterr().err

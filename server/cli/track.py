@@ -33,7 +33,7 @@ import numpy as np
 
 from protocol.names import POINT_NAMES
 from server.tracking.config import TrackerConfig
-from server.tracking.result import TrackResult
+from server.tracking.result import HELD_MESSAGE, TrackResult
 
 log = logging.getLogger(__name__)
 
@@ -120,6 +120,8 @@ class Summary:
     frames: int = 0
     faces: int = 0
     bad_frames: int = 0
+    #: frames whose face nothing observed: its last box held, no points measured (pipeline.HELD_MESSAGE)
+    held: int = 0
     seconds: float = 0.0
     stage_ms: dict[str, float] = field(default_factory=dict)
     #: what offline tracking did ("" = causal, as live)
@@ -134,6 +136,7 @@ class Summary:
     def add(self, result: TrackResult) -> None:
         self.frames += 1
         self.faces += result.face is not None
+        self.held += result.message == HELD_MESSAGE
         if self.markers and result.face is not None:
             self.brow_frames += any(n in result.points for n in _BROW_POINTS)
             self.mouth_frames += any(n in result.points for n in _MOUTH_POINTS)
@@ -144,6 +147,7 @@ class Summary:
         self.frames += other.frames
         self.faces += other.faces
         self.bad_frames += other.bad_frames
+        self.held += other.held
         self.seconds += other.seconds
         self.offline = self.offline or other.offline
         self.markers = self.markers or other.markers
@@ -163,7 +167,8 @@ class Summary:
             f = max(self.faces, 1)
             marks = "".join(f", {g} markers in {k} ({k / f:.1%} of face frames)" for g, k in
                             (("brow", self.brow_frames), ("mouth", self.mouth_frames)) if g in self.expect)
-        return (f"{name}: {self.frames} frames, face in {self.faces} ({self.faces / n:.1%}){marks}, "
+        held = f" ({self.held} of them held, unmeasured: the face not seen)" if self.held else ""
+        return (f"{name}: {self.frames} frames, face in {self.faces} ({self.faces / n:.1%}){held}{marks}, "
                 f"{self.bad_frames} unreadable, {fps:.0f} fps{passes}; ms/frame: {stages}")
 
     def marker_warning(self) -> str | None:

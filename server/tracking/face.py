@@ -245,6 +245,7 @@ class FaceObs:
     detected: bool      # a detection supports this frame
     full_search: bool   # a full-frame search ran this frame
     supported: bool = False  # Haar missed; an external observation (colour markers) moved the box
+    held: bool = False  # nothing observed the face this frame (no Haar, appearance, shift or support): the last box
 
 
 class FaceTracker:
@@ -779,6 +780,6 @@ class FaceTracker:
                 self._track_velocity(bridged, t)
                 self._bridged = bridged
                 return FaceObs(self._stab.update(bridged, t), None, False, full)
-            return FaceObs(self._stab.box, None, False, full)
+            return FaceObs(self._stab.box, None, False, full, held=True)
         self._drop()
         return None

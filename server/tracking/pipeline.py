@@ -31,7 +31,7 @@ from .lids import EyelidDetector
 from .mouth import MouthDetector
 from .yaw import YawParallax
 from .pupils import PupilDetector
-from .result import PointObs, TrackResult
+from .result import HELD_MESSAGE, PointObs, TrackResult
 from .rois import select_rois
 from .upright import RollTracker, Turn, UprightCanvas, face_centre
 
@@ -114,6 +114,8 @@ class FrameDetection:
     eyelids: dict[str, float] = field(default_factory=dict)
     #: the upright frame's turn for a tilted head (radians; 0 = the image itself)
     turn: float = 0.0
+    #: nothing observed the face this frame: its last box is held and nothing was measured
+    held: bool = False
     timings: dict[str, float] = field(default_factory=dict)
 
 
@@ -147,7 +149,9 @@ class Tracker:
         self._turned = 0.0  # the roll the last detection frame was turned by
         self._markers: _MarkerSeam | None = None
         self.frames = 0
-        self.dropped: dict[str, int] = {"bad_frames": 0, "no_face": 0, "bad_timestamps": 0}
+        #: frames not measured, by cause ("held_box": the face was not observed and its last box was
+        #: held, so the detectors did not run; the result keeps the box, without points)
+        self.dropped: dict[str, int] = {"bad_frames": 0, "no_face": 0, "bad_timestamps": 0, "held_box": 0}
         #: the last good timestamp and frame size (a new size resets the tracking state)
         self._last_t = 0.0
         self._size: tuple[int, int] | None = None
@@ -308,14 +312,23 @@ class Tracker:
             self._turned = r
         rois = select_rois(box, w, h)
         d = FrameDetection(t, w, h, box=box, rois=rois, timings=timings, turn=r)
-        self._detect_features(d, frame, gray, box, rois, t, markers_on, image, turn)
-        # the roll from this frame: the accepted pupil pair's line and the mouth corners' (the
-        # markers' in marker mode, on the image), both in image axes
-        pair = self.pupils.pair_roll
-        mouth_pts = d.markers.points if markers_on and d.markers is not None else d.points
-        mouth = _line_angle(mouth_pts.get("mouth_l"), mouth_pts.get("mouth_r"))
-        self.roll.update(None if pair is None else pair + r,
-                         None if mouth is None else mouth + (0.0 if markers_on else r), t)
+        if obs.held:
+            # nothing observed the face this frame (Haar, the appearance match, the shift and the
+            # markers all missed) and the box is the last one: a face that moved on (a fast turn
+            # or a head whip) is no longer in it, and the detectors would measure whatever is
+            # there.  No points are measured; the post-processor holds the channels, marked not
+            # valid (fixation), until the face is seen again or lost after hold_s.
+            self.dropped["held_box"] += 1
+            d.held = True
+        else:
+            self._detect_features(d, frame, gray, box, rois, t, markers_on, image, turn)
+            # the roll from this frame: the accepted pupil pair's line and the mouth corners' (the
+            # markers' in marker mode, on the image), both in image axes
+            pair = self.pupils.pair_roll
+            mouth_pts = d.markers.points if markers_on and d.markers is not None else d.points
+            mouth = _line_angle(mouth_pts.get("mouth_l"), mouth_pts.get("mouth_r"))
+            self.roll.update(None if pair is None else pair + r,
+                             None if mouth is None else mouth + (0.0 if markers_on else r), t)
         if turn is not None:
             # the ROIs are the upright frame's in both modes (the markers do not use them)
             d.rois = {k: turn.rect_to_image(v) for k, v in d.rois.items()}
@@ -385,7 +398,7 @@ class Tracker:
             return TrackResult(t=d.t, width=d.width, height=d.height, state="face_lost", mode=self.config.mode,
                                timings=d.timings, message=d.lost)
         points = d.points
-        message = ""
+        message = HELD_MESSAGE if d.held else ""
         markers = []
         mask: np.ndarray | None = None
         mask_roi: tuple[int, int, int, int] | None = None

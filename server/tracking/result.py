@@ -6,6 +6,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+#: the message of a result whose face nothing observed this frame: its last box is held and no points
+#: were measured (``Tracker.detect``; the post-processor holds the last points, marked not valid)
+HELD_MESSAGE = "face not seen this frame: last box held, nothing measured"
+
 
 @dataclass(slots=True)
 class PointObs:
