@@ -424,3 +424,51 @@ def test_idle_gate_off_and_new_source_grace(actor: SyntheticActor) -> None:
     for i in range(10):
         ft.update(_empty(actor, i), 100.0 + i / FPS)
     assert ft.full_searches == before + 10
+
+
+def test_window_past_edge_repeats_the_border() -> None:
+    from server.tracking.face import window_past_edge
+
+    g = np.arange(50, dtype=np.uint8).reshape(5, 10)
+    inside = window_past_edge(g, 2, 1, 6, 4)
+    assert inside.base is g or np.shares_memory(inside, g)  # a view, no copy
+    out = window_past_edge(g, 7, -2, 13, 3)
+    assert out.shape == (5, 6)
+    assert (out[2:, :3] == g[:3, 7:10]).all()
+    assert (out[:2, :3] == g[0, 7:10]).all() and (out[2:, 3:] == g[:3, 9:10]).all()
+
+
+def _lean_out(monkeypatch: pytest.MonkeyPatch | None) -> tuple[int, int, list[float]]:
+    """The synthetic actor leans right until the face box is ~20 % past the frame's edge; faces
+    found, faces found only past the edge, the visible (image-left) pupil's errors / IPD."""
+    from server.tracking import face as face_mod
+    from server.tracking.pipeline import Tracker
+
+    if monkeypatch is not None:
+        monkeypatch.setattr(face_mod, "EDGE_NEAR", -1e9)  # never near the edge: the old search
+    actor = SyntheticActor(640, 480, 30.0, seed=0)
+    tracker = Tracker()
+    found, errs = 0, []
+    for i in range(40):
+        p = actor.script_params(i)
+        p["head_x"] = 377.0 + 205.0 * min(1.0, i / 24.0)
+        img, truth = actor.render_params(p, i)
+        r = tracker.process(img, i / 30.0)
+        found += r.face is not None
+        if i >= 30 and r.face is not None and "pupil_r" in r.points:
+            (tx, ty), (ux, uy) = truth.points["pupil_r"], truth.points["pupil_l"]
+            ipd = math.hypot(tx - ux, ty - uy)
+            errs.append(math.hypot(r.points["pupil_r"].x - tx, r.points["pupil_r"].y - ty) / ipd)
+    return found, tracker.face.past_edge, errs
+
+
+def test_a_face_partly_out_of_the_frame_stays_tracked(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A lean to the side puts the face's box past the frame's edge.  The cascade needs the whole
+    face in its window; the window searches now look past the edge (the border repeated) when
+    the face is not found inside it.  Before (twenty-fifth session) the face was lost for
+    good once its box was about a tenth of its width past the edge."""
+    found, past, errs = _lean_out(None)
+    assert found == 40 and past > 0
+    assert errs and max(errs) < 0.1, errs
+    found_before, past_before, _ = _lean_out(monkeypatch)
+    assert past_before == 0 and found_before < 35

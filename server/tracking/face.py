@@ -90,6 +90,28 @@ _LOOK_PX = 48
 #: turn, on every 4th such search: the frontal cascade finds a face to about +-15-20 deg of roll,
 #: so 25 deg covers heads tilted to about 40 deg
 ACQUIRE_ROLL = math.radians(25.0)
+#: a face partly out of the frame (a lean to the side, a head at the image's edge): the cascade
+#: needs the whole face in its window, and at the frame's edge it lost the face once its cheek
+#: touched the border (lp_d0 moved right by 170 px, its face box 10 px past the edge: 30 % of
+#: the frames found; by 185 px: none).  The window searches (and a band search, by this share of
+#: its smallest face) therefore look past the edge by up to this share of the face's width, the
+#: frame's border pixels repeated there (BORDER_REPLICATE)
+EDGE_PAD = 0.3
+#: ... only when the search inside the frame found nothing and the face's box lies within this
+#: share of its width of the frame's edge (or beyond it): everywhere else the search is as it was
+EDGE_NEAR = 0.1
+
+
+def _near_edge(box: tuple[float, float, float, float], w: int, h: int, d: float) -> bool:
+    x, y, bw, bh = box
+    return x < d or y < d or x + bw > w - d or y + bh > h - d
+#: a face partly out of the frame (a lean to the side, a head at the image's edge): the cascade
+#: needs the whole face in its window, and at the frame's edge it lost the face once its cheek
+#: touched the border (lp_d0 moved right by 170 px, its face box 10 px past the edge: 30 % of
+#: the frames found; by 185 px: none).  The window searches (and a band search, by this share of
+#: its smallest face) therefore look past the edge by up to this share of the face's width, the
+#: frame's border pixels repeated there (BORDER_REPLICATE): 100 % of those frames found
+EDGE_PAD = 0.3
 
 
 #: per-thread integral-image buffer for :func:`area_resize`: a fresh (h+1) x (w+1) int32 array per
@@ -125,6 +147,17 @@ def area_resize(img: np.ndarray, s: float) -> np.ndarray:
         return cv2.resize(img, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
     # the cell means from bilinear samples of the integral at the cell corners (compiled)
     return area_cells(_integral(img), h, w, dh, dw, inv)  # (the integral is valid until the next call)
+
+
+def window_past_edge(gray: np.ndarray, x0: int, y0: int, x1: int, y1: int) -> np.ndarray:
+    """``gray[y0:y1, x0:x1]`` for a window that may reach past the frame: the part outside is
+    the frame's border pixels repeated (a view of ``gray`` when the window is inside)."""
+    h, w = gray.shape[:2]
+    cx0, cy0, cx1, cy1 = max(0, x0), max(0, y0), min(w, x1), min(h, y1)
+    crop = gray[cy0:cy1, cx0:cx1]
+    if (cx0, cy0, cx1, cy1) == (x0, y0, x1, y1) or crop.size == 0:
+        return crop
+    return cv2.copyMakeBorder(crop, cy0 - y0, y1 - cy1, cx0 - x0, x1 - cx1, cv2.BORDER_REPLICATE)
 
 
 def _thumbnail(gray: np.ndarray) -> np.ndarray:
@@ -278,6 +311,7 @@ class FaceTracker:
         self.haar_every = max(1, int(self.cfg.haar_every))
         self.flow_frames = 0  # frames whose box came from the shift alone (no Haar)
         self.full_searches = 0
+        self.past_edge = 0  # faces found only by a search past the frame's edge (EDGE_PAD)
         self.supported = 0  # frames carried by the external support (marker mode)
         #: idle gate (FaceConfig.idle_*): first frame's time, the last fruitless whole-frame
         #: search's time and thumbnail, and the faceless frames it skipped
@@ -368,17 +402,26 @@ class FaceTracker:
         return found
 
     def search_band(self, gray: np.ndarray, lo: float, hi: float, px: float | None = None,
-                    roll: float = 0.0) -> list[Box]:
+                    roll: float = 0.0, past_edge: bool = False) -> list[Box]:
         """Faces ``lo``..``hi`` px wide anywhere in the frame, largest first, searched on the frame
         scaled so that a ``lo`` face is ``px`` wide (default ``detect_min_px``); a head rolled by
-        ``roll`` radians is looked for on the frame turned upright about its middle."""
+        ``roll`` radians is looked for on the frame turned upright about its middle; ``past_edge``:
+        when nothing is found, again with the frame's border repeated around it (EDGE_PAD of the
+        band's smallest face), for a face partly out of the frame."""
         s = min(1.0, (px or self.cfg.detect_min_px) / max(lo, 1.0))
         img = gray if s >= 1.0 else area_resize(gray, s)
         min_px = max(20, int(round(lo * s)))
         max_px = min(max(img.shape[:2]), int(math.ceil(hi * s)))
         if min_px > min(img.shape[:2]) or max_px < min_px:
             return []
-        found = self._detect(img, min_px, max_px, 1.1, roll) / s
+        found = self._detect(img, min_px, max_px, 1.1, roll)
+        if len(found) == 0 and past_edge:
+            # a face partly out of the frame (see EDGE_PAD): the frame's border repeated around it
+            pad = int(math.ceil(EDGE_PAD * min_px))
+            found = self._detect(cv2.copyMakeBorder(img, pad, pad, pad, pad, cv2.BORDER_REPLICATE),
+                                 min_px, max_px, 1.1, roll)
+            found[:, :2] -= pad
+        found = found / s
         boxes = [tuple(map(float, b)) for b in found]
         boxes.sort(key=lambda b: -b[2] * b[3])
         return boxes  # type: ignore[return-value]
@@ -391,8 +434,12 @@ class FaceTracker:
 
     def detect_near(self, gray: np.ndarray, box: Box, margin: float | None = None,
                     scale_range: float | None = None, px: float | None = None,
-                    roll: float | None = None) -> Box | None:
+                    roll: float | None = None, past_edge: bool = False) -> Box | None:
         """The face near ``box`` (window search with the face ``px`` wide, default ``track_px``), or None.
+
+        ``past_edge``: the search for a face partly out of the frame instead: only when ``box``
+        lies within EDGE_NEAR of the frame's edge, in the window let past the edge by EDGE_PAD
+        of the face (the part outside the frame is its border repeated); else None.
 
         ``roll`` (radians; default: the roll this update searches at, ``search_roll``): the window
         is turned about the box centre so that a head rolled that much is upright for the cascade
@@ -407,12 +454,33 @@ class FaceTracker:
         if roll:
             grow = abs(math.cos(roll)) + abs(math.sin(roll))
             m = (0.5 * bw + m) * grow - 0.5 * bw
-        x0, y0 = max(0, int(x - m)), max(0, int(y - m))
-        x1, y1 = min(w, int(math.ceil(x + bw + m))), min(h, int(math.ceil(y + bh + m)))
-        if x1 - x0 < 20 or y1 - y0 < 20:
+        box_m = (x - m, y - m, x + bw + m, y + bh + m)
+        if not past_edge:
+            return self._detect_window(gray, box, box_m, (0.0, 0.0, float(w), float(h)), px, scale_range, roll)
+        if not _near_edge(box, w, h, EDGE_NEAR * bw):
+            return None
+        # a face partly out of the frame: the cascade needs all of it in its window, so the
+        # window reaches past the edge (by up to EDGE_PAD of the face), the border repeated
+        pad = EDGE_PAD * bw
+        found = self._detect_window(gray, box, box_m, (-pad, -pad, w + pad, h + pad), px, scale_range, roll)
+        if found is not None:
+            self.past_edge += 1
+        return found
+
+    def _detect_window(self, gray: np.ndarray, box: Box, win: tuple[float, float, float, float],
+                       limit: tuple[float, float, float, float], px: float | None, scale_range: float,
+                       roll: float) -> Box | None:
+        """:meth:`detect_near`'s search in the window ``win`` (x0, y0, x1, y1) cut to ``limit``
+        (the frame, or past it: the part outside the frame is its border repeated)."""
+        h, w = gray.shape[:2]
+        x, y, bw, bh = box
+        x0, y0 = max(int(math.floor(limit[0])), int(win[0])), max(int(math.floor(limit[1])), int(win[1]))
+        x1 = min(int(math.ceil(limit[2])), int(math.ceil(win[2])))
+        y1 = min(int(math.ceil(limit[3])), int(math.ceil(win[3])))
+        if min(x1, w) - max(x0, 0) < 20 or min(y1, h) - max(y0, 0) < 20:
             return None
         s = min(1.0, (px or self.cfg.track_px) / bw)
-        crop = gray[y0:y1, x0:x1]
+        crop = window_past_edge(gray, x0, y0, x1, y1)
         img = crop if s >= 1.0 else area_resize(crop, s)
         exp_px = bw * s
         min_px = max(20, int(exp_px / scale_range))
@@ -461,7 +529,8 @@ class FaceTracker:
         self.full_searches += 1
         if not whole:
             pw = self._prior[0]  # type: ignore[index]
-            cands = self.search_band(gray, pw / _PRIOR_RANGE, pw * _PRIOR_RANGE, _BAND_PX, self.search_roll)
+            cands = self.search_band(gray, pw / _PRIOR_RANGE, pw * _PRIOR_RANGE, _BAND_PX, self.search_roll,
+                                     past_edge=True)
             found = self._first_confirmed(gray, cands, _LOOK_PX)  # at least the candidate's resolution
             if found is not None:
                 return found
@@ -536,6 +605,8 @@ class FaceTracker:
         (the whole-range search had found it only when its candidate was small, i.e. looked at
         with more pixels)."""
         confirmed = self.detect_near(gray, cand, scale_range=1.5, px=px)
+        if confirmed is None:  # a candidate partly out of the frame (a search past the edge found it)
+            confirmed = self.detect_near(gray, cand, scale_range=1.5, px=px, past_edge=True)
         if confirmed is not None:
             confirmed = self.detect_near(gray, confirmed) or confirmed
         return confirmed
@@ -720,6 +791,10 @@ class FaceTracker:
                 # with a finer look (``_LOOK_PX``): what the first look missed is often blur
                 det = self.detect_near(gray, pred, margin=self.cfg.lost_margin, scale_range=1.5,
                                        px=_LOOK_PX)
+                if det is None:
+                    # a face partly out of the frame (EDGE_PAD): the same look past the edge
+                    det = self.detect_near(gray, pred, margin=self.cfg.lost_margin, scale_range=1.5,
+                                           px=_LOOK_PX, past_edge=True)
                 if det is not None:
                     det = self.detect_near(gray, det) or det
             interval = self.cfg.redetect_interval_s
