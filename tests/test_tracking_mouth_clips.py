@@ -65,3 +65,48 @@ def test_grey_clips_give_the_mouth_corners(shared_data, shared_eval) -> None:
     assert nme < 0.05, nme
     assert given / 2 / faces > 0.5, given / 2 / faces  # corners only: 2 of the group's points
     assert r_wide and float(np.mean(r_wide)) > 0.5, r_wide
+
+
+def _tilted_lp_d3_gap_errors(shared_data, interior_z: float | None = None) -> list[float]:
+    """lp_d3 turned by 22 deg (the head tilted), frames 246-285: |outer lip gap - the reference's|
+    / IPD per frame.  There, the lip blob also takes the nose base's shade and the hull's middle
+    lies on the philtrum."""
+    import json
+    import math
+
+    from server.tracking import mouth as mouth_mod
+
+    ref = {f["i"]: f for f in json.loads((shared_data / "reference" / "lp_d3.json").read_text())["frames"]}
+    cap = cv2.VideoCapture(str(shared_data / "clips" / "lp_d3.mp4"))
+    fps = cap.get(cv2.CAP_PROP_FPS) or 30.0
+    old = mouth_mod.INTERIOR_Z
+    if interior_z is not None:
+        mouth_mod.INTERIOR_Z = interior_z
+    try:
+        tracker, errs = Tracker(), []
+        for i in range(286):
+            ok, frame = cap.read()
+            assert ok
+            h, w = frame.shape[:2]
+            m = cv2.getRotationMatrix2D(((w - 1) / 2.0, (h - 1) / 2.0), -22.0, 1.0)
+            r = tracker.process(cv2.warpAffine(frame, m, (w, h), flags=cv2.INTER_LINEAR,
+                                               borderMode=cv2.BORDER_REPLICATE), i / fps)
+            if i >= 246 and "mouth_top" in r.points and "mouth_bottom" in r.points:
+                rp = ref[i]["points"]
+                ipd = math.dist(rp["pupil_l"], rp["pupil_r"])
+                t, b = r.points["mouth_top"], r.points["mouth_bottom"]
+                errs.append(abs(math.dist((t.x, t.y), (b.x, b.y)) - math.dist(rp["mouth_top"], rp["mouth_bottom"])) / ipd)
+    finally:
+        mouth_mod.INTERIOR_Z = old
+        cap.release()
+    return errs
+
+
+@pytest.mark.data
+def test_a_philtrum_is_not_the_mouths_interior(shared_data) -> None:
+    """The interior run at the hull's middle must reach half a skin spread below the skin's colour
+    (``INTERIOR_Z``); a philtrum is skin.  Measured: median gap error 0.253 -> 0.084 IPD."""
+    errs = _tilted_lp_d3_gap_errors(shared_data)
+    assert len(errs) >= 30 and float(np.median(errs)) < 0.13, errs
+    before = _tilted_lp_d3_gap_errors(shared_data, 0.0)  # any run below the skin's median: the old rule
+    assert float(np.median(before)) > 0.2, before

@@ -135,6 +135,12 @@ OUTER_FRAC = 0.5
 #: about half a lip's height) of the middle line; the outer top is searched above it and the
 #: outer bottom below it, never inside it
 INTERIOR_REACH = 0.03
+#: ... and that run must reach this far below the skin's colour (skin spreads, z < -INTERIOR_Z) on
+#: at least one row.  The skin's own rows scatter about z = 0, so a run that stays within half a
+#: spread of it is skin: the philtrum between the lips and the nose base's shade, when that shade
+#: joined the lip blob and the hull's middle fell between them (a tilted or close-up face), which
+#: put the top on the nose base and the bottom on the line between the lips
+INTERIOR_Z = 0.5
 #: an edge is a lip boundary candidate only if its colour changes by at least this many skin
 #: spreads per work row: weaker steps are skin texture / noise, and with the outermost rule a
 #: noise step at the end of the search (the chin shadow under a pale lower lip, whose a*
@@ -652,7 +658,7 @@ class MouthDetector:
                 starts, ends = np.r_[idx[0], idx[brk + 1]], np.r_[idx[brk], idx[-1]]
                 dist = np.maximum(0.0, np.maximum(starts - mid, mid - ends))
                 k = int(np.argmin(dist))
-                if dist[k] <= INTERIOR_REACH * U:
+                if dist[k] <= INTERIOR_REACH * U and zp[starts[k]:ends[k] + 1].min() < -INTERIOR_Z:
                     top_end, bot_start = float(starts[k]), float(ends[k])
                     found = True
             # teeth (bright, low chroma) and the dark gap of a wide-open mouth are far from the
