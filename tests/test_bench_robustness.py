@@ -31,7 +31,8 @@ from robustness.transforms import (  # noqa: E402
 
 W, H = 160, 120
 GEOMETRIC = [n for n, t in TRANSFORMS.items() if t.matrix is not None]
-PHOTOMETRIC = [n for n, t in TRANSFORMS.items() if t.matrix is None and n != "baseline"]
+PHOTOMETRIC = [n for n, t in TRANSFORMS.items() if t.matrix is None and t.matrix_at is None and n != "baseline"]
+MOVING = [n for n, t in TRANSFORMS.items() if t.matrix_at is not None]
 
 
 def dot_image(x: float, y: float, w: int = W, h: int = H) -> np.ndarray:
@@ -303,3 +304,33 @@ def test_config_option_is_validated(shared_data: Path, capsys: pytest.CaptureFix
                                 "--config", '{"face": {"haar_every": 0}}'])
     assert rc == 2
     assert "--config" in capsys.readouterr().err
+
+
+def test_the_moving_rows_exist_and_are_by_name_only() -> None:
+    assert set(MOVING) == {"lean", "sway"}
+    assert not set(MOVING) & set(parse_names("all", TRANSFORMS)) and not set(MOVING) & set(parse_names("tilt", TRANSFORMS))
+    assert "lean" in parse_names("lean", TRANSFORMS)
+
+
+@pytest.mark.parametrize("name", MOVING)
+@pytest.mark.parametrize("i", [0, 7, 30, 90])
+def test_a_moving_row_moves_image_and_reference_alike(name: str, i: int) -> None:
+    """Per frame: the dot lands where the frame's matrix sends it, and the reference's point there."""
+    t = TRANSFORMS[name]
+    pt = (50.0, 60.0)
+    expect = apply_matrix(t.matrix_for(W, H, i), np.array([pt]))[0]
+    got = centroid(t.apply(dot_image(*pt), i))
+    assert abs(got[0] - expect[0]) < 0.15 and abs(got[1] - expect[1]) < 0.15, (got, expect)
+    ref = {"width": W, "height": H, "frames": [{"i": i, "t": 0.0, "face": [30.0, 40.0, 40.0, 40.0], "points": {
+        "pupil_l": [pt[0] + 5, pt[1]], "pupil_r": [pt[0] - 5, pt[1]], "mouth_top": [pt[0], pt[1]]}}]}
+    out, _ = transform_reference(ref, t, offset=0.0)
+    x, y = out["frames"][0]["points"]["mouth_top"]
+    assert abs(x - expect[0]) < 0.006 and abs(y - expect[1]) < 0.006  # (rounded to 0.01 px)
+
+
+def test_lean_ends_past_the_edge() -> None:
+    """After the ramp, a point at 0.8 of the width has left the image (dropped from the reference)."""
+    t = TRANSFORMS["lean"]
+    m = t.matrix_for(W, H, 10_000)
+    assert apply_matrix(m, np.array([[0.8 * W, 10.0]]))[0][0] > W
+    assert t.matrix_for(W, H, 0)[0, 2] == 0.0

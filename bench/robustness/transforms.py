@@ -133,9 +133,17 @@ class Transform:
     swap_sides: bool = False
     #: temporal subsampling: only frames with index % keep_every == 0 are fed (real timestamps)
     keep_every: int = 1
+    #: a geometry that changes over time (w, h, frame index) -> matrix; ``matrix`` is then unused
+    matrix_at: Callable[[int, int, int], Matrix] | None = None
 
     def keeps(self, index: int) -> bool:
         return index % self.keep_every == 0
+
+    def matrix_for(self, w: int, h: int, index: int) -> Matrix | None:
+        """The frame ``index``'s map of source points (None: photometric only)."""
+        if self.matrix_at is not None:
+            return self.matrix_at(w, h, index)
+        return None if self.matrix is None else self.matrix(w, h)
 
 
 def _identity(frame: Frame, _i: int) -> Frame:
@@ -161,6 +169,34 @@ def _shift(dx: int, dy: int) -> Callable[[Frame, int], Frame]:
     def run(frame: Frame, _i: int) -> Frame:
         h, w = frame.shape[:2]
         return cv2.warpAffine(frame, m, (w, h), flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE)
+    return run
+
+
+def lean_matrix(w: int, h: int, i: int) -> Matrix:
+    """The actor leans out of the view: moved right by LEAN_SHARE of the width, reached over
+    LEAN_FRAMES frames and then held (the face's box passes the right edge on every dev clip)."""
+    return translation_matrix(LEAN_SHARE * w * min(1.0, i / LEAN_FRAMES), 0.0)
+
+
+def sway_matrix(w: int, h: int, i: int) -> Matrix:
+    """The head sways: SWAY_SHARE of the width side to side every SWAY_FRAMES frames (1.5 Hz at
+    30 fps), a third of that up and down at 0.7 times the rate."""
+    a = SWAY_SHARE * w
+    return translation_matrix(a * math.sin(2.0 * math.pi * i / SWAY_FRAMES),
+                              a / 3.0 * math.sin(2.0 * math.pi * 0.7 * i / SWAY_FRAMES))
+
+
+#: lean: the final shift (share of the width) and the frames to reach it (2 s at 30 fps)
+LEAN_SHARE, LEAN_FRAMES = 0.4, 60
+#: sway: the amplitude (share of the width) and the period (frames)
+SWAY_SHARE, SWAY_FRAMES = 0.12, 20
+
+
+def _moving(matrix_at: Callable[[int, int, int], Matrix]) -> Callable[[Frame, int], Frame]:
+    def run(frame: Frame, i: int) -> Frame:
+        h, w = frame.shape[:2]
+        return cv2.warpAffine(frame, matrix_at(w, h, i), (w, h), flags=cv2.INTER_LINEAR,
+                              borderMode=cv2.BORDER_REPLICATE)
     return run
 
 
@@ -276,6 +312,13 @@ def build_transforms() -> dict[str, Transform]:
     # a webcam's auto exposure hunting (2 s at 25 fps), a change over time, not over the frame
     ts.append(Transform("autoexposure", "gain swinging between x 1 and x 0.7 and back every 50 frames "
                         "(a webcam's auto exposure hunting)", _auto_exposure(0.7, 50)))
+    # motion over time (twenty-fifth session): the actor leans out of the view past the frame's
+    # right edge, or sways; by name only too
+    ts.append(Transform("lean", f"moved right to {LEAN_SHARE:g} of the width over {LEAN_FRAMES} frames, then "
+                        "held: the face leans out past the frame's edge", _moving(lean_matrix),
+                        matrix_at=lean_matrix))
+    ts.append(Transform("sway", f"swaying {SWAY_SHARE:g} of the width side to side every {SWAY_FRAMES} frames "
+                        "(a third of it up and down)", _moving(sway_matrix), matrix_at=sway_matrix))
     # the tilted head: beyond the rot+-8 rows, where the frontal cascade and the upright ROIs
     # give out without the tracker's upright frame (server/tracking/upright.py); not in "all"
     # (its 20 rows are the means quoted since the eleventh session), selected by "tilt"
@@ -291,7 +334,7 @@ TILT_DEGREES = (15, -15, 22, -22, 30, -30)
 TILT_TRANSFORMS: tuple[str, ...] = tuple(f"rot{d:+d}" for d in TILT_DEGREES)
 TRANSFORMS: dict[str, Transform] = build_transforms()
 #: rows selected by name only, in neither "all" nor "tilt"
-EXTRA_TRANSFORMS: tuple[str, ...] = ("mono", "sidelight", "autoexposure")
+EXTRA_TRANSFORMS: tuple[str, ...] = ("mono", "sidelight", "autoexposure", "lean", "sway")
 FLOOR_TRANSFORMS: tuple[str, ...] = tuple(f"shift{dx}x{dy}" for dx, dy in FLOOR_SHIFTS)
 
 
@@ -366,7 +409,6 @@ def transform_reference(ref: dict, t: Transform,
     """
     w, h = int(ref["width"]), int(ref["height"])
     size_out = t.out_size(w, h)
-    m = t.matrix(w, h) if t.matrix is not None else None
     stats = RefStats()
     frames = []
     for fr in ref["frames"]:
@@ -378,6 +420,7 @@ def transform_reference(ref: dict, t: Transform,
             stats.frames_skipped_temporal += 1
             continue
         new = dict(fr)
+        m = t.matrix_for(w, h, i)
         if fr.get("face") is not None:
             pts, dropped = transform_points(fr.get("points") or {}, m, t.swap_sides, size_out, offset)
             stats.points_dropped += dropped

@@ -38,6 +38,35 @@ from .upright import RollTracker, Turn, UprightCanvas, face_centre
 log = logging.getLogger(__name__)
 #: frame size changes logged at INFO; the rest at DEBUG (a folder of mixed-size images changes every frame)
 SIZE_CHANGE_LOGS = 3
+#: the eye corners' box: the stabilised box moved by the part of this frame's Haar box offset
+#: beyond this share of the width (the Haar jitter, 1.1-1.4 % W): see :func:`lag_corrected`
+CORNER_LAG_BAND = 0.015
+_EYE_CORNERS = ("eye_l_inner", "eye_l_outer", "eye_r_inner", "eye_r_outer")
+
+
+def lag_corrected(box: tuple[float, float, float, float], raw: tuple[float, float, float, float] | None,
+                  band: float, turn: Turn | None = None) -> tuple[float, float, float, float]:
+    """``box`` (the stabilised face box) moved, per axis, by the part of the Haar box ``raw``'s
+    centre offset from it beyond ``band`` x its width (in the upright frame of ``turn``).
+
+    The stabiliser smooths the Haar box and lags a moving head by up to ``max_lag`` (0.03 W);
+    the eye corners hang on the box, the pupils do not, so that lag read as gaze (a head swaying
+    0.12 of the frame's width at 1.5 Hz: r gaze 0.787 -> 0.642).  The Haar box itself does not
+    lag but jitters by about 1.2 % W, which the corners must not carry: the offset within the
+    band is left to the stabiliser.  Used for the reported eye corners only (the corner model,
+    the eyelids and the brows keep ``box``: moving them too cost the live r brow)."""
+    if raw is None:
+        return box
+    x, y, w, h = box
+    # (centres in pixel-centre coordinates, the turns' convention: face_centre)
+    cx, cy = raw[0] + 0.5 * raw[2] - 0.5, raw[1] + 0.5 * raw[3] - 0.5
+    if turn is not None:
+        cx, cy = turn.to_upright(cx, cy)
+    dx, dy = cx - (x + 0.5 * w - 0.5), cy - (y + 0.5 * h - 0.5)
+    b = band * w
+    dx = math.copysign(max(0.0, abs(dx) - b), dx)
+    dy = math.copysign(max(0.0, abs(dy) - b), dy)
+    return box if dx == 0.0 and dy == 0.0 else (x + dx, y + dy, w, h)
 
 
 def _post_processor(config: TrackerConfig) -> Any | None:
@@ -147,6 +176,8 @@ class Tracker:
         self.roll = RollTracker()
         self._canvas = UprightCanvas()
         self._turned = 0.0  # the roll the last detection frame was turned by
+        #: this frame's box for the eye corners (the stabilised box without its lag, lag_corrected)
+        self._corner_box: tuple[float, float, float, float] | None = None
         self._markers: _MarkerSeam | None = None
         self.frames = 0
         #: frames not measured, by cause ("held_box": the face was not observed and its last box was
@@ -321,6 +352,7 @@ class Tracker:
             self.dropped["held_box"] += 1
             d.held = True
         else:
+            self._corner_box = lag_corrected(box, obs.raw, CORNER_LAG_BAND, turn)
             self._detect_features(d, frame, gray, box, rois, t, markers_on, image, turn)
             # the roll from this frame: the accepted pupil pair's line and the mouth corners' (the
             # markers' in marker mode, on the image), both in image axes
@@ -384,6 +416,15 @@ class Tracker:
             if self.config.mouth.yaw_parallax:
                 self.yaw.apply(d.points, t)
             timings["mouth"] = (time.perf_counter() - t3) * 1000.0
+            # the reported eye corners (gaze's frame) without the box's lag; the brows, lids and
+            # the corner model itself keep the stabilised box's (lag_corrected)
+            cb = self._corner_box
+            if cb is not None and cb is not box:
+                dx, dy = cb[0] - box[0], cb[1] - box[1]
+                for name in _EYE_CORNERS:
+                    p = d.points.get(name)
+                    if p is not None:
+                        d.points[name] = PointObs(p.x + dx, p.y + dy, p.conf, p.valid)
 
     def finish(self, d: FrameDetection) -> TrackResult:
         """The result of a :meth:`detect`: marker mode's pupils checked against the brow markers,
