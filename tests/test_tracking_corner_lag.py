@@ -51,8 +51,9 @@ def _gaze_of_a_swaying_head(band: float, monkeypatch: pytest.MonkeyPatch) -> np.
 def test_a_swaying_head_does_not_move_the_gaze(monkeypatch: pytest.MonkeyPatch) -> None:
     """The head sways 70 px at 1.5 Hz with the eyes still: the stabilised box lags it, and with
     the corners on that box the lag read as gaze (sd 0.36 of the channel's range); without the
-    lag it is 0.17 (measured)."""
+    lag beyond the band it is 0.26 (measured; 0.17 with a band of 0.015 W, which cost the static
+    rows' gaze in marker mode)."""
     now = _gaze_of_a_swaying_head(pipeline_mod.CORNER_LAG_BAND, monkeypatch)
     before = _gaze_of_a_swaying_head(1e9, monkeypatch)  # the band never passed: the stabilised box
     assert len(now) >= 80 and len(before) >= 80
-    assert float(now.std()) < 0.25 < 0.3 < float(before.std()), (now.std(), before.std())
+    assert float(before.std()) > 0.3 and float(now.std()) < 0.8 * float(before.std()), (now.std(), before.std())

@@ -52,6 +52,10 @@ U32 = 0xFFFFFFFF
 MAX_UDP = 1200
 #: source images kept for ``sample_marker {seq}`` (the last frames sent as previews)
 PREVIEW_IMAGES_KEPT = 8
+#: after a control request switched the mode, frames tracked before the switch (still on their
+#: way: the engine's queue, a --lookahead delay) report the old one; this many such frames are
+#: not taken as the tracker switching back (a switch that did not happen is followed after them)
+MODE_SETTLE_FRAMES = 16
 #: control operations that change nothing, logged at DEBUG (the preview page polls get_status);
 #: not the same set as ANONYMOUS_READ_OPS (sample_marker reads a frame but needs the token)
 QUIET_OPS = frozenset({"get_status", "sample_marker"})
@@ -225,6 +229,9 @@ class Hub:
         self.height = settings.height
         self.nominal_fps = settings.fps
         self.mode = settings.mode
+        #: the mode a control request switched to, until a frame of it arrives (MODE_SETTLE_FRAMES)
+        self._mode_requested: str | None = None
+        self._mode_stale_frames = 0
         self.seq = U32  # last sent; the first frame is seq 0
         self.state = "searching"
         self.state_text = ""
@@ -452,9 +459,7 @@ class Hub:
         self.seq = seq
         self.stats.frames += 1
         self._last_image = captured.image
-        if frame.mode != self.mode:  # the tracker switched itself (e.g. set_markers -> markers)
-            self.mode = frame.mode
-            self._invalidate_hello()
+        self._follow_mode(frame.mode)
         if frame.size != (self.width, self.height) and frame.size[0] > 0:
             self.width, self.height = frame.size
             self._invalidate_hello()
@@ -799,13 +804,36 @@ class Hub:
             await self.engine.call("calibrate_neutral")
         return {"frames": a.frames}
 
+    def _follow_mode(self, mode: str) -> None:
+        """The mode a tracked frame reports: the tracker switched itself (e.g. set_markers ->
+        markers), unless the frame was tracked before a requested switch (_switch_mode)."""
+        if mode == self.mode:
+            self._mode_requested = None
+            return
+        if self._mode_requested is not None and self._mode_stale_frames < MODE_SETTLE_FRAMES:
+            self._mode_stale_frames += 1  # tracked before the switch: the hub keeps the new mode
+            return
+        if self._mode_requested is not None:
+            log.warning("the tracker still reports mode %r %d frames after the switch to %r: following it",
+                        mode, self._mode_stale_frames, self._mode_requested)
+        self._mode_requested = None
+        self.mode = mode
+        self._invalidate_hello()
+
+    def _switch_mode(self, mode: str) -> None:
+        """A control request switched the tracker to ``mode`` (status and hello say so at once)."""
+        self._mode_requested, self._mode_stale_frames = mode, 0
+        if self.mode != mode:
+            self.mode = mode
+            self._invalidate_hello()
+
     async def _op_set_mode(self, args: dict[str, Any], peer: Peer) -> dict[str, Any]:
         a = _args(_SetMode, args)
         if a.mode not in MODES:
             raise BadRequest(f"mode must be one of {', '.join(MODES)}, got {a.mode[:32]!r}")
         self._refuse_if_pretracked()
         await self.engine.call("set_mode", a.mode)
-        self.mode = a.mode
+        self._switch_mode(a.mode)
         self._invalidate_hello()
         return {"mode": a.mode}
 
@@ -831,9 +859,7 @@ class Hub:
         self._refuse_if_pretracked()
         await self.engine.call("set_marker_profile", profile)
         self._marker_profile = profile
-        if self.mode != "markers":  # the tracker switches itself to marker mode
-            self.mode = "markers"
-            self._invalidate_hello()
+        self._switch_mode("markers")  # the tracker switches itself to marker mode
         return {"colors": len(colors)}
 
     async def _op_sample_marker(self, args: dict[str, Any], peer: Peer) -> dict[str, Any]:

@@ -38,10 +38,18 @@ from .upright import RollTracker, Turn, UprightCanvas, face_centre
 log = logging.getLogger(__name__)
 #: frame size changes logged at INFO; the rest at DEBUG (a folder of mixed-size images changes every frame)
 SIZE_CHANGE_LOGS = 3
-#: the eye corners' box: the stabilised box moved by the part of this frame's Haar box offset
-#: beyond this share of the width (the Haar jitter, 1.1-1.4 % W): see :func:`lag_corrected`
-CORNER_LAG_BAND = 0.015
+#: the reported eye corners' box: the stabilised box moved by the part of this frame's Haar box
+#: offset beyond this share of the width (about two sigmas of the Haar jitter, 1.1-1.4 % W; one,
+#: 0.015, let the jitter into still heads' gaze in marker mode): see :func:`lag_corrected`
+CORNER_LAG_BAND = 0.025
 _EYE_CORNERS = ("eye_l_inner", "eye_l_outer", "eye_r_inner", "eye_r_outer")
+
+
+def _shifted(points: dict[str, PointObs], shift: tuple[float, float]) -> dict[str, PointObs]:
+    dx, dy = shift
+    if dx == 0.0 and dy == 0.0:
+        return points
+    return {n: PointObs(p.x + dx, p.y + dy, p.conf, p.valid) for n, p in points.items()}
 
 
 def lag_corrected(box: tuple[float, float, float, float], raw: tuple[float, float, float, float] | None,
@@ -145,6 +153,8 @@ class FrameDetection:
     turn: float = 0.0
     #: nothing observed the face this frame: its last box is held and nothing was measured
     held: bool = False
+    #: marker mode: the reported eye corners' shift without the box's lag (lag_corrected), image px
+    corner_shift: tuple[float, float] = (0.0, 0.0)
     timings: dict[str, float] = field(default_factory=dict)
 
 
@@ -353,6 +363,9 @@ class Tracker:
             d.held = True
         else:
             self._corner_box = lag_corrected(box, obs.raw, CORNER_LAG_BAND, turn)
+            if markers_on:  # (marker mode places its corners on the image, in finish_raw)
+                cb = lag_corrected(box, obs.raw, CORNER_LAG_BAND)
+                d.corner_shift = (cb[0] - box[0], cb[1] - box[1])
             self._detect_features(d, frame, gray, box, rois, t, markers_on, image, turn)
             # the roll from this frame: the accepted pupil pair's line and the mouth corners' (the
             # markers' in marker mode, on the image), both in image axes
@@ -420,11 +433,8 @@ class Tracker:
             # the corner model itself keep the stabilised box's (lag_corrected)
             cb = self._corner_box
             if cb is not None and cb is not box:
-                dx, dy = cb[0] - box[0], cb[1] - box[1]
-                for name in _EYE_CORNERS:
-                    p = d.points.get(name)
-                    if p is not None:
-                        d.points[name] = PointObs(p.x + dx, p.y + dy, p.conf, p.valid)
+                d.points.update(_shifted({n: d.points[n] for n in _EYE_CORNERS if n in d.points},
+                                         (cb[0] - box[0], cb[1] - box[1])))
 
     def finish(self, d: FrameDetection) -> TrackResult:
         """The result of a :meth:`detect`: marker mode's pupils checked against the brow markers,
@@ -451,7 +461,7 @@ class Tracker:
             points.update(prior.update(d.pupils, det.points) if d.pupils and prior is not None else d.pupils)
             # the corners' eye centres from the pupils the prior checked (their separation is the
             # brow markers' then; the detector's would put the corners wider or narrower)
-            points.update(self.corners.update(d.box, points, d.t))
+            points.update(_shifted(self.corners.update(d.box, points, d.t), d.corner_shift))
             points.update(det.points)
             markers = list(det.markers)
             mask, mask_roi = det.mask, det.mask_roi
