@@ -27,7 +27,8 @@ def _frame(hub: Hub, i: int, mode: str) -> None:
     assert hub.publish(result, Captured(IMAGE, i / 30.0, 0, i)) is not None
 
 
-def test_frames_tracked_before_a_switch_do_not_undo_it() -> None:
+def _with_hub(body) -> None:
+    """Run ``body(hub)`` against a hub on a fake tracker, the hub at markerless, one frame in."""
     async def main() -> None:
         engine = TrackingEngine(lambda: FakeTracker())
         await engine.start()
@@ -37,33 +38,32 @@ def test_frames_tracked_before_a_switch_do_not_undo_it() -> None:
             assert hub.mode == "markerless"
             out = await hub.control(Control(id=1, op="set_mode", args={"mode": "markers"}), Peer("ws", "k"))
             assert out.type == "ack" and hub.mode == "markers"
-            for i in range(1, 4):  # in flight: tracked before the switch
-                _frame(hub, i, "markerless")
-                assert hub.mode == "markers" and hub.status()["mode"] == "markers"
-            _frame(hub, 4, "markers")  # the first frame of the new mode ends the wait
-            for i in range(5, 5 + MODE_SETTLE_FRAMES):
-                _frame(hub, i, "markerless")  # the tracker really switched back (e.g. itself)
-            assert hub.mode == "markerless"
+            body(hub)
         finally:
             engine.shutdown()
 
     asyncio.run(main())
+
+
+def test_frames_tracked_before_a_switch_do_not_undo_it() -> None:
+    def body(hub: Hub) -> None:
+        for i in range(1, 4):  # in flight: tracked before the switch
+            _frame(hub, i, "markerless")
+            assert hub.mode == "markers" and hub.status()["mode"] == "markers"
+        _frame(hub, 4, "markers")  # the first frame of the new mode ends the wait
+        for i in range(5, 5 + MODE_SETTLE_FRAMES):
+            _frame(hub, i, "markerless")  # the tracker really switched back (e.g. itself)
+        assert hub.mode == "markerless"
+
+    _with_hub(body)
 
 
 def test_a_switch_that_did_not_happen_is_followed_after_the_settle_frames() -> None:
-    async def main() -> None:
-        engine = TrackingEngine(lambda: FakeTracker())
-        await engine.start()
-        try:
-            hub = Hub(load_settings({"source": "synthetic", "ws_port": 0, "udp_port": 0}), engine)
-            _frame(hub, 0, "markerless")
-            await hub.control(Control(id=1, op="set_mode", args={"mode": "markers"}), Peer("ws", "k"))
-            for i in range(1, 1 + MODE_SETTLE_FRAMES):
-                _frame(hub, i, "markerless")
-                assert hub.mode == "markers"
-            _frame(hub, 1 + MODE_SETTLE_FRAMES, "markerless")
-            assert hub.mode == "markerless"  # the frames win in the end
-        finally:
-            engine.shutdown()
+    def body(hub: Hub) -> None:
+        for i in range(1, 1 + MODE_SETTLE_FRAMES):
+            _frame(hub, i, "markerless")
+            assert hub.mode == "markers"
+        _frame(hub, 1 + MODE_SETTLE_FRAMES, "markerless")
+        assert hub.mode == "markerless"  # the frames win in the end
 
-    asyncio.run(main())
+    _with_hub(body)
