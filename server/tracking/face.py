@@ -95,7 +95,7 @@ ACQUIRE_ROLL = math.radians(25.0)
 #: touched the border (lp_d0 moved right by 170 px, its face box 10 px past the edge: 30 % of
 #: the frames found; by 185 px: none).  The window searches (and a band search, by this share of
 #: its smallest face) therefore look past the edge by up to this share of the face's width, the
-#: frame's border pixels repeated there (BORDER_REPLICATE)
+#: frame's border pixels repeated there (BORDER_REPLICATE); `bench/bench_edge.py` measures it
 EDGE_PAD = 0.3
 #: ... only when the search inside the frame found nothing and the face's box lies within this
 #: share of its width of the frame's edge (or beyond it): everywhere else the search is as it was
@@ -103,15 +103,9 @@ EDGE_NEAR = 0.1
 
 
 def _near_edge(box: tuple[float, float, float, float], w: int, h: int, d: float) -> bool:
+    """``box`` lies within ``d`` px of the frame's edge, or past it."""
     x, y, bw, bh = box
     return x < d or y < d or x + bw > w - d or y + bh > h - d
-#: a face partly out of the frame (a lean to the side, a head at the image's edge): the cascade
-#: needs the whole face in its window, and at the frame's edge it lost the face once its cheek
-#: touched the border (lp_d0 moved right by 170 px, its face box 10 px past the edge: 30 % of
-#: the frames found; by 185 px: none).  The window searches (and a band search, by this share of
-#: its smallest face) therefore look past the edge by up to this share of the face's width, the
-#: frame's border pixels repeated there (BORDER_REPLICATE): 100 % of those frames found
-EDGE_PAD = 0.3
 
 
 #: per-thread integral-image buffer for :func:`area_resize`: a fresh (h+1) x (w+1) int32 array per
