@@ -120,7 +120,7 @@ class Summary:
     frames: int = 0
     faces: int = 0
     bad_frames: int = 0
-    #: frames whose face nothing observed: its last box held, no points measured (pipeline.HELD_MESSAGE)
+    #: frames whose face nothing observed: its last box held, no points measured (result.HELD_MESSAGE)
     held: int = 0
     seconds: float = 0.0
     stage_ms: dict[str, float] = field(default_factory=dict)

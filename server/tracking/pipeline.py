@@ -153,7 +153,8 @@ class FrameDetection:
     turn: float = 0.0
     #: nothing observed the face this frame: its last box is held and nothing was measured
     held: bool = False
-    #: marker mode: the reported eye corners' shift without the box's lag (lag_corrected), image px
+    #: the reported eye corners' shift without the box's lag (lag_corrected): in the detection
+    #: frame marker-less (upright for a tilted head), on the image in marker mode
     corner_shift: tuple[float, float] = (0.0, 0.0)
     timings: dict[str, float] = field(default_factory=dict)
 
@@ -186,8 +187,6 @@ class Tracker:
         self.roll = RollTracker()
         self._canvas = UprightCanvas()
         self._turned = 0.0  # the roll the last detection frame was turned by
-        #: this frame's box for the eye corners (the stabilised box without its lag, lag_corrected)
-        self._corner_box: tuple[float, float, float, float] | None = None
         self._markers: _MarkerSeam | None = None
         self.frames = 0
         #: frames not measured, by cause ("held_box": the face was not observed and its last box was
@@ -340,7 +339,8 @@ class Tracker:
         image = frame
         if self.roll.detect_roll:
             turn = Turn.about(box, self.roll.detect_roll)
-            frame, gray = self._canvas.warp(frame, box, turn)
+            if not obs.held:  # (a held frame measures nothing: no upright canvas for it)
+                frame, gray = self._canvas.warp(frame, box, turn)
         r = turn.roll if turn is not None else 0.0
         if r != self._turned:
             # the detection frame turned since the last frame: the detectors' position priors
@@ -362,10 +362,10 @@ class Tracker:
             self.dropped["held_box"] += 1
             d.held = True
         else:
-            self._corner_box = lag_corrected(box, obs.raw, CORNER_LAG_BAND, turn)
-            if markers_on:  # (marker mode places its corners on the image, in finish_raw)
-                cb = lag_corrected(box, obs.raw, CORNER_LAG_BAND)
-                d.corner_shift = (cb[0] - box[0], cb[1] - box[1])
+            # (marker mode places its corners on the image, in finish_raw; marker-less in the
+            # detection frame, upright for a tilted head)
+            cb = lag_corrected(box, obs.raw, CORNER_LAG_BAND, None if markers_on else turn)
+            d.corner_shift = (cb[0] - box[0], cb[1] - box[1])
             self._detect_features(d, frame, gray, box, rois, t, markers_on, image, turn)
             # the roll from this frame: the accepted pupil pair's line and the mouth corners' (the
             # markers' in marker mode, on the image), both in image axes
@@ -431,10 +431,7 @@ class Tracker:
             timings["mouth"] = (time.perf_counter() - t3) * 1000.0
             # the reported eye corners (gaze's frame) without the box's lag; the brows, lids and
             # the corner model itself keep the stabilised box's (lag_corrected)
-            cb = self._corner_box
-            if cb is not None and cb is not box:
-                d.points.update(_shifted({n: d.points[n] for n in _EYE_CORNERS if n in d.points},
-                                         (cb[0] - box[0], cb[1] - box[1])))
+            d.points.update(_shifted({n: d.points[n] for n in _EYE_CORNERS if n in d.points}, d.corner_shift))
 
     def finish(self, d: FrameDetection) -> TrackResult:
         """The result of a :meth:`detect`: marker mode's pupils checked against the brow markers,
