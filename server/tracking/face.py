@@ -95,7 +95,7 @@ ACQUIRE_ROLL = math.radians(25.0)
 #: touched the border (lp_d0 moved right by 170 px, its face box 10 px past the edge: 30 % of
 #: the frames found; by 185 px: none).  The window searches (and a band search, by this share of
 #: its smallest face) therefore look past the edge by up to this share of the face's width, the
-#: frame's border pixels repeated there (BORDER_REPLICATE); `bench/bench_edge.py` measures it
+#: frame's border pixels repeated there (BORDER_REPLICATE); the robustness bench's `lean` row measures it
 EDGE_PAD = 0.3
 #: ... only when the search inside the frame found nothing and the face's box lies within this
 #: share of its width of the frame's edge (or beyond it): everywhere else the search is as it was
