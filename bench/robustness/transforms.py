@@ -2,7 +2,8 @@
 
 Each :class:`Transform` changes a frame (``apply(frame, index)``) and, when it moves pixels,
 carries a 2x3 affine map ``matrix(w, h)`` that takes a point of the source frame to the
-same point of the transformed frame.  Point maps work in OpenCV's pixel-centre convention
+same point of the transformed frame (``matrix_at(w, h, index)`` for a geometry that changes
+over time; :meth:`Transform.matrix_for` gives either).  Point maps work in OpenCV's pixel-centre convention
 (pixel ``i`` has its centre at ``i``); :func:`transform_reference` converts the reference
 (whose convention is an argument, see ``REF_PIXEL_OFFSET``) to it and back.  A point or frame
 that leaves the image is dropped and counted (:class:`RefStats`), never clamped.
