@@ -834,7 +834,6 @@ class Hub:
         self._refuse_if_pretracked()
         await self.engine.call("set_mode", a.mode)
         self._switch_mode(a.mode)
-        self._invalidate_hello()
         return {"mode": a.mode}
 
     async def _op_set_markers(self, args: dict[str, Any], peer: Peer) -> dict[str, Any]:
