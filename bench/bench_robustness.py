@@ -60,6 +60,7 @@ from robustness.scoring import load_scorer, outlier_fractions, pool, pred_frame 
 from robustness.transforms import (  # noqa: E402
     FLOOR_TRANSFORMS,
     REF_PIXEL_OFFSET,
+    SWAY_TRANSFORMS,
     TILT_TRANSFORMS,
     TRANSFORMS,
     parse_names,
@@ -284,7 +285,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--transforms", default="all",
                     help="comma list (baseline always added); 'all' = the 20 standard rows, 'tilt' = the tilted-head "
-                         f"rows ({', '.join(TILT_TRANSFORMS)}); by name only: mono (a monochrome camera), sidelight, autoexposure: {', '.join(TRANSFORMS)}")
+                         f"rows ({', '.join(TILT_TRANSFORMS)}), 'sways' = the four draws of the swaying head ({', '.join(SWAY_TRANSFORMS)}); "
+                         f"by name only: mono (a monochrome camera), sidelight, autoexposure, lean, the sways: {', '.join(TRANSFORMS)}")
     ap.add_argument("--clips", default=None, help="comma list of clip names (default: every reference)")
     ap.add_argument("--mode", choices=("markerless", "markers", "both"), default="markerless")
     ap.add_argument("--markers", default="blue", help="marker profile for --mode markers (default blue)")

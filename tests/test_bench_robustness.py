@@ -307,9 +307,18 @@ def test_config_option_is_validated(shared_data: Path, capsys: pytest.CaptureFix
 
 
 def test_the_moving_rows_exist_and_are_by_name_only() -> None:
-    assert set(MOVING) == {"lean", "sway"}
+    assert set(MOVING) == {"lean", "sway", "sway+3", "sway+7", "sway+11"}
     assert not set(MOVING) & set(parse_names("all", TRANSFORMS)) and not set(MOVING) & set(parse_names("tilt", TRANSFORMS))
     assert "lean" in parse_names("lean", TRANSFORMS)
+    assert parse_names("sways", TRANSFORMS) == ["baseline", "sway", "sway+3", "sway+7", "sway+11"]
+
+
+@pytest.mark.parametrize("phase", [3, 7, 11])
+def test_a_phase_shifted_sway_is_the_sway_later_in_its_cycle(phase: int) -> None:
+    """sway+P's frame i moves exactly as sway's frame i + P: the same motion, another draw."""
+    for i in (0, 5, 33):
+        assert np.allclose(TRANSFORMS[f"sway+{phase}"].matrix_for(W, H, i), TRANSFORMS["sway"].matrix_for(W, H, i + phase))
+    assert not np.allclose(TRANSFORMS[f"sway+{phase}"].matrix_for(W, H, 0), TRANSFORMS["sway"].matrix_for(W, H, 0))
 
 
 @pytest.mark.parametrize("name", MOVING)

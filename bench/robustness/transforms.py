@@ -182,15 +182,32 @@ def lean_matrix(w: int, h: int, i: int) -> Matrix:
 def sway_matrix(w: int, h: int, i: int) -> Matrix:
     """The head sways: SWAY_SHARE of the width side to side every SWAY_FRAMES frames (1.5 Hz at
     30 fps), a third of that up and down at 0.7 times the rate."""
+    return _sway_at(w, i)
+
+
+def _sway_at(w: int, i: int) -> Matrix:
     a = SWAY_SHARE * w
     return translation_matrix(a * math.sin(2.0 * math.pi * i / SWAY_FRAMES),
                               a / 3.0 * math.sin(2.0 * math.pi * 0.7 * i / SWAY_FRAMES))
+
+
+def sway_phase_matrix(phase: int) -> Callable[[int, int, int], Matrix]:
+    """The same sway entered ``phase`` frames into its cycle (frame i moves as ``sway``'s frame
+    i + phase): each frame's sub-pixel offset and its place in the motion change, the motion
+    itself does not."""
+    def matrix_at(w: int, h: int, i: int) -> Matrix:
+        return _sway_at(w, i + phase)
+    return matrix_at
 
 
 #: lean: the final shift (share of the width) and the frames to reach it (2 s at 30 fps)
 LEAN_SHARE, LEAN_FRAMES = 0.4, 60
 #: sway: the amplitude (share of the width) and the period (frames)
 SWAY_SHARE, SWAY_FRAMES = 0.12, 20
+#: the phase-shifted sway rows (frames into the cycle): one sway is one draw of which fragile
+#: frames (a squint, a fast turn behind glasses) go wrong, so its numbers swing by more than a
+#: change's effect; the group "sways" (sway and these) averages over four draws
+SWAY_PHASES = (3, 7, 11)
 
 
 def _moving(matrix_at: Callable[[int, int, int], Matrix]) -> Callable[[Frame, int], Frame]:
@@ -320,6 +337,9 @@ def build_transforms() -> dict[str, Transform]:
                         matrix_at=lean_matrix))
     ts.append(Transform("sway", f"swaying {SWAY_SHARE:g} of the width side to side every {SWAY_FRAMES} frames "
                         "(a third of it up and down)", _moving(sway_matrix), matrix_at=sway_matrix))
+    ts += [Transform(f"sway+{p}", f"the sway entered {p} frames into its cycle (another draw of the same "
+                     "motion)", _moving(sway_phase_matrix(p)), matrix_at=sway_phase_matrix(p))
+           for p in SWAY_PHASES]
     # the tilted head: beyond the rot+-8 rows, where the frontal cascade and the upright ROIs
     # give out without the tracker's upright frame (server/tracking/upright.py); not in "all"
     # (its 20 rows are the means quoted since the eleventh session), selected by "tilt"
@@ -335,7 +355,8 @@ TILT_DEGREES = (15, -15, 22, -22, 30, -30)
 TILT_TRANSFORMS: tuple[str, ...] = tuple(f"rot{d:+d}" for d in TILT_DEGREES)
 TRANSFORMS: dict[str, Transform] = build_transforms()
 #: rows selected by name only, in neither "all" nor "tilt"
-EXTRA_TRANSFORMS: tuple[str, ...] = ("mono", "sidelight", "autoexposure", "lean", "sway")
+SWAY_TRANSFORMS: tuple[str, ...] = ("sway", *(f"sway+{p}" for p in SWAY_PHASES))
+EXTRA_TRANSFORMS: tuple[str, ...] = ("mono", "sidelight", "autoexposure", "lean", *SWAY_TRANSFORMS)
 FLOOR_TRANSFORMS: tuple[str, ...] = tuple(f"shift{dx}x{dy}" for dx, dy in FLOOR_SHIFTS)
 
 
@@ -444,12 +465,14 @@ def transform_reference(ref: dict, t: Transform,
 
 def parse_names(text: str | None, known: Mapping[str, Transform]) -> list[str]:
     """``--transforms a,b`` -> names; ``all`` (or None) = every one but the tilt rows and the
-    :data:`EXTRA_TRANSFORMS`, ``tilt`` = the tilt rows (:data:`TILT_TRANSFORMS`), both usable in
+    :data:`EXTRA_TRANSFORMS`, ``tilt`` = the tilt rows (:data:`TILT_TRANSFORMS`), ``sways`` = the
+    four sway draws (:data:`SWAY_TRANSFORMS`), each usable in
     the list; ValueError on unknown names."""
     default = [n for n in known if n not in TILT_TRANSFORMS and n not in EXTRA_TRANSFORMS]
     if text is None or text.strip() in ("", "all"):
         return default
-    groups = {"all": default, "tilt": [n for n in TILT_TRANSFORMS if n in known]}
+    groups = {"all": default, "tilt": [n for n in TILT_TRANSFORMS if n in known],
+              "sways": [n for n in SWAY_TRANSFORMS if n in known]}
     names: list[str] = []
     for s in (s.strip() for s in text.split(",")):
         for n in groups.get(s, [s] if s else []):
