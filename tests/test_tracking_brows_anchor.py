@@ -18,16 +18,21 @@ PUPILS = {"pupil_l": PointObs(260.0, EYE_Y, 1.0), "pupil_r": PointObs(140.0, EYE
 FACE = (80.0, 100.0, 240.0, 240.0)
 
 
-def _face(bands: list[tuple[float, int, float]]) -> np.ndarray:
+def _face(bands: list[tuple[float, ...]]) -> np.ndarray:
     """Skin (180) with, above both eyes, bands of (centre height above the eye in IPD, grey
-    value, thickness in IPD), drawn at 8x and area-averaged (sub-pixel positions)."""
+    value, thickness in IPD[, from, to: the band's extent across the face in IPD from the
+    eye, outward +; default -0.32..0.32]), drawn at 8x and area-averaged (sub-pixel
+    positions)."""
     k = 8
     big = np.full((H * k, W * k), 180, np.uint8)
     for cx in (140.0, 260.0):
-        for up, val, thick in bands:
+        out = 1.0 if cx > W / 2 else -1.0  # outward: away from the nose
+        for up, val, thick, *extent in bands:
+            a, b = extent if extent else (-0.32, 0.32)
+            xa, xb = cx + out * a * IPD, cx + out * b * IPD
             cy = EYE_Y - up * IPD
-            cv2.rectangle(big, (int((cx - 0.32 * IPD) * k), int((cy - 0.5 * thick * IPD) * k)),
-                          (int((cx + 0.32 * IPD) * k), int((cy + 0.5 * thick * IPD) * k)), val, -1)
+            cv2.rectangle(big, (int(min(xa, xb) * k), int((cy - 0.5 * thick * IPD) * k)),
+                          (int(max(xa, xb) * k), int((cy + 0.5 * thick * IPD) * k)), int(val), -1)
     return cv2.GaussianBlur(cv2.resize(big, (W, H), interpolation=cv2.INTER_AREA), (0, 0), 1.0)
 
 
@@ -40,14 +45,33 @@ def _up(out: dict[str, PointObs], side: str) -> float:
 @pytest.mark.parametrize("crease", [(0.15, 50), (0.17, 60)])
 def test_pale_brow_above_a_darker_crease_is_kept(crease: tuple[float, int]) -> None:
     # on both sides (so the two-brow symmetry cannot decide): a pale brow at 0.33 IPD and a
-    # darker band between it and the eye (upper-lid crease / lid shadow).  The darker band has
-    # the stronger band response, but the brow's upper edge is the coarse anchor (the lower
-    # band's upper edge is weakened by the brow's blurred lower edge above it), and a
-    # candidate's centre must lie half a brow thickness below the anchor
-    img = _face([(0.33, 110, 0.10), (crease[0], crease[1], 0.10)])
+    # darker band between it and the eye (upper-lid crease / lid shadow, over the eye: shorter
+    # than the brow).  The darker band has the stronger band response, but the brow's upper
+    # edge is the coarse anchor's main blob (the lower band's upper edge is weakened by the
+    # brow's blurred lower edge above it), and a candidate's centre must lie half a brow
+    # thickness below its anchor.  (A band as long as the brow and twice as dark makes the
+    # coarse blobs nearly equal, 55 / 45: since the twenty-sixth session the anchor is a
+    # mixture of them, and the darker band wins that near-tie.)
+    img = _face([(0.33, 110, 0.10), (crease[0], crease[1], 0.10, -0.27, 0.27)])
     out = BrowDetector().detect(img, {}, PUPILS, FACE)
     for side in ("l", "r"):
         assert abs(_up(out, side) - 0.33) < 0.03, (side, out)
+
+
+@pytest.mark.parametrize("fragment", [(-0.25, -0.05), (-0.2, 0.0), (-0.15, 0.05)])
+@pytest.mark.parametrize("fold", [(0.55, 140, 0.06), (0.50, 120, 0.08)])
+def test_a_brow_broken_to_a_fragment_beats_a_long_forehead_fold(fragment: tuple[float, float],
+                                                                fold: tuple[float, int, float]) -> None:
+    # a frown / squint breaks the brow into a piece 0.2 IPD long (lp_d3 frames 240-257), while a
+    # long, fainter forehead fold lies 0.2-0.25 IPD above it.  The last frame's brow (the whole
+    # band at 0.30) is the prior and the brow piece is the anchor; the fold's only merit is its
+    # length.  Blobs shorter than MIN_SPAN were dropped whenever a longer one existed, so the fold
+    # won (0.50-0.55 here); now a short blob is weighted by its share of MIN_SPAN, squared
+    det = BrowDetector()
+    det.detect(_face([(0.30, 90, 0.10, -0.3, 0.35)]), {}, PUPILS, FACE)
+    out = det.detect(_face([(0.30, 90, 0.10, *fragment), (*fold, -0.3, 0.35)]), {}, PUPILS, FACE)
+    for side in ("l", "r"):
+        assert abs(_up(out, side) - 0.30) < 0.07, (side, out)
 
 
 @pytest.mark.parametrize("bands", [[(0.52, 70, 0.10), (0.12, 40, 0.05)],

@@ -114,6 +114,16 @@ GAP = 0.06
 CONF_MIN = 0.3
 #: symmetry prior: Gaussian sigma (IPD) of the left-right difference of the brows' heights
 SYM_SIGMA = 0.08
+#: the anchor is uncertain: the candidates' anchor term is a mixture over this many of the
+#: largest coarse blobs, weighted by their (prior-weighted) size.  One hard pick let a single
+#: blob decide the brow: a tilted face's or a fringe's upper edge took the anchor from a brow
+#: twice as strong (2-5 blobs score alike)
+SOFT_ANCHORS = 3
+#: a candidate narrower than MIN_SPAN, when a wider one exists, is weighted by the share of
+#: MIN_SPAN it covers, squared (it used to be dropped: a brow that a squint broke into a
+#: fragment lost to any long forehead fold far from the anchor, and a one-pixel change of the
+#: face box flipped which one)
+NARROW_POWER = 2.0
 #: population IPD as a fraction of the Haar face-box width (measured over all clip frames)
 IPD_PER_FACE_W = 0.37
 #: the vector between the pupils changes with head roll and scale only: a fast roll of
@@ -377,6 +387,14 @@ class BrowDetector:
             size = [a_ * b_ for a_, b_ in zip(size, wts)]
         a = size.index(max(size)) + 1
         ax, ay = 2.0 * cl[a][0], cys[a]
+        # the anchor is uncertain too: the candidates' anchor term below is a mixture over the
+        # SOFT_ANCHORS largest blobs, weighted by their (prior-weighted) size; the largest one
+        # alone sets the rows of the local band threshold
+        top = sorted(range(len(size)), key=size.__getitem__, reverse=True)[:SOFT_ANCHORS]
+        tot = sum(size[k] for k in top)
+        anchors = [(2.0 * cl[k + 1][0], cys[k + 1], size[k] / tot) for k in top if size[k] > 0.0] if tot > 0 else []
+        if not anchors:
+            anchors = [(ax, ay, 1.0)]
         # fine: Gaussian blur + Sobel; the brow is a dark *band*: a falling edge half a brow
         # thickness above and a rising edge half a thickness below (hair has no bright skin
         # above it, a thin glasses rim no band width) -> band response, Otsu, blobs
@@ -423,29 +441,33 @@ class BrowDetector:
         st2l, c2l = st2.tolist(), c2.tolist()
         ia, iv = 1.0 / (ANCHOR_SIGMA * u), 1.0 / (ANCHOR_V_SIGMA * u)
         ip = 1.0 / (PRIOR_SIGMA * u)
-        acy = ay + BROW_HALF * u
+        half_t = BROW_HALF * u  # a candidate centre lies half a brow thickness below its anchor
         mins = MIN_SPAN * u
         # the eye centre in work pixels and the face's axes (along the eye line, up the face)
         cx_ = ((centre[0] if centre else x0 + 0.5 * rw) - x0 + 0.5) * s - 0.5
         cy_ = ((centre[1] if centre else pupil_y) - y0 + 0.5) * s - 0.5
         ax_, ay_ = axis
         ux, uy = ay_, -ax_
-        es, big, heights = [], [], []
+        es, big, heights, widths = [], [], [], []
         for r, (ccx, ccy) in zip(st2l[1:], c2l[1:]):
             cw = float(r[cv2.CC_STAT_WIDTH])
-            dxo = max(abs(ccx - ax) - 0.5 * cw, 0.0) * ia
-            dv = (ccy - acy) * iv
-            e = dxo * dxo + dv * dv
+            mix = 0.0
+            for kx, ky, kw in anchors:
+                dxo = max(abs(ccx - kx) - 0.5 * cw, 0.0) * ia
+                dv = (ccy - ky - half_t) * iv
+                mix += kw * math.exp(-0.5 * (dxo * dxo + dv * dv))
+            e = -2.0 * math.log(mix) if mix > 1e-300 else 1e300
             if prior is not None:
                 dp = (ccy - prior) * ip
                 e += dp * dp
             es.append(-0.5 * e)
             big.append(cw >= mins)
+            widths.append(cw)
             # candidates' heights above the eye centre (IPD), for the two-brow choice
             heights.append(((ccx - cx_) * ux + (ccy - cy_) * uy) / u)
         score = [a_ * b_ for a_, b_ in zip(strength[1:], np.exp(es).tolist())]
         if any(big):
-            score = [v if b_ else 0.0 for v, b_ in zip(score, big)]
+            score = [v * min(1.0, cw / mins) ** NARROW_POWER for v, cw in zip(score, widths)]
 
         rows_f = np.arange(h, dtype=np.float32)
         # the candidate's pixels all lie in the hysteresis mask unless the local level is
