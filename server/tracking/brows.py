@@ -12,7 +12,8 @@ replaced by the other plus the last vector, for up to JUMP_HOLD frames.
 - coarse (at half the work scale): strong blur (removes wrinkles), vertical Sobel, adaptive
   threshold; the thickest blob of "dark below bright" response (the brow's upper edge, looked
   for from half a brow thickness above the ROI: a raised brow's upper edge lies in the pad)
-  is the *anchor* (weighted by the temporal prior);
+  is the *anchor* (weighted by the temporal prior; the candidates' anchor term is a mixture
+  over the SOFT_ANCHORS largest blobs, so one coarse pick does not decide the brow alone);
 - fine: Gaussian blur, Sobel; band response = min(falling edge half a brow thickness above,
   rising edge half a thickness below) (hair has no bright skin above, a glasses rim no
   width; the crop reaches EDGE_PAD beyond the ROI so a low / raised brow's far edge counts); Otsu
@@ -20,7 +21,9 @@ replaced by the other plus the last vector, for up to JUMP_HOLD frames.
   the eye's response can dominate the ROI's);
   the candidate with the most band response, weighted by its distance from the anchor (along
   the brow only beyond the blob's ends, across it from half a thickness below the upper
-  edge, ANCHOR_V_SIGMA: the eyelid crease and forehead folds lie ~0.15 IPD off) and
+  edge, ANCHOR_V_SIGMA: the eyelid crease and forehead folds lie ~0.15 IPD off), by its
+  length when it is shorter than MIN_SPAN and a longer one exists (NARROW_POWER: a squint's
+  brow fragment is not dropped for a long forehead fold) and
   from the previous frame's brow height (temporal prior: one wrinkle / rim / hair frame
   does not win over a brow that was there); the two sides are chosen as a pair, the product
   of their scores times a symmetry prior on the difference of their heights above the eye
