@@ -120,7 +120,7 @@ SYM_SIGMA = 0.08
 #: the anchor is uncertain: the candidates' anchor term is a mixture over this many of the
 #: largest coarse blobs, weighted by their (prior-weighted) size.  One hard pick let a single
 #: blob decide the brow: a tilted face's or a fringe's upper edge took the anchor from a brow
-#: twice as strong (2-5 blobs score alike)
+#: six times as strong on one unseen face (2-5 blobs score alike)
 SOFT_ANCHORS = 3
 #: a candidate narrower than MIN_SPAN, when a wider one exists, is weighted by the share of
 #: MIN_SPAN it covers, squared (it used to be dropped: a brow that a squint broke into a
