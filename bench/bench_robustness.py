@@ -44,8 +44,10 @@ import argparse
 import json
 import sys
 import time
+from collections.abc import Iterator
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict
+from contextlib import contextmanager
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import cv2
@@ -98,16 +100,47 @@ def clip_video(shared: Path, clip: str, mode: str) -> Path:
     return shared / "data" / "clips" / f"{clip}.mp4"
 
 
+@contextmanager
+def moved_box(offset: tuple[float, float]) -> Iterator[None]:
+    """Within it, every tracker's stabilised face box (what the ROIs are cut from) is moved by
+    ``offset`` (dx, dy) px, the face tracker's own state not: a probe of how much the detectors'
+    output hangs on the box's exact pixels (``bench/bench_box_offsets.py``).  Patches
+    ``FaceTracker.update`` for the duration (marker mode's offline run detects its first 300
+    frames while it is built)."""
+    from server.tracking.face import FaceTracker
+
+    dx, dy = offset
+    if not (dx or dy):
+        yield
+        return
+    update = FaceTracker.update
+
+    def moved(self, *args, **kwargs):  # type: ignore[no-untyped-def]
+        obs = update(self, *args, **kwargs)
+        if obs is None:
+            return None
+        x, y, w, h = obs.box
+        return replace(obs, box=(x + dx, y + dy, w, h))
+
+    FaceTracker.update = moved  # type: ignore[method-assign]
+    try:
+        yield
+    finally:
+        FaceTracker.update = update  # type: ignore[method-assign]
+
+
 def run_task(shared: Path, mode: str, markers: str, tname: str, clip: str,
              max_frames: int | None, keep: Path | None, offset: float = REF_PIXEL_OFFSET,
-             config: dict | None = None, causal: bool = False, lookahead: int = 0) -> dict:
+             config: dict | None = None, causal: bool = False, lookahead: int = 0,
+             box_offset: tuple[float, float] = (0.0, 0.0)) -> dict:
     """Track one transformed clip and score it: the scorer's per-clip result plus counts.
 
     ``config``: extra TrackerConfig fields (e.g. ``{"face": {"haar_every": 3}}``).  Runs as
     ``track`` does (``server.tracking.offline.OfflineRun``: post-processing both ways, in marker
     mode the pupil prior primed on the transformed clip's first 300 frames), unless ``causal``
     (the live server's tracking, frame by frame) or ``lookahead`` N (the live server's with
-    ``--lookahead N``: each frame N frames late, its post-processing run both ways)."""
+    ``--lookahead N``: each frame N frames late, its post-processing run both ways).
+    ``box_offset``: the stabilised face box moved by these px (:func:`moved_box`)."""
     from server.cli.track import open_input, result_row
     from server.tracking.config import TrackerConfig
     from server.tracking.offline import OfflineRun
@@ -139,26 +172,27 @@ def run_task(shared: Path, mode: str, markers: str, tname: str, clip: str,
         cpu_feed += time.process_time() - c0
 
     c_start = time.process_time()
-    if lookahead:
-        from server.tracking.lookahead import LookaheadTracker
-
-        ahead = LookaheadTracker(Tracker(cfg), lookahead)
-        tracker = ahead.tracker
-        results = ahead.run((i, img, ts) for i, ts, img in fed())
-    elif causal:
-        tracker = Tracker(cfg)
-        results = ((i, tracker.process(img, ts)) for i, ts, img in fed())
-    else:
-        run = OfflineRun(fed(), cfg)
-        tracker = run.tracker
-        results = ((i, result) for i, _readable, result in run)
     fed_n = 0
-    for i, result in results:
-        row = result_row(i, result)
-        pred[i] = pred_frame(row, common.POINT_NAMES)
-        fed_n += 1
-        if keep is not None:
-            rows.append(row)
+    with moved_box(box_offset):
+        if lookahead:
+            from server.tracking.lookahead import LookaheadTracker
+
+            ahead = LookaheadTracker(Tracker(cfg), lookahead)
+            tracker = ahead.tracker
+            results = ahead.run((i, img, ts) for i, ts, img in fed())
+        elif causal:
+            tracker = Tracker(cfg)
+            results = ((i, tracker.process(img, ts)) for i, ts, img in fed())
+        else:
+            run = OfflineRun(fed(), cfg)
+            tracker = run.tracker
+            results = ((i, result) for i, _readable, result in run)
+        for i, result in results:
+            row = result_row(i, result)
+            pred[i] = pred_frame(row, common.POINT_NAMES)
+            fed_n += 1
+            if keep is not None:
+                rows.append(row)
     cpu_total = time.process_time() - c_start
     cpu_track = cpu_total - cpu_feed
     if keep is not None:

@@ -343,3 +343,47 @@ def test_lean_ends_past_the_edge() -> None:
     m = t.matrix_for(W, H, 10_000)
     assert apply_matrix(m, np.array([[0.8 * W, 10.0]]))[0][0] > W
     assert t.matrix_for(W, H, 0)[0, 2] == 0.0
+
+
+def test_moved_box_moves_the_stabilised_box_and_is_undone() -> None:
+    """bench_robustness.moved_box: within it every face tracker's box comes out moved; after it
+    the method is the original again (the bench's workers run many tasks)."""
+    import bench_robustness as br
+    from server.tracking.face import FaceTracker
+
+    from server.sources.synthetic import SyntheticActor
+
+    original = FaceTracker.update
+    frame = cv2.cvtColor(SyntheticActor(640, 480, 30.0, seed=0).render(0)[0], cv2.COLOR_BGR2GRAY)
+    plain = FaceTracker().update(frame, 0.0)
+    assert plain is not None
+    with br.moved_box((3.0, -2.0)):
+        moved = FaceTracker().update(frame, 0.0)
+    assert FaceTracker.update is original
+    assert moved is not None
+    assert moved.box == pytest.approx((plain.box[0] + 3.0, plain.box[1] - 2.0, plain.box[2], plain.box[3]))
+    assert moved.raw == plain.raw  # this frame's Haar box, as detected
+    with br.moved_box((0.0, 0.0)):
+        assert FaceTracker.update is original  # nothing to move: not patched
+
+
+def test_box_offsets_option_is_parsed() -> None:
+    import bench_box_offsets as bo
+
+    assert bo.parse_offsets("0,0 1,0 -1,-2.5") == [(0.0, 0.0), (1.0, 0.0), (-1.0, -2.5)]
+    for bad in ("", "1", "1,2,3", "a,b"):
+        with pytest.raises(ValueError):
+            bo.parse_offsets(bad)
+
+
+@pytest.mark.data
+def test_box_offsets_bench_runs(shared_data: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import bench_box_offsets as bo
+
+    rc = bo.main(["--shared", str(shared_data.parent), "--clips", "lp_d0", "--offsets", "0,0 2,0"])
+    out = capsys.readouterr().out
+    assert rc == 0
+    rows = [line.split() for line in out.splitlines() if line.startswith(("0,0", "2,0", "mean", "range"))]
+    assert [r[0] for r in rows] == ["0,0", "2,0", "mean", "range"]
+    assert all(len(r) == 12 for r in rows)  # the label and the 11 metrics
+    assert float(rows[0][1]) == 1.0  # lp_d0's face found on every frame at either position
