@@ -56,7 +56,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="robustness rows to run at every position (default: baseline, the clips as they are)")
     ap.add_argument("--clips", default=None, help="comma list of clip names (default: every reference)")
     ap.add_argument("--offsets", default=DEFAULT_OFFSETS,
-                    help=f'box positions as "dx,dy dx,dy ..." in px (default "{DEFAULT_OFFSETS}")')
+                    help=f'box positions as "dx,dy dx,dy ..." in px (default "{DEFAULT_OFFSETS}"; '
+                         'a list that starts with a minus needs --offsets="-1,0 ...")')
     ap.add_argument("--causal", action="store_true", help="track as the live server does (default: as 'track' does)")
     ap.add_argument("--jobs", type=int, default=1, help="worker processes (default 1)")
     ap.add_argument("--shared", type=Path, default=SHARED, help=f"the shared folder (default {SHARED})")
