@@ -30,7 +30,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from bench_robustness import METRICS, SHARED, clip_video, get, run_task, scorer  # noqa: E402
+from bench_robustness import METRICS, SHARED, clip_video, fmt, get, run_task, scorer  # noqa: E402
 from robustness.scoring import pool  # noqa: E402
 from robustness.transforms import REF_PIXEL_OFFSET, TRANSFORMS, parse_names  # noqa: E402
 
@@ -106,7 +106,7 @@ def main(argv: list[str] | None = None) -> int:
             pooled = pool(score, common, per)
             vals = [get(pooled, path) for _, path in cols]
             table.append(vals)
-            print(f"{f'{off[0]:g},{off[1]:g}':<10}" + "".join(f"{'n/a' if v is None else f'{v:.3f}':>9}" for v in vals))
+            print(f"{f'{off[0]:g},{off[1]:g}':<10}" + "".join(fmt(v, 9) for v in vals))
         arr = np.array([[np.nan if v is None else v for v in row] for row in table], float)
         with np.errstate(all="ignore"):
             mean, lo, hi = np.nanmean(arr, axis=0), np.nanmin(arr, axis=0), np.nanmax(arr, axis=0)

@@ -451,7 +451,7 @@ class BrowDetector:
         cy_ = ((centre[1] if centre else pupil_y) - y0 + 0.5) * s - 0.5
         ax_, ay_ = axis
         ux, uy = ay_, -ax_
-        es, big, heights, widths = [], [], [], []
+        es, heights, widths = [], [], []
         for r, (ccx, ccy) in zip(st2l[1:], c2l[1:]):
             cw = float(r[cv2.CC_STAT_WIDTH])
             mix = 0.0
@@ -464,12 +464,11 @@ class BrowDetector:
                 dp = (ccy - prior) * ip
                 e += dp * dp
             es.append(-0.5 * e)
-            big.append(cw >= mins)
             widths.append(cw)
             # candidates' heights above the eye centre (IPD), for the two-brow choice
             heights.append(((ccx - cx_) * ux + (ccy - cy_) * uy) / u)
         score = [a_ * b_ for a_, b_ in zip(strength[1:], np.exp(es).tolist())]
-        if any(big):
+        if max(widths, default=0.0) >= mins:  # a blob as wide as a brow exists: narrower ones weigh less
             score = [v * min(1.0, cw / mins) ** NARROW_POWER for v, cw in zip(score, widths)]
 
         rows_f = np.arange(h, dtype=np.float32)
