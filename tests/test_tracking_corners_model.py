@@ -44,12 +44,31 @@ def test_corners_stay_while_the_pupils_look_around() -> None:
         outer.append(pts["eye_l_outer"].x)
     late = slice(60, None)
     assert np.corrcoef(gaze_in[late], gaze_out[late])[0, 1] > 0.9
-    # the corner moved much less than the pupil did (0.16 IPD peak to peak; measured 0.46 of
-    # it: the 2 s low-pass follows the slow drift of the mean gaze of 0.5 s fixations)
+    # the corner moved much less than the pupil did (0.16 IPD peak to peak; the low-pass
+    # follows the slow drift of the mean gaze of 0.5 s fixations: 0.46 of it at tau_s 2 s)
     assert np.ptp(outer[60:]) < 0.6 * 0.16 * IPD
     # a pupil 0.08 IPD off centre reads ~0.08 / (0.22) of the half eye width
     g = np.array(gaze_out[late])[np.array(gaze_in[late]) > 0]
     assert 0.2 < float(np.median(g)) < 0.5
+
+
+def test_a_look_held_for_seconds_keeps_reading() -> None:
+    """An actor who looks aside for 3 s (reading a script beside the camera) still reads as
+    looking aside at the end of it: the eye centre is a slow average, not a 2 s one."""
+    m = EyeCornerModel()
+    t, fps, look = 0.0, 30.0, 0.08 * IPD
+    for i in range(int(10 * fps)):  # 10 s looking straight ahead: the centre settles
+        t = i / fps
+        m.update(BOX, _pupils(0.0), t)
+    gaze = []
+    for i in range(int(3 * fps)):  # then 3 s looking aside by 0.08 IPD
+        t += 1 / fps
+        pts = _pupils(look)
+        pts.update(m.update(BOX, pts, t))
+        gaze.append(_gaze(pts, "l"))
+    # exp(-3 s / tau_s) of the look is left: 0.47 at 4 s (0.22 at the former 2 s)
+    assert gaze[-1] > 0.4 * gaze[0] > 0.0
+    assert gaze[-1] == pytest.approx(gaze[0] * math.exp(-3.0 / m.tau_s), rel=0.1)
 
 
 def test_corner_geometry_and_sides() -> None:

@@ -9,10 +9,18 @@ per eye, a *long-term eye centre* in the face frame and places the corners aroun
   roll (the pupil line's angle: conjugate horizontal gaze moves both pupils alike, so the
   line's direction does not depend on gaze);
 * the eye centre is the low-passed pupil position in that frame (time constant
-  ``tau_s`` ~2 s, much slower than saccades, ~0.05-0.3 s; the eyes look around their
-  centre on average).  The first frames use the running mean, so it settles quickly;
-  a single update moves at most ``max_step_ipd`` (a lash or brow mis-detection does not
-  drag the centre);
+  ``tau_s`` 4 s, much slower than saccades, ~0.05-0.3 s, and than a look held aside for a
+  few seconds; the eyes look around their centre on average).  The first frames use the
+  running mean, so it settles quickly; a single update moves at most ``max_step_ipd`` (a
+  lash or brow mis-detection does not drag the centre).  The time constant is a trade-off:
+  a look aside decays from the gaze as exp(-t / tau_s) (after 3 s, 47 % of it is left at
+  4 s, 22 % at the former 2 s), and a head turn held for a while (its parallax moves the
+  eyes in the box frame) reads as gaze for about as long.  Measured 2 -> 4 s (twenty-seventh
+  session, offline): r gaze 0.798 -> 0.809 on the dev clips (mean over the 5 box positions
+  of ``bench/bench_box_offsets.py``; 6-12 s give 0.811, 1 s 0.767), over the 28 robustness
+  rows 0.7785 -> 0.7892 marker-less and 0.7641 -> 0.7741 with markers (28 of 28 better in
+  both), live (``--causal``) 0.782 -> 0.790; the brows, pupils and roll unchanged, NME mouth
+  +0.0001 (the head-turn cue of ``yaw.py`` reads the brows against these centres);
 * the corners lie at +-``EYE_WIDTH_IPD / 2`` along the pupil line from that centre
   (palpebral fissure ~30 mm, IPD ~63 mm: 0.44-0.48 IPD), the corner line ``CORNER_DROP_IPD``
   below the pupil line (the canthi sit slightly below the resting pupil), tilted by the
@@ -50,7 +58,7 @@ class _EyeState:
 class EyeCornerModel:
     """Head-fixed eye corners from the long-term (low-passed) pupil position."""
 
-    tau_s: float = 2.0
+    tau_s: float = 4.0
     max_step_ipd: float = 0.05
     _eyes: dict[str, _EyeState] = field(default_factory=dict)
     _roll: float = 0.0

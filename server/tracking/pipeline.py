@@ -42,6 +42,11 @@ SIZE_CHANGE_LOGS = 3
 #: offset beyond this share of the width (about two sigmas of the Haar jitter, 1.1-1.4 % W; one,
 #: 0.015, let the jitter into still heads' gaze in marker mode): see :func:`lag_corrected`
 CORNER_LAG_BAND = 0.025
+#: the eyelid patches' eye centres low-pass time constant (s): the reported corners' 4 s (gaze's
+#: frame, ``EyeCornerModel.tau_s``) let a look aside shift the patch off the eye for longer (the
+#: synthetic actor's open eyes read up to 0.27 closed in marker mode instead of 0.16), so the
+#: patches keep the 2 s the corners had until the twenty-seventh session
+LID_CORNER_TAU_S = 2.0
 _EYE_CORNERS = ("eye_l_inner", "eye_l_outer", "eye_r_inner", "eye_r_outer")
 
 
@@ -177,7 +182,9 @@ class Tracker:
         self.pupils = PupilDetector(self.config.pupils)
         self.corners = EyeCornerModel()
         self.lids = EyelidDetector()
-        self._lid_corners = EyeCornerModel()  # marker mode's eyelid patches (see detect)
+        #: the eyelid patches' own corner model (see detect): a patch sits on the eye where it is
+        #: now, so its centre follows the mean gaze faster than the reported corners' (gaze's frame)
+        self._lid_corners = EyeCornerModel(tau_s=LID_CORNER_TAU_S)
         self.brows = BrowDetector(self.config.brows)
         self.mouth = MouthDetector(self.config.mouth)
         #: the mouth's midline points moved by the head's turn, read from the brows (``yaw.py``)
@@ -404,10 +411,9 @@ class Tracker:
             d.points.update(self.corners.update(box, d.points, t))
         t2 = time.perf_counter()
         timings["pupils"] = (t2 - t1) * 1000.0
-        # the eyelids around the head-fixed eye corners (marker mode: a corner model of its own, fed
-        # with the detector's pupils; the output's corners wait for the pupil prior, in finish)
-        lid_corners = self._lid_corners.update(box, d.pupils, t) if markers_on else d.points
-        d.eyelids = self.lids.measure(frame, lid_corners)
+        # the eyelids around head-fixed eye corners of their own (LID_CORNER_TAU_S), fed with the
+        # detector's pupils (marker mode: the output's corners wait for the pupil prior, in finish)
+        d.eyelids = self.lids.measure(frame, self._lid_corners.update(box, d.pupils if markers_on else d.points, t))
         t_lids = time.perf_counter()
         timings["lids"] = (t_lids - t2) * 1000.0
         t2 = t_lids
