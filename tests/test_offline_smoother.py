@@ -78,7 +78,9 @@ def test_noise_is_smoothed_at_least_as_much_as_live() -> None:
 def test_chunks_give_what_one_backward_run_over_everything_gives() -> None:
     raws = _raws(noise=1.0, seed=4)
     whole = _two_way(raws, chunk=10_000, margin=0)
-    chunked = _two_way(raws, chunk=50, margin=30)
+    # (the margin lets a backward run settle: 2 s, 1.6 time constants of the slowest rest cut-off,
+    # the eye corners' 0.5 Hz x two_way_cutoff_scale 0.25)
+    chunked = _two_way(raws, chunk=50, margin=60)
     assert [t for t, _ in chunked] == [t for t, _ in whole]
     for (_, a), (_, b) in zip(whole, chunked):
         for name, p in a.points.items():

@@ -30,7 +30,11 @@ def test_two_way_scales_the_rest_cutoffs_of_the_rows_with_a_speed_term():
                    if n.startswith(("mouth", "brow"))]
     cut = PostProcessor(cfg, two_way=True)._row_cutoffs(raw)
     brows = np.array([n.startswith("brow") for n in POINT_NAMES])
-    assert np.allclose(cut[brows], cfg.two_way_cutoff_scale * cfg.marker_min_cutoff)
+    # (by their own factor: their noise is far below the detectors')
+    assert cfg.two_way_marker_cutoff_scale > cfg.two_way_cutoff_scale
+    assert np.allclose(cut[brows], cfg.two_way_marker_cutoff_scale * cfg.marker_min_cutoff)
+    pupils = np.array([n.startswith("pupil") for n in POINT_NAMES])
+    assert np.allclose(cut[pupils], cfg.two_way_cutoff_scale * causal[pupils])  # the detector's rows
     present = np.array([n in raw.points for n in POINT_NAMES])
     assert np.allclose(cut[MOUTH & present], cfg.marker_min_cutoff)
     # a mouth with a speed term is scaled like the rest
@@ -76,8 +80,16 @@ def test_the_scale_and_the_speed_gains_are_live_options_of_a_two_way_run():
     pp = PostProcessor(ProcessingConfig(), two_way=True)
     raw = make_face(t=0.0, ipd=IPD)
     before = pp._row_cutoffs(raw).copy()
-    pp.set_option("two_way_cutoff_scale", 0.25)
-    assert np.allclose(pp._row_cutoffs(raw)[~MOUTH], 0.5 * before[~MOUTH])  # 0.5 -> 0.25
+    assert pp.config.two_way_cutoff_scale == 0.25
+    pp.set_option("two_way_cutoff_scale", 0.125)
+    assert np.allclose(pp._row_cutoffs(raw)[~MOUTH], 0.5 * before[~MOUTH])  # 0.25 -> 0.125
     assert not hasattr(pp._fix, "two_way_cutoff_scale")  # not mistaken for a fixation option
     pp.set_option("mouth_beta", 2.0)  # the mouth now has a speed term: scaled too
-    assert np.allclose(pp._row_cutoffs(raw)[MOUTH], 0.25 * before[MOUTH])
+    assert np.allclose(pp._row_cutoffs(raw)[MOUTH], 0.125 * before[MOUTH])
+    # the marker rows' factor is live too
+    raw.markers = [Marker(0, raw.points["brow_l_mid"].x, raw.points["brow_l_mid"].y, "brow_l_mid")]
+    i = POINT_NAMES.index("brow_l_mid")
+    pp.set_option("two_way_marker_cutoff_scale", 1.0)
+    assert pp._row_cutoffs(raw)[i] == pytest.approx(pp.config.marker_min_cutoff)
+    pp.set_option("two_way_marker_cutoff_scale", 0.5)
+    assert pp._row_cutoffs(raw)[i] == pytest.approx(0.5 * pp.config.marker_min_cutoff)

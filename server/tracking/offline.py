@@ -104,9 +104,11 @@ def prime_marker_prior(frames: Iterable[tuple[float, np.ndarray | None]], config
 
 # -- zero-lag post-processing -----------------------------------------------------------------
 
-#: frames emitted per backward run, and the frames beyond them the backward run starts from (2 s
-#: at 30 fps: the One-Euro filters' time constants are 0.05-0.3 s, the fixation's holds < 1 s)
-SMOOTH_CHUNK, SMOOTH_MARGIN = 300, 60
+#: frames emitted per backward run, and the frames beyond them the backward run starts from (4 s
+#: at 30 fps: the two-way runs' slowest rest cut-off, the eye corners' 0.5 Hz x 0.25, has a time
+#: constant of 1.3 s, so a backward run settles over about three of them; the fixation's holds
+#: are < 1 s)
+SMOOTH_CHUNK, SMOOTH_MARGIN = 300, 120
 
 
 class TwoWaySmoother:

@@ -155,13 +155,20 @@ class ProcessingConfig(BaseModel):
                     "blink no longer reads as a brow raise, nor a wink as a wandering eye.  The points and the "
                     "face frame (roll, scale) stay the detectors' (server/tracking/processing/closed_eyes.py)")
     two_way_cutoff_scale: float = Field(
-        0.5, gt=0.0, le=1.0,
+        0.25, gt=0.0, le=1.0,
         description="factor on the rest cut-offs of the rows with a speed term (beta > 0: pupils, brows, eye "
                     "corners, by default not the mouth, whose mouth_beta is 0) when the post-processor runs in "
                     "the two-way smoothing of offline track / --lookahead (PostProcessor.two_way): the mean of "
                     "a forward and a backward run has no lag, so it can smooth more than the causal live run, "
                     "whose cut-offs trade noise against lag; a fast move still opens those rows' filters, "
-                    "while a constant low-pass (the mouth) would attenuate speech-rate motion")
+                    "while a constant low-pass (the mouth) would attenuate speech-rate motion; 0.25 (0.5 until "
+                    "the twenty-seventh session): NME brows and pupils, r mouth_wide and r gaze better on the "
+                    "robustness rows, r roll alike (docs/tracking.md, Smoothing)")
+    two_way_marker_cutoff_scale: float = Field(
+        0.5, gt=0.0, le=1.0,
+        description="the same factor for the rows measured from colour markers (with a speed term): their "
+                    "noise is ~10x below the detectors', so smoothing them more only attenuates their motion "
+                    "(at 0.25, marker NME brows 0.0028 -> 0.0031 on every robustness row)")
     mouth_despike: bool = Field(
         True,
         description="offline track and --lookahead only (they know the next frame): each marker-less mouth "

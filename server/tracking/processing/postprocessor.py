@@ -56,7 +56,7 @@ _FEATURE_GROUPS = np.array([0 if name.startswith(("pupil", "brow")) else 3 if _M
                             for i, name in enumerate(POINT_NAMES)], dtype=np.int64)
 _LIVE_OPTIONS = {"marker_min_cutoff", "motion_noise_sigmas", "ipd_tau_s",  # read from self.config every frame
                  "mouth_min_cutoff", "mouth_open_min_cutoff", "brow_min_cutoff", "blink_gaze", "closed_eyes",
-                 "two_way_cutoff_scale", "mouth_despike", "brow_despike"}
+                 "two_way_cutoff_scale", "two_way_marker_cutoff_scale", "mouth_despike", "brow_despike"}
 _PUPIL_L, _PUPIL_R = _INDEX["pupil_l"], _INDEX["pupil_r"]
 
 
@@ -320,17 +320,19 @@ class PostProcessor:
     def _row_cutoffs(self, raw: TrackResult) -> np.ndarray | None:
         """Per-row One-Euro rest cut-off: the mouth gets ``mouth_min_cutoff``, marker-sourced points
         ``marker_min_cutoff``; in a two-way run (``two_way``) those of the rows with a speed term
-        (beta > 0) times ``two_way_cutoff_scale``; None when every row uses ``min_cutoff``."""
+        (beta > 0) times ``two_way_cutoff_scale`` (marker-sourced rows: ``two_way_marker_cutoff_scale``);
+        None when every row uses ``min_cutoff``."""
         markers = raw.markers
         names = frozenset(m.name for m in markers if getattr(m, "name", None)) if markers else frozenset()
         c = self.config
         mouth, brow, vert = c.mouth_min_cutoff, c.brow_min_cutoff, c.mouth_open_min_cutoff
         scale = float(c.two_way_cutoff_scale) if self.two_way else 1.0
+        marker_scale = float(c.two_way_marker_cutoff_scale) if self.two_way else 1.0
         if not names and mouth is None and brow is None and vert is None and scale == 1.0:
             return None
         # (the speed gains decide which rows a two-way run scales)
-        key = (names, c.min_cutoff, mouth, vert, brow, c.marker_min_cutoff, scale,
-               (c.beta, c.pupil_beta, c.mouth_beta) if scale != 1.0 else None)
+        key = (names, c.min_cutoff, mouth, vert, brow, c.marker_min_cutoff, scale, marker_scale,
+               (c.beta, c.pupil_beta, c.mouth_beta) if scale != 1.0 or marker_scale != 1.0 else None)
         if self._cut_key == key:
             return self._cut  # (the filter only reads it)
         cut = np.full(_N, float(c.min_cutoff))
@@ -340,15 +342,20 @@ class PostProcessor:
             cut[_MOUTH_VERTICAL] = float(vert)
         if brow is not None:
             cut[_BROWS] = float(brow)
+        marker = np.zeros(_N, bool)
         for name in names:
             i = _INDEX.get(name)
             if i is not None:
                 cut[i] = float(c.marker_min_cutoff)
-        if scale != 1.0:
+                marker[i] = True
+        if scale != 1.0 or marker_scale != 1.0:
             # only rows with a speed term: a fast move opens their filter, so a lower rest cut-off
             # removes noise at rest; a row without one (the mouth, mouth_beta 0) is a constant
-            # low-pass, and a lower cut-off would attenuate speech-rate motion (docs/tracking.md)
-            cut[_row_beta(c) > 0] *= scale
+            # low-pass, and a lower cut-off would attenuate speech-rate motion (docs/tracking.md).
+            # Marker rows have their own factor: their noise is far below the detectors'
+            fast = _row_beta(c) > 0
+            cut[fast & ~marker] *= scale
+            cut[fast & marker] *= marker_scale
         self._cut_key, self._cut = key, cut
         return cut
 
