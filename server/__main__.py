@@ -37,15 +37,16 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (help_text, module_name) in COMMANDS.items():
-        p = sub.add_parser(name, help=help_text, description=help_text,
-                           formatter_class=DefaultsHelpFormatter)
         try:
             module = importlib.import_module(module_name)
         except ModuleNotFoundError as exc:
             if exc.name != module_name:
                 raise
+            p = sub.add_parser(name, help=help_text, description=help_text, formatter_class=DefaultsHelpFormatter)
             p.set_defaults(_unavailable=name)
             continue
+        p = sub.add_parser(name, help=help_text, description=help_text, formatter_class=DefaultsHelpFormatter,
+                           epilog=getattr(module, "EPILOG", None))
         module.add_arguments(p)
         p.set_defaults(_run=module.run)
     return parser
@@ -59,6 +60,11 @@ def main(argv: list[str] | None = None, *, exiting: bool = False) -> int:
     previous = signals.defer()
     signals.set_exiting(exiting)
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] not in COMMANDS and not argv[0].startswith("-"):
+        # (serve, the default command, takes no positional argument: this is a mistyped command)
+        sys.stderr.write(f"{_prog()}: error: unknown command {argv[0]!r} (commands: {', '.join(COMMANDS)}; "
+                         f"'{_prog()} --help' lists them)\n")
+        return 2
     if not argv or (argv[0] not in COMMANDS and argv[0] not in ("-h", "--help")):
         argv.insert(0, "serve")
     try:

@@ -89,7 +89,7 @@ class ServerSettings(BaseSettings):
     ws_port: int = Field(8765, ge=0, le=65535, description="WebSocket + HTTP (preview page) port; 0 = any free")
     udp_port: int = Field(8766, ge=0, le=65535, description="UDP port; 0 = any free")
     token: SecretStr | None = Field(
-        None, description="access token for control requests (env FACERELAY_TOKEN); required with a non-loopback --host"
+        None, description="access token for control requests; required with a non-loopback --host"
     )
     allow_anonymous_read: bool = Field(
         True, description="subscribers need no token (only control does); --no-allow-anonymous-read: they need it too"
@@ -292,6 +292,10 @@ def load_settings(overrides: dict[str, Any] | None = None, config_file: Path | s
 # ---------------------------------------------------------------- command line
 
 
+#: option values named as the ``track`` command names them
+_METAVARS = {"markers": "PROFILE", "lookahead": "N"}
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """One command-line option per settings field (defaults shown by ``--help``)."""
     parser.add_argument("--config", metavar="FILE", default=None,
@@ -318,7 +322,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
             kwargs["choices"] = list(choices)
             if name == "log_level":
                 kwargs["type"] = str.upper
-        parser.add_argument(_option(name), metavar=name.upper() if "choices" not in kwargs else None, **kwargs)
+        metavar = _METAVARS.get(name, name.upper()) if "choices" not in kwargs else None
+        parser.add_argument(_option(name), metavar=metavar, **kwargs)
 
 
 def settings_from_args(args: argparse.Namespace) -> ServerSettings:

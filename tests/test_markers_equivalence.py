@@ -24,6 +24,16 @@ from server.tracking.result import PointObs
 _K3 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
 
 
+@pytest.fixture(autouse=True)
+def _no_cover_rule(monkeypatch):
+    """The random scenes are often mostly marker colour; the rule that such a colour is the face's own
+    (``blobs.MAX_COVER``, tested in test_tracking_track_inputs.py) came after these speed-ups and is
+    not what they compare: it is off here."""
+    import server.tracking.markers.blobs as blobs_module
+
+    monkeypatch.setattr(blobs_module, "MAX_COVER", 1.0)
+
+
 def _ref_find_blobs(roi, offset, face_width, profile):
     """Whole-ROI reference: HSV, threshold, open/close and contours on the full ROI."""
     stats = BlobStats()

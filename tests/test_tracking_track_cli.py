@@ -31,7 +31,8 @@ def test_track_writes_scorer_jsonl(tmp_path: Path, capsys) -> None:
     assert rows[1]["t"] == 0.04
     assert sum(r["face"] is not None for r in rows) >= 11
     r = rows[-1]
-    assert set(r) == {"frame", "t", "face", "points", "channels"}
+    assert set(r) == {"frame", "t", "face", "points", "channels", "held", "held_points"}
+    assert r["held"] is False and r["held_points"] == []
     assert set(r["points"]) == set(POINT_NAMES)
     assert len(r["face"]) == 4 and len(r["points"]["pupil_l"]) == 2
     assert r["points"]["pupil_l"][0] > r["points"]["pupil_r"][0]
@@ -220,3 +221,8 @@ def test_summary_counts_the_held_unmeasured_frames(tmp_path: Path, capsys) -> No
     held = sum(faces[8:])
     assert all(faces[1:8]) and 0 < held < 12 and not faces[-1]
     assert f"({held} of them held, unmeasured: the face not seen)" in capsys.readouterr().err
+    # the rows say which they are: a consumer can tell a held face from a measured one
+    assert [r["held"] for r in rows] == [False] * 8 + [True] * held + [False] * (12 - held)
+    assert all(set(r["held_points"]) == {n for n, p in r["points"].items() if p is not None}
+               for r in rows[8:8 + held])
+    assert all(r["held_points"] == [] for r in rows[1:8])

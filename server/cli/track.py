@@ -24,7 +24,7 @@ import logging
 import math
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -43,6 +43,18 @@ _BROW_POINTS = tuple(n for n in POINT_NAMES if n.startswith("brow_"))
 _MOUTH_POINTS = ("mouth_l", "mouth_r", "mouth_top", "mouth_bottom")
 #: marker mode warns when a marker group is found on fewer of the face frames than this
 MARKERS_LOW = 0.5
+#: in a marker-mode result's message: a profile colour matched the face itself (markers/blobs.py MAX_COVER)
+WIDESPREAD = "of the face: it matches the face itself"
+
+
+#: the end of ``track --help``
+EPILOG = ("Output: one JSON object per frame, {\"frame\": i, \"t\": seconds, \"face\": [x, y, w, h] or null, "
+          "\"points\": {\"pupil_l\": [x, y] or null, ...}, \"channels\": {...}, \"held\": true when the face was "
+          "not seen and its last box and points are held, \"held_points\": the points not measured this frame}, "
+          "plus \"markers\" ([id, x, y, name or null] per colour blob) in marker mode; points in source pixels, "
+          "the actor's own left / right (docs/tracking.md). A summary per input goes to stderr. Exit status: 0 "
+          "when every input was tracked, 1 when some could not be read or written (the others are still "
+          "tracked), 2 for bad options, 130 when interrupted.")
 
 
 class InputError(Exception):
@@ -51,17 +63,33 @@ class InputError(Exception):
 
 @dataclass
 class FrameSource:
-    """Frames of one input: an iterator of (index, t seconds, BGR frame or None)."""
+    """Frames of one input: an iterator of (index, t seconds, BGR frame or None).
+
+    A video's frames lost to decoding errors inside the file come as None (a row each, counted
+    as unreadable, so every later row keeps its frame index); when decoding stopped short of the
+    container's end, ``end_problem`` says so once the frames are read and ``lost_tail`` counts the
+    frames after that point (no rows)."""
 
     path: Path
     fps: float
     count: int  # 0 when unknown
-    frames: Iterator[tuple[int, float, np.ndarray | None]]
-    close: object = None
+    frames: Iterator[tuple[int, float, np.ndarray | None]] = field(default_factory=lambda: iter(()))
+    #: why the video's frames ended incomplete ("" = every frame decoded), set when read to the end
+    end_problem: str = ""
+    #: frames the container holds after the point where decoding stopped (they have no rows)
+    lost_tail: int = 0
 
 
-def open_input(path: Path, folder_fps: float = DEFAULT_FOLDER_FPS) -> FrameSource:
-    """Open a video file or a folder of images; InputError with a clear reason otherwise."""
+def input_name(path: Path) -> str:
+    """The name an input's outputs and summary go by: its stem (a folder given as ``.`` or
+    ``..`` by its real name)."""
+    return path.stem or path.resolve().name or "input"
+
+
+def open_input(path: Path, folder_fps: float = DEFAULT_FOLDER_FPS, warn: bool = True) -> FrameSource:
+    """Open a video file or a folder of images; InputError with a clear reason otherwise.
+    ``warn`` False: unreadable images and damaged video spots are not logged (a second decode of
+    the same input, for ``--annotate``)."""
     if not path.exists():
         raise InputError(f"{path}: no such file or folder")
     if path.is_dir():
@@ -72,35 +100,55 @@ def open_input(path: Path, folder_fps: float = DEFAULT_FOLDER_FPS) -> FrameSourc
         def gen_images() -> Iterator[tuple[int, float, np.ndarray | None]]:
             for i, f in enumerate(files):
                 img = cv2.imread(str(f), cv2.IMREAD_COLOR)
-                if img is None:
-                    log.warning("%s: cannot decode, frame %d skipped", f, i)
+                if img is None and warn:
+                    log.warning("%s: cannot decode: frame %d is unreadable (its row has no face)", f, i)
                 yield i, i / folder_fps, img
 
         return FrameSource(path, folder_fps, len(files), gen_images())
-    cap = cv2.VideoCapture(str(path))
-    if not cap.isOpened():
-        raise InputError(f"{path}: cannot open as a video (not a video file, or corrupt)")
-    ok, first = cap.read()
-    if not ok or first is None:
-        cap.release()
+    if not path.is_file():
+        # (a named pipe would block the open until a writer comes; a device is no video file)
+        raise InputError(f"{path}: not a regular file or folder (pipes and devices cannot be tracked offline; "
+                         f"for a camera use 'python -m server --source camera:N')")
+    from server.sources.base import SourceError
+    from server.sources.video import VideoSource
+
+    video = VideoSource(path, log_damage=warn)
+    try:
+        video.open()
+    except SourceError:
+        raise InputError(f"{path}: cannot open as a video (not a video file, or corrupt)") from None
+    try:
+        first = video.read()
+    except SourceError as exc:  # pragma: no cover - a file source does not raise while reading
+        video.close()
+        raise InputError(f"{path}: {exc}") from None
+    if first is None:
+        video.close()
         raise InputError(f"{path}: no decodable video frame (corrupt or empty video)")
-    fps = cap.get(cv2.CAP_PROP_FPS)
-    fps = fps if fps and math.isfinite(fps) and 1.0 <= fps <= 1000.0 else DEFAULT_FOLDER_FPS
-    count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
+    fps = video.fps
+    src = FrameSource(path, fps, max(video.frame_count, 0))
 
     def gen_video() -> Iterator[tuple[int, float, np.ndarray | None]]:
-        i, frame = 0, first
+        # the source skips what it cannot decode (server/sources/video.py: retries, seeks past a
+        # bad spot); its frames' times place them, so a gap gives a row without a frame each
+        i, frame, gaps = 0, first, 0
         try:
             while frame is not None:
-                yield i, i / fps, frame
+                k = max(i, int(round(frame.t * fps)))
+                while i < k:
+                    gaps += 1
+                    yield i, i / fps, None
+                    i += 1
+                yield i, i / fps, frame.image
                 i += 1
-                ok, frame = cap.read()
-                if not ok:
-                    frame = None
+                frame = video.read()
+            src.end_problem = video.end_problem
+            src.lost_tail = max(0, video.frames_lost - gaps)
         finally:
-            cap.release()
+            video.close()
 
-    return FrameSource(path, fps, max(count, 0), gen_video())
+    src.frames = gen_video()
+    return src
 
 
 def result_row(index: int, result: TrackResult) -> dict:
@@ -111,8 +159,13 @@ def result_row(index: int, result: TrackResult) -> dict:
         points[name] = None if p is None else [round(float(p.x), 2), round(float(p.y), 2)]
     face = None if result.face is None else [round(float(v), 2) for v in result.face]
     channels = {k: (None if v is None else round(float(v), 4)) for k, v in result.channels.items()}
-    return {"frame": index, "t": round(float(result.t), 6), "face": face, "points": points,
-            "channels": channels}
+    held = sorted(n for n, p in result.points.items() if not p.valid)
+    row = {"frame": index, "t": round(float(result.t), 6), "face": face, "points": points,
+           "channels": channels, "held": result.message == HELD_MESSAGE, "held_points": held}
+    if result.markers:
+        # marker mode: every marker-coloured blob, numbered, with the point it was named as (or null)
+        row["markers"] = [[m.id, round(float(m.x), 2), round(float(m.y), 2), m.name] for m in result.markers]
+    return row
 
 
 @dataclass
@@ -120,6 +173,12 @@ class Summary:
     frames: int = 0
     faces: int = 0
     bad_frames: int = 0
+    #: readable frames the tracker refused (too small, not BGR...): how many, and the first reason
+    rejected: int = 0
+    rejected_reason: str = ""
+    #: a video's frames after the point where decoding stopped (no rows), and what stopped it
+    lost_tail: int = 0
+    end_problem: str = ""
     #: frames whose face nothing observed: its last box held, no points measured (result.HELD_MESSAGE)
     held: int = 0
     seconds: float = 0.0
@@ -132,12 +191,18 @@ class Summary:
     mouth_frames: int = 0
     #: the marker groups the profile's layout has (a brows-only layout expects no mouth markers)
     expect: tuple[str, ...] = ("brow", "mouth")
+    #: marker mode: face frames where a colour matched the face itself, and the first such reason
+    widespread: int = 0
+    widespread_text: str = ""
 
     def add(self, result: TrackResult) -> None:
         self.frames += 1
         self.faces += result.face is not None
         self.held += result.message == HELD_MESSAGE
         if self.markers and result.face is not None:
+            if WIDESPREAD in result.message:
+                self.widespread += 1
+                self.widespread_text = self.widespread_text or result.message.split(": ", 1)[-1]
             self.brow_frames += any(n in result.points for n in _BROW_POINTS)
             self.mouth_frames += any(n in result.points for n in _MOUTH_POINTS)
         for k, v in result.timings.items():
@@ -147,12 +212,17 @@ class Summary:
         self.frames += other.frames
         self.faces += other.faces
         self.bad_frames += other.bad_frames
+        self.rejected += other.rejected
+        self.rejected_reason = self.rejected_reason or other.rejected_reason
+        self.lost_tail += other.lost_tail
         self.held += other.held
         self.seconds += other.seconds
         self.offline = self.offline or other.offline
         self.markers = self.markers or other.markers
         self.expect = other.expect
         self.brow_frames += other.brow_frames
+        self.widespread += other.widespread
+        self.widespread_text = self.widespread_text or other.widespread_text
         self.mouth_frames += other.mouth_frames
         for k, v in other.stage_ms.items():
             self.stage_ms[k] = self.stage_ms.get(k, 0.0) + v
@@ -168,8 +238,10 @@ class Summary:
             marks = "".join(f", {g} markers in {k} ({k / f:.1%} of face frames)" for g, k in
                             (("brow", self.brow_frames), ("mouth", self.mouth_frames)) if g in self.expect)
         held = f" ({self.held} of them held, unmeasured: the face not seen)" if self.held else ""
+        rejected = f", {self.rejected} refused ({self.rejected_reason})" if self.rejected else ""
+        lost = f", {self.lost_tail} lost after decoding stopped" if self.lost_tail else ""
         return (f"{name}: {self.frames} frames, face in {self.faces} ({self.faces / n:.1%}){held}{marks}, "
-                f"{self.bad_frames} unreadable, {fps:.0f} fps{passes}; ms/frame: {stages}")
+                f"{self.bad_frames} unreadable{rejected}{lost}, {fps:.0f} fps{passes}; ms/frame: {stages}")
 
     def marker_warning(self) -> str | None:
         """Marker mode: what is wrong when a marker group is (nearly) never found, else None."""
@@ -182,6 +254,8 @@ class Summary:
         none = self.brow_frames == 0 and self.mouth_frames == 0
         what = "no markers were found in any frame" if none else \
             f"{' and '.join(low)} markers were found in under {MARKERS_LOW:.0%} of the face frames"
+        if self.widespread:
+            what += f" ({self.widespread_text}, on {self.widespread} of {self.faces} face frames)"
         return (f"{what}: the marker colour profile does not match the stickers (check --markers, or take "
                 f"the colour from a sticker with --sample X,Y)")
 
@@ -215,7 +289,7 @@ class Progress:
 def output_path(inp: Path, out: Path, single: bool) -> Path:
     if single and out.suffix == ".jsonl":
         return out
-    return out / f"{inp.stem}.jsonl"
+    return out / f"{input_name(inp)}.jsonl"
 
 
 def _positive_int(text: str) -> int:
@@ -231,7 +305,7 @@ def _positive_int(text: str) -> int:
 def tracker_config(args: argparse.Namespace) -> TrackerConfig:
     """The TrackerConfig the command line asks for (every tracker and post-processor of a run)."""
     mode = args.mode or ("markers" if args.markers is not None or args.sample is not None else "markerless")
-    cfg = TrackerConfig(mode=mode, markers=args.markers or "blue")
+    cfg = TrackerConfig(mode=mode, markers="blue" if args.markers is None else args.markers)
     haar_every = getattr(args, "haar_every", None)
     if haar_every is not None:
         cfg.face.haar_every = haar_every
@@ -261,14 +335,25 @@ def causal(args: argparse.Namespace) -> bool:
     return bool(getattr(args, "causal", False))
 
 
-def _results(inp: Path, src: FrameSource, args: argparse.Namespace, progress: bool
+def _counted(frames: Iterator[tuple[int, float, np.ndarray | None]], on_read: Callable[[int], None]
+             ) -> Iterator[tuple[int, float, np.ndarray | None]]:
+    """``frames``, calling ``on_read(n)`` as the n-th is read (a progress bar counts the frames
+    read: offline tracking's results come in chunks, hundreds of frames behind the reading)."""
+    for n, item in enumerate(frames, start=1):
+        on_read(n)
+        yield item
+
+
+def _results(inp: Path, src: FrameSource, args: argparse.Namespace, on_read: Callable[[int], None] | None = None,
+             expect: tuple[str, ...] = ("brow", "mouth")
              ) -> tuple[Iterator[tuple[int, np.ndarray | None, bool, TrackResult]], str]:
     """(index, frame, readable, result) for every frame, in order, and what offline tracking did
     ("" with ``--causal``: one tracker frame by frame, exactly as live; ``--lookahead N``: as live
     with that look-ahead, ``frame`` None).  Offline (the default,
     :class:`~server.tracking.offline.OfflineRun`): the post-processing run both ways, and in
     marker mode the pupil prior primed on the first 300 frames; the results then come in chunks,
-    with ``frame`` None (the frames are not kept: ``readable`` says whether there was one)."""
+    with ``frame`` None (the frames are not kept: ``readable`` says whether there was one).
+    ``on_read(n)``: called as the n-th frame is read; ``expect``: the marker groups of the layout."""
     first = next(src.frames, None)
     if first is None:
         return iter(()), ""
@@ -282,7 +367,9 @@ def _results(inp: Path, src: FrameSource, args: argparse.Namespace, progress: bo
                 raise InputError(f"{inp}: --sample: no readable frame to take the marker colour from")
             head.append(nxt)
         profile = _sample_profile(inp, args, head[-1][2])
-    frames = itertools.chain(head, src.frames)
+    frames: Iterator[tuple[int, float, np.ndarray | None]] = itertools.chain(head, src.frames)
+    if on_read is not None:
+        frames = _counted(frames, on_read)
     lookahead = int(getattr(args, "lookahead", 0) or 0)
     if causal(args) or lookahead:
         tracker = make_tracker(args)
@@ -295,18 +382,13 @@ def _results(inp: Path, src: FrameSource, args: argparse.Namespace, progress: bo
         late = LookaheadTracker(tracker, lookahead).run(((i, frame is not None), frame, t) for i, t, frame in frames)
         return ((i, None, readable, result) for (i, readable), result in late), \
             f"live with a {lookahead}-frame look-ahead"
-    from server.tracking.offline import PRIME_FRAMES, OfflineRun
+    from server.tracking.offline import OfflineRun
 
-    bar = None
-    if args.mode == "markers":
-        bar = Progress(f"{inp.name} (priming)", min(src.count, PRIME_FRAMES) if src.count else PRIME_FRAMES,
-                       progress)
-    run = OfflineRun(frames, tracker_config(args), profile, on_frame=bar.update if bar else None)
-    if bar is not None:
-        bar.update(run.head_frames, final=True)
-        if not run.primed:
-            log.warning("%s: too few frames with both pupils and the brow markers to learn their relations; "
-                        "the marker pupil prior starts empty", inp)
+    run = OfflineRun(frames, tracker_config(args), profile)
+    if args.mode == "markers" and not run.primed and "brow" in expect:
+        # (a layout without brow markers has nothing to learn it from)
+        log.warning("%s: too few frames with both pupils and the brow markers to learn their relations; "
+                    "the marker pupil prior starts empty", inp)
     what = ("pupil prior primed, " if run.primed else "") + "smoothed both ways"
     return ((i, None, readable, result) for i, readable, result in run), what
 
@@ -330,21 +412,28 @@ def track_one(inp: Path, dest: Path, args: argparse.Namespace, progress: bool, s
     t0 = time.perf_counter()
     folder_fps = getattr(args, "fps", None) or DEFAULT_FOLDER_FPS
     src = open_input(inp, folder_fps)
-    results, offline = _results(inp, src, args, progress)
+    name = inp.name or input_name(inp)
+    bar = Progress(name, src.count, progress)
+    results, offline = _results(inp, src, args, on_read=bar.update, expect=summary.expect)
     summary.offline = offline
     draw = None
     writer = None
     black: np.ndarray | None = None  # the annotated video's frame for an unreadable input frame
     blank = 0  # unreadable frames before the annotated video's size is known
+    size = (0, 0)  # the annotated video's (w, h): the first readable frame's
     redecode = None  # offline results come without their frames: the input again, for drawing
     annotated = dest.with_name(dest.stem + ".annotated.mp4")
     if args.annotate:
         from server.tracking.draw import draw_annotations as draw
 
         if offline:
-            redecode = open_input(inp, folder_fps).frames
-    bar = Progress(inp.name, src.count, progress)
+            redecode = open_input(inp, folder_fps, warn=False).frames  # (its problems were told once)
     try:
+        for up in (dest.parent, *dest.parent.parents):
+            if up.exists():
+                if not up.is_dir():
+                    raise OutputError(f"cannot write {dest}: {up} is a file, not a folder")
+                break
         dest.parent.mkdir(parents=True, exist_ok=True)
         if dest.is_dir():
             raise OutputError(f"cannot write {dest}: it is a folder")
@@ -367,6 +456,10 @@ def track_one(inp: Path, dest: Path, args: argparse.Namespace, progress: bool, s
         for i, frame, readable, result in results:
             if not readable:
                 summary.bad_frames += 1
+            elif result.face is None and result.message.startswith("frame "):
+                # refused by the tracker's input checks (server/tracking/frames.py: too small, not BGR)
+                summary.rejected += 1
+                summary.rejected_reason = summary.rejected_reason or result.message
             if redecode is not None:
                 frame = next(redecode, (0, 0.0, None))[2]  # (None past a shorter second decode)
             summary.add(result)
@@ -383,6 +476,7 @@ def track_one(inp: Path, dest: Path, args: argparse.Namespace, progress: bool, s
                 else:
                     if writer is None:
                         h, w = frame.shape[:2]
+                        size = (w, h)
                         writer = cv2.VideoWriter(str(_part(annotated)), cv2.VideoWriter_fourcc(*"mp4v"),
                                                  src.fps, (w, h))
                         if not writer.isOpened():
@@ -394,8 +488,9 @@ def track_one(inp: Path, dest: Path, args: argparse.Namespace, progress: bool, s
                             writer.write(black)
                     img = frame.copy()
                     draw(img, result)
+                    if img.shape[1::-1] != size:  # a folder of mixed sizes: one video size
+                        img = _fit(img, size)
                     writer.write(img)
-            bar.update(i + 1)
         done = True
     finally:
         fh.close()
@@ -423,7 +518,20 @@ def track_one(inp: Path, dest: Path, args: argparse.Namespace, progress: bool, s
         if done and take is not None:
             log.info("wrote take %s", take_dest)
     summary.seconds = time.perf_counter() - t0
+    summary.lost_tail, summary.end_problem = src.lost_tail, src.end_problem
     bar.update(summary.frames, final=True)
+
+
+def _fit(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """``img`` scaled to fit ``size`` (w, h), centred on black: the annotated video has one size."""
+    w, h = size
+    ih, iw = img.shape[:2]
+    k = min(w / iw, h / ih)
+    nw, nh = max(1, min(w, round(iw * k))), max(1, min(h, round(ih * k)))
+    out = np.zeros((h, w, 3), np.uint8)
+    x0, y0 = (w - nw) // 2, (h - nh) // 2
+    out[y0:y0 + nh, x0:x0 + nw] = cv2.resize(img, (nw, nh), interpolation=cv2.INTER_AREA if k < 1 else cv2.INTER_LINEAR)
+    return out
 
 
 def _lookahead(text: str) -> int:
@@ -483,9 +591,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "are averaged, so smoothing does not lag; in marker mode the pupil prior is first "
                              "primed on the input's first 300 frames)")
     parser.add_argument("--lookahead", type=_lookahead, default=0, metavar="N",
-                        help="track exactly as the live server does with --lookahead N (1-30): each frame "
-                             "N frames late, its post-processing run both ways; implies --causal (no marker "
-                             "prior priming)")
+                        help="track exactly as the live server does with --lookahead N (0-30; default 0: not): "
+                             "each frame N frames late, its post-processing run both ways; N >= 1 implies "
+                             "--causal (no marker prior priming)")
     parser.add_argument("--haar-every", type=_positive_int, default=None, metavar="N",
                         help="face tracker: Haar on every N-th frame, the box carried by the face's "
                              "measured shift in between (default 1: Haar on every frame)")
@@ -527,12 +635,17 @@ def run(args: argparse.Namespace) -> int:
         dests[key] = inp
     expect: tuple[str, ...] = ("brow", "mouth")
     try:
-        TrackerConfig(mode=args.mode, markers=args.markers or "blue")
+        if args.markers is not None and not args.markers.strip():
+            print("error: --markers is empty: give a preset name (blue, green, magenta, yellow) or a profile "
+                  "file", file=sys.stderr)
+            return 2
+        TrackerConfig(mode=args.mode, markers="blue" if args.markers is None else args.markers)
         if args.mode == "markers":
             from server.tracking.markers import ProfileError, load_profile, resolve_layout
 
             try:
-                points = (load_profile(args.markers or "blue").resolved_layout() if args.sample is None
+                points = (load_profile("blue" if args.markers is None else args.markers).resolved_layout()
+                          if args.sample is None
                           else resolve_layout("3+3+4")).points
             except ProfileError as exc:
                 print(f"error: {exc}", file=sys.stderr)
@@ -563,7 +676,9 @@ def run(args: argparse.Namespace) -> int:
         except KeyboardInterrupt:
             print(f"\ninterrupted: {inp} not written ({s.frames} frames tracked)", file=sys.stderr)
             return 130
-        print(s.text(inp.name), file=sys.stderr)
+        print(s.text(inp.name or input_name(inp)), file=sys.stderr)
+        if s.end_problem:
+            print(f"warning: {inp.name or input_name(inp)}: damaged video: {s.end_problem}", file=sys.stderr)
         warning = s.marker_warning()
         if warning is not None:
             print(f"warning: {inp.name}: {warning}", file=sys.stderr)

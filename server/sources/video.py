@@ -39,7 +39,9 @@ class VideoSource(SourceBase):
     live = False
     self_paced = False
 
-    def __init__(self, path: Path | str) -> None:
+    def __init__(self, path: Path | str, *, log_damage: bool = True) -> None:
+        """``log_damage`` False: the damaged spots are logged at DEBUG only (a second decode of a
+        file whose damage was already reported, e.g. ``track --annotate``'s)."""
         self.path = Path(path)
         self.description = f"video:{self.path.name}"
         self._cap: cv2.VideoCapture | None = None
@@ -57,7 +59,7 @@ class VideoSource(SourceBase):
         #: why the last pass ended incomplete ("" = read to the end, every frame decoded)
         self.end_problem = ""
         #: the first damaged spot is logged as a warning, the others (and later passes) at DEBUG
-        self._warned = False
+        self._warned = not log_damage
         #: the pass began with a seek to frame 0 (rewind), not with an open
         self._seeked = False
         self._reset_pass()
@@ -138,7 +140,10 @@ class VideoSource(SourceBase):
             return None
         raw = int(round(ms * self._fps / 1000.0))
         if self._pts_base is None:
-            self._pts_base = raw - self._index
+            # the first frame's timestamp is frame 0's, whatever the container's start offset; but
+            # when reads failed before any frame decoded, the frames before it were lost: its
+            # timestamp is then taken as it is (a file whose first 7 frames are damaged starts at 7)
+            self._pts_base = 0 if (self._damaged and self._decoded == 0 and raw >= self._index) else raw - self._index
         pts = raw - self._pts_base
         if pts > 0:
             self._pts_moving = True

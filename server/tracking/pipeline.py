@@ -468,7 +468,7 @@ class Tracker:
             points.update(det.points)
             markers = list(det.markers)
             mask, mask_roi = det.mask, det.mask_roi
-            message = det.state
+            message = det.state if not det.problem else f"{det.state}: {det.problem}"
             d.timings["markers"] = d.timings.get("markers", 0.0) + (time.perf_counter() - t0) * 1000.0
         raw = TrackResult(t=d.t, width=d.width, height=d.height, face=d.box, points=points, markers=markers,
                           state="tracking", mode=self.config.mode, timings=d.timings, rois=d.rois,

@@ -28,7 +28,9 @@ class Point(NamedTuple):
 
 
 class Marker(NamedTuple):
-    """A raw colour marker (marker mode): per-frame ``id`` in detection order, pixel position."""
+    """A raw colour marker (marker mode), pixel position.  ``id``: a marker named onto a layout point has
+    that point's index in the layout (stable while it is tracked); unassigned ones follow, from the
+    layout's size up in order of x (per frame)."""
 
     id: int
     x: float

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import cv2
@@ -37,6 +37,8 @@ class BlobStats:
     too_large: int = 0
     bad_shape: int = 0
     split: int = 0
+    #: (colour name, share of the ROI) of the colours that matched too much of the face to be stickers
+    widespread: list[tuple[str, float]] = field(default_factory=list)
 
 
 #: two stickers that touch (close on the face, or brought together by a turned head, where the
@@ -48,6 +50,12 @@ class BlobStats:
 #: pairs 2.0-2.8 and 2.2-2.35; a colour needs SPLIT_MIN blobs for a median
 SPLIT_AREA, SPLIT_ELONG, SPLIT_MIN = 1.7, 1.6, 3
 
+
+#: a colour whose pixels cover more than this share of the face ROI matches the face itself (skin,
+#: lips, hair, clothing), not stickers: its blobs are not markers.  Stickers cover 0.25-0.6 % of the
+#: ROI on the painted dev clips and at most 2.4 % on the unseen-face marker set (a face lit blue);
+#: a red profile on a face without stickers covers 15-18 % (lips and skin)
+MAX_COVER = 0.08
 
 #: seed of OpenCV's RNG for :func:`cv2.fitEllipse` (reproducible degenerate fits)
 FIT_SEED = 0x5EED
@@ -83,6 +91,13 @@ def find_blobs(roi_bgr: np.ndarray, offset: tuple[int, int], face_width: float, 
     rh, rw = hsv.shape[:2]
     for color in profile.colors:
         raw = color_mask(hsv, color)
+        cover = cv2.countNonZero(raw) / float(max(1, rh * rw))
+        if cover > MAX_COVER:
+            # the colour is the face's, not a sticker's: no blobs (the raw mask is still shown, so
+            # the preview's mask view says what the profile matches)
+            stats.widespread.append((color.name, cover))
+            combined = raw.copy() if combined is None else cv2.bitwise_or(combined, raw)
+            continue
         # clean-up and contours only on the part holding colour pixels: its bounding box grown
         # by _PAD zero pixels (or up to the ROI's edge), so both 3x3 morphology passes see the
         # same neighbourhoods as on the whole ROI -- bit-identical, at a fraction of the pixels

@@ -106,6 +106,9 @@ class MarkerProfile(BaseModel):
             text = path.read_text(encoding="utf-8")
         except OSError as exc:
             raise ProfileError(f"cannot read marker profile {path}: {exc}") from exc
+        except UnicodeDecodeError:
+            raise ProfileError(f"marker profile {path} is not a text file (a profile is a .toml or .json "
+                               f"file)") from None
         kind = "JSON" if path.suffix.lower() == ".json" else "TOML"
         try:
             data = json.loads(text) if kind == "JSON" else tomllib.loads(text)
@@ -178,6 +181,9 @@ def load_profile(spec: str) -> MarkerProfile:
     path = Path(spec)
     if path.is_file():
         return MarkerProfile.load(path)
+    if path.is_dir():
+        raise ProfileError(f"marker profile {spec!r} is a folder: give a preset name ({', '.join(PRESETS)}) "
+                           f"or a profile file (.toml or .json)")
     raise ProfileError(f"unknown marker profile {spec!r}: not a preset ({', '.join(PRESETS)}) "
                        f"and no such file")
 

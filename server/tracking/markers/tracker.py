@@ -31,7 +31,9 @@ class MarkerDetection:
     - ``state``: "ok" (every layout point found), "partial", or "no_markers" (none named);
     - ``mask`` / ``mask_roi``: the cleaned binary mask of the face ROI and that ROI (x, y, w, h);
     - ``pupils``: the given pupils constrained by the brow markers (:class:`PupilPrior`); the
-      given pupils unchanged when the brows are missing; empty when no pupils were given.
+      given pupils unchanged when the brows are missing; empty when no pupils were given;
+    - ``problem``: why a colour gave no markers, when the reason is the profile ("" otherwise):
+      a colour covering much of the face (``blobs.MAX_COVER``) is skin, lips or clothing.
     """
 
     markers: list[Marker] = field(default_factory=list)
@@ -41,6 +43,7 @@ class MarkerDetection:
     mask_roi: tuple[int, int, int, int] | None = None
     dropped: dict[str, int] = field(default_factory=dict)
     pupils: dict[str, PointObs] = field(default_factory=dict)
+    problem: str = ""
 
 
 class MarkerTracker:
@@ -75,6 +78,8 @@ class MarkerTracker:
         self._prior_ran = False
         self.frames = 0
         self.dropped = {"bad_face_box": 0, "bad_frame": 0, "implausible_pupils": 0}
+        #: the colours already logged as matching the face itself (blobs.MAX_COVER)
+        self._widespread_told: set[str] = set()
 
     def reset(self) -> None:
         self._namer.reset()
@@ -124,7 +129,16 @@ class MarkerTracker:
                                  self.profile, stats, black_level(frame_bgr))
         det = MarkerDetection(mask=mask, mask_roi=roi,
                               dropped={"too_small": stats.too_small, "too_large": stats.too_large,
-                                       "bad_shape": stats.bad_shape})
+                                       "bad_shape": stats.bad_shape, "widespread": len(stats.widespread)})
+        if stats.widespread:
+            for name, share in stats.widespread:
+                if name not in self._widespread_told:  # once per colour and profile
+                    self._widespread_told.add(name)
+                    log.warning("marker colour %r covers %.0f%% of the face: it matches the face itself (skin, lips, "
+                                "clothing), not stickers, so it gives no markers; sample a sticker's colour or "
+                                "choose another profile", name, 100.0 * share)
+            det.problem = "; ".join(f"colour {name!r} covers {share:.0%} of the face: it matches the face itself "
+                                    f"(skin, lips, clothing), not stickers" for name, share in stats.widespread)
         self._last_box = tuple(float(v) for v in face_box)  # type: ignore[assignment]
         if not blobs:
             self._last_xy = []
