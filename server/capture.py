@@ -36,6 +36,8 @@ log = logging.getLogger(__name__)
 
 #: source states reported through ``on_state`` ("ok" = frames are flowing again)
 SOURCE_STATES = ("searching", "source_lost", "source_ended", "ok")
+#: a source that stays unavailable is reported again (a warning) this often, its retries at DEBUG
+OPEN_REMINDER_S = 60.0
 
 
 @dataclass(slots=True)
@@ -133,6 +135,9 @@ class CaptureThread(threading.Thread):
         self.meter = RateMeter()
         self.captured = 0
         self.failures = 0
+        #: failed opens in a row, and when the last one was logged as a warning (monotonic s)
+        self._open_failures = 0
+        self._open_told = 0.0
         self.state = "searching"
         #: how the source's last pass ended: None (not ended, or looping), "complete", "incomplete"
         self.end: str | None = None
@@ -187,13 +192,28 @@ class CaptureThread(threading.Thread):
                     self.source.open()
                 except Exception as exc:
                     self.failures += 1
+                    self._open_failures += 1
                     text = f"{self.source.description}: {exc}"
-                    log.warning("source unavailable (%s); retrying in %.2f s", text, backoff)
+                    # the first failure is a warning; the retries of a source that stays away (an
+                    # unplugged camera, every few seconds for as long as the server runs) are DEBUG,
+                    # with a reminder about once a minute
+                    n = self._open_failures
+                    now = time.monotonic()
+                    if n == 1 or now - self._open_told >= OPEN_REMINDER_S:
+                        self._open_told = now
+                        again = "" if n == 1 else f" (still, after {n} attempts)"
+                        log.warning("source unavailable (%s)%s; retrying in %.2f s", text, again, backoff)
+                    else:
+                        log.debug("source unavailable (%s); retrying in %.2f s (attempt %d)", text, backoff, n)
                     self._set_state("source_lost", f"{text}; retrying in {backoff:.1f} s")
                     self._stop_event.wait(backoff)
                     backoff = min(backoff * 2.0, self._retry_max)
                     continue
                 self._opened = True
+                if self._open_failures:
+                    log.info("source %s opened after %d failed attempts", self.source.description,
+                             self._open_failures)
+                    self._open_failures = 0
             outcome = self._pump()
             if outcome == "failed":
                 self._opened = False

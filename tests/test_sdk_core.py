@@ -341,6 +341,31 @@ def test_udp_subscribe_retry_then_renew_at_ttl_fraction() -> None:
     assert conn.next_deadline() is not None and conn.next_deadline() <= 4.0 + 1e-9
 
 
+def test_an_unanswered_udp_renewal_is_sent_again_sooner() -> None:
+    """Renewals lost in a flood of datagrams let the subscription expire (QA: every one of 3 clients
+    under ~87 000 garbage datagrams/s).  A renewal that no hello answers is re-sent after
+    retry_interval, backing off up to the renewal period; a hello puts it back on the period."""
+    conn = ClientConnection("udp", retry_interval=0.25)
+    conn.connection_made(now=0.0)
+    conn.receive(hello(udp_ttl=6.0), now=0.0)
+    conn.data_to_send()
+    conn.tick(now=1.5)
+    assert _types(conn) == ["subscribe"]                      # the renewal, at udp_ttl / 4
+    sent = []
+    for k in range(1, 400):
+        now = 1.5 + 0.01 * k
+        conn.tick(now=now)
+        if _types(conn):
+            sent.append(round(now - 1.5, 2))
+    assert sent[:3] == [0.25, 0.75, 1.75]                     # 0.25, then 0.5, then 1.0 later
+    assert all(b - a <= 1.5 + 1e-9 for a, b in zip(sent, sent[1:]))  # never slower than the period
+    conn.receive(hello(udp_ttl=6.0), now=5.5)                 # answered: back to the period
+    conn.tick(now=6.9)
+    assert _types(conn) == []
+    conn.tick(now=7.0)
+    assert _types(conn) == ["subscribe"]
+
+
 def test_silence_is_reported_once() -> None:
     conn = ClientConnection("ws", stale_after=3.0)
     conn.connection_made(now=0.0)

@@ -89,6 +89,33 @@ def test_slow_consumer_gets_newest_frames() -> None:
     assert not cap.is_alive()
 
 
+def test_a_source_that_stays_away_is_reported_once_not_on_every_retry(caplog) -> None:
+    """An unplugged camera is retried every few seconds for as long as the server runs: that was a
+    warning (and OpenCV's own stderr line) per retry, forever.  Now: one warning, the retries at
+    DEBUG, a reminder about once a minute, and a line when it opens at last."""
+    import logging
+
+    rec = Recorder()
+    src = FakeSource(fps=100)
+    src.vanish()
+    cap = CaptureThread(src, on_frame=rec.on_frame, on_state=rec.on_state, retry_min=0.01, retry_max=0.02,
+                        opened=False)
+    with caplog.at_level(logging.DEBUG, logger="server.capture"):
+        cap.start()
+        try:
+            rec.wait(lambda r: src.open_failures >= 6)
+            src.restore()
+            rec.wait(lambda r: r.frames > 2)
+        finally:
+            cap.stop()
+            cap.join(2)
+    tries = [r for r in caplog.records if r.getMessage().startswith("source unavailable")]
+    assert len(tries) >= 6
+    assert [r.levelno for r in tries].count(logging.WARNING) == 1 and tries[0].levelno == logging.WARNING
+    assert any("opened after" in r.getMessage() for r in caplog.records)
+    assert rec.names().count("searching") >= 3                # the clients still see every retry
+
+
 def test_camera_that_vanishes_is_reopened_with_backoff() -> None:
     rec = Recorder()
     src = FakeSource(fps=100)

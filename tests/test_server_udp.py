@@ -114,6 +114,29 @@ def test_subscription_expires_without_renewal() -> None:
     run(main())
 
 
+def test_expiries_and_kernel_drops_are_counted() -> None:
+    """A subscription that expires is counted (it was a log line only), and on Linux so are the
+    datagrams the kernel dropped because the socket's buffer was full (a flood drowned subscribers'
+    renewals); the socket asks for a larger buffer than Linux's default 208 KiB."""
+    import sys
+
+    from server.transports import udp as udp_module
+
+    async def main() -> None:
+        async with running_server(source=FakeSource(fps=30), tracker=FakeTracker(), udp_ttl=0.6) as server:
+            c = await client(server)
+            c.send(SUB)
+            await c.until(lambda m: m["type"] == "frame")
+            await asyncio.sleep(1.0)
+            status = server.hub.status()
+            assert status["dropped"]["udp_subscriptions_expired"] == 1
+            if sys.platform.startswith("linux"):
+                assert server.udp.rcvbuf >= 256 * 1024            # (the kernel may cap the 4 MiB asked for)
+                assert status["dropped"]["udp_kernel"] == 0 == server.udp.kernel_drops()
+            assert udp_module.RCVBUF_BYTES >= 1024 * 1024
+    run(main())
+
+
 def test_bad_datagrams_answered() -> None:
     async def main() -> None:
         async with running_server(source=FakeSource(), tracker=FakeTracker()) as server:

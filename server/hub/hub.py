@@ -235,6 +235,8 @@ class Hub:
         self.seq = U32  # last sent; the first frame is seq 0
         self.state = "searching"
         self.state_text = ""
+        #: state changes in a row that were a retrying source's searching <-> source_lost flips
+        self._retry_flips = 0
         self._source_blocking = True  # source state overrides tracking state
         self.stats = HubStats()
         self.closing = False
@@ -411,10 +413,17 @@ class Hub:
         text = text[:512]
         if state == self.state and text == self.state_text:
             return
-        changed = state != self.state
+        old = self.state
+        changed = state != old
         self.state, self.state_text = state, text
         if changed:
-            log.info("state: %s%s", state, f" ({text})" if text else "")
+            # a source that stays away flips searching <-> source_lost on every retry (every few
+            # seconds, for as long as it is away): after the first round those flips are DEBUG (the
+            # capture thread warns about the source itself, with a reminder a minute)
+            flip = {state, old} == {"searching", "source_lost"}
+            self._retry_flips = self._retry_flips + 1 if flip else 0
+            level = logging.DEBUG if self._retry_flips > 2 else logging.INFO
+            log.log(level, "state: %s%s", state, f" ({text})" if text else "")
             for cb in self._listeners:
                 cb(state)
         self.broadcast_state()

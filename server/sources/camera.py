@@ -12,6 +12,21 @@ from .base import SourceBase, SourceError, SourceFrame
 log = logging.getLogger(__name__)
 
 
+
+def _quiet_open(device: int | str) -> cv2.VideoCapture:
+    """``cv2.VideoCapture(device)`` without OpenCV's own "can't open camera by index" warning on
+    stderr: the capture thread retries a missing camera every few seconds, and says so itself
+    (once, then a reminder a minute; server/capture.py)."""
+    logging_mod = getattr(getattr(cv2, "utils", None), "logging", None)
+    if logging_mod is None:  # pragma: no cover - an OpenCV build without its logging module
+        return cv2.VideoCapture(device)
+    old = logging_mod.getLogLevel()
+    logging_mod.setLogLevel(logging_mod.LOG_LEVEL_ERROR)
+    try:
+        return cv2.VideoCapture(device)
+    finally:
+        logging_mod.setLogLevel(old)
+
 class CameraSource(SourceBase):
     """A live camera.  ``read`` blocks until the camera delivers (it paces itself)."""
 
@@ -29,7 +44,7 @@ class CameraSource(SourceBase):
 
     def open(self) -> None:
         self.close()
-        cap = cv2.VideoCapture(self.device)
+        cap = _quiet_open(self.device)
         if not cap.isOpened():
             cap.release()
             raise SourceError(f"cannot open {self.description}")

@@ -19,6 +19,8 @@ from __future__ import annotations
 import asyncio
 import hashlib
 import logging
+import os
+import socket
 import time
 from collections import Counter, OrderedDict
 from typing import TYPE_CHECKING, Any
@@ -36,6 +38,11 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 Addr = tuple[str, int]
+
+#: the socket's receive buffer asked for (the kernel caps it at net.core.rmem_max).  Linux's default,
+#: about 208 KiB, holds a fifth of a second of a 100 000 datagram/s garbage flood, and the real
+#: subscribers' renewals were dropped with it: QA saw every one of 3 subscribers expire
+RCVBUF_BYTES = 4 * 1024 * 1024
 
 #: frames are skipped for everyone's sake while this much waits in the socket's user-space buffer
 UDP_HIGH_WATER = 256 * 1024
@@ -155,6 +162,7 @@ class UdpSubscriber(Subscriber):
 
     def poll(self, now: float) -> bool:
         if now >= self.expires:
+            self.owner.stats["expired"] += 1
             self.owner.event_log.log("expired", "UDP subscription %s expired (not renewed for %g s)", self.describe(),
                                      self.owner.settings.udp_ttl)
             self.owner.subscribers.pop(self.addr, None)
@@ -177,7 +185,10 @@ class UdpTransport(asyncio.DatagramProtocol):
         self._tasks: set[asyncio.Task[Any]] = set()
         self.port = 0
         self.stats = {"received": 0, "rejected": 0, "rate_limited": 0, "full": 0, "errors_suppressed": 0,
-                      "unauthorized": 0, "answers_too_large": 0}
+                      "unauthorized": 0, "answers_too_large": 0, "expired": 0}
+        #: the receive buffer the kernel gave (bytes; 0 before start)
+        self.rcvbuf = 0
+        self._inode: int | None = None  # the socket's, for its kernel drop count (/proc/net/udp)
         #: invalid datagrams, by the error code they got (or would have got: replies are rate-limited)
         self.client_errors: Counter[str] = Counter()
         self._started = now
@@ -201,6 +212,10 @@ class UdpTransport(asyncio.DatagramProtocol):
         st = self.stats
         status["dropped"]["udp_error_replies"] = st["errors_suppressed"]
         status["dropped"]["udp_answers_too_large"] = st["answers_too_large"]
+        status["dropped"]["udp_subscriptions_expired"] = st["expired"]
+        kernel = self.kernel_drops()
+        if kernel is not None:
+            status["dropped"]["udp_kernel"] = kernel
         refused = status["refused"]
         refused["udp_max_subscribers"] = st["full"]
         refused["udp_rate_limited"] = st["rate_limited"]
@@ -228,6 +243,33 @@ class UdpTransport(asyncio.DatagramProtocol):
         )
         self.transport = transport  # type: ignore[assignment]
         self.port = transport.get_extra_info("sockname")[1]
+        sock = transport.get_extra_info("socket")
+        if sock is not None:
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF_BYTES)
+                self.rcvbuf = int(sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
+                self._inode = os.fstat(sock.fileno()).st_ino
+            except OSError as exc:  # pragma: no cover - a platform without these options
+                log.debug("UDP receive buffer / inode not available: %s", exc)
+            log.debug("UDP receive buffer %d bytes", self.rcvbuf)
+
+    def kernel_drops(self) -> int | None:
+        """Datagrams the kernel dropped on this socket because its receive buffer was full (Linux:
+        the ``drops`` column of /proc/net/udp[6]); None where that is not available."""
+        if self._inode is None:
+            return None
+        key = str(self._inode)
+        for table in ("/proc/net/udp", "/proc/net/udp6"):
+            try:
+                with open(table, encoding="ascii") as fh:
+                    next(fh, None)  # the header
+                    for line in fh:
+                        cols = line.split()
+                        if len(cols) >= 13 and cols[9] == key:
+                            return int(cols[12])
+            except (OSError, ValueError):
+                continue
+        return None
 
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
         self.transport = transport  # type: ignore[assignment]

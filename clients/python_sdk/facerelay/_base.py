@@ -61,6 +61,8 @@ class ClientBase:
         self._waiters: dict[int, Any] = {}
         #: why the last connection ended ("" before any)
         self._last_error = ""
+        #: the last error the server sent before a hello (a full server refusing a subscriber), "" if none
+        self._refusal = ""
 
     # ---- public read-only state ------------------------------------------------------------------
 
@@ -142,19 +144,20 @@ class ClientBase:
     def _next_buffered(self, closed: Callable[[], bool]) -> Frame | None:
         """The next buffered frame; else raise the stopping error, or ClientClosed when ``closed()``;
         else None (the caller waits)."""
+        if closed():  # (before the buffer: nothing is delivered after close(), as documented)
+            raise ClientClosed("the client was closed")
         frame = self._buffer.pop()
         if frame is not None:
             return frame
         if self.error is not None:
             raise self.error
-        if closed():
-            raise ClientClosed("the client was closed")
         return None
 
     def _connection_ended(self, reason: str, was_connected: bool, failures: int) -> int | None:
         """A connection ended (not by close): the new failure count for the back-off delay, or None
         when the client gave up (reconnect disabled, back-off exhausted; ``_stop`` was called)."""
-        self._last_error = reason
+        self._last_error = reason if not self._refusal or self._refusal in reason else \
+            f"{reason}; the server said: {self._refusal}"
         # a lost connection and the first failed attempt are warnings; the retries that follow
         # (one per back-off step while the server is away) are logged at INFO
         level = logging.WARNING if was_connected or failures == 0 else logging.INFO
@@ -207,10 +210,16 @@ class ClientBase:
                     if self._connected_once:
                         self._conn.stats.reconnects += 1
                     self._connected_once = True
+                    self._refusal = ""
                     self._set_state(ConnectionState.CONNECTED)
                     self._connected()
             elif isinstance(ev, ServerErrorReceived):
                 log.warning("facerelay %s: %s", self.url.url, ev.error)
+                if self._state != ConnectionState.CONNECTED:
+                    # e.g. a full server refusing the subscription: the reason a start() that times
+                    # out gives ("last error"), not only a log line
+                    self._refusal = str(ev.error)
+                    self._last_error = self._last_error or f"the server said: {self._refusal}"
                 if ev.error.fatal:
                     end = str(ev.error)
             elif isinstance(ev, Stale):

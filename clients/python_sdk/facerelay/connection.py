@@ -187,6 +187,8 @@ class ClientConnection:
         self._stale_reported = False
         self._next_sub: float | None = None
         self._sub_retry = self.retry_interval
+        #: the wait before re-sending a UDP renewal that no hello answered yet (backing off)
+        self._renew_retry = self.retry_interval
         self._subscribe = codec.encode(
             messages.Subscribe(client=self.client_name[:64], streams=self.streams, token=self.token),
             max_size=self._send_limit,
@@ -205,7 +207,7 @@ class ClientConnection:
         self._stale_reported = False
         if self.transport == "udp":
             self._out.append(self._subscribe)
-            self._sub_retry = self.retry_interval
+            self._sub_retry = self._renew_retry = self.retry_interval
             self._next_sub = now + self._sub_retry
             for p in self._pending.values():  # continue UDP retries on the new socket
                 self._send_pending(p, now)
@@ -328,6 +330,7 @@ class ClientConnection:
                         self._send_pending(p, now)
         else:
             self._next_sub = now + self._renew_interval()
+            self._renew_retry = self.retry_interval
         if (first_here or changed) and self.layout is not None:
             return [HelloReceived(self.layout, first=old is None, session_changed=session_changed,
                                   new_connection=first_here)]
@@ -459,7 +462,11 @@ class ClientConnection:
                 self._sub_retry = min(self._sub_retry * 2, self._renew_interval())
                 self._next_sub = now + self._sub_retry
             else:
-                self._next_sub = now + self._renew_interval()
+                # a renewal: the server answers each with a hello, which puts the next one a renewal
+                # period on (_on_hello).  Until it does, re-send sooner, backing off: renewals lost
+                # among a flood of datagrams let a subscription expire while its client was there
+                self._next_sub = now + min(self._renew_retry, self._renew_interval())
+                self._renew_retry = min(self._renew_retry * 2, self._renew_interval())
         if self._open and not self._stale_reported:
             silent = now - self._last_rx
             if silent >= self._stale_limit():

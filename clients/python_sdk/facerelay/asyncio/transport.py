@@ -15,6 +15,11 @@ from ..errors import ConnectionLost
 from ..protocol import codec
 from ..url import ServerURL
 
+#: seconds a close waits for the server's closing handshake (websockets' default is 10): a
+#: connection closed because the server went silent (``stale_after``) would otherwise stay
+#: "connected" for 10 s more before the client reconnects
+CLOSE_TIMEOUT = 1.0
+
 log = logging.getLogger("facerelay")
 
 #: datagrams buffered between the socket and the client loop before new ones are dropped
@@ -41,7 +46,7 @@ class WebSocketTransport:
         try:
             ws = await ws_connect(
                 url.url, max_size=codec.MAX_SERVER_MESSAGE, open_timeout=timeout, compression=None,
-                user_agent_header=f"facerelay-python/{__version__}", max_queue=64,
+                user_agent_header=f"facerelay-python/{__version__}", max_queue=64, close_timeout=CLOSE_TIMEOUT,
             )
         except (InvalidURI, InvalidHandshake, OSError, asyncio.TimeoutError) as exc:
             raise ConnectionLost(f"cannot connect to {url.url}: {exc or type(exc).__name__}") from exc

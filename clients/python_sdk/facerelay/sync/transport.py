@@ -13,6 +13,11 @@ from ..errors import ConnectionLost
 from ..protocol import codec
 from ..url import ServerURL
 
+#: seconds a close waits for the server's closing handshake (websockets' default is 10): a
+#: connection closed because the server went silent (``stale_after``) would otherwise stay
+#: "connected" for 10 s more before the client reconnects
+CLOSE_TIMEOUT = 1.0
+
 
 class SyncTransport(Protocol):
     def recv(self, timeout: float) -> bytes | None:
@@ -33,7 +38,8 @@ class WebSocketTransport:
     def open(cls, url: ServerURL, timeout: float | None) -> WebSocketTransport:
         try:
             ws = ws_connect(url.url, max_size=codec.MAX_SERVER_MESSAGE, open_timeout=timeout, compression=None,
-                            user_agent_header=f"facerelay-python/{__version__}", max_queue=64)
+                            user_agent_header=f"facerelay-python/{__version__}", max_queue=64,
+                            close_timeout=CLOSE_TIMEOUT)
             # entering the context gives the connection whether connect() returned it (websockets < 18)
             # or a connecter (the announced future default); it also avoids the 17.x legacy warning
             ws = ws.__enter__()
