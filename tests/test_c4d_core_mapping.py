@@ -224,8 +224,34 @@ def test_bake_plan_match_fps_and_skips_untracked_frames():
     keys = plan.tracks[mp.Target("morph", "jawOpen")]
     assert len(keys) == 31 and keys[0] == (0, 0.0)
     assert plan.frames_used == 30
-    # the face-lost frame's key is interpolated from its neighbours
-    assert keys[5][1] == pytest.approx(5 / 30, abs=0.01)
+    # the face-lost frame holds the value before it, as live playback does (it was interpolated
+    # from its neighbours: motion that was never seen live)
+    assert keys[5][1] == pytest.approx(4 / 30, abs=0.01) and keys[6][1] == pytest.approx(6 / 30, abs=0.01)
+    assert plan.held_gaps == 1
+
+
+def test_bake_holds_across_a_face_loss_and_an_outage_and_keeps_the_last_frame():
+    """QA: a 2 s face loss between mouth_open 0 and 1 baked as a ramp through 0.5 where live showed 0
+    throughout; a recording whose last capture time came 1.5 ms early lost its final key."""
+    schema = make_schema()
+    frames = []
+    for i in range(121):
+        lost = 30 <= i < 90
+        value = 0.0 if i < 30 else 1.0
+        t_cap = 1_000_000 + int(i * 1e6 / 30) - (1500 if i == 120 else 0)
+        frames.append(make_frame(schema, i, {} if lost else {"mouth_open": value}, t_cap=t_cap,
+                                 state="face_lost" if lost else "tracking"))
+    rows = [mp.MappingRow("mouth_open", mp.Target("userdata", "u"))]
+    plan = bake.plan_bake(frames, rows, doc_fps=30)
+    keys = dict(plan.tracks[mp.Target("userdata", "u")])
+    assert max(keys) == 120 and keys[120] == pytest.approx(1.0)   # the final pose is there
+    assert all(keys[k] == pytest.approx(0.0) for k in range(0, 89))   # held through the loss
+    assert keys[90] == pytest.approx(1.0) and plan.held_gaps == 1
+    # an outage: no frames at all for 10 s (capture time), then frames again
+    gap = frames[:30] + [make_frame(schema, 300 + i, {"mouth_open": 1.0}, t_cap=11_000_000 + int(i * 1e6 / 30))
+                         for i in range(30)]
+    keys = dict(bake.plan_bake(gap, rows, doc_fps=30).tracks[mp.Target("userdata", "u")])
+    assert keys[200] == pytest.approx(0.0) and keys[299] == pytest.approx(0.0) and keys[300] == pytest.approx(1.0)
 
 
 def test_bake_plan_source_time_and_empty():

@@ -34,7 +34,8 @@ def test_tracker_drops_duplicates_and_old_and_counts_gaps():
     t = SeqTracker()
     got = [s for s in [10, 11, 11, 13, 12, 14, 0xFFFFFFFF] if t.accept(s)]
     assert got == [10, 11, 13, 14]
-    assert (t.duplicates, t.out_of_order, t.lost, t.highest) == (1, 2, 1, 14)
+    # 12 came late: out of order, not also lost (it was counted twice, as a gap and as late)
+    assert (t.duplicates, t.out_of_order, t.lost, t.highest) == (1, 2, 0, 14)
     w = SeqTracker()
     assert [s for s in [0xFFFFFFFE, 0xFFFFFFFF, 0, 1] if w.accept(s)] == [0xFFFFFFFE, 0xFFFFFFFF, 0, 1]
     # a server that restarted (numbering from 0 again) is followed after a run of "old" frames
@@ -147,11 +148,12 @@ def test_udp_subscribe_frames_drop_old_count_gaps(server):
         snap = rx.latest()
         assert snap.frame.seq == 10 and snap.frame.channels["mouth_open"] == pytest.approx(1.0)
         st = rx.status()
-        assert (st.duplicates, st.out_of_order, st.lost) == (1, 2, 2)
+        # 8 came late: out of order only (as a gap and as late it was counted twice); 7 is lost
+        assert (st.duplicates, st.out_of_order, st.lost) == (1, 2, 1)
         assert st.phase == "connected"
         text = format_status(st)
         assert text.startswith("connected (udp 127.0.0.1:%d)" % server.port) and "seq 10" in text
-        assert "dropped 5" in text
+        assert "dropped 4" in text
         # the doorbell rang while none was pending, and stays silent until acknowledged
         n = len(rings)
         server.send(frame_map(11, {"mouth_open": 0.1}))

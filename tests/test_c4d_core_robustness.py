@@ -394,3 +394,80 @@ def test_answer_after_timeout_is_ignored():
     late = parse_obj({"v": [1, 1], "type": "ack", "id": rid, "op": "get_status", "result": {}})
     rx._on_answer(late)  # the server's late ack does not replace the timeout
     assert rx.control_answer(rid).code == "timeout"
+
+
+# ------------------------------------------------------------------ a second QA pass (session 28)
+
+
+def test_a_pending_udp_request_with_no_server_does_not_restart_the_session():
+    """Set Neutral during an outage: the request's datagram was refused (ICMP from an earlier one),
+    the send raised, and the session restarted over and over ("retrying ... UDP send failed")."""
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    probe.bind(("127.0.0.1", 0))
+    port = probe.getsockname()[1]
+    probe.close()
+    rx = Receiver(ReceiverConfig(port=port))
+    rx.start()
+    try:
+        rx.request_control("calibrate_neutral", timeout=4.0)
+        want = "waiting for server (udp 127.0.0.1:%d): nothing listens on the server's UDP port" % port
+        assert wait_for(lambda: format_status(rx.status()).startswith(want), timeout=10), format_status(rx.status())
+        assert wait_for(lambda: rx.pending_controls == 0, timeout=10)   # it timed out, as it should
+        assert rx.connections == 1 and rx.status().reconnects == 0
+        assert "retrying" not in format_status(rx.status())
+    finally:
+        rx.stop()
+
+
+def test_a_late_frame_and_server_skips_are_counted_once():
+    t = SeqTracker()
+    for s in (1, 2, 4, 3, 5):
+        t.accept(s)
+    assert (t.lost, t.out_of_order) == (0, 1)                # 3: late, one unused frame, counted once
+    from facerelay_c4d_core.status import StatusInfo
+
+    s = StatusInfo(phase="connected", last_seq=100, lost=40, server_dropped=37)
+    assert s.dropped == 40                                   # the server's skips are gaps already
+    assert "dropped 40 (37 skipped by the server)" in format_status(s)
+
+
+def test_a_calibration_with_nan_or_infinity_never_reaches_the_rig():
+    from facerelay_c4d_core.calibration import Calibration
+
+    c = Calibration.from_text('{"neutral": {"mouth_open": NaN, "brow_l_raise": 0.1}, '
+                              '"ranges": {"mouth_open": [0, Infinity], "mouth_wide": [-0.2, 0.8]}}')
+    assert c.neutral == {"brow_l_raise": 0.1} and c.ranges == {"mouth_wide": (-0.2, 0.8)}
+    schema = make_schema()
+    frame = make_frame(schema, 1, {"mouth_open": 0.4, "brow_l_raise": 0.3})
+    rows = [mp.MappingRow("mouth_open", mp.Target("psr", "", "pos.y")), mp.MappingRow("mouth_open", mp.Target("morph", "Jaw"), lo=0, hi=1)]
+    values = mp.Mapper(rows, c).evaluate(frame)
+    assert all(v == v and abs(v) < 1e6 for v in values.values())
+
+
+def test_mapping_typos_are_named():
+    with pytest.raises(ValueError, match="unknown option 'gian'"):
+        mp.parse_row("mouth_open -> morph:Jaw gian=2")
+    rows, errors = mp.parse_mapping("mouth_open -> morph:Jaw gian=2\nmouth_open -> morph:Jaw gain=2\n")
+    assert len(rows) == 1 and errors == ["line 1: unknown option 'gian' (options: gain, offset, min, max, smooth)"]
+    with pytest.raises(ValueError, match="below 1"):
+        mp.parse_row("mouth_open -> morph:Jaw smooth=1")
+    assert mp.parse_row("mouth_open -> userdata:Mouth Open  gain=2").target.name == "Mouth Open"
+    # a source the server has no channel or ARKit name for is named, with the nearest one
+    schema = make_schema()
+    mapper = mp.Mapper([mp.MappingRow("mouht_open", mp.Target("morph", "Jaw")), ROW])
+    mapper.evaluate(make_frame(schema, 1, {"mouth_open": 0.4}))
+    assert mapper.unknown_sources == ["mouht_open (mouth_open?)"]
+    mapper = mp.Mapper([ROW, mp.MappingRow("mouth_wide", mp.Target("morph", "W"))])
+    mapper.evaluate(make_frame(schema, 2, {"mouth_open": 0.4}))   # mouth_wide: known, just not this frame
+    assert mapper.unknown_sources == [] and mapper.missing_sources == ["mouth_wide"]
+
+
+def test_the_recording_says_how_many_frames_it_lacks():
+    from facerelay_c4d_core.store import RecordBuffer
+
+    schema = make_schema()
+    rec = RecordBuffer()
+    rec.arm()
+    for seq in (10, 11, 14, 15, 20, 0, 1):                   # 2 + 4 missing, then a server restart
+        rec.add(make_frame(schema, seq, {"mouth_open": 0.1}))
+    assert rec.stop() == 7 and rec.missing() == 6

@@ -28,19 +28,23 @@ class BakeReport:
     skipped: List[Target] = field(default_factory=list)
     fps: int = 0
     discontinuities: int = 0  # source time jumped back (loop / restart): segments joined end to end
+    held_gaps: int = 0  # gaps in the recording (face lost, frames lost) held at the value before them
 
     def text(self) -> str:
         out = "baked %d keys on %d tracks at %d fps" % (self.keys, self.tracks_created + self.tracks_reused, self.fps)
         if self.discontinuities:
             out += "; source time jumped back %d time%s (loop or restart): joined end to end" % (
                 self.discontinuities, "" if self.discontinuities == 1 else "s")
+        if self.held_gaps:
+            out += "; %d gap%s (face lost or frames missing) held" % (
+                self.held_gaps, "" if self.held_gaps == 1 else "s")
         if self.skipped:
             out += "; %d targets not found (%s)" % (len(self.skipped), ", ".join(t.text() for t in self.skipped[:4]))
         return out
 
 
 def write_plan(doc: Any, host: Any, plan: BakePlan, sink: Sink, clear_existing: bool = True) -> BakeReport:
-    report = BakeReport(fps=plan.fps, discontinuities=plan.discontinuities)
+    report = BakeReport(fps=plan.fps, discontinuities=plan.discontinuities, held_gaps=plan.held_gaps)
     doc.StartUndo()
     try:
         if plan.set_document_fps:

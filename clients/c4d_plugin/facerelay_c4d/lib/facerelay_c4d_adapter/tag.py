@@ -150,6 +150,9 @@ class FaceRelayTag(c4d.plugins.TagData):
         text = format_status(self.bridge.status())
         if self.mapping_errors:
             text += " | mapping: " + self.mapping_errors[0]
+        elif self._mapper is not None and self._mapper.unknown_sources:
+            # a mapping source the server has no channel or ARKit name for: a typo, most likely
+            text += " | no such source: " + ", ".join(self._mapper.unknown_sources[:3])
         elif self.sink.unresolved:
             text += " | not found: " + ", ".join(t.text() for t in self.sink.unresolved[:3])
         return text
@@ -229,8 +232,10 @@ class FaceRelayTag(c4d.plugins.TagData):
             tag[ids.FR_REC_INFO] = "recording..."
         elif button == ids.FR_REC_STOP and rx is not None:
             n = rx.record.stop()
-            tag[ids.FR_REC_INFO] = "recorded %d frames%s" % (
-                n, " (buffer full: %d not kept)" % rx.record.overflow if rx.record.overflow else "")
+            missing = rx.record.missing()
+            tag[ids.FR_REC_INFO] = "recorded %d frames%s%s" % (
+                n, " (buffer full: %d not kept)" % rx.record.overflow if rx.record.overflow else "",
+                ", %d missing (lost or skipped: the bake holds across them)" % missing if missing else "")
         elif button == ids.FR_BAKE and host is not None and doc is not None:
             tag[ids.FR_REC_INFO] = self.bake(tag, doc, host)
         self._update_status(tag, force=True)

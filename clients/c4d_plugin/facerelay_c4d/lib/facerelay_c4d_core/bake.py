@@ -12,7 +12,9 @@ recording whose ``t`` never goes backwards is placed exactly as before.
 The mapping runs over the frames in order with a fresh
 :class:`~facerelay_c4d_core.mapping.Mapper` (so smoothing matches what was seen live), then each
 target's samples are resampled by linear interpolation at every document frame from the first to
-the last sample.  Optional key reduction (Ramer-Douglas-Peucker within ``tolerance``) drops keys that
+the last sample (the nearest document frames: ``FRAME_SLACK``), except across a gap in them (the
+face lost, frames lost, a server outage: ``HOLD_GAP``), which holds the value before it, as live
+playback does, and steps to the next over one source frame interval.  Optional key reduction (Ramer-Douglas-Peucker within ``tolerance``) drops keys that
 linear interpolation between the kept ones reproduces; baked keys are meant to be linear.
 """
 
@@ -31,7 +33,15 @@ from .seqnum import seq_diff
 log = logging.getLogger("facerelay_c4d")
 
 Key = Tuple[int, float]
-FRAME_SLACK = 0.01
+#: the first / last document frame of a track is the one nearest its first / last sample (half a
+#: frame either way): with 0.01, a last capture time a millisecond early lost the recording's final
+#: pose (QA: 121 frames baked to 120 keys, over both transports)
+FRAME_SLACK = 0.5
+#: a gap between a target's samples longer than this many source frame intervals (the face lost,
+#: frames lost, a server outage) holds the value before it until one interval before its end, as live
+#: playback holds; interpolated across, it drew motion that never happened (QA: a 2 s face loss
+#: between mouth_open 0 and 1 baked as a ramp through 0.5, a 10 s outage as a 10 s ramp)
+HOLD_GAP = 1.5
 
 
 @dataclass(frozen=True)
@@ -45,6 +55,8 @@ class BakePlan:
     frames_used: int
     #: times source time ``t`` went backwards in the recording (loops, restarts), joined end to end
     discontinuities: int = 0
+    #: gaps in the tracked frames (face lost, frames lost, outages) held at the value before them
+    held_gaps: int = 0
 
     @property
     def key_count(self) -> int:
@@ -157,13 +169,20 @@ def plan_bake(frames: Sequence[FaceFrame], rows: Sequence[MappingRow], doc_fps: 
     if not ordered:
         return BakePlan(fps, set_fps, start_frame, start_frame, {}, 0, 0)
     t0 = times[0]
+    steps = sorted(b - a for a, b in zip(times, times[1:]) if b > a)
+    interval = steps[len(steps) // 2] if steps else 1.0 / doc_fps  # the source's frame interval
     mapper = Mapper(rows, calibration, points)
     samples: Dict[Target, List[Tuple[float, float]]] = {}
     used = 0
+    held_gaps = 0
+    last_tracked: Optional[float] = None
     for f, tf in zip(ordered, times):
         if not f.tracking:
             continue
         used += 1
+        if last_tracked is not None and tf - last_tracked > HOLD_GAP * interval:
+            held_gaps += 1
+        last_tracked = tf
         t = tf - t0
         values = mapper.evaluate(f)
         present = _present_targets(mapper, f)
@@ -174,6 +193,7 @@ def plan_bake(frames: Sequence[FaceFrame], rows: Sequence[MappingRow], doc_fps: 
     before_reduction = 0
     last_frame = start_frame
     for target, s in samples.items():
+        s = _hold_gaps(s, interval)
         t_first, t_last = s[0][0], s[-1][0]
         # frames within 1/100 frame of a sample count as covered (capture times in whole µs
         # make 30 frames at 33333 µs end a hair before 1 s)
@@ -190,7 +210,18 @@ def plan_bake(frames: Sequence[FaceFrame], rows: Sequence[MappingRow], doc_fps: 
         if keys:
             tracks[target] = keys
             last_frame = max(last_frame, keys[-1][0])
-    return BakePlan(fps, set_fps, start_frame, last_frame, tracks, before_reduction, used, jumps)
+    return BakePlan(fps, set_fps, start_frame, last_frame, tracks, before_reduction, used, jumps, held_gaps)
+
+
+def _hold_gaps(samples: List[Tuple[float, float]], interval: float) -> List[Tuple[float, float]]:
+    """``samples`` with each gap longer than HOLD_GAP intervals held: a sample with the value
+    before the gap one interval before its end (live playback holds the last values meanwhile)."""
+    out = samples[:1]
+    for (ta, va), (tb, vb) in zip(samples, samples[1:]):
+        if tb - ta > HOLD_GAP * interval:
+            out.append((tb - interval, va))
+        out.append((tb, vb))
+    return out
 
 
 def _present_targets(mapper: Mapper, frame: FaceFrame) -> set:

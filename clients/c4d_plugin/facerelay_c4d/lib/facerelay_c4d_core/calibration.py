@@ -15,6 +15,7 @@ applied to expression channels only (mouth, brows, gaze), not to head pose.
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass, field
 from typing import Dict, Tuple
 
@@ -101,13 +102,24 @@ class Calibration:
         if not text or not text.strip():
             return cls()
         try:
+            # (json reads NaN / Infinity, which a hand-edited or damaged tag string may hold: they
+            # would reach the rig as nan / inf positions; such an entry is dropped)
             obj = json.loads(text)
-            neutral = {str(k): float(v) for k, v in dict(obj.get("neutral", {})).items()}
+            neutral = {str(k): float(v) for k, v in dict(obj.get("neutral", {})).items()
+                       if _finite(v)}
             ranges = {}
             for k, v in dict(obj.get("ranges", {})).items():
                 lo, hi = float(v[0]), float(v[1])
-                if lo <= hi:
+                if _finite(lo) and _finite(hi) and lo <= hi:
                     ranges[str(k)] = (lo, hi)
             return cls(neutral, ranges)
         except (ValueError, TypeError, AttributeError, IndexError, KeyError):
             return cls()
+
+
+def _finite(v: object) -> bool:
+    """A number that is neither NaN nor infinite (what a calibration may hold)."""
+    try:
+        return math.isfinite(float(v))  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        return False

@@ -94,6 +94,9 @@ class FaceFrame:
     channels: Dict[str, float]
     arkit_spec: ArkitSpec
     received: float = 0.0  # local monotonic time of arrival
+    #: every channel and ARKit name the server's hello has (a mapping source not among them is a
+    #: typo or another server's name, not a value missing this frame); empty = unknown
+    source_names: Tuple[str, ...] = ()
 
     @property
     def tracking(self) -> bool:
@@ -117,6 +120,7 @@ class Schema:
                 rows.append((name, self.channels[idx], float(gain)))
         self.arkit = ArkitSpec(tuple(rows))
         self.session = hello.session
+        self.source_names: Tuple[str, ...] = tuple(self.channels) + self.arkit.names
 
     def named(self, frame: Frame, received: float = 0.0) -> FaceFrame:
         """``frame`` with names; DecodeError when a channel is far outside its range (see above)."""
@@ -130,4 +134,5 @@ class Schema:
                 channels[name] = channel_value(name, c)
         return FaceFrame(stream=frame.stream, seq=frame.seq, t_cap=frame.t_cap, t=frame.t, state=frame.state,
                          mode=frame.mode, size=frame.size, conf=frame.conf, face=frame.face, points=points,
-                         channels=channels, arkit_spec=self.arkit, received=received)
+                         channels=channels, arkit_spec=self.arkit, received=received,
+                         source_names=self.source_names)

@@ -19,6 +19,7 @@ component in scene units or a rotation component in degrees; no OBJECT = the tag
 
 from __future__ import annotations
 
+import difflib
 import math
 import re
 from dataclasses import dataclass, replace
@@ -107,6 +108,8 @@ class MappingRow:
 
 
 _OPT_SPLIT = re.compile(r"\s+(?=(?:%s)\s*=)" % "|".join(OPTION_KEYS), re.IGNORECASE)
+#: ``word=`` in what should be the target: an option key that is none of OPTION_KEYS
+_STRAY_OPTION = re.compile(r"\s([A-Za-z_][\w.]*)\s*=")
 
 
 def parse_row(line: str) -> MappingRow:
@@ -118,6 +121,9 @@ def parse_row(line: str) -> MappingRow:
     if not source or " " in source:
         raise ValueError("source must be one channel or ARKit name")
     pieces = _OPT_SPLIT.split(" " + rest.strip())
+    stray = _STRAY_OPTION.search(pieces[0])
+    if stray:  # e.g. "gian=2": it would become part of the target's name, never found
+        raise ValueError("unknown option %r (options: %s)" % (stray.group(1), ", ".join(OPTION_KEYS)))
     target = Target.parse(pieces[0])
     values: Dict[str, float] = {}
     for piece in pieces[1:]:
@@ -132,7 +138,7 @@ def parse_row(line: str) -> MappingRow:
         values[key] = num
     smooth = values.get("smooth", 0.0)
     if not 0.0 <= smooth < 1.0:
-        raise ValueError("smooth must be in 0..0.99")
+        raise ValueError("smooth must be at least 0 and below 1 (e.g. 0.9)")
     lo, hi = values.get("min"), values.get("max")
     if target.kind == MORPH:
         lo = 0.0 if lo is None else lo
@@ -244,6 +250,8 @@ class Mapper:
         self._last_key: Optional[Tuple[int, int]] = None
         self._last: Dict[Target, float] = {}
         self.missing_sources: List[str] = []
+        #: sources the server does not have at all (not in its hello), each with a suggestion
+        self.unknown_sources: List[str] = []
 
     def reset(self) -> None:
         self._state.clear()
@@ -283,8 +291,17 @@ class Mapper:
             out[row.target] = y
         out.update(self.points.targets(frame))
         self.missing_sources = sorted(set(missing))
+        if frame.source_names:
+            known = frame.source_names
+            self.unknown_sources = [_with_suggestion(s, known) for s in self.missing_sources if s not in known]
         self._last = out
         return out
+
+
+def _with_suggestion(name: str, known: Sequence[str]) -> str:
+    """``name``, and the closest known name when there is one (``mouht_open (mouth_open?)``)."""
+    close = difflib.get_close_matches(name, list(known), n=1, cutoff=0.6)
+    return "%s (%s?)" % (name, close[0]) if close else name
 
 
 def with_rows(mapper: Mapper, rows: Sequence[MappingRow]) -> Mapper:

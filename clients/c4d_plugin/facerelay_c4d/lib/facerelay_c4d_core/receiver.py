@@ -413,7 +413,7 @@ class Receiver:
                 silent = rx is None or now - rx > max(3.0 * heartbeat, 1.5)
                 if now - last_sub >= ttl / 3.0 or (silent and now >= next_silent) or \
                         (self.schema is None and now - last_sub >= 1.0):
-                    conn.send(self._subscribe_bytes())
+                    self._send(conn, True, self._subscribe_bytes())
                     last_sub = now
                     if silent:
                         next_silent = now + silent_resend.next_delay()
@@ -455,11 +455,22 @@ class Receiver:
             due = [c for c in self._pending.values()
                    if c.sent_on != number or (udp and now - c.sent_at >= self.CONTROL_RETRY)]
         for c in due:
-            conn.send(c.data)
+            self._send(conn, udp, c.data)  # (an unanswered UDP request is sent again later)
             with self._lock:
                 c.tries += 1
                 c.sent_at = now
                 c.sent_on = number
+
+    def _send(self, conn: Any, udp: bool, data: bytes) -> None:
+        """Send ``data``.  Over UDP a datagram that could not go (nothing listens on the server's
+        port: the ICMP answer to an earlier one) is lost like any datagram, and the phase says why;
+        it used to end the session, which reconnected over and over while a request was pending."""
+        try:
+            conn.send(data)
+        except TransportError as exc:
+            if exc.fatal or not udp:
+                raise
+            self._set(NO_DATA if self._last_rx is not None else WAITING, str(exc))
 
     def _note_control(self, text: str) -> None:
         with self._lock:

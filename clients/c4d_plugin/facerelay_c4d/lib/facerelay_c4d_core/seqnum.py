@@ -45,6 +45,9 @@ class SeqTracker:
     reset_after: int = 30
     _behind_run: int = 0
     _excused: Set[int] = field(default_factory=set, repr=False)
+    #: the recent gaps' sequence numbers (counted as lost): one that arrives late after all is
+    #: then counted as out of order instead, so an unused frame is counted once
+    _missing: Set[int] = field(default_factory=set, repr=False)
 
     def excuse(self, seq: int) -> None:
         """A frame ``seq`` arrived but was rejected (and counted elsewhere): not a gap when passed."""
@@ -66,6 +69,11 @@ class SeqTracker:
             if self._excused:
                 gap -= sum(1 for s in self._excused if s != seq and 0 < seq_diff(s, self.highest) < d)
             self.lost += gap
+            if 0 < d - 1 <= MAX_EXCUSED:
+                if len(self._missing) > MAX_EXCUSED:
+                    self._missing.clear()  # (bounded: only recent gaps can still arrive late)
+                self._missing.update((self.highest + k) % MOD for k in range(1, d)
+                                     if (self.highest + k) % MOD not in self._excused)
             self.highest = seq
             self.accepted += 1
             self._behind_run = 0
@@ -75,6 +83,9 @@ class SeqTracker:
             self.duplicates += 1
         else:
             self.out_of_order += 1
+            if seq in self._missing:  # it was counted as lost when the numbering passed it
+                self._missing.discard(seq)
+                self.lost -= 1
             self._behind_run += 1
             if self._behind_run >= self.reset_after and d < -1000:
                 self.resets += 1
@@ -90,6 +101,7 @@ class SeqTracker:
         self.highest = -1
         self._behind_run = 0
         self._excused.clear()
+        self._missing.clear()
 
     def _drop_passed_excuses(self) -> None:
         if self._excused:

@@ -31,7 +31,7 @@ class StatusInfo:
     out_of_order: int = 0
     duplicates: int = 0
     bad_messages: int = 0
-    server_dropped: int = 0  # frames the server skipped for this client
+    server_dropped: int = 0  # frames the server skipped for this client (they are gaps: in ``lost``)
     recording: int = -1  # frames recorded, -1 when not armed
     record_overflow: int = 0
     reconnects: int = 0
@@ -39,7 +39,9 @@ class StatusInfo:
 
     @property
     def dropped(self) -> int:
-        return self.lost + self.out_of_order + self.duplicates + self.bad_messages + self.server_dropped
+        # (the frames the server skipped for this client leave gaps in seq: they are in ``lost``
+        # already; adding ``server_dropped`` counted each of them twice)
+        return self.lost + self.out_of_order + self.duplicates + self.bad_messages
 
 
 def format_status(s: StatusInfo) -> str:
@@ -76,7 +78,8 @@ def format_status(s: StatusInfo) -> str:
         parts.append("%.1f fps" % s.fps)
         if s.last_seq >= 0:
             parts.append("seq %d" % s.last_seq)
-        parts.append("dropped %d" % s.dropped)
+        parts.append("dropped %d" % s.dropped
+                     + (" (%d skipped by the server)" % s.server_dropped if s.server_dropped else ""))
     if s.recording >= 0:
         rec = "REC %d frames" % s.recording
         if s.record_overflow:

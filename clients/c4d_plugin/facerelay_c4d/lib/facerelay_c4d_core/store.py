@@ -81,6 +81,21 @@ class RecordBuffer:
         with self._lock:
             return list(self._frames)
 
+    def missing(self) -> int:
+        """Frames the server made during the recording that it does not hold (lost on the way, or
+        skipped by the server): gaps in ``seq`` between consecutive recorded frames of one session
+        (a jump back, e.g. a server restart, starts counting anew)."""
+        from .seqnum import seq_diff
+
+        with self._lock:
+            frames = list(self._frames)
+        gaps = 0
+        for a, b in zip(frames, frames[1:]):
+            d = seq_diff(b.seq, a.seq)
+            if 1 < d < 1 << 20:
+                gaps += d - 1
+        return gaps
+
     def __len__(self) -> int:
         with self._lock:
             return len(self._frames)

@@ -81,7 +81,9 @@ class UdpConnection:
             self.sock.send(data)
         except (BlockingIOError, InterruptedError):
             pass  # a full send buffer drops this datagram, like the network could
-        except OSError as exc:  # e.g. ICMP port unreachable from an earlier datagram
+        except ConnectionRefusedError:  # ICMP port unreachable from an earlier datagram
+            raise TransportError("nothing listens on the server's UDP port", fatal=False) from None
+        except OSError as exc:
             raise TransportError("UDP send failed: %s" % exc, fatal=False) from None
 
     def poll(self, timeout: float) -> List[bytes]:
