@@ -127,6 +127,27 @@ def test_export_truncated_warns_and_exports_whole_frames(takes_dir: Path, capsys
     assert 0 < n < 40 and f"its {n} whole frames" in err
 
 
+def test_export_of_a_take_still_being_recorded_warns(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A take without its clean-stop record (being recorded, or its recorder died) exported silently:
+    a half-finished export looked complete."""
+    from server.takes.demo import actor_results
+    from server.takes.writer import ResultTakeWriter
+
+    w = ResultTakeWriter(tmp_path / "live.frtake", fps=30.0, source="synthetic", width=160, height=120)
+    for result in actor_results(12, width=160, height=120, fps=30.0):
+        w.add(result)
+    w._writer(None).flush()                                   # on disk so far, not closed
+    try:
+        code, out, err = run_cli(["export", str(tmp_path / "live.frtake"), "--format", "jsonl"], capsys)
+        assert code == 0 and len(out.splitlines()) == 12
+        assert "is incomplete (still being recorded, or the recording was not stopped cleanly)" in err
+        assert "the 12 frames it holds so far" in err
+    finally:
+        w.close()
+    code, _, err = run_cli(["export", str(tmp_path / "live.frtake"), "--format", "jsonl"], capsys)
+    assert code == 0 and err == ""                             # closed: complete, no warning
+
+
 def test_errors_are_messages_not_tracebacks(takes_dir: Path, tmp_path: Path,
                                             capsys: pytest.CaptureFixture[str]) -> None:
     code, out, err = run_cli(["info", str(tmp_path / "missing.frtake")], capsys)

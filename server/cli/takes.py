@@ -174,6 +174,10 @@ def _export(args: argparse.Namespace) -> int:
         if r.truncated:
             sys.stderr.write(f"warning: {path} is truncated (recording interrupted); "
                              f"exported its {n} whole frames\n")
+        elif not r.complete:
+            # no clean-stop record: a take still being recorded, or one whose recorder died
+            sys.stderr.write(f"warning: {path} is incomplete (still being recorded, or the recording was "
+                             f"not stopped cleanly); exported the {n} frames it holds so far\n")
     return 0
 
 
