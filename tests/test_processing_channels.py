@@ -107,6 +107,24 @@ def test_calibration_makes_a_given_face_read_zero():
         pp.calibrate_neutral(0)
 
 
+def test_calibration_progress_is_reported():
+    """calibrate_neutral is acked at once and waits for face frames: its progress is what the
+    server's status shows (QA: nothing said whether it ever finished)."""
+    pp = PostProcessor(ProcessingConfig(smoothing="none"))
+    assert pp.calibration is None
+    pp.calibrate_neutral(3)
+    assert pp.calibration == {"state": "calibrating", "frames": 0, "of": 3}
+    pp.process(TrackResult(t=0.0, width=640, height=480))                  # no face: it waits
+    assert pp.calibration == {"state": "calibrating", "frames": 0, "of": 3}
+    pp.process(make_face(t=DT))
+    assert pp.calibration == {"state": "calibrating", "frames": 1, "of": 3}
+    pp.calibrate_neutral(2)                                                 # replaces the pending one
+    assert pp.calibration == {"state": "calibrating", "frames": 0, "of": 2}
+    pp.process(make_face(t=2 * DT))
+    pp.process(make_face(t=3 * DT))
+    assert pp.calibration == {"state": "done", "frames": 2, "t": round(3 * DT, 3)} and not pp.calibrating
+
+
 def test_set_option_validates():
     pp = PostProcessor()
     pp.set_option("smoothing", "buffer")

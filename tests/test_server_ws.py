@@ -175,6 +175,8 @@ def test_control_ops_and_errors() -> None:
             assert e["type"] == "error" and e["code"] == "bad_request" and "smoothing" in e["message"]
             a = await ctl(3, "calibrate_neutral", frames=20)
             assert a["result"] == {"frames": 20} and ("calibrate_neutral", (20,)) in tracker.calls
+            st = await ctl(30, "get_status")                  # the calibration's progress is in the status
+            assert st["result"]["calibration"] == {"state": "calibrating", "frames": 0, "of": 20}
             a = await ctl(4, "set_mode", mode="markers")
             assert a["result"] == {"mode": "markers"}
             f = await recv_until(ws, lambda m: m["type"] == "frame" and m["mode"] == "markers")
@@ -417,7 +419,9 @@ def test_set_option_with_the_real_tracker() -> None:
             a = await ctl(1, "set_option", name="min_cutoff", value=1.25)
             assert a["type"] == "ack" and a["result"] == {"name": "min_cutoff", "value": 1.25}
             e = await ctl(2, "set_option", name="no_such_option", value=1)
-            assert e["type"] == "error" and e["code"] == "bad_request" and "valid options" in e["message"]
+            assert e["type"] == "error" and e["code"] == "bad_request" and "unknown processing option" in e["message"]
+            e = await ctl(3, "set_option", name="min_cutof", value=1)     # a typo: the nearest names, whole
+            assert "did you mean min_cutoff" in e["message"] and len(e["message"]) < 512
             await ws.close()
     run(main())
 

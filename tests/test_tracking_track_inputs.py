@@ -277,3 +277,24 @@ def test_the_progress_counts_frames_as_they_are_read(tmp_path: Path) -> None:
     first = next(results)
     assert first[0] == 0 and len(reads) >= SMOOTH_CHUNK + SMOOTH_MARGIN   # read ahead of the first result
     assert len(list(results)) == n - 1 and reads == list(range(1, n + 1))
+
+
+def test_marker_mode_without_markers_in_view_says_so_once(caplog) -> None:
+    """Live, a face without stickers (or a profile that does not match them) gave frames with no brow
+    or mouth points and nothing in the log."""
+    import logging
+
+    from server.tracking.markers.profile import load_profile
+    from server.tracking.markers.tracker import NO_MARKERS_WARN, MarkerTracker
+
+    actor = SyntheticActor(320, 240, 25.0, seed=2)            # no stickers
+    img, truth = actor.render(0)
+    tracker = MarkerTracker(load_profile("blue"))
+    with caplog.at_level(logging.INFO, logger="server.tracking.markers.tracker"):
+        for _ in range(2 * NO_MARKERS_WARN):
+            assert tracker.detect(img, truth.face_box).state == "no_markers"
+        marked, mtruth = SyntheticActor(320, 240, 25.0, seed=2, markers="blue").render(0)
+        assert tracker.detect(marked, mtruth.face_box).state != "no_markers"
+    said = [r for r in caplog.records if "no blue markers found" in r.getMessage()]
+    assert len(said) == 1 and said[0].levelno == logging.WARNING
+    assert any("found again" in r.getMessage() for r in caplog.records)

@@ -92,6 +92,11 @@ def pack(wire: dict[str, Any]) -> bytes:
     return msgpack.packb(wire, use_bin_type=True, use_single_float=True)
 
 
+def _copy_dict(value: Any) -> dict[str, Any] | None:
+    """A dict attribute read across threads (the tracker's), copied; anything else is None."""
+    return dict(value) if isinstance(value, dict) else None
+
+
 def status_counts_text(status: dict[str, Any]) -> str:
     """The non-zero drop / refusal / client-error counters of ``status`` for the status log line.
 
@@ -669,6 +674,9 @@ class Hub:
             "recording": bool(self.recorder is not None and self.recorder.recording),
             "record": self._record_stats(),
             "markers": None if self.pretracked else self._markers_status(),
+            # the last calibrate_neutral's progress: calibrating (n of N face frames; 0 while no face
+            # is seen) or done; None when none was asked for (the ack only says it was accepted)
+            "calibration": None if self.pretracked else _copy_dict(getattr(self.engine.tracker, "calibration", None)),
         }
         for provide in self._status_providers:
             try:

@@ -67,6 +67,7 @@ class FakeTracker:
 
     def calibrate_neutral(self, frames: int = 15) -> None:
         self._record("calibrate_neutral", frames)
+        self.calibration = {"state": "calibrating", "frames": 0, "of": frames}  # (as the pipeline's)
 
     def set_mode(self, mode: str) -> None:
         self._record("set_mode", mode)

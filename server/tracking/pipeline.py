@@ -269,6 +269,11 @@ class Tracker:
             raise RuntimeError("neutral calibration needs the post-processor (postprocess=True)")
         self.post.calibrate_neutral(frames)
 
+    @property
+    def calibration(self) -> dict | None:
+        """The last neutral calibration's progress (``PostProcessor.calibration``), None when none."""
+        return None if self.post is None else self.post.calibration
+
     def reset(self) -> None:
         """Forget the tracked face and all temporal state (e.g. on a new source; :meth:`detect`
         calls it when the frame size changes).  The actor's neutral, and a calibration in progress,

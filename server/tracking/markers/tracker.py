@@ -20,6 +20,9 @@ log = logging.getLogger(__name__)
 
 Box = tuple[float, float, float, float]
 
+#: face frames in a row without any marker before marker mode says so in the log (2 s at 30 fps)
+NO_MARKERS_WARN = 60
+
 
 @dataclass
 class MarkerDetection:
@@ -80,6 +83,8 @@ class MarkerTracker:
         self.dropped = {"bad_face_box": 0, "bad_frame": 0, "implausible_pupils": 0}
         #: the colours already logged as matching the face itself (blobs.MAX_COVER)
         self._widespread_told: set[str] = set()
+        #: face frames in a row without a named marker (NO_MARKERS_WARN)
+        self._no_marker_run = 0
 
     def reset(self) -> None:
         self._namer.reset()
@@ -106,7 +111,24 @@ class MarkerTracker:
         det = self._detect(frame_bgr, face_box, pupils, constrain, roll)
         if not self._prior_ran:
             det.pupils = dict(pupils or {})
+        if face_box is not None:
+            self._note_found(det)
         return det
+
+    def _note_found(self, det: MarkerDetection) -> None:
+        """A face without any marker for NO_MARKERS_WARN frames in a row is logged once (the live
+        server's frames then carry no brow / mouth points, which said nothing of why), and the
+        markers' return after it."""
+        if det.state == "no_markers":
+            self._no_marker_run += 1
+            if self._no_marker_run == NO_MARKERS_WARN and not det.problem:
+                log.warning("marker mode: no %s markers found on the face for %d frames (stickers off or out of "
+                            "light, or a profile that does not match them: sample a sticker's colour)",
+                            self.profile.name, NO_MARKERS_WARN)
+        else:
+            if self._no_marker_run >= NO_MARKERS_WARN:
+                log.info("marker mode: markers found again after %d frames without", self._no_marker_run)
+            self._no_marker_run = 0
 
     def _detect(self, frame_bgr: np.ndarray, face_box: Box | None,
                 pupils: dict[str, PointObs] | None, constrain: bool = True, roll: float = 0.0) -> MarkerDetection:

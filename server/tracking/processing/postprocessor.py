@@ -9,10 +9,12 @@ the only clock read is the stage timing.
 
 from __future__ import annotations
 
+import difflib
 import logging
 import math
 import time
 from dataclasses import replace
+from typing import Any
 
 import numpy as np
 from pydantic import ValidationError
@@ -76,6 +78,10 @@ class PostProcessor:
         self.features: dict[str, float | None] = {}
         self.dropped: dict[str, int] = {"bad_results": 0, "unknown_points": 0, "bad_points": 0}
         self._calib: NeutralAccumulator | None = None
+        #: the last neutral calibration's progress, for the server's status (None = none asked for):
+        #: {"state": "calibrating", "frames": n, "of": N} (n face frames averaged so far; 0 while no face
+        #: is seen) or {"state": "done", "frames": N, "t": source time it finished}
+        self.calibration: dict[str, Any] | None = None
         self._filter_events = FilterEvents()
         self._prev_obs = np.full((_N, 2), np.nan)  # last frame's observations (head motion) ...
         self._prev_usable = np.zeros(_N, dtype=bool)  # ... and which of them may drive it
@@ -138,7 +144,12 @@ class PostProcessor:
         """Change one :class:`ProcessingConfig` field, validated; unknown name or bad value -> ValueError."""
         fields = ProcessingConfig.model_fields
         if name not in fields:
-            raise ValueError(f"unknown processing option {name!r}; valid options: {', '.join(sorted(fields))}")
+            # (the nearest names, not all of them: the whole list ran past the protocol's 512-character
+            # error text and was cut mid-word)
+            close = difflib.get_close_matches(str(name), list(fields), n=3, cutoff=0.5)
+            hint = f"did you mean {', '.join(close)}? " if close else ""
+            raise ValueError(f"unknown processing option {name!r}; {hint}the {len(fields)} options are listed "
+                             f"in docs/tracking.md (ProcessingConfig, server/tracking/processing/config.py)")
         try:
             new = ProcessingConfig.model_validate({**self.config.model_dump(), name: value})
         except ValidationError as exc:
@@ -165,7 +176,11 @@ class PostProcessor:
         """Average the next ``frames`` face frames into the neutral (replaces it when done)."""
         if not isinstance(frames, int) or isinstance(frames, bool) or frames < 1:
             raise ValueError(f"calibrate_neutral needs a positive frame count, got {frames!r}")
+        if self._calib is not None:
+            log.info("neutral calibration of %d frames replaces the pending one (%d of %d frames averaged)",
+                     frames, self._calib.seen, self._calib.target)
         self._calib = NeutralAccumulator(frames, self.neutral or population_neutral())
+        self.calibration = {"state": "calibrating", "frames": 0, "of": int(frames)}
 
     @property
     def calibrating(self) -> bool:
@@ -285,7 +300,10 @@ class PostProcessor:
             if self._calib.done:
                 self.neutral = neutral = self._calib.result()
                 self._calib = None
+                self.calibration = {"state": "done", "frames": int(neutral.frames), "t": round(float(raw.t), 3)}
                 log.info("neutral calibrated from %d frames: %s", neutral.frames, neutral.to_dict())
+            else:
+                self.calibration = {"state": "calibrating", "frames": self._calib.seen, "of": self._calib.target}
         channels = channels_from_features(self.features, neutral)
         if closed_eyes:
             conjugate_gaze(channels, closure)
