@@ -422,6 +422,15 @@ def test_set_option_with_the_real_tracker() -> None:
             assert e["type"] == "error" and e["code"] == "bad_request" and "unknown processing option" in e["message"]
             e = await ctl(3, "set_option", name="min_cutof", value=1)     # a typo: the nearest names, whole
             assert "did you mean min_cutoff" in e["message"] and len(e["message"]) < 512
+            # values of another type are refused, not coerced (True was a cut-off of 1.0, "2" was 2.0)
+            for i, (op, args) in enumerate([("set_option", {"name": "min_cutoff", "value": True}),
+                                            ("set_option", {"name": "min_cutoff", "value": "2"}),
+                                            ("calibrate_neutral", {"frames": True}),
+                                            ("set_mode", {"mode": 1})], start=4):
+                e = await ctl(i, op, **args)
+                assert e["type"] == "error" and e["code"] == "bad_request", (op, args, e)
+            a = await ctl(9, "set_option", name="min_cutoff", value=2)     # an int for a float is fine
+            assert a["type"] == "ack" and a["result"]["value"] == 2
             await ws.close()
     run(main())
 

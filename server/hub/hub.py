@@ -183,9 +183,12 @@ class _SetMarkers(BaseModel):
     colors: list[_MarkerColorArgs] = Field(min_length=1, max_length=16)
 
 
-def _args(model: type[BaseModel], args: dict[str, Any]) -> Any:
+def _args(model: type[BaseModel], args: dict[str, Any], strict: bool = False) -> Any:
+    """``args`` validated by ``model``; BadRequest naming the first problem.  ``strict``: no type
+    coercion (``frames: true`` is not 1, ``on: "yes"`` is not true; an int still passes for a
+    float), for the argument models of plain values (lists would not pass for tuples)."""
     try:
-        return model.model_validate(args)
+        return model.model_validate(args, strict=strict)
     except ValidationError as exc:
         first = exc.errors()[0]
         where = ".".join(str(p) for p in first.get("loc", ())) or "args"
@@ -813,7 +816,7 @@ class Hub:
         return {"name": a.name, "value": value}
 
     async def _op_calibrate(self, args: dict[str, Any], peer: Peer) -> dict[str, Any]:
-        a = _args(_Calibrate, args)
+        a = _args(_Calibrate, args, strict=True)
         self._refuse_if_pretracked()
         if self.engine.accepts_args("calibrate_neutral"):
             await self.engine.call("calibrate_neutral", a.frames)
@@ -845,7 +848,7 @@ class Hub:
             self._invalidate_hello()
 
     async def _op_set_mode(self, args: dict[str, Any], peer: Peer) -> dict[str, Any]:
-        a = _args(_SetMode, args)
+        a = _args(_SetMode, args, strict=True)
         if a.mode not in MODES:
             raise BadRequest(f"mode must be one of {', '.join(MODES)}, got {a.mode[:32]!r}")
         self._refuse_if_pretracked()
@@ -927,7 +930,7 @@ class Hub:
                 **{k: v for k, v in out.items() if k not in ("take", "frames") and isinstance(v, (int, float, str, bool))}}
 
     async def _op_preview(self, args: dict[str, Any], peer: Peer) -> dict[str, Any]:
-        a = _args(_PreviewArgs, args)
+        a = _args(_PreviewArgs, args, strict=True)
         if peer.transport != "ws":
             raise BadRequest("preview images are sent over WebSocket only")
         sub = peer.subscriber

@@ -151,7 +151,9 @@ class PostProcessor:
             raise ValueError(f"unknown processing option {name!r}; {hint}the {len(fields)} options are listed "
                              f"in docs/tracking.md (ProcessingConfig, server/tracking/processing/config.py)")
         try:
-            new = ProcessingConfig.model_validate({**self.config.model_dump(), name: value})
+            # strict: a live option's value must have its type (True is no cut-off of 1.0, "2" no 2.0;
+            # an int still passes for a float)
+            new = ProcessingConfig.model_validate({**self.config.model_dump(), name: value}, strict=True)
         except ValidationError as exc:
             msg = "; ".join(e["msg"] for e in exc.errors())
             raise ValueError(f"invalid value {value!r} for processing option {name!r}: {msg}") from None
