@@ -471,3 +471,13 @@ def test_the_recording_says_how_many_frames_it_lacks():
     for seq in (10, 11, 14, 15, 20, 0, 1):                   # 2 + 4 missing, then a server restart
         rec.add(make_frame(schema, seq, {"mouth_open": 0.1}))
     assert rec.stop() == 7 and rec.missing() == 6
+
+
+def test_the_local_neutral_divides_the_head_scale():
+    """The head's scale is a ratio (1 = the neutral's size): a neutral of 2.0 made 1.0 read as 0.0."""
+    from facerelay_c4d_core.calibration import Calibration
+
+    c = Calibration({"head_scale": 2.0, "mouth_open": 0.1})
+    out = c.apply({"head_scale": 1.0, "mouth_open": 0.1})
+    assert out["head_scale"] == pytest.approx(0.5) and out["mouth_open"] == pytest.approx(0.0)
+    assert c.apply({"head_scale": 2.0})["head_scale"] == pytest.approx(1.0)

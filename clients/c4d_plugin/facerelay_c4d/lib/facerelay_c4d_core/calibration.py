@@ -37,6 +37,8 @@ CHANNEL_SPECS: Dict[str, Tuple[float, float, float]] = {
     "mouth_smile_l": (-1.0, 1.0, 0.0),
     "mouth_smile_r": (-1.0, 1.0, 0.0),
 }
+#: channels that are ratios (1 = neutral): the local neutral divides them instead of being subtracted
+RATIO_CHANNELS = ("head_scale",)
 #: channels a range calibration rescales
 RANGE_CHANNELS = tuple(n for n in CHANNEL_SPECS if not n.startswith("head_"))
 #: a measured half-range smaller than this fraction of the nominal one is ignored (no huge gains)
@@ -78,6 +80,11 @@ class Calibration:
             n = self.neutral.get(name)
             if n is None:
                 n = n_nom
+            if name in RATIO_CHANNELS and n > 1e-6:
+                # a scale reads relative to the neutral's (the head at twice its neutral size reads
+                # 2.0; by subtraction a neutral of 2.0 made 1.0 read as 0.0, half-size as nothing)
+                out[name] = n_nom * v / n
+                continue
             d = v - n
             pos, neg = self.scales(name)
             out[name] = n_nom + d * (pos if d > 0 else neg)
