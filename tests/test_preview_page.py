@@ -683,6 +683,27 @@ class TestMarkerMode:
         page.set_input_files("#load-profile", str(bad))
         _wait(page, "() => document.getElementById('profile-result').dataset.kind === 'error'")
         assert "H 0-179" in page.inner_text("#profile-result")
+        # a layout the server's profile loader refuses is refused here too (Save would write it)
+        data["layout"] = "banana"
+        bad.write_text(json.dumps(data))
+        page.set_input_files("#load-profile", str(bad))
+        _wait(page, "() => document.getElementById('profile-result').dataset.kind === 'error'"
+                    " && document.getElementById('profile-result').innerText.includes('layout')")
+        assert "3+3+4" in page.inner_text("#profile-result")
+
+    def test_a_stalled_server_shows_as_no_data(self, live: tuple[Any, Server]) -> None:
+        """A server that stops answering (SIGSTOP: a hang, or a half-open connection) kept showing
+        "tracking" and the last rate; the server sends a heartbeat every second, so silence is said."""
+        page, server = live
+        _wait(page, "() => document.getElementById('st-state').dataset.state === 'tracking'")
+        server.proc.send_signal(signal.SIGSTOP)
+        try:
+            _wait(page, "() => document.getElementById('st-state').dataset.state === 'stale'")
+            assert "no data from the server" in page.inner_text("#st-state")
+            assert "0 /s received" in page.inner_text("#st-frames")
+        finally:
+            server.proc.send_signal(signal.SIGCONT)
+        _wait(page, "() => document.getElementById('st-state').dataset.state === 'tracking'")
 
     def test_disconnected_back_off_and_results_after_reconnecting(self, markers_live: tuple[Any, Server],
                                                                   browser: Any) -> None:

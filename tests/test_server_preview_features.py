@@ -217,3 +217,27 @@ def test_mask_image_places_and_scales_the_roi_mask() -> None:
     assert img[230:, 310:].min() == 255 and img[:229].max() == 0
     with pytest.raises(ValueError):
         mask_image(np.zeros((3,), np.uint8), (0, 0, 3, 1), (640, 480), (320, 240))
+
+
+def test_preview_images_come_at_the_chosen_rate_on_a_source_of_another():
+    """The hub took an image when a whole interval had passed since the last: at 10 /s of a 25 fps
+    source that is every third frame, 8.3 /s (QA measured 4.2 for 5 /s, 8.3 for 10, 12.5 for 15).  On a
+    schedule, every second or third: the chosen rate on average, for the hub and for each watcher."""
+    from types import SimpleNamespace
+
+    from server.hub.hub import PREVIEW_EARLY, _due
+
+    for fps, want in ((5.0, 5), (10.0, 10), (15.0, 15)):
+        hub, sub = SimpleNamespace(due=0.0), SimpleNamespace(due=0.0)
+        made = taken = 0
+        for k in range(250):                                   # 10 s of a 25 fps source
+            now = 100.0 + k / 25.0
+            if _due(hub, "due", now, fps):
+                made += 1
+                taken += _due(sub, "due", now + 0.003, fps, early=PREVIEW_EARLY)  # (encoded a few ms later)
+        assert abs(made / 10.0 - want) <= 0.2 and abs(taken / 10.0 - want) <= 0.2, (fps, made, taken)
+    # a watcher at half the hub's rate gets half of its images
+    hub, slow = SimpleNamespace(due=0.0), SimpleNamespace(due=0.0)
+    got = sum(_due(slow, "due", 100.0 + k / 25.0, 5.0, early=PREVIEW_EARLY)
+              for k in range(250) if _due(hub, "due", 100.0 + k / 25.0, 10.0))
+    assert abs(got / 10.0 - 5.0) <= 0.2

@@ -47,6 +47,21 @@ log = logging.getLogger(__name__)
 #: heartbeats go out at this fraction of ``hello.heartbeat``: the hub's tick (50 ms, later on a busy
 #: loop) made them 3-50 ms late, and the protocol promises "at least once per heartbeat"
 HEARTBEAT_EARLY = 0.9
+#: a watcher takes a preview image this fraction of its interval early: the images come on the hub's
+#: schedule (the fastest watcher's rate), which is the source's frames, a few ms off
+PREVIEW_EARLY = 0.35
+
+
+def _due(obj: Any, attr: str, now: float, fps: float, early: float = 0.0) -> bool:
+    """Whether the next image of a ``fps`` schedule is due at ``now``; ``obj.attr`` holds its due time
+    (advanced by one interval when it is; a schedule that fell far behind, after a pause, restarts
+    from now).  ``early``: the share of an interval an image may come before its time."""
+    interval = 1.0 / fps
+    due = getattr(obj, attr)
+    if now < due - early * interval:
+        return False
+    setattr(obj, attr, max(due, now - 0.5 * interval) + interval)
+    return True
 
 U32 = 0xFFFFFFFF
 MAX_UDP = 1200
@@ -249,7 +264,7 @@ class Hub:
         self.stats = HubStats()
         self.closing = False
         self._hello: dict[bool, bytes] = {}
-        self._last_preview = 0.0
+        self._preview_due = 0.0  # the next preview image's time (monotonic s; _due)
         #: the newest full-size source image (a reference, not a copy) for ``sample_marker``
         self._last_image: np.ndarray | None = None
         #: seq -> source image of the last few frames sent as preview images (references), so that
@@ -523,9 +538,10 @@ class Hub:
             return
         now = time.monotonic()
         fps = max(w.preview_fps for w in watchers)
-        if now - self._last_preview < 1.0 / fps:
+        # on a schedule, not "an interval since the last": at 10 /s of a 25 fps source the interval
+        # skipped to every third frame (8.3 /s); the schedule takes every second or third, 10 /s
+        if not _due(self, "_preview_due", now, fps):
             return
-        self._last_preview = now
         width = max(w.preview_width for w in watchers)
         with_mask = (result is not None and result.mask is not None and result.mask_roi is not None
                      and any(w.preview_mask for w in watchers))
@@ -554,8 +570,7 @@ class Hub:
         self.stats.previews += 1
         now = time.monotonic()
         for sub in self.preview_watchers():
-            if now - sub.last_preview >= 0.9 / sub.preview_fps:
-                sub.last_preview = now
+            if _due(sub, "preview_due", now, sub.preview_fps, early=PREVIEW_EARLY):
                 sub.offer_preview(data_mask if sub.preview_mask else data)
 
     def _spawn(self, coro: Awaitable[Any]) -> None:

@@ -35,7 +35,7 @@ class Subscriber:
         self.preview_on = False
         self.preview_fps = 10.0
         self.preview_width = 480
-        self.last_preview = 0.0
+        self.preview_due = 0.0  # when the next preview image is due (monotonic s; hub._due)
         #: also send the tracker's marker mask with preview images (control ``preview {mask: true}``)
         self.preview_mask = False
 

@@ -27,6 +27,8 @@
    *  got its hello and subscription and then stayed up for STABLE_MS. */
   var RETRY_MAX_MS = 5000;
   var STABLE_MS = 5000;
+  /** No message for this long on an open connection (the server's heartbeat is 1 s): "no data". */
+  var STALE_MS = 3000;
   /** After a set_mode ack, frames still reporting the old mode (sent before the switch) are ignored
    *  until a frame reports the new one, for at most this long. */
   var MODE_HOLD_MS = 2000;
@@ -66,6 +68,9 @@
 
   var S = {
     ws: null,
+    lastRx: 0, // Date.now() of the last message from the server
+    stale: false, // the connection is open but silent (STALE_MS)
+    neutralAsked: false, // a calibrate_neutral was acked: the polled status' "calibration" shows its progress
     hello: null,
     connected: false,
     subscribed: false,
@@ -298,6 +303,8 @@
       log("ignored a bad message from the server: " + (err.code ? err.code + ": " + err.detail : err), "warn");
       return;
     }
+    S.lastRx = Date.now();
+    if (S.stale) { S.stale = false; $("st-state").classList.remove("stale"); }
     switch (msg.type) {
       case "hello": onHello(msg); break;
       case "frame": onFrame(msg); break;
@@ -598,6 +605,19 @@
 
   // ------------------------------------------------------------------------------ state & status
 
+  /** The last neutral calibration's progress, from the polled status (get_status "calibration"). */
+  function renderCalibration(cal) {
+    if (!S.neutralAsked || !cal || typeof cal !== "object") return;
+    if (cal.state === "calibrating") {
+      setResult("neutral-result", cal.frames > 0
+        ? "Calibrating… " + cal.frames + " of " + cal.of + " face frames averaged"
+        : "Waiting for a face: the server averages the next " + cal.of + " face frames", "busy");
+    } else if (cal.state === "done") {
+      setResult("neutral-result", "Neutral set ✓ — averaged over " + cal.frames + " face frames.", "ok");
+      S.neutralAsked = false;
+    }
+  }
+
   function onState(msg) {
     if (!S.subscribed && S.connected) onSubscribed();
     $("st-source").textContent = msg.source || "—";
@@ -617,6 +637,7 @@
     control("get_status", {}).then(function (st) {
       S.status = st;
       renderStatus(st);
+      renderCalibration(st.calibration);
       // (an answer to a request sent before this page's own set_markers may predate it)
       if (gen === S.markersGen) adoptServerColors(st.markers);
     }, function (e) {
@@ -923,11 +944,12 @@
         finishSample(index, c.lo, c.hi, "Sampled “" + col.name + "”" + where + " by the server");
       })
       .catch(function (e) {
-        if (e && e.code && e.code !== "unknown_op" && e.code !== "bad_answer" && e.code !== "timeout") {
-          if (e.code === "failed" || e.code === "bad_request") {
-            stopSampling("Could not sample: " + e.message);
-            return;
-          }
+        // the preview pixels only for a server without sample_marker (an old one): a refusal
+        // (no token), a lost connection or no answer is said, not papered over with the annotated
+        // preview's pixels (a drawn dot sampled as the sticker's colour)
+        if (!e || (e.code !== "unknown_op" && e.code !== "bad_answer")) {
+          stopSampling("Could not sample: " + (e && (e.message || e.code) || "no answer"));
+          return;
         }
         // profile_from_sample's 7x7 patch is in source pixels: scale it to the (smaller) preview,
         // and a little wider, since the drawn point dot covers the sticker's middle
@@ -1176,7 +1198,25 @@
       if (["all", "brows", "mouth"].indexOf(role) < 0) throw new Error(where + ": role must be all, brows or mouth");
       return { name: c.name.trim().slice(0, 64), lo: c.lo.slice(), hi: c.hi.slice(), role: role };
     });
+    if (data.layout !== undefined && !validLayout(data.layout)) {
+      // (set_markers keeps the server's layout, but Save would write this one into a file the
+      // server then refuses)
+      throw new Error("\"layout\" must be counts like \"3+3+4\" (brows 0-3 each, mouth 0, 2, 3 or 4), a "
+        + ".toml / .json layout file name, or a list of point names");
+    }
     return colors;
+  }
+
+  /** A layout the server's profile loader takes: L+R+M counts, a layout file name, or point names. */
+  function validLayout(layout) {
+    if (typeof layout === "string") {
+      var m = /^\s*(\d)\s*\+\s*(\d)\s*\+\s*(\d)\s*$/.exec(layout);
+      if (m) return +m[1] <= 3 && +m[2] <= 3 && [0, 2, 3, 4].indexOf(+m[3]) >= 0 && (+m[1] + +m[2] + +m[3]) > 0;
+      return /\.(toml|json)$/i.test(layout.trim());
+    }
+    return Array.isArray(layout) && layout.length > 0 && layout.every(function (p) {
+      return typeof p === "string" && /^(brow_[lr]_(inner|mid|outer)|mouth_(l|r|top|bottom))$/.test(p);
+    }) && new Set(layout).size === layout.length;
   }
 
   function saveProfile() {
@@ -1232,7 +1272,8 @@
     try { $("token").value = sessionStorage.getItem("facerelay-token") || ""; } catch (e) { /* storage off */ }
 
     $("neutral").addEventListener("click", function () {
-      var frames = parseInt($("neutral-frames").value, 10);
+      var raw = String($("neutral-frames").value).trim();
+      var frames = /^[0-9]+$/.test(raw) ? parseInt(raw, 10) : NaN; // (1.5 was sent as 1)
       if (!(frames >= 1 && frames <= 600)) {
         setResult("neutral-result", "Frames must be 1 to 600.", "error");
         return;
@@ -1241,7 +1282,10 @@
       btn.disabled = true;
       setResult("neutral-result", "Asking the server…", "busy");
       control("calibrate_neutral", { frames: frames }).then(function (r) {
-        setResult("neutral-result", "Neutral set ✓ — the server averages the next " + r.frames + " face frames.", "ok");
+        // the ack only says it was accepted: the status' "calibration" follows its progress
+        S.neutralAsked = true;
+        setResult("neutral-result", "Accepted — the server averages the next " + r.frames + " face frame"
+          + (r.frames === 1 ? "" : "s") + "…", "busy");
         log("calibrate_neutral acknowledged (" + r.frames + " frames)");
       }, function (e) {
         setResult("neutral-result", "Not set — " + errText(e), "error");
@@ -1336,6 +1380,16 @@
       S.framesAtTick = S.frames;
       S.previewRate = S.previews - S.previewsAtTick;
       S.previewsAtTick = S.previews;
+      // the server sends a heartbeat every second even without frames: silence means a stalled
+      // server or a half-open connection (the page kept saying "tracking · 25 /s" on a frozen one)
+      if (S.connected && S.lastRx && Date.now() - S.lastRx > STALE_MS) {
+        var secs = Math.round((Date.now() - S.lastRx) / 1000);
+        S.stale = true;
+        $("st-state").textContent = "no data from the server for " + secs + " s (stalled, or the network is down)";
+        $("st-state").dataset.state = "stale";
+        $("st-state").classList.add("stale");
+        $("st-frames").textContent = "— · 0 /s received";
+      }
     }, 1000);
   }
 
