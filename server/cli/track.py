@@ -33,7 +33,7 @@ import numpy as np
 
 from protocol.names import POINT_NAMES
 from server.tracking.config import TrackerConfig
-from server.tracking.result import HELD_MESSAGE, TrackResult
+from server.tracking.result import HELD_MESSAGE, WIDESPREAD_TEXT, TrackResult
 
 log = logging.getLogger(__name__)
 
@@ -43,8 +43,6 @@ _BROW_POINTS = tuple(n for n in POINT_NAMES if n.startswith("brow_"))
 _MOUTH_POINTS = ("mouth_l", "mouth_r", "mouth_top", "mouth_bottom")
 #: marker mode warns when a marker group is found on fewer of the face frames than this
 MARKERS_LOW = 0.5
-#: in a marker-mode result's message: a profile colour matched the face itself (markers/blobs.py MAX_COVER)
-WIDESPREAD = "of the face: it matches the face itself"
 
 
 #: the end of ``track --help``
@@ -200,7 +198,7 @@ class Summary:
         self.faces += result.face is not None
         self.held += result.message == HELD_MESSAGE
         if self.markers and result.face is not None:
-            if WIDESPREAD in result.message:
+            if WIDESPREAD_TEXT in result.message:
                 self.widespread += 1
                 self.widespread_text = self.widespread_text or result.message.split(": ", 1)[-1]
             self.brow_frames += any(n in result.points for n in _BROW_POINTS)

@@ -12,7 +12,6 @@ from .base import SourceBase, SourceError, SourceFrame
 log = logging.getLogger(__name__)
 
 
-
 def _quiet_open(device: int | str) -> cv2.VideoCapture:
     """``cv2.VideoCapture(device)`` without OpenCV's own "can't open camera by index" warning on
     stderr: the capture thread retries a missing camera every few seconds, and says so itself
@@ -26,6 +25,7 @@ def _quiet_open(device: int | str) -> cv2.VideoCapture:
         return cv2.VideoCapture(device)
     finally:
         logging_mod.setLogLevel(old)
+
 
 class CameraSource(SourceBase):
     """A live camera.  ``read`` blocks until the camera delivers (it paces itself)."""

@@ -9,6 +9,9 @@ import numpy as np
 #: the message of a result whose face nothing observed this frame: its last box is held and no points
 #: were measured (``Tracker.detect``; the post-processor holds the last points, marked not valid)
 HELD_MESSAGE = "face not seen this frame: last box held, nothing measured"
+#: in a marker-mode result's message (``MarkerDetection.problem``): a profile colour that covers much of
+#: the face (``markers.blobs.MAX_COVER``) is the face's own; ``track``'s summary looks for it there
+WIDESPREAD_TEXT = "it matches the face itself (skin, lips, clothing), not stickers"
 
 
 @dataclass(slots=True)

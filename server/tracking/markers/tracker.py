@@ -14,7 +14,7 @@ from server.tracking.markers.layout import BROW_L, BROW_R
 from server.tracking.markers.naming import FaceFrame, MarkerNamer
 from server.tracking.markers.profile import MarkerProfile
 from server.tracking.markers.pupil_prior import PupilPrior
-from server.tracking.result import Marker, PointObs
+from server.tracking.result import WIDESPREAD_TEXT, Marker, PointObs
 
 log = logging.getLogger(__name__)
 
@@ -156,11 +156,10 @@ class MarkerTracker:
             for name, share in stats.widespread:
                 if name not in self._widespread_told:  # once per colour and profile
                     self._widespread_told.add(name)
-                    log.warning("marker colour %r covers %.0f%% of the face: it matches the face itself (skin, lips, "
-                                "clothing), not stickers, so it gives no markers; sample a sticker's colour or "
-                                "choose another profile", name, 100.0 * share)
-            det.problem = "; ".join(f"colour {name!r} covers {share:.0%} of the face: it matches the face itself "
-                                    f"(skin, lips, clothing), not stickers" for name, share in stats.widespread)
+                    log.warning("marker colour %r covers %.0f%% of the face: %s, so it gives no markers; sample a "
+                                "sticker's colour or choose another profile", name, 100.0 * share, WIDESPREAD_TEXT)
+            det.problem = "; ".join(f"colour {name!r} covers {share:.0%} of the face: {WIDESPREAD_TEXT}"
+                                    for name, share in stats.widespread)
         self._last_box = tuple(float(v) for v in face_box)  # type: ignore[assignment]
         if not blobs:
             self._last_xy = []
