@@ -14,8 +14,9 @@ The mapping runs over the frames in order with a fresh
 target's samples are resampled by linear interpolation at every document frame from the first to
 the last sample (the nearest document frames: ``FRAME_SLACK``), except across a gap in them (the
 face lost, frames lost, a server outage: ``HOLD_GAP``), which holds the value before it, as live
-playback does, and steps to the next over one source frame interval.  Optional key reduction (Ramer-Douglas-Peucker within ``tolerance``) drops keys that
-linear interpolation between the kept ones reproduces; baked keys are meant to be linear.
+playback does, and steps to the next over one source frame interval.  Optional key reduction
+(Ramer-Douglas-Peucker within ``tolerance``) drops keys that linear interpolation between the kept
+ones reproduces; baked keys are meant to be linear.
 """
 
 from __future__ import annotations
@@ -78,10 +79,14 @@ def _rate(seqs: Sequence[int], times: Sequence[float]) -> float:
         steps = [seq_diff(b, a) for a, b in zip(seqs, seqs[1:])]
         if all(s > 0 for s in steps):
             return sum(steps) / (times[-1] - times[0])
-    deltas = sorted(b - a for a, b in zip(times, times[1:]) if b > a)
-    if not deltas:
-        return 0.0
-    return 1.0 / deltas[len(deltas) // 2]
+    step = _median_step(times)
+    return 0.0 if step is None else 1.0 / step
+
+
+def _median_step(times: Sequence[float]) -> Optional[float]:
+    """The median positive step between consecutive ``times`` (the source's frame interval), or None."""
+    steps = sorted(b - a for a, b in zip(times, times[1:]) if b > a)
+    return steps[len(steps) // 2] if steps else None
 
 
 def _time(frame: FaceFrame, time_source: str) -> float:
@@ -96,8 +101,8 @@ def _timeline(frames: Sequence[FaceFrame], time_source: str,
         return ordered, [_time(f, time_source) for f in ordered], 0
     ordered = list(frames)  # the recording's order (the receiver records frames as it accepts them)
     raw = [f.t for f in ordered]
-    steps = sorted(b - a for a, b in zip(raw, raw[1:]) if b > a)
-    interval = steps[len(steps) // 2] if steps else fallback_interval
+    step = _median_step(raw)
+    interval = fallback_interval if step is None else step
     times: List[float] = []
     offset = 0.0
     jumps = 0
@@ -169,8 +174,8 @@ def plan_bake(frames: Sequence[FaceFrame], rows: Sequence[MappingRow], doc_fps: 
     if not ordered:
         return BakePlan(fps, set_fps, start_frame, start_frame, {}, 0, 0)
     t0 = times[0]
-    steps = sorted(b - a for a, b in zip(times, times[1:]) if b > a)
-    interval = steps[len(steps) // 2] if steps else 1.0 / doc_fps  # the source's frame interval
+    step = _median_step(times)
+    interval = 1.0 / doc_fps if step is None else step  # the source's frame interval
     mapper = Mapper(rows, calibration, points)
     samples: Dict[Target, List[Tuple[float, float]]] = {}
     used = 0

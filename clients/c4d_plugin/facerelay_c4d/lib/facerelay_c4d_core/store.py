@@ -15,6 +15,7 @@ from collections import deque
 from typing import Deque, Dict, List, Optional, Tuple
 
 from .frames import FaceFrame
+from .seqnum import seq_diff
 
 
 class LatestFrame:
@@ -85,8 +86,6 @@ class RecordBuffer:
         """Frames the server made during the recording that it does not hold (lost on the way, or
         skipped by the server): gaps in ``seq`` between consecutive recorded frames of one session
         (a jump back, e.g. a server restart, starts counting anew)."""
-        from .seqnum import seq_diff
-
         with self._lock:
             frames = list(self._frames)
         gaps = 0
